@@ -1,1 +1,47 @@
-fn main(){}
+//! `opt`: the command-line interface of opt-pose.
+
+mod commands;
+mod device;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+/// OPT-Pose (Object Pose Transformer) on Burn: train, evaluate and run category-level and
+/// relative object pose estimation.
+#[derive(Parser, Debug)]
+#[command(name = "opt", version, about)]
+struct Cli {
+    /// Backend to run on: flex, ndarray, cpu, wgpu, vulkan or cuda (must be compiled in).
+    /// Defaults to the first compiled backend, GPUs first.
+    #[arg(long, global = true, env = "OPT_DEVICE")]
+    device: Option<String>,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// List the compiled backends and the device a run would use.
+    Devices,
+    /// Micro-benchmarks (numbers for docs/benchmarks.md).
+    #[command(subcommand)]
+    Bench(commands::bench::BenchCommand),
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Devices => {
+            let backends = device::compiled_backends();
+            println!("compiled backends: {}", backends.join(", "));
+            let chosen = device::select_device(cli.device.as_deref())?;
+            println!("selected device: {chosen:?}");
+            Ok(())
+        }
+        Command::Bench(bench) => {
+            let device = device::select_device(cli.device.as_deref())?;
+            commands::bench::run(bench, &device)
+        }
+    }
+}

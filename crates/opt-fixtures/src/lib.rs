@@ -1,0 +1,174 @@
+//! Test support for the parity tests: where the fixtures are, which cases a folder holds, and
+//! their tensors as plain vectors or Burn tensors.
+//!
+//! The fixture root is `$OPT_FIXTURES`, or `../shared/fixtures` beside the repository. Parity
+//! tests discover every case in a folder and take every size from the fixture files, so they
+//! run unchanged on other cases of the same layout (shared/fixtures/README.md). A missing
+//! fixture is a test failure with the path in the message, never a silent skip.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use safetensors::{Dtype, SafeTensors};
+
+/// The fixture root: `$OPT_FIXTURES` or `<repository>/../shared/fixtures`.
+pub fn root() -> PathBuf {
+    match std::env::var_os("OPT_FIXTURES") {
+        Some(dir) => PathBuf::from(dir),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"),
+    }
+}
+
+/// A folder under the root, which must exist.
+pub fn folder(name: &str) -> PathBuf {
+    let dir = root().join(name);
+    assert!(
+        dir.is_dir(),
+        "fixture folder {} does not exist (set OPT_FIXTURES to the fixture root)",
+        dir.display()
+    );
+    dir
+}
+
+/// Every case `<name><suffix>` in a fixture folder, sorted by name; fails when there is none.
+pub fn cases(folder_name: &str, suffix: &str) -> Vec<(String, PathBuf)> {
+    let dir = folder(folder_name);
+    let mut found: Vec<(String, PathBuf)> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("cannot list {}: {e}", dir.display()))
+        .filter_map(|entry| {
+            let path = entry.ok()?.path();
+            let name = path.file_name()?.to_str()?.strip_suffix(suffix)?.to_string();
+            Some((name, path))
+        })
+        .collect();
+    found.sort();
+    assert!(!found.is_empty(), "no '*{suffix}' case in {}", dir.display());
+    found
+}
+
+/// Element data of one stored tensor.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Values {
+    F32(Vec<f32>),
+    I64(Vec<i64>),
+    I32(Vec<i32>),
+    Bool(Vec<bool>),
+}
+
+/// One stored tensor.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Stored {
+    pub shape: Vec<usize>,
+    pub values: Values,
+}
+
+/// The tensors of one `.safetensors` file, by key.
+#[derive(Debug, Clone)]
+pub struct TensorFile {
+    pub path: PathBuf,
+    pub tensors: BTreeMap<String, Stored>,
+}
+
+impl TensorFile {
+    /// Reads every tensor of a safetensors file (f32, i64, i32, bool).
+    pub fn open(path: &Path) -> Self {
+        let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("cannot read fixture {}: {e}", path.display()));
+        let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{} is not safetensors: {e}", path.display()));
+        let mut tensors = BTreeMap::new();
+        for (name, view) in st.tensors() {
+            let data = view.data();
+            let values = match view.dtype() {
+                Dtype::F32 => Values::F32(data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()),
+                Dtype::I64 => Values::I64(data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()),
+                Dtype::I32 => Values::I32(data.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect()),
+                Dtype::BOOL => Values::Bool(data.iter().map(|b| *b != 0).collect()),
+                other => panic!("{}: tensor {name} has unsupported dtype {other:?}", path.display()),
+            };
+            tensors.insert(name, Stored { shape: view.shape().to_vec(), values });
+        }
+        Self { path: path.to_path_buf(), tensors }
+    }
+
+    fn get(&self, key: &str) -> &Stored {
+        self.tensors
+            .get(key)
+            .unwrap_or_else(|| panic!("{} has no tensor '{key}'", self.path.display()))
+    }
+
+    /// Whether a key exists.
+    pub fn has(&self, key: &str) -> bool {
+        self.tensors.contains_key(key)
+    }
+
+    /// Shape of a tensor.
+    pub fn shape(&self, key: &str) -> Vec<usize> {
+        self.get(key).shape.clone()
+    }
+
+    /// A float tensor's values.
+    pub fn f32(&self, key: &str) -> Vec<f32> {
+        match &self.get(key).values {
+            Values::F32(v) => v.clone(),
+            other => panic!("{}: '{key}' is not float32 ({other:?})", self.path.display()),
+        }
+    }
+
+    /// An integer tensor's values (i64 or i32) as i64.
+    pub fn i64(&self, key: &str) -> Vec<i64> {
+        match &self.get(key).values {
+            Values::I64(v) => v.clone(),
+            Values::I32(v) => v.iter().map(|x| *x as i64).collect(),
+            other => panic!("{}: '{key}' is not an integer tensor ({other:?})", self.path.display()),
+        }
+    }
+
+    /// A float tensor on a device; its rank must be `D`.
+    pub fn tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D> {
+        let shape = self.shape(key);
+        assert_eq!(shape.len(), D, "{}: '{key}' has rank {}, expected {D}", self.path.display(), shape.len());
+        Tensor::from_data(TensorData::new(self.f32(key), shape), device)
+    }
+
+    /// An integer tensor on a device.
+    pub fn int_tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D, Int> {
+        let shape = self.shape(key);
+        assert_eq!(shape.len(), D, "{}: '{key}' has rank {}, expected {D}", self.path.display(), shape.len());
+        Tensor::from_data(TensorData::new(self.i64(key), shape), device)
+    }
+
+    /// A bool tensor on a device.
+    pub fn bool_tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D, Bool> {
+        let stored = self.get(key);
+        let Values::Bool(v) = &stored.values else {
+            panic!("{}: '{key}' is not bool", self.path.display())
+        };
+        Tensor::from_data(TensorData::new(v.clone(), stored.shape.clone()), device)
+    }
+}
+
+/// The JSON description beside a case.
+pub fn json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
+}
+
+/// Float values of a tensor, for comparisons.
+pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor data")
+}
+
+/// Asserts `|got − want| ≤ atol + rtol·|want|` elementwise, naming the case and the worst entry.
+pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: {} values, expected {}", got.len(), want.len());
+    let mut worst: Option<(usize, f32)> = None;
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let excess = (g - w).abs() - (atol + rtol * w.abs());
+        if !(excess <= 0.0) && worst.is_none_or(|(_, e)| excess > e || excess.is_nan()) {
+            worst = Some((i, excess));
+        }
+    }
+    if let Some((i, _)) = worst {
+        panic!("{what}: entry {i} is {} but the reference has {} (atol {atol}, rtol {rtol})", got[i], want[i]);
+    }
+}

@@ -1,0 +1,44 @@
+use burn::config::Config;
+use burn::module::Module;
+use burn::nn::{Gelu, Linear, LinearConfig};
+use burn::tensor::{Device, Tensor};
+
+/// Configuration of an [`Mlp`].
+#[derive(Config, Debug)]
+pub struct MlpConfig {
+    /// Input (and output) channels.
+    pub dim: usize,
+    /// Hidden channels (VGGT: 4 × dim).
+    pub hidden: usize,
+    /// Whether the two linears have biases (VGGT `ffn_bias`, true).
+    #[config(default = true)]
+    pub bias: bool,
+}
+
+/// Two-layer perceptron with exact (erf) GELU: `fc2(gelu(fc1(x)))` (timm/VGGT `Mlp`).
+#[derive(Module, Debug)]
+pub struct Mlp {
+    /// `dim → hidden`.
+    pub fc1: Linear,
+    /// `hidden → dim`.
+    pub fc2: Linear,
+    act: Gelu,
+}
+
+impl MlpConfig {
+    /// Builds the module.
+    pub fn init(&self, device: &Device) -> Mlp {
+        Mlp {
+            fc1: LinearConfig::new(self.dim, self.hidden).with_bias(self.bias).init(device),
+            fc2: LinearConfig::new(self.hidden, self.dim).with_bias(self.bias).init(device),
+            act: Gelu::new(),
+        }
+    }
+}
+
+impl Mlp {
+    /// `[..., dim] → [..., dim]`.
+    pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
+        self.fc2.forward(self.act.forward(self.fc1.forward(x)))
+    }
+}

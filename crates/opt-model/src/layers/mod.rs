@@ -1,0 +1,11 @@
+//! Transformer building blocks shared by the aggregator and the heads (VGGT `layers/`).
+
+mod attention;
+mod block;
+mod layer_scale;
+mod mlp;
+
+pub use attention::{Attention, AttentionConfig};
+pub use block::{Block, BlockConfig};
+pub use layer_scale::{LayerScale, LayerScaleConfig};
+pub use mlp::{Mlp, MlpConfig};

@@ -1,0 +1,151 @@
+//! `opt bench`: micro-benchmarks whose numbers go into docs/benchmarks.md.
+
+use std::time::Instant;
+
+use anyhow::{Context, Result, ensure};
+use burn::tensor::{Device, Distribution, Tensor};
+use clap::{Args, Subcommand};
+use nalgebra::Vector3;
+use opt_geometry::{Sim3, rotation::matrix_from_axis_angle, umeyama_batched};
+use opt_model::layers::BlockConfig;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+#[derive(Subcommand, Debug)]
+pub enum BenchCommand {
+    /// Forward + backward of VGGT-style transformer blocks (q/k norm, LayerScale) on the device.
+    Block(BlockArgs),
+    /// Batched weighted Umeyama Sim(3) fits on the host.
+    Umeyama(UmeyamaArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BlockArgs {
+    /// Model width.
+    #[arg(long, default_value_t = 512)]
+    dim: usize,
+    /// Attention heads.
+    #[arg(long, default_value_t = 8)]
+    heads: usize,
+    /// Tokens per sequence.
+    #[arg(long, default_value_t = 1024)]
+    tokens: usize,
+    /// Sequences per batch.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Stacked blocks.
+    #[arg(long, default_value_t = 2)]
+    blocks: usize,
+    /// Timed steps (after one warm-up step).
+    #[arg(long, default_value_t = 5)]
+    steps: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct UmeyamaArgs {
+    /// Independent fits.
+    #[arg(long, default_value_t = 10_000)]
+    fits: usize,
+    /// Points per fit.
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
+}
+
+pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
+    match command {
+        BenchCommand::Block(args) => block(args, device),
+        BenchCommand::Umeyama(args) => umeyama(args),
+    }
+}
+
+fn median(mut xs: Vec<f64>) -> f64 {
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+fn block(args: BlockArgs, device: &Device) -> Result<()> {
+    ensure!(args.steps > 0, "--steps must be at least 1");
+    ensure!(
+        args.heads > 0 && args.dim % args.heads == 0,
+        "--dim {} must be divisible by --heads {}",
+        args.dim,
+        args.heads
+    );
+    let device = device.clone().autodiff();
+    let config = BlockConfig::new(args.dim, args.heads).with_qk_norm(true).with_init_values(Some(0.01));
+    let blocks: Vec<_> = (0..args.blocks).map(|_| config.init(&device)).collect();
+    let x = Tensor::<3>::random([args.batch, args.tokens, args.dim], Distribution::Normal(0.0, 1.0), &device);
+    let mut times = Vec::with_capacity(args.steps);
+    for step in 0..=args.steps {
+        let start = Instant::now();
+        let y = blocks.iter().fold(x.clone(), |h, b| b.forward(h));
+        let grads = y.square().mean().backward();
+        let g = blocks[0].attn.qkv.weight.grad(&grads).context("the first block received no gradient")?;
+        let checksum = g.abs().sum().into_scalar::<f32>();
+        ensure!(checksum.is_finite(), "non-finite gradient in the benchmark");
+        if step > 0 {
+            times.push(start.elapsed().as_secs_f64());
+        }
+    }
+    // Forward ≈ 2·P·T FLOPs for the linears plus 4·T²·dim for attention; backward ≈ 2× forward.
+    let params = 12 * args.dim * args.dim;
+    let tokens = args.batch * args.tokens;
+    let fwd = 2.0 * params as f64 * tokens as f64
+        + 4.0 * args.batch as f64 * (args.tokens * args.tokens * args.dim) as f64;
+    let flops = 3.0 * fwd * args.blocks as f64;
+    let t = median(times);
+    println!(
+        "block fwd+bwd: device {device:?}, {} blocks, dim {}, heads {}, batch {} x {} tokens: median {:.1} ms/step, {:.1} GFLOP/s",
+        args.blocks,
+        args.dim,
+        args.heads,
+        args.batch,
+        args.tokens,
+        t * 1e3,
+        flops / t / 1e9
+    );
+    Ok(())
+}
+
+fn umeyama(args: UmeyamaArgs) -> Result<()> {
+    ensure!(args.fits > 0 && args.points >= 3, "need --fits ≥ 1 and --points ≥ 3");
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut source = Vec::with_capacity(args.fits * args.points * 3);
+    let mut target = Vec::with_capacity(args.fits * args.points * 3);
+    let mut weights = Vec::with_capacity(args.fits * args.points);
+    let mut truths = Vec::with_capacity(args.fits);
+    for _ in 0..args.fits {
+        let axis = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+        let truth = Sim3::new(
+            matrix_from_axis_angle(&axis),
+            Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(0.5..2.0)),
+            rng.random_range(0.1..3.0),
+        );
+        for _ in 0..args.points {
+            let p = Vector3::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5));
+            let q = truth.apply(&p);
+            source.extend(p.iter().map(|v| *v as f32));
+            target.extend(q.iter().map(|v| *v as f32));
+            weights.push(rng.random_range(0.5f32..1.5));
+        }
+        truths.push(truth);
+    }
+    let start = Instant::now();
+    let fits = umeyama_batched(&source, &target, Some(&weights), args.points, true)?;
+    let elapsed = start.elapsed().as_secs_f64();
+    let mut worst = 0.0f64;
+    for (fit, truth) in fits.iter().zip(&truths) {
+        let fit = fit.as_ref().map_err(|e| anyhow::anyhow!("a benchmark fit failed: {e}"))?;
+        worst = worst.max(opt_geometry::geodesic_angle(&fit.rotation, &truth.rotation).to_degrees());
+    }
+    println!(
+        "umeyama sim3: {} fits x {} points in {:.1} ms ({:.2} µs/fit, {} threads), worst rotation error {:.2e} deg",
+        args.fits,
+        args.points,
+        elapsed * 1e3,
+        elapsed * 1e6 / args.fits as f64,
+        std::thread::available_parallelism().map_or(1, |t| t.get()),
+        worst
+    );
+    Ok(())
+}

@@ -1,0 +1,3 @@
+//! One module per `opt` subcommand.
+
+pub mod bench;
