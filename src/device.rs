@@ -35,7 +35,9 @@ pub fn select_device(name: Option<&str>) -> Result<Device> {
     let Some(name) = name.map(str::to_ascii_lowercase) else {
         return match compiled.first() {
             Some(first) => select_device(Some(first)),
-            None => bail!("this binary was built without any backend; rebuild with --features flex (or wgpu, cuda, ...)"),
+            None => bail!(
+                "this binary was built without any backend; rebuild with --features flex (or wgpu, cuda, ...)"
+            ),
         };
     };
     if !compiled.contains(&name.as_str()) {
@@ -46,7 +48,11 @@ pub fn select_device(name: Option<&str>) -> Result<Device> {
                 compiled.join(", ")
             );
         }
-        bail!("unknown backend '{name}' (known: {}; compiled: {})", known.join(", "), compiled.join(", "));
+        bail!(
+            "unknown backend '{name}' (known: {}; compiled: {})",
+            known.join(", "),
+            compiled.join(", ")
+        );
     }
     Ok(device_for(&name))
 }

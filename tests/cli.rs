@@ -14,7 +14,11 @@ fn opt(args: &[&str]) -> std::process::Output {
 #[test]
 fn devices_lists_the_compiled_backends() {
     let out = opt(&["devices"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("compiled backends:"), "{stdout}");
     assert!(stdout.contains("selected device:"), "{stdout}");
@@ -32,7 +36,11 @@ fn an_unknown_backend_is_a_clear_error() {
 #[test]
 fn umeyama_benchmark_recovers_its_transforms() {
     let out = opt(&["bench", "umeyama", "--fits", "200", "--points", "64"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     let worst: f64 = stdout
         .split("worst rotation error ")
@@ -45,8 +53,14 @@ fn umeyama_benchmark_recovers_its_transforms() {
 
 #[test]
 fn block_benchmark_runs_a_tiny_step() {
-    let out = opt(&["bench", "block", "--dim", "32", "--heads", "4", "--tokens", "16", "--steps", "1"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = opt(&[
+        "bench", "block", "--dim", "32", "--heads", "4", "--tokens", "16", "--steps", "1",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(String::from_utf8_lossy(&out.stdout).contains("ms/step"));
     let bad = opt(&["bench", "block", "--dim", "30", "--heads", "4"]);
     assert!(!bad.status.success());

@@ -66,21 +66,32 @@ fn median(mut xs: Vec<f64>) -> f64 {
 fn block(args: BlockArgs, device: &Device) -> Result<()> {
     ensure!(args.steps > 0, "--steps must be at least 1");
     ensure!(
-        args.heads > 0 && args.dim % args.heads == 0,
+        args.heads > 0 && args.dim.is_multiple_of(args.heads),
         "--dim {} must be divisible by --heads {}",
         args.dim,
         args.heads
     );
     let device = device.clone().autodiff();
-    let config = BlockConfig::new(args.dim, args.heads).with_qk_norm(true).with_init_values(Some(0.01));
+    let config = BlockConfig::new(args.dim, args.heads)
+        .with_qk_norm(true)
+        .with_init_values(Some(0.01));
     let blocks: Vec<_> = (0..args.blocks).map(|_| config.init(&device)).collect();
-    let x = Tensor::<3>::random([args.batch, args.tokens, args.dim], Distribution::Normal(0.0, 1.0), &device);
+    let x = Tensor::<3>::random(
+        [args.batch, args.tokens, args.dim],
+        Distribution::Normal(0.0, 1.0),
+        &device,
+    );
     let mut times = Vec::with_capacity(args.steps);
     for step in 0..=args.steps {
         let start = Instant::now();
         let y = blocks.iter().fold(x.clone(), |h, b| b.forward(h));
         let grads = y.square().mean().backward();
-        let g = blocks[0].attn.qkv.weight.grad(&grads).context("the first block received no gradient")?;
+        let g = blocks[0]
+            .attn
+            .qkv
+            .weight
+            .grad(&grads)
+            .context("the first block received no gradient")?;
         let checksum = g.abs().sum().into_scalar::<f32>();
         ensure!(checksum.is_finite(), "non-finite gradient in the benchmark");
         if step > 0 {
@@ -108,21 +119,36 @@ fn block(args: BlockArgs, device: &Device) -> Result<()> {
 }
 
 fn umeyama(args: UmeyamaArgs) -> Result<()> {
-    ensure!(args.fits > 0 && args.points >= 3, "need --fits ≥ 1 and --points ≥ 3");
+    ensure!(
+        args.fits > 0 && args.points >= 3,
+        "need --fits ≥ 1 and --points ≥ 3"
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let mut source = Vec::with_capacity(args.fits * args.points * 3);
     let mut target = Vec::with_capacity(args.fits * args.points * 3);
     let mut weights = Vec::with_capacity(args.fits * args.points);
     let mut truths = Vec::with_capacity(args.fits);
     for _ in 0..args.fits {
-        let axis = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+        let axis = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
         let truth = Sim3::new(
             matrix_from_axis_angle(&axis),
-            Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(0.5..2.0)),
+            Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(0.5..2.0),
+            ),
             rng.random_range(0.1..3.0),
         );
         for _ in 0..args.points {
-            let p = Vector3::new(rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5), rng.random_range(-0.5..0.5));
+            let p = Vector3::new(
+                rng.random_range(-0.5..0.5),
+                rng.random_range(-0.5..0.5),
+                rng.random_range(-0.5..0.5),
+            );
             let q = truth.apply(&p);
             source.extend(p.iter().map(|v| *v as f32));
             target.extend(q.iter().map(|v| *v as f32));
@@ -135,8 +161,11 @@ fn umeyama(args: UmeyamaArgs) -> Result<()> {
     let elapsed = start.elapsed().as_secs_f64();
     let mut worst = 0.0f64;
     for (fit, truth) in fits.iter().zip(&truths) {
-        let fit = fit.as_ref().map_err(|e| anyhow::anyhow!("a benchmark fit failed: {e}"))?;
-        worst = worst.max(opt_geometry::geodesic_angle(&fit.rotation, &truth.rotation).to_degrees());
+        let fit = fit
+            .as_ref()
+            .map_err(|e| anyhow::anyhow!("a benchmark fit failed: {e}"))?;
+        worst =
+            worst.max(opt_geometry::geodesic_angle(&fit.rotation, &truth.rotation).to_degrees());
     }
     println!(
         "umeyama sim3: {} fits x {} points in {:.1} ms ({:.2} µs/fit, {} threads), worst rotation error {:.2e} deg",

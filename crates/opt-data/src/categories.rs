@@ -107,11 +107,21 @@ mod tests {
 
     #[test]
     fn symmetry_follows_eval_md() {
-        let sym: Vec<_> = NOCS.categories.iter().filter(|c| NOCS.is_y_symmetric(c.id, true)).map(|c| c.name).collect();
+        let sym: Vec<_> = NOCS
+            .categories
+            .iter()
+            .filter(|c| NOCS.is_y_symmetric(c.id, true))
+            .map(|c| c.name)
+            .collect();
         assert_eq!(sym, ["bottle", "bowl", "can"]);
         assert!(NOCS.is_y_symmetric(6, false));
         assert!(!NOCS.is_y_symmetric(6, true));
-        let sym: Vec<_> = HOUSECAT6D.categories.iter().filter(|c| HOUSECAT6D.is_y_symmetric(c.id, true)).map(|c| c.name).collect();
+        let sym: Vec<_> = HOUSECAT6D
+            .categories
+            .iter()
+            .filter(|c| HOUSECAT6D.is_y_symmetric(c.id, true))
+            .map(|c| c.name)
+            .collect();
         assert_eq!(sym, ["bottle", "can", "glass"]);
         assert!(!NOCS.is_y_symmetric(99, false));
     }

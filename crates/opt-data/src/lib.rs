@@ -7,4 +7,4 @@
 
 pub mod categories;
 
-pub use categories::{Category, CategoryTable, Symmetry, HOUSECAT6D, NOCS};
+pub use categories::{Category, CategoryTable, HOUSECAT6D, NOCS, Symmetry};

@@ -24,9 +24,16 @@ pub enum ApError {
 /// precision = cumsum(TP) / rank and recall = cumsum(TP) / #GT — recall rounded to `f32` as the
 /// reference's `astype(np.float32)` does —, padded with 0 at both ends (recall with 0 and 1),
 /// precision made monotone from the right, and AP = Σ (rᵢ − rᵢ₋₁) · pᵢ where recall changes.
-pub fn voc_average_precision(matched: &[bool], scores: &[f64], num_gt: usize) -> Result<f64, ApError> {
+pub fn voc_average_precision(
+    matched: &[bool],
+    scores: &[f64],
+    num_gt: usize,
+) -> Result<f64, ApError> {
     if matched.len() != scores.len() {
-        return Err(ApError::LengthMismatch { matches: matched.len(), scores: scores.len() });
+        return Err(ApError::LengthMismatch {
+            matches: matched.len(),
+            scores: scores.len(),
+        });
     }
     if num_gt == 0 {
         return Err(ApError::NoGroundTruth);
@@ -85,13 +92,22 @@ mod tests {
     #[test]
     fn no_detections_and_no_matches_give_zero() {
         assert_eq!(voc_average_precision(&[], &[], 2).unwrap(), 0.0);
-        assert_eq!(voc_average_precision(&[false, false], &[0.5, 0.4], 2).unwrap(), 0.0);
+        assert_eq!(
+            voc_average_precision(&[false, false], &[0.5, 0.4], 2).unwrap(),
+            0.0
+        );
     }
 
     #[test]
     fn undefined_inputs_are_errors() {
-        assert_eq!(voc_average_precision(&[true], &[0.5], 0), Err(ApError::NoGroundTruth));
+        assert_eq!(
+            voc_average_precision(&[true], &[0.5], 0),
+            Err(ApError::NoGroundTruth)
+        );
         assert!(voc_average_precision(&[true], &[], 1).is_err());
-        assert_eq!(voc_average_precision(&[true], &[f64::NAN], 1), Err(ApError::NanScore(0)));
+        assert_eq!(
+            voc_average_precision(&[true], &[f64::NAN], 1),
+            Err(ApError::NanScore(0))
+        );
     }
 }

@@ -38,12 +38,20 @@ pub fn cases(folder_name: &str, suffix: &str) -> Vec<(String, PathBuf)> {
         .unwrap_or_else(|e| panic!("cannot list {}: {e}", dir.display()))
         .filter_map(|entry| {
             let path = entry.ok()?.path();
-            let name = path.file_name()?.to_str()?.strip_suffix(suffix)?.to_string();
+            let name = path
+                .file_name()?
+                .to_str()?
+                .strip_suffix(suffix)?
+                .to_string();
             Some((name, path))
         })
         .collect();
     found.sort();
-    assert!(!found.is_empty(), "no '*{suffix}' case in {}", dir.display());
+    assert!(
+        !found.is_empty(),
+        "no '*{suffix}' case in {}",
+        dir.display()
+    );
     found
 }
 
@@ -73,21 +81,47 @@ pub struct TensorFile {
 impl TensorFile {
     /// Reads every tensor of a safetensors file (f32, i64, i32, bool).
     pub fn open(path: &Path) -> Self {
-        let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("cannot read fixture {}: {e}", path.display()));
-        let st = SafeTensors::deserialize(&bytes).unwrap_or_else(|e| panic!("{} is not safetensors: {e}", path.display()));
+        let bytes = std::fs::read(path)
+            .unwrap_or_else(|e| panic!("cannot read fixture {}: {e}", path.display()));
+        let st = SafeTensors::deserialize(&bytes)
+            .unwrap_or_else(|e| panic!("{} is not safetensors: {e}", path.display()));
         let mut tensors = BTreeMap::new();
         for (name, view) in st.tensors() {
             let data = view.data();
             let values = match view.dtype() {
-                Dtype::F32 => Values::F32(data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()),
-                Dtype::I64 => Values::I64(data.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()),
-                Dtype::I32 => Values::I32(data.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect()),
+                Dtype::F32 => Values::F32(
+                    data.chunks_exact(4)
+                        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                        .collect(),
+                ),
+                Dtype::I64 => Values::I64(
+                    data.chunks_exact(8)
+                        .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                        .collect(),
+                ),
+                Dtype::I32 => Values::I32(
+                    data.chunks_exact(4)
+                        .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
+                        .collect(),
+                ),
                 Dtype::BOOL => Values::Bool(data.iter().map(|b| *b != 0).collect()),
-                other => panic!("{}: tensor {name} has unsupported dtype {other:?}", path.display()),
+                other => panic!(
+                    "{}: tensor {name} has unsupported dtype {other:?}",
+                    path.display()
+                ),
             };
-            tensors.insert(name, Stored { shape: view.shape().to_vec(), values });
+            tensors.insert(
+                name,
+                Stored {
+                    shape: view.shape().to_vec(),
+                    values,
+                },
+            );
         }
-        Self { path: path.to_path_buf(), tensors }
+        Self {
+            path: path.to_path_buf(),
+            tensors,
+        }
     }
 
     fn get(&self, key: &str) -> &Stored {
@@ -110,7 +144,10 @@ impl TensorFile {
     pub fn f32(&self, key: &str) -> Vec<f32> {
         match &self.get(key).values {
             Values::F32(v) => v.clone(),
-            other => panic!("{}: '{key}' is not float32 ({other:?})", self.path.display()),
+            other => panic!(
+                "{}: '{key}' is not float32 ({other:?})",
+                self.path.display()
+            ),
         }
     }
 
@@ -119,21 +156,36 @@ impl TensorFile {
         match &self.get(key).values {
             Values::I64(v) => v.clone(),
             Values::I32(v) => v.iter().map(|x| *x as i64).collect(),
-            other => panic!("{}: '{key}' is not an integer tensor ({other:?})", self.path.display()),
+            other => panic!(
+                "{}: '{key}' is not an integer tensor ({other:?})",
+                self.path.display()
+            ),
         }
     }
 
     /// A float tensor on a device; its rank must be `D`.
     pub fn tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D> {
         let shape = self.shape(key);
-        assert_eq!(shape.len(), D, "{}: '{key}' has rank {}, expected {D}", self.path.display(), shape.len());
+        assert_eq!(
+            shape.len(),
+            D,
+            "{}: '{key}' has rank {}, expected {D}",
+            self.path.display(),
+            shape.len()
+        );
         Tensor::from_data(TensorData::new(self.f32(key), shape), device)
     }
 
     /// An integer tensor on a device.
     pub fn int_tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D, Int> {
         let shape = self.shape(key);
-        assert_eq!(shape.len(), D, "{}: '{key}' has rank {}, expected {D}", self.path.display(), shape.len());
+        assert_eq!(
+            shape.len(),
+            D,
+            "{}: '{key}' has rank {}, expected {D}",
+            self.path.display(),
+            shape.len()
+        );
         Tensor::from_data(TensorData::new(self.i64(key), shape), device)
     }
 
@@ -149,26 +201,41 @@ impl TensorFile {
 
 /// The JSON description beside a case.
 pub fn json(path: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let text = std::fs::read_to_string(path)
+        .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
 }
 
 /// Float values of a tensor, for comparisons.
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor data")
+    t.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("float tensor data")
 }
 
 /// Asserts `|got − want| ≤ atol + rtol·|want|` elementwise, naming the case and the worst entry.
 pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
-    assert_eq!(got.len(), want.len(), "{what}: {} values, expected {}", got.len(), want.len());
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{what}: {} values, expected {}",
+        got.len(),
+        want.len()
+    );
     let mut worst: Option<(usize, f32)> = None;
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         let excess = (g - w).abs() - (atol + rtol * w.abs());
-        if !(excess <= 0.0) && worst.is_none_or(|(_, e)| excess > e || excess.is_nan()) {
+        if (excess > 0.0 || excess.is_nan())
+            && worst.is_none_or(|(_, e)| excess > e || excess.is_nan())
+        {
             worst = Some((i, excess));
         }
     }
     if let Some((i, _)) = worst {
-        panic!("{what}: entry {i} is {} but the reference has {} (atol {atol}, rtol {rtol})", got[i], want[i]);
+        panic!(
+            "{what}: entry {i} is {} but the reference has {} (atol {atol}, rtol {rtol})",
+            got[i], want[i]
+        );
     }
 }

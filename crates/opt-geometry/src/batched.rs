@@ -63,7 +63,9 @@ pub fn quaternion_to_matrix(q: Tensor<2>) -> Tensor<3> {
 /// `sqrt(max(0, x))` with a zero gradient where `x ≤ 0` (PyTorch3D's `_sqrt_positive_part`).
 fn sqrt_positive_part(x: Tensor<2>) -> Tensor<2> {
     let non_positive = x.clone().lower_equal_elem(0.0);
-    x.mask_fill(non_positive.clone(), 1.0).sqrt().mask_fill(non_positive, 0.0)
+    x.mask_fill(non_positive.clone(), 1.0)
+        .sqrt()
+        .mask_fill(non_positive, 0.0)
 }
 
 /// Quaternions `[N, 4]` (`x, y, z, w`, `w ≥ 0`) of rotation matrices `[N, 3, 3]`, as VGGT's
@@ -89,19 +91,45 @@ pub fn matrix_to_quaternion(rotation: Tensor<3>) -> Tensor<2> {
     let qa = |k: usize| q_abs.clone().narrow(1, k, 1);
     // Rows: candidates computed from r, i, j, k respectively; columns: (r, i, j, k).
     let rows = [
-        [qa(0).square(), m21.clone() - m12.clone(), m02.clone() - m20.clone(), m10.clone() - m01.clone()],
-        [m21.clone() - m12.clone(), qa(1).square(), m10.clone() + m01.clone(), m02.clone() + m20.clone()],
-        [m02.clone() - m20.clone(), m10.clone() + m01.clone(), qa(2).square(), m12.clone() + m21.clone()],
+        [
+            qa(0).square(),
+            m21.clone() - m12.clone(),
+            m02.clone() - m20.clone(),
+            m10.clone() - m01.clone(),
+        ],
+        [
+            m21.clone() - m12.clone(),
+            qa(1).square(),
+            m10.clone() + m01.clone(),
+            m02.clone() + m20.clone(),
+        ],
+        [
+            m02.clone() - m20.clone(),
+            m10.clone() + m01.clone(),
+            qa(2).square(),
+            m12.clone() + m21.clone(),
+        ],
         [m10 - m01, m20 + m02, m21 + m12, qa(3).square()],
     ];
-    let by_rijk: Vec<Tensor<2>> = rows.into_iter().map(|row| Tensor::cat(row.to_vec(), 1)).collect();
+    let by_rijk: Vec<Tensor<2>> = rows
+        .into_iter()
+        .map(|row| Tensor::cat(row.to_vec(), 1))
+        .collect();
     let by_rijk: Tensor<3> = Tensor::stack(by_rijk, 1); // [N, 4 candidates, 4 components]
-    let denom = q_abs.clone().clamp_min(0.1).mul_scalar(2.0).unsqueeze_dim::<3>(2);
+    let denom = q_abs
+        .clone()
+        .clamp_min(0.1)
+        .mul_scalar(2.0)
+        .unsqueeze_dim::<3>(2);
     let candidates = by_rijk / denom;
     let best: Tensor<3, Int> = q_abs.argmax(1).unsqueeze_dim::<3>(2).repeat_dim(2, 4);
     let rijk = candidates.gather(1, best).reshape([n, 4]);
     let xyzw = Tensor::cat(vec![rijk.clone().narrow(1, 1, 3), rijk.narrow(1, 0, 1)], 1);
-    let negative_w = xyzw.clone().narrow(1, 3, 1).lower_elem(0.0).repeat_dim(1, 4);
+    let negative_w = xyzw
+        .clone()
+        .narrow(1, 3, 1)
+        .lower_elem(0.0)
+        .repeat_dim(1, 4);
     xyzw.clone().mask_where(negative_w, xyzw.neg())
 }
 
@@ -117,7 +145,11 @@ pub fn geodesic_angle(r1: Tensor<3>, r2: Tensor<3>) -> Tensor<1> {
 /// VGGT's `extri_intri_to_pose_encoding` ("absT_quaR_FoV"): extrinsics `[B, S, 3, 4]`
 /// (camera-from-world) and intrinsics `[B, S, 3, 3]` to `[B, S, 9]` =
 /// `[t, q_xyzw, fov_h, fov_w]`.
-pub fn pose_encoding_from_cameras(extrinsics: Tensor<4>, intrinsics: Tensor<4>, image: ImageSize) -> Tensor<3> {
+pub fn pose_encoding_from_cameras(
+    extrinsics: Tensor<4>,
+    intrinsics: Tensor<4>,
+    image: ImageSize,
+) -> Tensor<3> {
     let [b, s, _, _] = extrinsics.dims();
     let rotation = extrinsics.clone().narrow(3, 0, 3).reshape([b * s, 3, 3]);
     let translation = extrinsics.narrow(3, 3, 1).reshape([b, s, 3]);
@@ -125,8 +157,16 @@ pub fn pose_encoding_from_cameras(extrinsics: Tensor<4>, intrinsics: Tensor<4>, 
     let k = intrinsics.reshape([b, s, 9]);
     let fx = k.clone().narrow(2, 0, 1);
     let fy = k.narrow(2, 4, 1);
-    let fov_h = fy.recip().mul_scalar(image.height as f64 / 2.0).atan().mul_scalar(2.0);
-    let fov_w = fx.recip().mul_scalar(image.width as f64 / 2.0).atan().mul_scalar(2.0);
+    let fov_h = fy
+        .recip()
+        .mul_scalar(image.height as f64 / 2.0)
+        .atan()
+        .mul_scalar(2.0);
+    let fov_w = fx
+        .recip()
+        .mul_scalar(image.width as f64 / 2.0)
+        .atan()
+        .mul_scalar(2.0);
     Tensor::cat(vec![translation, quat, fov_h, fov_w], 2)
 }
 
@@ -140,14 +180,32 @@ pub fn cameras_from_pose_encoding(encoding: Tensor<3>, image: ImageSize) -> (Ten
     let extrinsics = Tensor::cat(vec![rotation, translation], 3);
     let fov_h = encoding.clone().narrow(2, 7, 1);
     let fov_w = encoding.narrow(2, 8, 1);
-    let fy = fov_h.div_scalar(2.0).tan().recip().mul_scalar(image.height as f64 / 2.0);
-    let fx = fov_w.div_scalar(2.0).tan().recip().mul_scalar(image.width as f64 / 2.0);
+    let fy = fov_h
+        .div_scalar(2.0)
+        .tan()
+        .recip()
+        .mul_scalar(image.height as f64 / 2.0);
+    let fx = fov_w
+        .div_scalar(2.0)
+        .tan()
+        .recip()
+        .mul_scalar(image.width as f64 / 2.0);
     let zero = Tensor::zeros_like(&fx);
     let one = Tensor::ones_like(&fx);
     let cx = Tensor::full_like(&fx, image.width as f64 / 2.0);
     let cy = Tensor::full_like(&fx, image.height as f64 / 2.0);
     let intrinsics = Tensor::cat(
-        vec![fx, zero.clone(), cx, zero.clone(), fy, cy, zero.clone(), zero, one],
+        vec![
+            fx,
+            zero.clone(),
+            cx,
+            zero.clone(),
+            fy,
+            cy,
+            zero.clone(),
+            zero,
+            one,
+        ],
         2,
     )
     .reshape([b, s, 3, 3]);
@@ -163,8 +221,12 @@ pub fn depth_to_camera_points(depth: Tensor<4>, intrinsics: Tensor<4>) -> Tensor
     let k = intrinsics.reshape([b, s, 9]);
     let entry = |i: usize| k.clone().narrow(2, i, 1).reshape([b, s, 1, 1]);
     let (fx, cx, fy, cy) = (entry(0), entry(2), entry(4), entry(5));
-    let u = Tensor::<1, Int>::arange(0..w as i64, &device).float().reshape([1, 1, 1, w]);
-    let v = Tensor::<1, Int>::arange(0..h as i64, &device).float().reshape([1, 1, h, 1]);
+    let u = Tensor::<1, Int>::arange(0..w as i64, &device)
+        .float()
+        .reshape([1, 1, 1, w]);
+    let v = Tensor::<1, Int>::arange(0..h as i64, &device)
+        .float()
+        .reshape([1, 1, h, 1]);
     let x = (u - cx) * depth.clone() / fx;
     let y = (v - cy) * depth.clone() / fy;
     Tensor::stack(vec![x, y, depth], 4)
@@ -176,11 +238,26 @@ pub fn depth_to_camera_points(depth: Tensor<4>, intrinsics: Tensor<4>) -> Tensor
 /// floor of 1e-8, flipped to face the camera. Needs `H, W ≥ 2`.
 pub fn normals_from_camera_points(points: Tensor<5>) -> Tensor<5> {
     let [_, _, h, w, _] = points.dims();
-    assert!(h >= 2 && w >= 2, "normals need point maps of at least 2×2, got {h}×{w}");
+    assert!(
+        h >= 2 && w >= 2,
+        "normals need point maps of at least 2×2, got {h}×{w}"
+    );
     let eps = 1e-8;
     // Reflect padding by one: the value past the last column is column w − 2.
-    let right = Tensor::cat(vec![points.clone().narrow(3, 1, w - 1), points.clone().narrow(3, w - 2, 1)], 3);
-    let down = Tensor::cat(vec![points.clone().narrow(2, 1, h - 1), points.clone().narrow(2, h - 2, 1)], 2);
+    let right = Tensor::cat(
+        vec![
+            points.clone().narrow(3, 1, w - 1),
+            points.clone().narrow(3, w - 2, 1),
+        ],
+        3,
+    );
+    let down = Tensor::cat(
+        vec![
+            points.clone().narrow(2, 1, h - 1),
+            points.clone().narrow(2, h - 2, 1),
+        ],
+        2,
+    );
     let d_ver = points.clone() - right;
     let d_hor = points.clone() - down;
     let n = d_hor.cross(d_ver, 4);
@@ -193,7 +270,7 @@ pub fn normals_from_camera_points(points: Tensor<5>) -> Tensor<5> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::{Intrinsics, back_project_depth, decode_pose, encode_pose, normals_from_point_map};
+    use crate::camera::{Intrinsics, back_project_depth, encode_pose, normals_from_point_map};
     use crate::rotation::{self, matrix_from_axis_angle};
     use crate::transform::Se3;
     use burn::tensor::{Device, TensorData};
@@ -213,8 +290,14 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut out: Vec<Matrix3<f64>> = (0..n)
             .map(|_| {
-                let v = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
-                matrix_from_axis_angle(&(v.normalize() * rng.random_range(0.0..std::f64::consts::PI)))
+                let v = Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                );
+                matrix_from_axis_angle(
+                    &(v.normalize() * rng.random_range(0.0..std::f64::consts::PI)),
+                )
             })
             .collect();
         // The four branches of the candidate choice: identity and 180° about each axis.
@@ -226,16 +309,24 @@ mod tests {
     }
 
     fn rotations_tensor(rs: &[Matrix3<f64>]) -> Tensor<3> {
-        let data: Vec<f32> = rs.iter().flat_map(|r| r.transpose().iter().map(|v| *v as f32).collect::<Vec<_>>()).collect();
+        let data: Vec<f32> = rs
+            .iter()
+            .flat_map(|r| r.transpose().iter().map(|v| *v as f32).collect::<Vec<_>>())
+            .collect();
         Tensor::from_data(TensorData::new(data, [rs.len(), 3, 3]), &device())
     }
 
     #[test]
     fn six_d_matches_the_host_version() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
-        let r6: Vec<[f64; 6]> = (0..32).map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0))).collect();
+        let r6: Vec<[f64; 6]> = (0..32)
+            .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+            .collect();
         let flat: Vec<f32> = r6.iter().flatten().map(|v| *v as f32).collect();
-        let out = to_vec(rotation_6d_to_matrix(Tensor::from_data(TensorData::new(flat, [32, 6]), &device())));
+        let out = to_vec(rotation_6d_to_matrix(Tensor::from_data(
+            TensorData::new(flat, [32, 6]),
+            &device(),
+        )));
         for (i, r) in r6.iter().enumerate() {
             let host = rotation::rotation_from_6d(r).unwrap();
             for row in 0..3 {
@@ -249,7 +340,9 @@ mod tests {
     #[test]
     fn six_d_of_a_matrix_round_trips() {
         let rs = random_rotations(16, 2);
-        let back = to_vec(rotation_6d_to_matrix(matrix_to_rotation_6d(rotations_tensor(&rs))));
+        let back = to_vec(rotation_6d_to_matrix(matrix_to_rotation_6d(
+            rotations_tensor(&rs),
+        )));
         let orig = to_vec(rotations_tensor(&rs));
         for (a, b) in back.iter().zip(&orig) {
             assert!((a - b).abs() < 1e-5);
@@ -268,7 +361,10 @@ mod tests {
             // q and −q coincide when w = 0 (180° rotations): compare up to sign there.
             let same = (0..4).all(|k| (dev[k] as f64 - host[k]).abs() < 1e-5);
             let opposite = (0..4).all(|k| (dev[k] as f64 + host[k]).abs() < 1e-5);
-            assert!(same || (host[3].abs() < 1e-6 && opposite), "{i}: {dev:?} vs {host:?}");
+            assert!(
+                same || (host[3].abs() < 1e-6 && opposite),
+                "{i}: {dev:?} vs {host:?}"
+            );
         }
         let back = to_vec(quaternion_to_matrix(q));
         let orig = to_vec(rotations_tensor(&rs));
@@ -284,9 +380,14 @@ mod tests {
         let rotated: Vec<_> = base
             .iter()
             .zip(offsets)
-            .map(|(r, deg)| matrix_from_axis_angle(&(Vector3::new(0.0, 0.6, 0.8) * deg.to_radians())) * r)
+            .map(|(r, deg)| {
+                matrix_from_axis_angle(&(Vector3::new(0.0, 0.6, 0.8) * deg.to_radians())) * r
+            })
             .collect();
-        let angles = to_vec(geodesic_angle(rotations_tensor(&rotated), rotations_tensor(&base)));
+        let angles = to_vec(geodesic_angle(
+            rotations_tensor(&rotated),
+            rotations_tensor(&base),
+        ));
         for (a, deg) in angles.iter().zip(offsets) {
             assert!((a.to_degrees() as f64 - deg).abs() < 0.05, "{a} vs {deg}");
         }
@@ -301,8 +402,21 @@ mod tests {
         let mut intr = Vec::new();
         let mut host_enc = Vec::new();
         for r in random_rotations(b * s - 4, 5).into_iter().take(b * s) {
-            let e = Se3::new(r, Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(0.0..2.0)));
-            let k = Intrinsics::new(rng.random_range(200.0..800.0), rng.random_range(200.0..800.0), 259.0, 140.0).unwrap();
+            let e = Se3::new(
+                r,
+                Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(0.0..2.0),
+                ),
+            );
+            let k = Intrinsics::new(
+                rng.random_range(200.0..800.0),
+                rng.random_range(200.0..800.0),
+                259.0,
+                140.0,
+            )
+            .unwrap();
             ext.extend(e.to_matrix3x4().transpose().iter().map(|v| *v as f32));
             intr.extend(k.matrix().transpose().iter().map(|v| *v as f32));
             host_enc.push(encode_pose(&e, &k, size));
@@ -316,10 +430,12 @@ mod tests {
                 let d = ev[i * 9 + k] as f64;
                 // Quaternion sign is free at w = 0; the chosen test rotations avoid it except
                 // the 180° ones, where both agree on w = 0 and may differ in sign.
-                assert!((d - h[k]).abs() < 1e-4 || (k >= 3 && k < 7 && h[6].abs() < 1e-6), "{i}/{k}: {d} vs {}", h[k]);
+                assert!(
+                    (d - h[k]).abs() < 1e-4 || ((3..7).contains(&k) && h[6].abs() < 1e-6),
+                    "{i}/{k}: {d} vs {}",
+                    h[k]
+                );
             }
-            let (he, hk) = decode_pose(h, size).unwrap();
-            let _ = (he, hk);
         }
         let (ext2, intr2) = cameras_from_pose_encoding(enc, size);
         for (a, b) in to_vec(ext2).iter().zip(to_vec(ext)) {
@@ -353,7 +469,11 @@ mod tests {
         for (i, n) in host_n.points.iter().enumerate() {
             assert!(host_n.valid[i]);
             for c in 0..3 {
-                assert!((nv[i * 3 + c] - n[c]).abs() < 1e-4, "pixel {i}: {:?} vs {n:?}", &nv[i * 3..i * 3 + 3]);
+                assert!(
+                    (nv[i * 3 + c] - n[c]).abs() < 1e-4,
+                    "pixel {i}: {:?} vs {n:?}",
+                    &nv[i * 3..i * 3 + 3]
+                );
             }
         }
     }

@@ -64,7 +64,12 @@ impl Intrinsics {
 
     /// Reads a 3×3 K, which must have zero skew and last row `[0, 0, 1]`.
     pub fn from_matrix(k: &Matrix3<f64>) -> Result<Self> {
-        if k[(0, 1)] != 0.0 || k[(1, 0)] != 0.0 || k[(2, 0)] != 0.0 || k[(2, 1)] != 0.0 || k[(2, 2)] != 1.0 {
+        if k[(0, 1)] != 0.0
+            || k[(1, 0)] != 0.0
+            || k[(2, 0)] != 0.0
+            || k[(2, 1)] != 0.0
+            || k[(2, 2)] != 1.0
+        {
             return Err(GeometryError::InvalidCamera {
                 reason: format!("K must be [[fx,0,cx],[0,fy,cy],[0,0,1]], got {k:?}"),
             });
@@ -96,7 +101,12 @@ impl Intrinsics {
 
     /// Pixel of a camera-frame point, `None` behind or on the camera plane.
     pub fn project(&self, point: &Vector3<f64>) -> Option<(f64, f64)> {
-        (point.z > 0.0).then(|| (self.fx * point.x / point.z + self.cx, self.fy * point.y / point.z + self.cy))
+        (point.z > 0.0).then(|| {
+            (
+                self.fx * point.x / point.z + self.cx,
+                self.fy * point.y / point.z + self.cy,
+            )
+        })
     }
 
     /// Camera-frame point of pixel `(u, v)` at depth `z` (metres along the optical axis).
@@ -120,7 +130,10 @@ pub fn encode_pose(extrinsics: &Se3, intrinsics: &Intrinsics, image: ImageSize) 
 /// centre.
 pub fn decode_pose(encoding: &PoseEncoding, image: ImageSize) -> Result<(Se3, Intrinsics)> {
     if let Some(index) = encoding.iter().position(|v| !v.is_finite()) {
-        return Err(GeometryError::NonFinite { what: "pose encoding", index });
+        return Err(GeometryError::NonFinite {
+            what: "pose encoding",
+            index,
+        });
     }
     let rotation = matrix_from_quaternion(&[encoding[3], encoding[4], encoding[5], encoding[6]])?;
     let translation = Vector3::new(encoding[0], encoding[1], encoding[2]);
@@ -131,7 +144,10 @@ pub fn decode_pose(encoding: &PoseEncoding, image: ImageSize) -> Result<(Se3, In
             reason: format!("fields of view must lie in (0, π), got fov_h={fov_h}, fov_w={fov_w}"),
         });
     }
-    Ok((Se3::new(rotation, translation), Intrinsics::from_fov(fov_h, fov_w, image)?))
+    Ok((
+        Se3::new(rotation, translation),
+        Intrinsics::from_fov(fov_h, fov_w, image)?,
+    ))
 }
 
 /// Camera-frame points of an image, with the pixels where they are defined.
@@ -155,7 +171,11 @@ impl PointMap {
 
 /// Back-projects a depth map (metres, row-major `height × width`) to camera-frame points.
 /// Pixels with depth ≤ 0 or non-finite depth (missing sensor data) are invalid.
-pub fn back_project_depth(depth: &[f32], size: ImageSize, intrinsics: &Intrinsics) -> Result<PointMap> {
+pub fn back_project_depth(
+    depth: &[f32],
+    size: ImageSize,
+    intrinsics: &Intrinsics,
+) -> Result<PointMap> {
     if depth.len() != size.pixels() {
         return Err(GeometryError::ShapeMismatch {
             what: "depth map",
@@ -180,7 +200,11 @@ pub fn back_project_depth(depth: &[f32], size: ImageSize, intrinsics: &Intrinsic
             }
         }
     }
-    Ok(PointMap { size, points, valid })
+    Ok(PointMap {
+        size,
+        points,
+        valid,
+    })
 }
 
 /// Unit surface normals of a camera-frame point map, facing the camera.
@@ -207,12 +231,14 @@ pub fn normals_from_point_map(map: &PointMap) -> Result<PointMap> {
         for u in 0..width {
             let right = if u + 1 < width { u + 1 } else { u - 1 };
             let down = if v + 1 < height { v + 1 } else { v - 1 };
-            let (Some(p), Some(pr), Some(pd)) = (map.get(u, v), map.get(right, v), map.get(u, down)) else {
+            let (Some(p), Some(pr), Some(pd)) =
+                (map.get(u, v), map.get(right, v), map.get(u, down))
+            else {
                 continue;
             };
             let n = (p - pd).cross(&(p - pr));
             let norm = n.norm();
-            if !(norm > 1e-12) {
+            if norm.is_nan() || norm <= 1e-12 {
                 continue;
             }
             let mut n = n / norm;
@@ -223,7 +249,11 @@ pub fn normals_from_point_map(map: &PointMap) -> Result<PointMap> {
             valid[v * width + u] = true;
         }
     }
-    Ok(PointMap { size: map.size, points, valid })
+    Ok(PointMap {
+        size: map.size,
+        points,
+        valid,
+    })
 }
 
 #[cfg(test)]
@@ -265,7 +295,13 @@ mod tests {
         let mut k = Intrinsics::new(1.0, 1.0, 0.0, 0.0).unwrap().matrix();
         k[(0, 1)] = 0.1;
         assert!(Intrinsics::from_matrix(&k).is_err());
-        assert!(decode_pose(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0], ImageSize::new(10, 10)).is_err());
+        assert!(
+            decode_pose(
+                &[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0],
+                ImageSize::new(10, 10)
+            )
+            .is_err()
+        );
         assert!(decode_pose(&[0.0; 9], ImageSize::new(10, 10)).is_err());
     }
 
@@ -281,7 +317,8 @@ mod tests {
                 (1.0 / (1.0 - 0.5 * (u - 8.0) / 50.0)) as f32
             })
             .collect();
-        let normals = normals_from_point_map(&back_project_depth(&depth, size, &k).unwrap()).unwrap();
+        let normals =
+            normals_from_point_map(&back_project_depth(&depth, size, &k).unwrap()).unwrap();
         let expected = Vector3::new(0.5f32, 0.0, -1.0).normalize();
         for v in 0..16 {
             for u in 0..16 {
@@ -296,7 +333,9 @@ mod tests {
         let k = Intrinsics::new(50.0, 50.0, 2.0, 2.0).unwrap();
         let mut depth = vec![1.0f32; 16];
         depth[5] = 0.0; // pixel (1, 1)
-        let normals = normals_from_point_map(&back_project_depth(&depth, ImageSize::new(4, 4), &k).unwrap()).unwrap();
+        let normals =
+            normals_from_point_map(&back_project_depth(&depth, ImageSize::new(4, 4), &k).unwrap())
+                .unwrap();
         assert!(normals.get(1, 1).is_none()); // the hole itself
         assert!(normals.get(0, 1).is_none()); // uses (1, 1) as its right neighbour
         assert!(normals.get(1, 0).is_none()); // uses (1, 1) as its down neighbour

@@ -14,9 +14,14 @@ pub mod rotation;
 pub mod transform;
 pub mod umeyama;
 
-pub use camera::{ImageSize, Intrinsics, PointMap, PoseEncoding, back_project_depth, decode_pose, encode_pose, normals_from_point_map};
+pub use camera::{
+    ImageSize, Intrinsics, PointMap, PoseEncoding, back_project_depth, decode_pose, encode_pose,
+    normals_from_point_map,
+};
 pub use error::{GeometryError, Result};
 pub use relative::{RelativePose, ViewCorrespondences, two_step_relative_pose};
 pub use rotation::{geodesic_angle, rotation_from_6d};
 pub use transform::{Sa3, Se3, Sim3};
-pub use umeyama::{RansacConfig, RansacFit, ransac_umeyama, umeyama_batched, umeyama_se3, umeyama_sim3};
+pub use umeyama::{
+    RansacConfig, RansacFit, ransac_umeyama, umeyama_batched, umeyama_se3, umeyama_sim3,
+};

@@ -45,7 +45,11 @@ pub fn two_step_relative_pose(
     query: ViewCorrespondences<'_>,
 ) -> Result<RelativePose> {
     let calibration = umeyama_sim3(anchor.point_map, anchor.depth_points, anchor.weights)?;
-    let calibrated: Vec<Vector3<f64>> = query.point_map.iter().map(|p| calibration.apply(p)).collect();
+    let calibrated: Vec<Vector3<f64>> = query
+        .point_map
+        .iter()
+        .map(|p| calibration.apply(p))
+        .collect();
     let relative = umeyama_se3(&calibrated, query.depth_points, query.weights)?;
     Ok(RelativePose {
         calibration,
@@ -66,23 +70,50 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         // Object points in the anchor camera frame (metres), in front of the camera.
         let object_a: Vec<Vector3<f64>> = (0..300)
-            .map(|_| Vector3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(0.6..0.8)))
+            .map(|_| {
+                Vector3::new(
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(0.6..0.8),
+                )
+            })
             .collect();
-        let relative = Se3::new(matrix_from_axis_angle(&Vector3::new(0.1, 0.6, -0.05)), Vector3::new(0.2, -0.05, 0.1));
+        let relative = Se3::new(
+            matrix_from_axis_angle(&Vector3::new(0.1, 0.6, -0.05)),
+            Vector3::new(0.2, -0.05, 0.1),
+        );
         // The query camera sees a different subset of pixels of the same object.
         let object_q: Vec<Vector3<f64>> = (0..300)
-            .map(|_| Vector3::new(rng.random_range(-0.1..0.1), rng.random_range(-0.1..0.1), rng.random_range(0.6..0.8)))
+            .map(|_| {
+                Vector3::new(
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(0.6..0.8),
+                )
+            })
             .collect();
         let depth_q: Vec<_> = object_q.iter().map(|p| relative.apply(p)).collect();
         // VGGT's point map: anchor frame, arbitrary scale and an offset in its normalisation.
-        let to_point_map = Sim3::new(matrix_from_axis_angle(&Vector3::zeros()), Vector3::new(0.01, 0.0, -0.02), 1.7);
+        let to_point_map = Sim3::new(
+            matrix_from_axis_angle(&Vector3::zeros()),
+            Vector3::new(0.01, 0.0, -0.02),
+            1.7,
+        );
         let pm_a: Vec<_> = object_a.iter().map(|p| to_point_map.apply(p)).collect();
         let pm_q: Vec<_> = object_q.iter().map(|p| to_point_map.apply(p)).collect();
         let conf = vec![1.0; 300];
 
         let pose = two_step_relative_pose(
-            ViewCorrespondences { point_map: &pm_a, depth_points: &object_a, weights: Some(&conf) },
-            ViewCorrespondences { point_map: &pm_q, depth_points: &depth_q, weights: None },
+            ViewCorrespondences {
+                point_map: &pm_a,
+                depth_points: &object_a,
+                weights: Some(&conf),
+            },
+            ViewCorrespondences {
+                point_map: &pm_q,
+                depth_points: &depth_q,
+                weights: None,
+            },
         )
         .unwrap();
         assert!((pose.calibration.scale - 1.0 / 1.7).abs() < 1e-10);
@@ -94,8 +125,16 @@ mod tests {
     fn a_degenerate_anchor_is_reported() {
         let p = [Vector3::new(0.0, 0.0, 1.0); 4];
         let err = two_step_relative_pose(
-            ViewCorrespondences { point_map: &p, depth_points: &p, weights: None },
-            ViewCorrespondences { point_map: &p, depth_points: &p, weights: None },
+            ViewCorrespondences {
+                point_map: &p,
+                depth_points: &p,
+                weights: None,
+            },
+            ViewCorrespondences {
+                point_map: &p,
+                depth_points: &p,
+                weights: None,
+            },
         )
         .unwrap_err();
         assert!(matches!(err, GeometryError::Degenerate { .. }));

@@ -79,7 +79,9 @@ pub fn matrix_from_quaternion(q_xyzw: &[f64; 4]) -> Result<Matrix3<f64>> {
             reason: "quaternion has zero norm",
         });
     }
-    Ok(*UnitQuaternion::from_quaternion(q).to_rotation_matrix().matrix())
+    Ok(*UnitQuaternion::from_quaternion(q)
+        .to_rotation_matrix()
+        .matrix())
 }
 
 /// Flips the sign of a quaternion `[x, y, z, w]` so that `w ≥ 0` (`q` and `−q` are the same
@@ -111,8 +113,12 @@ pub fn axis_angle_from_matrix(rotation: &Matrix3<f64>) -> Vector3<f64> {
 pub fn geodesic_angle(r1: &Matrix3<f64>, r2: &Matrix3<f64>) -> f64 {
     let r = r1 * r2.transpose();
     let cos = (r.trace() - 1.0) / 2.0;
-    let sin = Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)])
-        .norm()
+    let sin = Vector3::new(
+        r[(2, 1)] - r[(1, 2)],
+        r[(0, 2)] - r[(2, 0)],
+        r[(1, 0)] - r[(0, 1)],
+    )
+    .norm()
         / 2.0;
     sin.atan2(cos)
 }
@@ -126,7 +132,9 @@ pub fn check_rotation(rotation: &Matrix3<f64>, tolerance: f64) -> Result<()> {
             reason: "non-finite entry".into(),
         });
     }
-    let err = (rotation.transpose() * rotation - Matrix3::identity()).abs().max();
+    let err = (rotation.transpose() * rotation - Matrix3::identity())
+        .abs()
+        .max();
     if err > tolerance {
         return Err(GeometryError::InvalidTransform {
             kind: "rotation",
@@ -225,7 +233,8 @@ mod tests {
     fn geodesic_angle_of_known_offsets() {
         let r1 = matrix_from_axis_angle(&Vector3::new(0.1, 0.2, -0.3));
         for deg in [0.0f64, 1e-4, 5.0, 90.0, 179.0, 180.0] {
-            let off = matrix_from_axis_angle(&(Vector3::new(1.0, 2.0, 2.0) / 3.0 * deg.to_radians()));
+            let off =
+                matrix_from_axis_angle(&(Vector3::new(1.0, 2.0, 2.0) / 3.0 * deg.to_radians()));
             let angle = geodesic_angle(&(off * r1), &r1).to_degrees();
             assert!((angle - deg).abs() < 1e-9, "{deg}: {angle}");
         }

@@ -197,9 +197,11 @@ impl Sim3 {
         }
         let scale = det.cbrt();
         let rotation = linear / scale;
-        check_rotation(&rotation, MATRIX_TOLERANCE).map_err(|e| GeometryError::InvalidTransform {
-            kind: "Sim(3)",
-            reason: e.to_string(),
+        check_rotation(&rotation, MATRIX_TOLERANCE).map_err(|e| {
+            GeometryError::InvalidTransform {
+                kind: "Sim(3)",
+                reason: e.to_string(),
+            }
         })?;
         Ok(Self::new(rotation, translation, scale))
     }
@@ -265,9 +267,11 @@ impl Sa3 {
             });
         }
         let rotation = linear * Matrix3::from_diagonal(&size.map(|s| 1.0 / s));
-        check_rotation(&rotation, MATRIX_TOLERANCE).map_err(|e| GeometryError::InvalidTransform {
-            kind: "SA(3)",
-            reason: e.to_string(),
+        check_rotation(&rotation, MATRIX_TOLERANCE).map_err(|e| {
+            GeometryError::InvalidTransform {
+                kind: "SA(3)",
+                reason: e.to_string(),
+            }
         })?;
         Ok(Self::new(rotation, translation, size))
     }
@@ -354,12 +358,24 @@ mod tests {
 
     #[test]
     fn sa3_box_corners_span_the_size() {
-        let pose = Sa3::new(Matrix3::identity(), Vector3::new(0.0, 0.0, 1.0), Vector3::new(0.2, 0.4, 0.6));
+        let pose = Sa3::new(
+            Matrix3::identity(),
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(0.2, 0.4, 0.6),
+        );
         let corners = pose.box_corners();
-        let max = corners.iter().fold(Vector3::repeat(f64::MIN), |m, c| m.sup(c));
-        let min = corners.iter().fold(Vector3::repeat(f64::MAX), |m, c| m.inf(c));
+        let max = corners
+            .iter()
+            .fold(Vector3::repeat(f64::MIN), |m, c| m.sup(c));
+        let min = corners
+            .iter()
+            .fold(Vector3::repeat(f64::MAX), |m, c| m.inf(c));
         assert!(close(&(max - min), &Vector3::new(0.2, 0.4, 0.6), 1e-12));
-        assert!(close(&((max + min) / 2.0), &Vector3::new(0.0, 0.0, 1.0), 1e-12));
+        assert!(close(
+            &((max + min) / 2.0),
+            &Vector3::new(0.0, 0.0, 1.0),
+            1e-12
+        ));
     }
 
     #[test]
@@ -375,7 +391,12 @@ mod tests {
         assert!(Sa3::from_matrix4(&shear).is_err());
         let reflection = Matrix4::from_diagonal(&nalgebra::Vector4::new(2.0, 2.0, -2.0, 1.0));
         assert!(Sim3::from_matrix4(&reflection).is_err());
-        assert!(Sa3::from_matrix4(&Matrix4::from_diagonal(&nalgebra::Vector4::new(0.0, 1.0, 1.0, 1.0))).is_err());
+        assert!(
+            Sa3::from_matrix4(&Matrix4::from_diagonal(&nalgebra::Vector4::new(
+                0.0, 1.0, 1.0, 1.0
+            )))
+            .is_err()
+        );
         let mut nan = Matrix4::identity();
         nan[(0, 3)] = f64::NAN;
         assert!(Se3::from_matrix4(&nan).is_err());
@@ -383,7 +404,11 @@ mod tests {
 
     #[test]
     fn zero_size_is_not_invertible() {
-        let pose = Sa3::new(Matrix3::identity(), Vector3::zeros(), Vector3::new(1.0, 0.0, 1.0));
+        let pose = Sa3::new(
+            Matrix3::identity(),
+            Vector3::zeros(),
+            Vector3::new(1.0, 0.0, 1.0),
+        );
         assert!(pose.inverse_apply(&Vector3::zeros()).is_err());
     }
 

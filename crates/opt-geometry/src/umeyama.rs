@@ -20,7 +20,11 @@ use crate::transform::{Se3, Sim3};
 /// points): `λ₂ ≤ RANK_TOLERANCE · λ₁`.
 const RANK_TOLERANCE: f64 = 1e-10;
 
-fn validate(source: &[Vector3<f64>], target: &[Vector3<f64>], weights: Option<&[f64]>) -> Result<()> {
+fn validate(
+    source: &[Vector3<f64>],
+    target: &[Vector3<f64>],
+    weights: Option<&[f64]>,
+) -> Result<()> {
     if source.len() != target.len() {
         return Err(GeometryError::LengthMismatch {
             what: "source and target points",
@@ -38,14 +42,23 @@ fn validate(source: &[Vector3<f64>], target: &[Vector3<f64>], weights: Option<&[
         });
     }
     if let Some(index) = source.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-        return Err(GeometryError::NonFinite { what: "source points", index });
+        return Err(GeometryError::NonFinite {
+            what: "source points",
+            index,
+        });
     }
     if let Some(index) = target.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
-        return Err(GeometryError::NonFinite { what: "target points", index });
+        return Err(GeometryError::NonFinite {
+            what: "target points",
+            index,
+        });
     }
     if let Some(w) = weights {
         if let Some(index) = w.iter().position(|v| !v.is_finite()) {
-            return Err(GeometryError::NonFinite { what: "weights", index });
+            return Err(GeometryError::NonFinite {
+                what: "weights",
+                index,
+            });
         }
         if let Some(index) = w.iter().position(|v| *v < 0.0) {
             return Err(GeometryError::InvalidWeights {
@@ -66,7 +79,10 @@ fn solve(
     let w = |i: usize| weights.map_or(1.0, |w| w[i]);
     let positive = (0..source.len()).filter(|&i| w(i) > 0.0).count();
     if positive < 3 {
-        return Err(GeometryError::TooFewPoints { needed: 3, got: positive });
+        return Err(GeometryError::TooFewPoints {
+            needed: 3,
+            got: positive,
+        });
     }
     let total: f64 = (0..source.len()).map(w).sum();
     if total <= 0.0 || !total.is_finite() {
@@ -105,19 +121,29 @@ fn solve(
     let mut lambda = SymmetricEigen::new(cov_xx).eigenvalues;
     lambda.as_mut_slice().sort_by(|a, b| b.total_cmp(a));
     if var_x <= f64::MIN_POSITIVE || lambda[0] <= 0.0 {
-        return Err(GeometryError::Degenerate { reason: "source points coincide" });
+        return Err(GeometryError::Degenerate {
+            reason: "source points coincide",
+        });
     }
     if lambda[1] <= RANK_TOLERANCE * lambda[0] {
-        return Err(GeometryError::Degenerate { reason: "source points are collinear" });
+        return Err(GeometryError::Degenerate {
+            reason: "source points are collinear",
+        });
     }
     if var_y <= RANK_TOLERANCE * var_x * f64::EPSILON {
-        return Err(GeometryError::Degenerate { reason: "target points coincide" });
+        return Err(GeometryError::Degenerate {
+            reason: "target points coincide",
+        });
     }
 
     let svd = cov_xy.svd(true, true);
     let (u, v_t) = match (svd.u, svd.v_t) {
         (Some(u), Some(v_t)) => (u, v_t),
-        _ => return Err(GeometryError::Degenerate { reason: "SVD did not converge" }),
+        _ => {
+            return Err(GeometryError::Degenerate {
+                reason: "SVD did not converge",
+            });
+        }
     };
     let d = svd.singular_values;
     let mut order = [0usize, 1, 2];
@@ -132,7 +158,11 @@ fn solve(
         s[order[2]] = -1.0;
     }
     let rotation = u * Matrix3::from_diagonal(&s) * v_t;
-    let scale = if estimate_scale { d.dot(&s) / var_x } else { 1.0 };
+    let scale = if estimate_scale {
+        d.dot(&s) / var_x
+    } else {
+        1.0
+    };
     if estimate_scale && scale <= 0.0 {
         return Err(GeometryError::Degenerate {
             reason: "estimated scale is not positive",
@@ -140,8 +170,16 @@ fn solve(
     }
     let translation = mu_y - scale * (rotation * mu_x);
     let fit = Sim3::new(rotation, translation, scale);
-    if !fit.rotation.iter().chain(fit.translation.iter()).all(|v| v.is_finite()) || !scale.is_finite() {
-        return Err(GeometryError::Degenerate { reason: "solution is not finite" });
+    if !fit
+        .rotation
+        .iter()
+        .chain(fit.translation.iter())
+        .all(|v| v.is_finite())
+        || !scale.is_finite()
+    {
+        return Err(GeometryError::Degenerate {
+            reason: "solution is not finite",
+        });
     }
     Ok(fit)
 }
@@ -259,7 +297,10 @@ pub fn ransac_umeyama(
 ) -> Result<RansacFit> {
     validate(source, target, weights)?;
     if config.sample_size < 3 {
-        return Err(GeometryError::TooFewPoints { needed: 3, got: config.sample_size });
+        return Err(GeometryError::TooFewPoints {
+            needed: 3,
+            got: config.sample_size,
+        });
     }
     let candidates: Vec<usize> = (0..source.len())
         .filter(|&i| weights.is_none_or(|w| w[i] > 0.0))
@@ -286,7 +327,12 @@ pub fn ransac_umeyama(
             sample_dst.push(target[i]);
             sample_w.push(weights.map_or(1.0, |w| w[i]));
         }
-        let Ok(hypothesis) = solve(&sample_src, &sample_dst, Some(&sample_w), config.estimate_scale) else {
+        let Ok(hypothesis) = solve(
+            &sample_src,
+            &sample_dst,
+            Some(&sample_w),
+            config.estimate_scale,
+        ) else {
             continue;
         };
         let scored = count_inliers(&hypothesis, source, target, weights, threshold);
@@ -303,10 +349,19 @@ pub fn ransac_umeyama(
         return Err(GeometryError::NoConsensus { best: 0, needed });
     };
     if count < needed {
-        return Err(GeometryError::NoConsensus { best: count, needed });
+        return Err(GeometryError::NoConsensus {
+            best: count,
+            needed,
+        });
     }
     let inlier_weights: Vec<f64> = (0..source.len())
-        .map(|i| if flags[i] { weights.map_or(1.0, |w| w[i]) } else { 0.0 })
+        .map(|i| {
+            if flags[i] {
+                weights.map_or(1.0, |w| w[i])
+            } else {
+                0.0
+            }
+        })
         .collect();
     let transform = solve(source, target, Some(&inlier_weights), config.estimate_scale)?;
     let (inliers, num_inliers, _) = count_inliers(&transform, source, target, weights, threshold);
@@ -329,7 +384,7 @@ pub fn umeyama_batched(
     estimate_scale: bool,
 ) -> Result<Vec<Result<Sim3>>> {
     let p = points_per_problem;
-    if p == 0 || source.len() % (3 * p) != 0 {
+    if p == 0 || !source.len().is_multiple_of(3 * p) {
         return Err(GeometryError::LengthMismatch {
             what: "batched source (expected a multiple of 3 × points per problem)",
             left: source.len(),
@@ -360,13 +415,23 @@ pub fn umeyama_batched(
         w.clear();
         for k in 0..p {
             let o = 3 * (i * p + k);
-            src.push(Vector3::new(source[o] as f64, source[o + 1] as f64, source[o + 2] as f64));
-            dst.push(Vector3::new(target[o] as f64, target[o + 1] as f64, target[o + 2] as f64));
+            src.push(Vector3::new(
+                source[o] as f64,
+                source[o + 1] as f64,
+                source[o + 2] as f64,
+            ));
+            dst.push(Vector3::new(
+                target[o] as f64,
+                target[o + 1] as f64,
+                target[o + 2] as f64,
+            ));
             w.push(weights.map_or(1.0, |w| w[i * p + k] as f64));
         }
         validate(src, dst, Some(w)).and_then(|_| solve(src, dst, Some(w), estimate_scale))
     };
-    let threads = std::thread::available_parallelism().map_or(1, |t| t.get()).min(n.max(1));
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |t| t.get())
+        .min(n.max(1));
     let chunk = n.div_ceil(threads.max(1)).max(1);
     let mut results: Vec<Result<Sim3>> = Vec::with_capacity(n);
     std::thread::scope(|scope| {
@@ -375,8 +440,14 @@ pub fn umeyama_batched(
             .map(|start| {
                 let fit_one = &fit_one;
                 scope.spawn(move || {
-                    let mut buf = (Vec::with_capacity(p), Vec::with_capacity(p), Vec::with_capacity(p));
-                    (start..(start + chunk).min(n)).map(|i| fit_one(i, &mut buf)).collect::<Vec<_>>()
+                    let mut buf = (
+                        Vec::with_capacity(p),
+                        Vec::with_capacity(p),
+                        Vec::with_capacity(p),
+                    );
+                    (start..(start + chunk).min(n))
+                        .map(|i| fit_one(i, &mut buf))
+                        .collect::<Vec<_>>()
                 })
             })
             .collect();
@@ -413,12 +484,19 @@ mod tests {
             -3.0f64..3.0,
         )
             .prop_map(|((a, b, c), (x, y, z), log_s)| {
-                Sim3::new(matrix_from_axis_angle(&Vector3::new(a, b, c)), Vector3::new(x, y, z), log_s.exp())
+                Sim3::new(
+                    matrix_from_axis_angle(&Vector3::new(a, b, c)),
+                    Vector3::new(x, y, z),
+                    log_s.exp(),
+                )
             })
     }
 
     fn assert_sim3_close(a: &Sim3, b: &Sim3, tol: f64) {
-        assert!(geodesic_angle(&a.rotation, &b.rotation) < tol, "rotation {a:?} vs {b:?}");
+        assert!(
+            geodesic_angle(&a.rotation, &b.rotation) < tol,
+            "rotation {a:?} vs {b:?}"
+        );
         assert!((a.translation - b.translation).norm() < tol * (1.0 + b.translation.norm()));
         assert!((a.scale - b.scale).abs() < tol * b.scale);
     }
@@ -443,7 +521,11 @@ mod tests {
 
     #[test]
     fn weights_select_the_points_that_count() {
-        let truth = Sim3::new(matrix_from_axis_angle(&Vector3::new(0.0, 1.0, 0.0)), Vector3::new(1.0, 0.0, 0.0), 2.0);
+        let truth = Sim3::new(
+            matrix_from_axis_angle(&Vector3::new(0.0, 1.0, 0.0)),
+            Vector3::new(1.0, 0.0, 0.0),
+            2.0,
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let src = random_points(&mut rng, 40, 1.0);
         let mut dst: Vec<_> = src.iter().map(|p| truth.apply(p)).collect();
@@ -478,40 +560,75 @@ mod tests {
             Err(GeometryError::TooFewPoints { needed: 3, got: 2 })
         );
         let tri = [p(0.0, 0.0, 0.0), p(1.0, 0.0, 0.0), p(0.0, 1.0, 0.0)];
-        assert!(matches!(umeyama_sim3(&tri, &tri, Some(&[0.0, 0.0, 0.0])), Err(GeometryError::TooFewPoints { .. })));
-        assert!(matches!(umeyama_sim3(&tri, &tri, Some(&[1.0, -1.0, 1.0])), Err(GeometryError::InvalidWeights { .. })));
-        assert!(matches!(umeyama_sim3(&tri, &tri, Some(&[1.0, 1.0])), Err(GeometryError::LengthMismatch { .. })));
-        let line = [p(0.0, 0.0, 0.0), p(1.0, 1.0, 1.0), p(2.0, 2.0, 2.0), p(-1.0, -1.0, -1.0)];
+        assert!(matches!(
+            umeyama_sim3(&tri, &tri, Some(&[0.0, 0.0, 0.0])),
+            Err(GeometryError::TooFewPoints { .. })
+        ));
+        assert!(matches!(
+            umeyama_sim3(&tri, &tri, Some(&[1.0, -1.0, 1.0])),
+            Err(GeometryError::InvalidWeights { .. })
+        ));
+        assert!(matches!(
+            umeyama_sim3(&tri, &tri, Some(&[1.0, 1.0])),
+            Err(GeometryError::LengthMismatch { .. })
+        ));
+        let line = [
+            p(0.0, 0.0, 0.0),
+            p(1.0, 1.0, 1.0),
+            p(2.0, 2.0, 2.0),
+            p(-1.0, -1.0, -1.0),
+        ];
         assert_eq!(
             umeyama_sim3(&line, &line, None),
-            Err(GeometryError::Degenerate { reason: "source points are collinear" })
+            Err(GeometryError::Degenerate {
+                reason: "source points are collinear"
+            })
         );
         assert!(umeyama_se3(&line, &line, None).is_err());
         let same = [p(1.0, 2.0, 3.0); 5];
         assert_eq!(
             umeyama_sim3(&same, &same, None),
-            Err(GeometryError::Degenerate { reason: "source points coincide" })
+            Err(GeometryError::Degenerate {
+                reason: "source points coincide"
+            })
         );
         let collapsed = [p(0.5, 0.5, 0.5); 3];
-        assert!(matches!(umeyama_sim3(&tri, &collapsed, None), Err(GeometryError::Degenerate { .. })));
+        assert!(matches!(
+            umeyama_sim3(&tri, &collapsed, None),
+            Err(GeometryError::Degenerate { .. })
+        ));
         let mut nan = tri;
         nan[1].y = f64::NAN;
         assert_eq!(
             umeyama_sim3(&nan, &tri, None),
-            Err(GeometryError::NonFinite { what: "source points", index: 1 })
+            Err(GeometryError::NonFinite {
+                what: "source points",
+                index: 1
+            })
         );
-        assert!(matches!(umeyama_sim3(&tri, &tri, Some(&[1.0, f64::INFINITY, 1.0])), Err(GeometryError::NonFinite { .. })));
+        assert!(matches!(
+            umeyama_sim3(&tri, &tri, Some(&[1.0, f64::INFINITY, 1.0])),
+            Err(GeometryError::NonFinite { .. })
+        ));
     }
 
     #[test]
     fn ransac_rejects_outliers() {
-        let truth = Sim3::new(matrix_from_axis_angle(&Vector3::new(-0.4, 0.2, 2.0)), Vector3::new(0.0, 0.3, 0.8), 0.2);
+        let truth = Sim3::new(
+            matrix_from_axis_angle(&Vector3::new(-0.4, 0.2, 2.0)),
+            Vector3::new(0.0, 0.3, 0.8),
+            0.2,
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let src = random_points(&mut rng, 200, 0.5);
         let mut dst: Vec<_> = src.iter().map(|p| truth.apply(p)).collect();
         let outliers: Vec<usize> = (0..200).filter(|i| i % 10 < 4).collect(); // 40 %
         for &i in &outliers {
-            let dir = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let dir = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
             dst[i] += dir.normalize() * rng.random_range(0.2..1.0);
         }
         let fit = ransac_umeyama(&src, &dst, None, &RansacConfig::default()).unwrap();
@@ -519,7 +636,10 @@ mod tests {
         assert_eq!(fit.num_inliers, 120);
         assert!(outliers.iter().all(|&i| !fit.inliers[i]));
         // Deterministic by seed.
-        assert_eq!(fit, ransac_umeyama(&src, &dst, None, &RansacConfig::default()).unwrap());
+        assert_eq!(
+            fit,
+            ransac_umeyama(&src, &dst, None, &RansacConfig::default()).unwrap()
+        );
     }
 
     #[test]
@@ -527,8 +647,15 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let src = random_points(&mut rng, 50, 1.0);
         let dst = random_points(&mut rng, 50, 1.0);
-        let config = RansacConfig { min_inliers: 40, inlier_ratio: 0.01, ..RansacConfig::default() };
-        assert!(matches!(ransac_umeyama(&src, &dst, None, &config), Err(GeometryError::NoConsensus { .. })));
+        let config = RansacConfig {
+            min_inliers: 40,
+            inlier_ratio: 0.01,
+            ..RansacConfig::default()
+        };
+        assert!(matches!(
+            ransac_umeyama(&src, &dst, None, &config),
+            Err(GeometryError::NoConsensus { .. })
+        ));
     }
 
     #[test]

@@ -16,5 +16,11 @@ fn ortho6d2mat_matches_the_reference() {
     let b: Tensor<2> = io.tensor("in.y_raw", &device);
     let r = rotation_6d_to_matrix(Tensor::cat(vec![a, b], 1));
     assert_eq!(r.dims().to_vec(), io.shape("out.matrix"));
-    assert_close("ortho6d2mat out.matrix", &values(r), &io.f32("out.matrix"), atol, rtol);
+    assert_close(
+        "ortho6d2mat out.matrix",
+        &values(r),
+        &io.f32("out.matrix"),
+        atol,
+        rtol,
+    );
 }

@@ -66,8 +66,14 @@ pub fn absolute_scale_loss(
     let gt_translation = gt_pose.narrow(2, 0, 3).narrow(3, 3, 1).reshape([b, s, 3]);
     let translation = check_and_fix_inf_nan(penalty(pred_translation, gt_translation, config.kind));
     let size = check_and_fix_inf_nan(penalty(pred_size, gt_size, config.kind));
-    let total = check_and_fix_inf_nan(translation.clone() * config.t_weight + size.clone() * config.s_weight);
-    AbsoluteScaleLoss { total, translation, size }
+    let total = check_and_fix_inf_nan(
+        translation.clone() * config.t_weight + size.clone() * config.s_weight,
+    );
+    AbsoluteScaleLoss {
+        total,
+        translation,
+        size,
+    }
 }
 
 #[cfg(test)]
@@ -84,15 +90,26 @@ mod tests {
         pose[11] = 3.0;
         pose[15] = 1.0;
         let gt_pose = Tensor::<4>::from_data(TensorData::new(pose, [1, 1, 4, 4]), &device);
-        let pred_t = Tensor::<3>::from_data(TensorData::new(vec![1.5f32, 2.0, 2.0], [1, 1, 3]), &device);
-        let pred_s = Tensor::<3>::from_data(TensorData::new(vec![0.1f32, 0.2, 0.3], [1, 1, 3]), &device);
-        let gt_s = Tensor::<3>::from_data(TensorData::new(vec![0.1f32, 0.2, 0.6], [1, 1, 3]), &device);
+        let pred_t =
+            Tensor::<3>::from_data(TensorData::new(vec![1.5f32, 2.0, 2.0], [1, 1, 3]), &device);
+        let pred_s =
+            Tensor::<3>::from_data(TensorData::new(vec![0.1f32, 0.2, 0.3], [1, 1, 3]), &device);
+        let gt_s =
+            Tensor::<3>::from_data(TensorData::new(vec![0.1f32, 0.2, 0.6], [1, 1, 3]), &device);
         let get = |t: Tensor<1>| t.into_scalar::<f32>();
-        let l1 = absolute_scale_loss(pred_t.clone(), pred_s.clone(), gt_pose.clone(), gt_s.clone(), &AbsoluteScaleLossConfig::new());
+        let l1 = absolute_scale_loss(
+            pred_t.clone(),
+            pred_s.clone(),
+            gt_pose.clone(),
+            gt_s.clone(),
+            &AbsoluteScaleLossConfig::new(),
+        );
         assert!((get(l1.translation) - 0.5).abs() < 1e-6); // (0.5 + 0 + 1) / 3
         assert!((get(l1.size) - 0.1).abs() < 1e-6);
         assert!((get(l1.total) - 0.6).abs() < 1e-6);
-        let config = AbsoluteScaleLossConfig::new().with_kind(RegressionKind::L2).with_s_weight(2.0);
+        let config = AbsoluteScaleLossConfig::new()
+            .with_kind(RegressionKind::L2)
+            .with_s_weight(2.0);
         let l2 = absolute_scale_loss(pred_t, pred_s, gt_pose, gt_s, &config);
         assert!((get(l2.translation) - 1.25 / 3.0).abs() < 1e-6);
         assert!((get(l2.total) - (1.25 / 3.0 + 2.0 * 0.03)).abs() < 1e-6);

@@ -7,5 +7,7 @@
 pub mod absolute_scale;
 pub mod sanitize;
 
-pub use absolute_scale::{AbsoluteScaleLoss, AbsoluteScaleLossConfig, RegressionKind, absolute_scale_loss};
+pub use absolute_scale::{
+    AbsoluteScaleLoss, AbsoluteScaleLossConfig, RegressionKind, absolute_scale_loss,
+};
 pub use sanitize::check_and_fix_inf_nan;

@@ -21,7 +21,10 @@ mod tests {
     fn replaces_non_finite_and_clamps() {
         let device = Device::flex();
         let x = Tensor::<1>::from_floats([f32::NAN, f32::INFINITY, -250.0, 3.5], &device);
-        let y = check_and_fix_inf_nan(x).into_data().try_to_vec::<f32>().unwrap();
+        let y = check_and_fix_inf_nan(x)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         assert_eq!(y, vec![0.0, 0.0, -100.0, 3.5]);
     }
 }

@@ -37,11 +37,29 @@ fn absolute_scale_loss_matches_every_case() {
             (out, t, s, e, g)
         };
         let (out, ..) = run();
-        let AbsoluteScaleLoss { total, translation, size } = out;
-        for (key, value) in [("loss_absolute_scale", total), ("loss_abs_translation", translation), ("loss_abs_size", size)] {
-            assert_close(&format!("{name} out.{key}"), &values(value), &io.f32(&format!("out.{key}")), 1e-6, 1e-5);
+        let AbsoluteScaleLoss {
+            total,
+            translation,
+            size,
+        } = out;
+        for (key, value) in [
+            ("loss_absolute_scale", total),
+            ("loss_abs_translation", translation),
+            ("loss_abs_size", size),
+        ] {
+            assert_close(
+                &format!("{name} out.{key}"),
+                &values(value),
+                &io.f32(&format!("out.{key}")),
+                1e-6,
+                1e-5,
+            );
         }
-        for (prefix, pick) in [("grad", 0usize), ("grad_loss_abs_translation", 1), ("grad_loss_abs_size", 2)] {
+        for (prefix, pick) in [
+            ("grad", 0usize),
+            ("grad_loss_abs_translation", 1),
+            ("grad_loss_abs_size", 2),
+        ] {
             let (out, t, s, e, g) = run();
             let target = [out.total, out.translation, out.size][pick].clone();
             let grads = target.backward();

@@ -35,7 +35,13 @@ pub struct WarmupCosine {
 
 impl WarmupCosine {
     /// A schedule over `total_steps` optimizer steps.
-    pub fn new(start_lr: f64, peak_lr: f64, final_lr: f64, warmup_fraction: f64, total_steps: usize) -> Result<Self, ScheduleError> {
+    pub fn new(
+        start_lr: f64,
+        peak_lr: f64,
+        final_lr: f64,
+        warmup_fraction: f64,
+        total_steps: usize,
+    ) -> Result<Self, ScheduleError> {
         if !(0.0..1.0).contains(&warmup_fraction) {
             return Err(ScheduleError::WarmupFraction(warmup_fraction));
         }
@@ -47,7 +53,13 @@ impl WarmupCosine {
                 return Err(ScheduleError::LearningRate(lr));
             }
         }
-        Ok(Self { start_lr, peak_lr, final_lr, warmup_fraction, total_steps })
+        Ok(Self {
+            start_lr,
+            peak_lr,
+            final_lr,
+            warmup_fraction,
+            total_steps,
+        })
     }
 
     /// The paper's schedule for one parameter group: 5 % warm-up from `peak/100`, cosine to
@@ -63,7 +75,8 @@ impl WarmupCosine {
             self.start_lr + (self.peak_lr - self.start_lr) * progress / self.warmup_fraction
         } else {
             let tau = (progress - self.warmup_fraction) / (1.0 - self.warmup_fraction);
-            self.final_lr + 0.5 * (self.peak_lr - self.final_lr) * (1.0 + (std::f64::consts::PI * tau).cos())
+            self.final_lr
+                + 0.5 * (self.peak_lr - self.final_lr) * (1.0 + (std::f64::consts::PI * tau).cos())
         }
     }
 }
@@ -96,8 +109,14 @@ mod tests {
 
     #[test]
     fn rejects_bad_settings() {
-        assert_eq!(WarmupCosine::new(0.0, 1.0, 0.0, 1.0, 10), Err(ScheduleError::WarmupFraction(1.0)));
-        assert_eq!(WarmupCosine::new(0.0, 1.0, 0.0, 0.1, 0), Err(ScheduleError::NoSteps));
+        assert_eq!(
+            WarmupCosine::new(0.0, 1.0, 0.0, 1.0, 10),
+            Err(ScheduleError::WarmupFraction(1.0))
+        );
+        assert_eq!(
+            WarmupCosine::new(0.0, 1.0, 0.0, 0.1, 0),
+            Err(ScheduleError::NoSteps)
+        );
         assert!(WarmupCosine::new(0.0, f64::NAN, 0.0, 0.1, 10).is_err());
     }
 }

@@ -48,18 +48,28 @@ impl AttentionConfig {
     /// If `num_heads` does not divide `dim`.
     pub fn init(&self, device: &Device) -> Attention {
         assert!(
-            self.num_heads > 0 && self.dim % self.num_heads == 0,
+            self.num_heads > 0 && self.dim.is_multiple_of(self.num_heads),
             "attention width {} is not divisible by {} heads",
             self.dim,
             self.num_heads
         );
         let head_dim = self.dim / self.num_heads;
-        let norm = || self.qk_norm.then(|| LayerNormConfig::new(head_dim).with_epsilon(self.norm_eps).init(device));
+        let norm = || {
+            self.qk_norm.then(|| {
+                LayerNormConfig::new(head_dim)
+                    .with_epsilon(self.norm_eps)
+                    .init(device)
+            })
+        };
         Attention {
-            qkv: LinearConfig::new(self.dim, 3 * self.dim).with_bias(self.qkv_bias).init(device),
+            qkv: LinearConfig::new(self.dim, 3 * self.dim)
+                .with_bias(self.qkv_bias)
+                .init(device),
             q_norm: norm(),
             k_norm: norm(),
-            proj: LinearConfig::new(self.dim, self.dim).with_bias(self.proj_bias).init(device),
+            proj: LinearConfig::new(self.dim, self.dim)
+                .with_bias(self.proj_bias)
+                .init(device),
             num_heads: self.num_heads,
         }
     }
@@ -71,7 +81,11 @@ impl Attention {
     pub fn qkv_heads(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
         let [b, n, dim] = x.dims();
         let h = self.num_heads;
-        let qkv = self.qkv.forward(x).reshape([b, n, 3, h, dim / h]).permute([2, 0, 3, 1, 4]);
+        let qkv = self
+            .qkv
+            .forward(x)
+            .reshape([b, n, 3, h, dim / h])
+            .permute([2, 0, 3, 1, 4]);
         let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dim / h]);
         let (mut q, mut k, v) = (part(0), part(1), part(2));
         if let Some(norm) = &self.q_norm {
@@ -88,7 +102,8 @@ impl Attention {
     pub fn attend(&self, q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<3> {
         let [b, h, n, hd] = q.dims();
         let out = attention(q, k, v, None, None, AttentionModuleOptions::default());
-        self.proj.forward(out.swap_dims(1, 2).reshape([b, n, h * hd]))
+        self.proj
+            .forward(out.swap_dims(1, 2).reshape([b, n, h * hd]))
     }
 
     /// Self-attention over tokens: `[B, N, dim] → [B, N, dim]`.
@@ -110,11 +125,13 @@ mod tests {
         let x = Tensor::<3>::random([2, 5, 8], Distribution::Normal(0.0, 1.0), &device);
         let (q, k, v) = attn.qkv_heads(x.clone());
         let scores = q.matmul(k.swap_dims(2, 3)) / 2.0; // sqrt(head_dim = 4)
-        let explicit = softmax(scores, 3).matmul(v).swap_dims(1, 2).reshape([2, 5, 8]);
+        let explicit = softmax(scores, 3)
+            .matmul(v)
+            .swap_dims(1, 2)
+            .reshape([2, 5, 8]);
         let explicit = attn.proj.forward(explicit);
         let fused = attn.forward(x);
         let d = (fused - explicit).abs().max().into_scalar::<f32>();
         assert!(d < 1e-5, "{d}");
     }
-
 }

@@ -46,15 +46,25 @@ pub struct Block {
 impl BlockConfig {
     /// Builds the block.
     pub fn init(&self, device: &Device) -> Block {
-        let ls = || self.init_values.map(|v| LayerScaleConfig::new(self.dim).with_init_value(v).init(device));
+        let ls = || {
+            self.init_values.map(|v| {
+                LayerScaleConfig::new(self.dim)
+                    .with_init_value(v)
+                    .init(device)
+            })
+        };
         Block {
-            norm1: LayerNormConfig::new(self.dim).with_epsilon(self.norm_eps).init(device),
+            norm1: LayerNormConfig::new(self.dim)
+                .with_epsilon(self.norm_eps)
+                .init(device),
             attn: AttentionConfig::new(self.dim, self.num_heads)
                 .with_qk_norm(self.qk_norm)
                 .with_norm_eps(self.norm_eps)
                 .init(device),
             ls1: ls(),
-            norm2: LayerNormConfig::new(self.dim).with_epsilon(self.norm_eps).init(device),
+            norm2: LayerNormConfig::new(self.dim)
+                .with_epsilon(self.norm_eps)
+                .init(device),
             mlp: MlpConfig::new(self.dim, (self.dim as f64 * self.mlp_ratio) as usize).init(device),
             ls2: ls(),
         }
@@ -94,20 +104,33 @@ mod tests {
     #[test]
     fn zero_layer_scale_is_the_identity() {
         let device = Device::flex();
-        let block = BlockConfig::new(16, 4).with_qk_norm(true).with_init_values(Some(0.0)).init(&device);
+        let block = BlockConfig::new(16, 4)
+            .with_qk_norm(true)
+            .with_init_values(Some(0.0))
+            .init(&device);
         let x = Tensor::<3>::random([1, 7, 16], Distribution::Normal(0.0, 1.0), &device);
-        let d = (block.forward(x.clone()) - x).abs().max().into_scalar::<f32>();
+        let d = (block.forward(x.clone()) - x)
+            .abs()
+            .max()
+            .into_scalar::<f32>();
         assert_eq!(d, 0.0);
     }
 
     #[test]
     fn trains_under_autodiff() {
         let device = Device::flex().autodiff();
-        let block = BlockConfig::new(16, 4).with_init_values(Some(0.01)).init(&device);
+        let block = BlockConfig::new(16, 4)
+            .with_init_values(Some(0.01))
+            .init(&device);
         let x = Tensor::<3>::random([2, 5, 16], Distribution::Normal(0.0, 1.0), &device);
         let loss = block.forward(x).square().mean();
         let grads = loss.backward();
-        let g = block.mlp.fc1.weight.grad(&grads).expect("fc1 has a gradient");
+        let g = block
+            .mlp
+            .fc1
+            .weight
+            .grad(&grads)
+            .expect("fc1 has a gradient");
         assert!(g.abs().sum().into_scalar::<f32>() > 0.0);
     }
 }

@@ -29,8 +29,12 @@ impl MlpConfig {
     /// Builds the module.
     pub fn init(&self, device: &Device) -> Mlp {
         Mlp {
-            fc1: LinearConfig::new(self.dim, self.hidden).with_bias(self.bias).init(device),
-            fc2: LinearConfig::new(self.hidden, self.dim).with_bias(self.bias).init(device),
+            fc1: LinearConfig::new(self.dim, self.hidden)
+                .with_bias(self.bias)
+                .init(device),
+            fc2: LinearConfig::new(self.hidden, self.dim)
+                .with_bias(self.bias)
+                .init(device),
             act: Gelu::new(),
         }
     }
