@@ -163,8 +163,8 @@ impl TensorFile {
         }
     }
 
-    /// A float tensor on a device; its rank must be `D`.
-    pub fn tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D> {
+    /// Shape of a tensor whose rank must be `D`.
+    fn shape_of_rank<const D: usize>(&self, key: &str) -> Vec<usize> {
         let shape = self.shape(key);
         assert_eq!(
             shape.len(),
@@ -173,19 +173,18 @@ impl TensorFile {
             self.path.display(),
             shape.len()
         );
+        shape
+    }
+
+    /// A float tensor on a device; its rank must be `D`.
+    pub fn tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D> {
+        let shape = self.shape_of_rank::<D>(key);
         Tensor::from_data(TensorData::new(self.f32(key), shape), device)
     }
 
-    /// An integer tensor on a device.
+    /// An integer tensor on a device; its rank must be `D`.
     pub fn int_tensor<const D: usize>(&self, key: &str, device: &Device) -> Tensor<D, Int> {
-        let shape = self.shape(key);
-        assert_eq!(
-            shape.len(),
-            D,
-            "{}: '{key}' has rank {}, expected {D}",
-            self.path.display(),
-            shape.len()
-        );
+        let shape = self.shape_of_rank::<D>(key);
         Tensor::from_data(TensorData::new(self.i64(key), shape), device)
     }
 

@@ -69,29 +69,24 @@ mod tests {
     fn recovers_the_relative_pose_of_a_synthetic_pair() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         // Object points in the anchor camera frame (metres), in front of the camera.
-        let object_a: Vec<Vector3<f64>> = (0..300)
-            .map(|_| {
-                Vector3::new(
-                    rng.random_range(-0.1..0.1),
-                    rng.random_range(-0.1..0.1),
-                    rng.random_range(0.6..0.8),
-                )
-            })
-            .collect();
+        let mut object_points = || -> Vec<Vector3<f64>> {
+            (0..300)
+                .map(|_| {
+                    Vector3::new(
+                        rng.random_range(-0.1..0.1),
+                        rng.random_range(-0.1..0.1),
+                        rng.random_range(0.6..0.8),
+                    )
+                })
+                .collect()
+        };
+        let object_a = object_points();
         let relative = Se3::new(
             matrix_from_axis_angle(&Vector3::new(0.1, 0.6, -0.05)),
             Vector3::new(0.2, -0.05, 0.1),
         );
         // The query camera sees a different subset of pixels of the same object.
-        let object_q: Vec<Vector3<f64>> = (0..300)
-            .map(|_| {
-                Vector3::new(
-                    rng.random_range(-0.1..0.1),
-                    rng.random_range(-0.1..0.1),
-                    rng.random_range(0.6..0.8),
-                )
-            })
-            .collect();
+        let object_q = object_points();
         let depth_q: Vec<_> = object_q.iter().map(|p| relative.apply(p)).collect();
         // VGGT's point map: anchor frame, arbitrary scale and an offset in its normalisation.
         let to_point_map = Sim3::new(

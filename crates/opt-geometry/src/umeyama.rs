@@ -130,7 +130,7 @@ fn solve(
             reason: "source points are collinear",
         });
     }
-    if var_y <= RANK_TOLERANCE * var_x * f64::EPSILON {
+    if var_y <= f64::MIN_POSITIVE {
         return Err(GeometryError::Degenerate {
             reason: "target points coincide",
         });
