@@ -6,5 +6,6 @@
 //! synthetic generator are added by their issues.
 
 pub mod categories;
+pub mod synth;
 
 pub use categories::{Category, CategoryTable, HOUSECAT6D, NOCS, Symmetry};
