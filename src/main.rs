@@ -24,6 +24,8 @@ struct Cli {
 enum Command {
     /// List the compiled backends and the device a run would use.
     Devices,
+    /// Write synthetic multi-view scenes with exact ground truth in the NOCS REAL layout.
+    Synth(commands::synth::SynthArgs),
     /// Micro-benchmarks (numbers for docs/benchmarks.md).
     #[command(subcommand)]
     Bench(commands::bench::BenchCommand),
@@ -39,6 +41,7 @@ fn main() -> Result<()> {
             println!("selected device: {chosen:?}");
             Ok(())
         }
+        Command::Synth(args) => commands::synth::run(args),
         Command::Bench(bench) => {
             let device = device::select_device(cli.device.as_deref())?;
             commands::bench::run(bench, &device)

@@ -6,7 +6,8 @@ use anyhow::{Context, Result, ensure};
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::{Args, Subcommand};
 use nalgebra::Vector3;
-use opt_geometry::{Sim3, rotation::matrix_from_axis_angle, umeyama_batched};
+use opt_data::synth::{SynthConfig, generate_sample};
+use opt_geometry::{ImageSize, Sim3, rotation::matrix_from_axis_angle, umeyama_batched};
 use opt_model::layers::BlockConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -17,6 +18,24 @@ pub enum BenchCommand {
     Block(BlockArgs),
     /// Batched weighted Umeyama Sim(3) fits on the host.
     Umeyama(UmeyamaArgs),
+    /// Synthetic frames per second on one thread (rendering only, no disk).
+    Synth(SynthBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct SynthBenchArgs {
+    /// Frames to render.
+    #[arg(long, default_value_t = 50)]
+    frames: usize,
+    /// Image width.
+    #[arg(long, default_value_t = 640)]
+    width: usize,
+    /// Image height.
+    #[arg(long, default_value_t = 480)]
+    height: usize,
+    /// Objects per frame (the target plus distractors).
+    #[arg(long, default_value_t = 3)]
+    objects: usize,
 }
 
 #[derive(Args, Debug)]
@@ -55,6 +74,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
     match command {
         BenchCommand::Block(args) => block(args, device),
         BenchCommand::Umeyama(args) => umeyama(args),
+        BenchCommand::Synth(args) => synth(args),
     }
 }
 
@@ -175,6 +195,41 @@ fn umeyama(args: UmeyamaArgs) -> Result<()> {
         elapsed * 1e6 / args.fits as f64,
         std::thread::available_parallelism().map_or(1, |t| t.get()),
         worst
+    );
+    Ok(())
+}
+
+fn synth(args: SynthBenchArgs) -> Result<()> {
+    ensure!(
+        args.frames > 0 && args.objects > 0,
+        "need --frames ≥ 1 and --objects ≥ 1"
+    );
+    let config = SynthConfig {
+        size: ImageSize::new(args.height, args.width),
+        views: 1,
+        distractors: args.objects - 1,
+        ..SynthConfig::default()
+    };
+    let start = Instant::now();
+    let mut pixels = 0usize;
+    for i in 0..args.frames {
+        let sample = generate_sample(&config, i as u64);
+        pixels += sample.views[0]
+            .objects
+            .iter()
+            .map(|o| o.visible_pixels)
+            .sum::<usize>();
+    }
+    let elapsed = start.elapsed().as_secs_f64();
+    println!(
+        "synth: {} frames of {}x{} with {} objects in {:.2} s on one thread: {:.1} frames/s (mean {:.0} object pixels/frame)",
+        args.frames,
+        args.width,
+        args.height,
+        args.objects,
+        elapsed,
+        args.frames as f64 / elapsed,
+        pixels as f64 / args.frames as f64
     );
     Ok(())
 }

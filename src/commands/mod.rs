@@ -1,3 +1,4 @@
 //! One module per `opt` subcommand.
 
 pub mod bench;
+pub mod synth;

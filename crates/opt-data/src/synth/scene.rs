@@ -359,16 +359,14 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
             seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
                 .wrapping_add(view as u64 + 1),
         );
-        for i in 0..depth.len() {
-            if depth[i] > 0.0 {
-                if sensor.grazing_cosine > 0.0
-                    && (out.view_cosine[i] as f64) < sensor.grazing_cosine
-                {
-                    depth[i] = 0.0;
+        for (z, cosine) in depth.iter_mut().zip(&out.view_cosine) {
+            if *z > 0.0 {
+                if sensor.grazing_cosine > 0.0 && (*cosine as f64) < sensor.grazing_cosine {
+                    *z = 0.0;
                 } else if sensor.depth_noise_at_1m > 0.0 {
-                    let z = depth[i] as f64;
-                    depth[i] = (z + sensor.depth_noise_at_1m * z * z * normal_sample(&mut noise))
-                        .max(0.0) as f32;
+                    let d = *z as f64;
+                    *z = (d + sensor.depth_noise_at_1m * d * d * normal_sample(&mut noise)).max(0.0)
+                        as f32;
                 }
             }
         }
@@ -387,36 +385,52 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
             .collect();
 
         let width = config.size.width;
+        // One pass over the mask gathers every object's visible pixels, handle pixels and box.
+        #[derive(Clone, Copy)]
+        struct Stats {
+            count: usize,
+            handle: usize,
+            bbox: [u32; 4],
+        }
+        let mut stats = vec![
+            Stats {
+                count: 0,
+                handle: 0,
+                bbox: [u32::MAX, u32::MAX, 0, 0]
+            };
+            models.len()
+        ];
+        for (i, &m) in out.instance.iter().enumerate() {
+            let Some(st) = (m as usize).checked_sub(1).and_then(|k| stats.get_mut(k)) else {
+                continue;
+            };
+            st.count += 1;
+            if models[m as usize - 1].handle_part == Some(out.part[i]) {
+                st.handle += 1;
+            }
+            let (u, v) = ((i % width) as u32, (i / width) as u32);
+            st.bbox = [
+                st.bbox[0].min(v),
+                st.bbox[1].min(u),
+                st.bbox[2].max(v + 1),
+                st.bbox[3].max(u + 1),
+            ];
+        }
         let annotations = models
             .iter()
             .zip(&camera_poses)
+            .zip(&stats)
             .enumerate()
-            .map(|(k, (model, pose))| {
-                let id = (k + 1) as u8;
-                let mut count = 0usize;
-                let mut handle = 0usize;
-                let (mut x1, mut y1, mut x2, mut y2) = (u32::MAX, u32::MAX, 0u32, 0u32);
-                for (i, &m) in out.instance.iter().enumerate() {
-                    if m == id {
-                        count += 1;
-                        if model.handle_part == Some(out.part[i]) {
-                            handle += 1;
-                        }
-                        let (u, v) = ((i % width) as u32, (i / width) as u32);
-                        x1 = x1.min(u);
-                        y1 = y1.min(v);
-                        x2 = x2.max(u + 1);
-                        y2 = y2.max(v + 1);
-                    }
-                }
-                let handle_visible = model.handle_part.is_none() || handle >= (count / 100).max(4);
+            .map(|(k, ((model, pose), st))| {
+                let handle_visible =
+                    model.handle_part.is_none() || st.handle >= (st.count / 100).max(4);
                 let symmetric = match model.family.symmetry() {
                     Symmetry::ContinuousY => true,
                     Symmetry::ContinuousYUnlessHandleVisible => !handle_visible,
                     Symmetry::None => false,
                 };
                 ObjectAnnotation {
-                    instance_id: id,
+                    instance_id: (k + 1) as u8,
                     family: model.family,
                     category_id: model.family.category_id(),
                     model_name: model.name.clone(),
@@ -424,9 +438,9 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
                     nocs_extent: model.extent,
                     symmetric,
                     handle_visible,
-                    visible_pixels: count,
+                    visible_pixels: st.count,
                     silhouette_pixels: out.silhouette_pixels[k],
-                    bbox: (count > 0).then_some([y1, x1, y2, x2]),
+                    bbox: (st.count > 0).then_some(st.bbox),
                 }
             })
             .collect();
