@@ -235,3 +235,91 @@ fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
     out.sort();
     out
 }
+
+fn read_png(path: &std::path::Path) -> (png::OutputInfo, Vec<u8>) {
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    buf.truncate(info.buffer_size());
+    (info, buf)
+}
+
+#[test]
+fn written_files_decode_to_the_in_memory_frame() {
+    let config = small_config();
+    let sample = generate_sample(&config, 21);
+    let dir = tempfile::tempdir().unwrap();
+    let scene = write_nocs_scene(dir.path(), "test", 0, &sample).unwrap();
+    for (f, frame) in sample.views.iter().enumerate() {
+        let path = |suffix: &str| scene.join(format!("{f:04}_{suffix}"));
+        let (info, mask) = read_png(&path("mask.png"));
+        assert_eq!(
+            (info.width as usize, info.height as usize),
+            (frame.size.width, frame.size.height)
+        );
+        assert!(mask == frame.mask, "mask.png differs from the mask");
+        let (info, depth) = read_png(&path("depth.png"));
+        assert_eq!(info.bit_depth, png::BitDepth::Sixteen);
+        for (i, pair) in depth.chunks_exact(2).enumerate() {
+            let mm = u16::from_be_bytes([pair[0], pair[1]]);
+            assert_eq!(
+                mm,
+                (frame.depth[i] * 1000.0).round() as u16,
+                "depth pixel {i}"
+            );
+        }
+        // The NOCS reference decode: c = rgb / 255, z = 1 − c_b, nocs = c − 0.5.
+        let (_, coord) = read_png(&path("coord.png"));
+        for (i, px) in coord.chunks_exact(3).enumerate() {
+            if frame.mask[i] == BACKGROUND {
+                assert_eq!(px, [0, 0, 0]);
+                continue;
+            }
+            let decoded = [
+                px[0] as f32 / 255.0 - 0.5,
+                px[1] as f32 / 255.0 - 0.5,
+                (1.0 - px[2] as f32 / 255.0) - 0.5,
+            ];
+            for c in 0..3 {
+                assert!(
+                    (decoded[c] - frame.nocs[i][c]).abs() <= 0.5 / 255.0 + 1e-6,
+                    "coord pixel {i}"
+                );
+            }
+        }
+        let meta = std::fs::read_to_string(path("meta.txt")).unwrap();
+        let lines: Vec<&str> = meta.lines().collect();
+        assert_eq!(lines.len(), frame.objects.len());
+        for (line, o) in lines.iter().zip(&frame.objects) {
+            assert_eq!(
+                *line,
+                format!(
+                    "{} {} {}",
+                    o.instance_id,
+                    o.category_id.unwrap_or(0),
+                    o.model_name
+                )
+            );
+        }
+    }
+    for model in &sample.models {
+        let text = std::fs::read_to_string(
+            dir.path()
+                .join("obj_models/test")
+                .join(format!("{}.txt", model.name)),
+        )
+        .unwrap();
+        let extents: Vec<f64> = text
+            .split_whitespace()
+            .map(|v| v.parse().unwrap())
+            .collect();
+        let norm = (extents.iter().map(|e| e * e).sum::<f64>()).sqrt();
+        assert!(
+            (norm - model.scale).abs() < 1e-9,
+            "metric extents of {} have norm {norm}, scale {}",
+            model.name,
+            model.scale
+        );
+    }
+}
