@@ -281,11 +281,8 @@ fn written_files_decode_to_the_in_memory_frame() {
                 px[1] as f32 / 255.0 - 0.5,
                 (1.0 - px[2] as f32 / 255.0) - 0.5,
             ];
-            for c in 0..3 {
-                assert!(
-                    (decoded[c] - frame.nocs[i][c]).abs() <= 0.5 / 255.0 + 1e-6,
-                    "coord pixel {i}"
-                );
+            for (d, c) in decoded.iter().zip(frame.nocs[i]) {
+                assert!((d - c).abs() <= 0.5 / 255.0 + 1e-6, "coord pixel {i}");
             }
         }
         let meta = std::fs::read_to_string(path("meta.txt")).unwrap();
