@@ -3,7 +3,7 @@ use burn::module::Module;
 use burn::nn::{LayerNorm, LayerNormConfig};
 use burn::tensor::{Device, Tensor};
 
-use super::{Attention, AttentionConfig, LayerScale, LayerScaleConfig, Mlp, MlpConfig};
+use super::{Attention, AttentionConfig, LayerScale, LayerScaleConfig, Mlp, MlpConfig, Rope2d};
 
 /// Configuration of a [`Block`].
 #[derive(Config, Debug)]
@@ -91,7 +91,18 @@ impl Block {
 
     /// The whole block without positional rotation: `[B, N, dim] → [B, N, dim]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let attn_out = self.attn.forward(self.norm1.forward(x.clone()));
+        self.forward_with_rope(x, None)
+    }
+
+    /// The whole block, with queries and keys rotated by `rope` after their q/k norms (VGGT's
+    /// frame and global blocks): `[B, N, dim] → [B, N, dim]`.
+    pub fn forward_with_rope(&self, x: Tensor<3>, rope: Option<&Rope2d>) -> Tensor<3> {
+        let (mut q, mut k, v) = self.attn.qkv_heads(self.norm1.forward(x.clone()));
+        if let Some(rope) = rope {
+            q = rope.apply(q);
+            k = rope.apply(k);
+        }
+        let attn_out = self.attn.attend(q, k, v);
         self.feed_forward(self.add_attention(x, attn_out))
     }
 }

@@ -4,8 +4,10 @@ mod attention;
 mod block;
 mod layer_scale;
 mod mlp;
+mod rope;
 
 pub use attention::{Attention, AttentionConfig};
 pub use block::{Block, BlockConfig};
 pub use layer_scale::{LayerScale, LayerScaleConfig};
 pub use mlp::{Mlp, MlpConfig};
+pub use rope::{Rope2d, grid_positions};
