@@ -7,4 +7,6 @@
 //! head (`Block` = pre-norm attention with optional per-head q/k LayerNorm and LayerScale, plus
 //! an MLP), with the reference PyTorch parameter names.
 
+pub mod checkpoint;
 pub mod layers;
+pub mod vggt;

@@ -106,6 +106,11 @@ impl Attention {
             .forward(out.swap_dims(1, 2).reshape([b, n, h * hd]))
     }
 
+    /// Number of heads.
+    pub fn num_heads(&self) -> usize {
+        self.num_heads
+    }
+
     /// Self-attention over tokens: `[B, N, dim] → [B, N, dim]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let (q, k, v) = self.qkv_heads(x);

@@ -2,12 +2,14 @@
 
 mod attention;
 mod block;
+mod interpolate;
 mod layer_scale;
 mod mlp;
 mod rope;
 
 pub use attention::{Attention, AttentionConfig};
 pub use block::{Block, BlockConfig};
+pub use interpolate::{bicubic_aa_weights, resize_bicubic_aa};
 pub use layer_scale::{LayerScale, LayerScaleConfig};
 pub use mlp::{Mlp, MlpConfig};
 pub use rope::{Rope2d, grid_positions};
