@@ -35,10 +35,9 @@ pub fn bicubic_aa_weights(input: usize, output: usize) -> Vec<f64> {
         let xmax = ((center + support + 0.5) as i64).min(input as i64) as usize;
         let row = &mut weights[i * input..(i + 1) * input];
         let mut total = 0.0;
-        for j in xmin..xmax {
-            let w = cubic_aa((j as f64 - center + 0.5) * inv_scale);
-            row[j] = w;
-            total += w;
+        for (j, slot) in row.iter_mut().enumerate().take(xmax).skip(xmin) {
+            *slot = cubic_aa((j as f64 - center + 0.5) * inv_scale);
+            total += *slot;
         }
         if total != 0.0 {
             row[xmin..xmax].iter_mut().for_each(|w| *w /= total);
