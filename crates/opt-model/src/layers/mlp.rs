@@ -10,6 +10,8 @@ pub struct MlpConfig {
     pub dim: usize,
     /// Hidden channels (VGGT: 4 × dim).
     pub hidden: usize,
+    /// Output channels; `None` for `dim` (the camera head's pose branch ends in 9).
+    pub out: Option<usize>,
     /// Whether the two linears have biases (VGGT `ffn_bias`, true).
     #[config(default = true)]
     pub bias: bool,
@@ -20,7 +22,7 @@ pub struct MlpConfig {
 pub struct Mlp {
     /// `dim → hidden`.
     pub fc1: Linear,
-    /// `hidden → dim`.
+    /// `hidden → out`.
     pub fc2: Linear,
     act: Gelu,
 }
@@ -32,7 +34,7 @@ impl MlpConfig {
             fc1: LinearConfig::new(self.dim, self.hidden)
                 .with_bias(self.bias)
                 .init(device),
-            fc2: LinearConfig::new(self.hidden, self.dim)
+            fc2: LinearConfig::new(self.hidden, self.out.unwrap_or(self.dim))
                 .with_bias(self.bias)
                 .init(device),
             act: Gelu::new(),
@@ -41,7 +43,7 @@ impl MlpConfig {
 }
 
 impl Mlp {
-    /// `[..., dim] → [..., dim]`.
+    /// `[..., dim] → [..., out]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         self.fc2.forward(self.act.forward(self.fc1.forward(x)))
     }
