@@ -1,12 +1,15 @@
-//! The VGGT aggregator and camera head against the reference (fixtures/vggt-tiny): weights by key
-//! name; every
-//! layer's `aggregated_tokens.{i}`, every `pose_enc.{i}` and the decoded cameras within 1e-4.
+//! VGGT (aggregator, camera head, depth and point DPT heads) against the reference
+//! (fixtures/vggt-tiny): weights loaded by their PyTorch key names, every output —
+//! `aggregated_tokens.{i}`, `pose_enc.{i}`, the decoded cameras, depth, point map and their
+//! confidences — within 1e-4 (relative to max(1, |ref|) for outputs in pixels or metres).
 
 use burn::tensor::{Device, Tensor};
 use opt_fixtures::{TensorFile, folder, values};
 use opt_geometry::{ImageSize, batched::cameras_from_pose_encoding};
 use opt_model::checkpoint::load_safetensors;
-use opt_model::vggt::{AggregatorConfig, CameraHeadConfig, REFERENCE_RENAMES};
+use opt_model::vggt::{
+    AggregatorConfig, CameraHeadConfig, DptActivation, DptHeadConfig, DptOutput, REFERENCE_RENAMES,
+};
 
 /// Reads `key = integer` lines of the fixture's config.toml.
 fn config_value(text: &str, key: &str) -> usize {
@@ -18,7 +21,7 @@ fn config_value(text: &str, key: &str) -> usize {
 }
 
 #[test]
-fn aggregator_and_camera_head_match_the_reference() {
+fn vggt_tiny_matches_the_reference() {
     let dir = folder("vggt-tiny");
     let text = std::fs::read_to_string(dir.join("config.toml")).expect("config.toml");
     let c = |k| config_value(&text, k);
@@ -55,9 +58,10 @@ fn aggregator_and_camera_head_match_the_reference() {
     let [_, _, _, h, w] = images.dims();
     let outputs = aggregator.forward(images);
     let last = outputs.last().cloned().expect("at least one layer");
+    let patch_start = aggregator.patch_start_idx();
     assert_eq!(outputs.len(), c("depth"));
     let mut worst = 0.0f32;
-    for (i, out) in outputs.into_iter().enumerate() {
+    for (i, out) in outputs.iter().cloned().enumerate() {
         let key = format!("aggregated_tokens.{i}");
         assert_eq!(out.dims().to_vec(), io.shape(&key), "{key} shape");
         let got = values(out);
@@ -109,6 +113,70 @@ fn aggregator_and_camera_head_match_the_reference() {
         worst <= 1e-4,
         "camera outputs differ by {worst:.3e} (> 1e-4)"
     );
+
+    // Depth and point-map DPT heads.
+    let list = |k: &str| -> Vec<usize> {
+        let line = text
+            .lines()
+            .find(|l| l.split('=').next().is_some_and(|n| n.trim() == k))
+            .unwrap_or_else(|| panic!("config.toml has no '{k}'"));
+        let inner = line
+            .split('=')
+            .nth(1)
+            .unwrap()
+            .trim()
+            .trim_matches(|ch| ch == '[' || ch == ']');
+        inner
+            .split(',')
+            .map(|v| v.trim().parse().unwrap())
+            .collect()
+    };
+    let oc = list("dpt_out_channels");
+    let li = list("dpt_layer_idx");
+    let mut worst = 0.0f32;
+    for (prefix, output_dim, activation, value_key, conf_key) in [
+        ("depth_head", 2, DptActivation::Exp, "depth", "depth_conf"),
+        (
+            "point_head",
+            4,
+            DptActivation::InvLog,
+            "world_points",
+            "world_points_conf",
+        ),
+    ] {
+        let mut head = DptHeadConfig::new(2 * c("embed_dim"), output_dim, activation)
+            .with_features(c("dpt_features"))
+            .with_out_channels([oc[0], oc[1], oc[2], oc[3]])
+            .with_layer_idx([li[0], li[1], li[2], li[3]])
+            .with_patch_size(c("patch_size"))
+            .init(&device);
+        let strip = format!("^{prefix}\\.");
+        let mut renames = vec![(strip.as_str(), "")];
+        renames.extend_from_slice(REFERENCE_RENAMES);
+        let report =
+            load_safetensors(&mut head, &dir.join("weights.safetensors"), &renames).unwrap();
+        assert!(
+            report.missing.is_empty(),
+            "{prefix} missing: {:?}",
+            report.missing
+        );
+        let DptOutput::Prediction {
+            values: v,
+            confidence,
+        } = head.forward(&outputs, (h, w), patch_start)
+        else {
+            panic!("{prefix} is a prediction head");
+        };
+        for (key, got) in [(value_key, values(v)), (conf_key, values(confidence))] {
+            let want = io.f32(key);
+            assert_eq!(got.len(), want.len(), "{key} size");
+            let scale = want.iter().fold(1.0f32, |m, x| m.max(x.abs()));
+            let diff = max_diff(&got, &want) / scale;
+            println!("{key}: max |Δ|/max(1, max|ref|) = {diff:.3e}");
+            worst = worst.max(diff);
+        }
+    }
+    assert!(worst <= 1e-4, "DPT outputs differ by {worst:.3e} (> 1e-4)");
 }
 
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
