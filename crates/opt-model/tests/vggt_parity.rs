@@ -8,7 +8,7 @@ use opt_fixtures::{TensorFile, folder, values};
 use opt_geometry::{ImageSize, batched::cameras_from_pose_encoding};
 use opt_model::checkpoint::load_safetensors;
 use opt_model::vggt::{
-    AggregatorConfig, CameraHeadConfig, DptActivation, DptHeadConfig, DptOutput, REFERENCE_RENAMES,
+    AggregatorConfig, CameraHeadConfig, DptActivation, DptHeadConfig, REFERENCE_RENAMES,
 };
 
 /// Reads `key = integer` lines of the fixture's config.toml.
@@ -160,13 +160,7 @@ fn vggt_tiny_matches_the_reference() {
             "{prefix} missing: {:?}",
             report.missing
         );
-        let DptOutput::Prediction {
-            values: v,
-            confidence,
-        } = head.forward(&outputs, (h, w), patch_start)
-        else {
-            panic!("{prefix} is a prediction head");
-        };
+        let (v, confidence) = head.forward(&outputs, (h, w), patch_start);
         for (key, got) in [(value_key, values(v)), (conf_key, values(confidence))] {
             let want = io.f32(key);
             assert_eq!(got.len(), want.len(), "{key} size");

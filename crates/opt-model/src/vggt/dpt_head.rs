@@ -289,27 +289,16 @@ fn add_pos_embed(x: Tensor<4>, aspect: f64) -> Tensor<4> {
     x + pe
 }
 
-/// Output of a [`DptHead`].
-#[derive(Debug, Clone)]
-pub enum DptOutput {
-    /// Predictions `[B, S, H, W, output_dim − 1]` and confidence `[B, S, H, W]`.
-    Prediction {
-        values: Tensor<5>,
-        confidence: Tensor<4>,
-    },
-    /// Fused features `[B, S, features, H, W]`.
-    Features(Tensor<5>),
-}
-
 impl DptHead {
-    /// Dense output from the aggregator layers (each `[B, S, T, dim_in]`), the image size
-    /// `(H, W)` and the index of the first patch token.
-    pub fn forward(
+    /// The fused, full-resolution feature map `[B·S, C, H, W]` (C = `features` for the
+    /// feature-only head, `features/2` otherwise) from the aggregator layers (each
+    /// `[B, S, T, dim_in]`), the image size `(H, W)` and the index of the first patch token.
+    fn fused(
         &self,
         layers: &[Tensor<4>],
         image_hw: (usize, usize),
         patch_start_idx: usize,
-    ) -> DptOutput {
+    ) -> Tensor<4> {
         let (h, w) = image_hw;
         let (ph, pw) = (h / self.patch_size, w / self.patch_size);
         let aspect = w as f64 / h as f64;
@@ -350,24 +339,55 @@ impl DptHead {
             .forward(out, Some(l2.clone()), Some(size(&l1)));
         let out = sc.refinenet1.forward(out, Some(l1), None);
         let out = sc.output_conv1.forward(out);
-        let out = add_pos_embed(
+        add_pos_embed(
             bilinear_aligned(out, [ph * self.patch_size, pw * self.patch_size]),
             aspect,
+        )
+    }
+
+    /// The visual features `[B, S, features, H, W]` of a feature-only head (the object branch's
+    /// extractor).
+    ///
+    /// # Panics
+    /// If the head was built with `feature_only = false`.
+    pub fn features(
+        &self,
+        layers: &[Tensor<4>],
+        image_hw: (usize, usize),
+        patch_start_idx: usize,
+    ) -> Tensor<5> {
+        assert!(
+            self.feature_only,
+            "features() needs a head built with feature_only = true"
         );
-        let [_, c, oh, ow] = out.dims();
-        if self.feature_only {
-            return DptOutput::Features(out.reshape([b, s, c, oh, ow]));
-        }
-        let conv_a = sc
-            .output_conv2_0
-            .as_ref()
-            .expect("prediction heads have output_conv2");
-        let conv_b = sc
-            .output_conv2_2
-            .as_ref()
-            .expect("prediction heads have output_conv2");
-        let out = conv_b.forward(relu(conv_a.forward(out))); // [BS, output_dim, H, W]
-        let k = out.dims()[1];
+        let [b, s, _, _] = layers[self.layer_idx[0]].dims();
+        let out = self.fused(layers, image_hw, patch_start_idx);
+        let [_, c, h, w] = out.dims();
+        out.reshape([b, s, c, h, w])
+    }
+
+    /// Predictions `[B, S, H, W, output_dim − 1]` (depth: `exp`, point map: `inv_log`) and
+    /// confidence `[B, S, H, W]` (`1 + exp`).
+    ///
+    /// # Panics
+    /// If the head was built with `feature_only = true`.
+    pub fn forward(
+        &self,
+        layers: &[Tensor<4>],
+        image_hw: (usize, usize),
+        patch_start_idx: usize,
+    ) -> (Tensor<5>, Tensor<4>) {
+        let sc = &self.scratch;
+        let (Some(conv_a), Some(conv_b)) = (&sc.output_conv2_0, &sc.output_conv2_2) else {
+            panic!("forward() needs a prediction head; use features() for feature_only heads");
+        };
+        let [b, s, _, _] = layers[self.layer_idx[0]].dims();
+        let out = conv_b.forward(relu(conv_a.forward(self.fused(
+            layers,
+            image_hw,
+            patch_start_idx,
+        ))));
+        let [_, k, oh, ow] = out.dims();
         let fmap = out.permute([0, 2, 3, 1]); // [BS, H, W, k]
         let raw = fmap.clone().narrow(3, 0, k - 1);
         let values = match self.activation {
@@ -375,9 +395,9 @@ impl DptHead {
             DptActivation::InvLog => raw.clone().sign() * (raw.abs().exp() - 1.0),
         };
         let confidence = fmap.narrow(3, k - 1, 1).exp() + 1.0;
-        DptOutput::Prediction {
-            values: values.reshape([b, s, oh, ow, k - 1]),
-            confidence: confidence.reshape([b, s, oh, ow]),
-        }
+        (
+            values.reshape([b, s, oh, ow, k - 1]),
+            confidence.reshape([b, s, oh, ow]),
+        )
     }
 }

@@ -9,9 +9,7 @@ mod dpt_head;
 pub use aggregator::{Aggregator, AggregatorConfig, IMAGENET_MEAN, IMAGENET_STD};
 pub use camera_head::{CameraHead, CameraHeadConfig, POSE_ENCODING_DIM, activate_pose};
 pub use dinov2::{DinoV2, DinoV2Config, PatchEmbed};
-pub use dpt_head::{
-    DptActivation, DptHead, DptHeadConfig, DptOutput, FusionBlock, ResidualConvUnit, Scratch,
-};
+pub use dpt_head::{DptActivation, DptHead, DptHeadConfig, FusionBlock, ResidualConvUnit, Scratch};
 
 /// Key renames from the reference state dict to this crate's parameter paths, for
 /// [`crate::checkpoint::load_safetensors`]: indices into PyTorch `Sequential`/`ModuleList`s that hold
