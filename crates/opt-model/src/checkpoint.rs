@@ -1,29 +1,43 @@
-//! Loading weights saved by the reference PyTorch code (`.safetensors` state dicts with the
-//! reference key names) into Burn modules.
+//! Importing weights saved by the reference PyTorch code — `.safetensors` files and PyTorch
+//! `.pt`/`.pth` state dicts with the reference key names — into Burn modules.
 //!
 //! PyTorch layouts are adapted on the way in (`PyTorchToBurnAdapter`: linear weights transposed,
-//! norm `weight`/`bias` → `gamma`/`beta`); conv layouts already agree.
+//! norm `weight`/`bias` → `gamma`/`beta`); conv and conv-transpose layouts already agree. Keys
+//! Rust cannot spell are renamed first (e.g. [`crate::vggt::REFERENCE_RENAMES`]).
 
 use std::path::{Path, PathBuf};
 
-use burn::store::{ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
+use burn::store::{
+    ApplyResult, ModuleSnapshot, PyTorchToBurnAdapter, PytorchStore, SafetensorsStore,
+};
 use thiserror::Error;
 
-/// What a load applied and what did not line up.
+/// How strictly a checkpoint must match the module.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LoadMode {
+    /// Every parameter must be provided and every (non-ignored) file tensor used.
+    Strict,
+    /// Load what matches; report the rest.
+    Lenient,
+}
+
+/// What an import applied and what did not line up.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LoadReport {
     /// Tensors copied into the module.
     pub applied: usize,
-    /// Module parameters the file did not provide.
+    /// Module parameters the file did not provide (they keep their initial values).
     pub missing: Vec<String>,
     /// File tensors (after renaming) that match no parameter.
-    pub unused: Vec<String>,
+    pub unexpected: Vec<String>,
+    /// File tensors skipped on purpose (e.g. VGGT's track head).
+    pub ignored: Vec<String>,
 }
 
-/// A checkpoint that could not be loaded.
+/// A checkpoint that could not be imported.
 #[derive(Debug, Error)]
 pub enum CheckpointError {
-    /// The file is unreadable or not safetensors.
+    /// The file is missing, unreadable, or of an unknown format.
     #[error("cannot load {path}: {message}")]
     Read { path: PathBuf, message: String },
     /// A tensor exists on both sides with another shape or dtype.
@@ -33,36 +47,106 @@ pub enum CheckpointError {
         count: usize,
         details: String,
     },
+    /// Strict mode: keys that do not line up, every one listed.
+    #[error("{path} does not match the model (strict load): {} missing, {} unexpected\nmissing:\n{}\nunexpected:\n{}",
+        missing.len(), unexpected.len(), list(missing), list(unexpected))]
+    Mismatch {
+        path: PathBuf,
+        missing: Vec<String>,
+        unexpected: Vec<String>,
+    },
 }
 
-/// Loads a safetensors state dict into `module`, renaming keys with the `(regex, replacement)`
-/// pairs first (e.g. `("^aggregator\\.", "")` to load the aggregator of a full VGGT file).
-/// Missing and unused tensors are reported, not fatal; shape or dtype mismatches are errors
-/// that list every offending tensor.
-pub fn load_safetensors<M: ModuleSnapshot>(
+fn list(keys: &[String]) -> String {
+    if keys.is_empty() {
+        "  (none)".into()
+    } else {
+        keys.iter()
+            .map(|k| format!("  {k}"))
+            .collect::<Vec<_>>()
+            .join("\n")
+    }
+}
+
+fn read_err(path: &Path, message: impl ToString) -> CheckpointError {
+    CheckpointError::Read {
+        path: path.to_path_buf(),
+        message: message.to_string(),
+    }
+}
+
+/// Imports a reference checkpoint into `module`.
+///
+/// `renames` are `(regex, replacement)` pairs applied to the file's keys in order;
+/// file keys starting with one of `ignored_prefixes` are skipped and reported as ignored.
+/// The format follows the extension: `.safetensors`, or `.pt`/`.pth`/`.bin` (a PyTorch state
+/// dict, possibly under a top-level `"state_dict"` or `"model"` key).
+pub fn import_checkpoint<M: ModuleSnapshot>(
     module: &mut M,
     path: &Path,
     renames: &[(&str, &str)],
+    ignored_prefixes: &[&str],
+    mode: LoadMode,
 ) -> Result<LoadReport, CheckpointError> {
     if !path.is_file() {
-        return Err(CheckpointError::Read {
-            path: path.to_path_buf(),
-            message: "no such file".into(),
-        });
+        return Err(read_err(path, "no such file"));
     }
-    let mut store = SafetensorsStore::from_file(path)
-        .with_from_adapter(PyTorchToBurnAdapter)
-        .allow_partial(true)
-        .validate(true);
-    for (from, to) in renames {
-        store = store.with_key_remapping(*from, *to);
-    }
-    let result = module
-        .load_from(&mut store)
-        .map_err(|e| CheckpointError::Read {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
+    let extension = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let result: ApplyResult = match extension.as_str() {
+        "safetensors" => {
+            let mut store = SafetensorsStore::from_file(path)
+                .with_from_adapter(PyTorchToBurnAdapter)
+                .allow_partial(true)
+                .validate(true);
+            for (from, to) in renames {
+                store = store.with_key_remapping(*from, *to);
+            }
+            module
+                .load_from(&mut store)
+                .map_err(|e| read_err(path, e))?
+        }
+        "pt" | "pth" | "bin" => {
+            let open = |top: Option<&str>| {
+                let mut store = PytorchStore::from_file(path)
+                    .allow_partial(true)
+                    .validate(true)
+                    .map_indices_contiguous(false);
+                if let Some(top) = top {
+                    store = store.with_top_level_key(top);
+                }
+                for (from, to) in renames {
+                    store = store.with_key_remapping(*from, *to);
+                }
+                store
+            };
+            // Plain state dicts, or the common wrappers of training checkpoints.
+            let mut last_error = String::new();
+            let mut applied = None;
+            for top in [None, Some("state_dict"), Some("model")] {
+                match module.load_from(&mut open(top)) {
+                    Ok(r) if !r.applied.is_empty() || top == Some("model") => {
+                        applied = Some(r);
+                        break;
+                    }
+                    Ok(_) => {}
+                    Err(e) => last_error = e.to_string(),
+                }
+            }
+            applied.ok_or_else(|| read_err(path, format!("no state dict found ({last_error})")))?
+        }
+        other => {
+            return Err(read_err(
+                path,
+                format!(
+                    "unknown checkpoint format '.{other}' (expected .safetensors, .pt, .pth or .bin)"
+                ),
+            ));
+        }
+    };
     if !result.errors.is_empty() {
         let details = result
             .errors
@@ -76,9 +160,22 @@ pub fn load_safetensors<M: ModuleSnapshot>(
             details,
         });
     }
+    let (ignored, unexpected): (Vec<String>, Vec<String>) = result
+        .unused
+        .into_iter()
+        .partition(|k| ignored_prefixes.iter().any(|p| k.starts_with(p)));
+    let missing: Vec<String> = result.missing.into_iter().map(|(p, _)| p).collect();
+    if mode == LoadMode::Strict && (!missing.is_empty() || !unexpected.is_empty()) {
+        return Err(CheckpointError::Mismatch {
+            path: path.to_path_buf(),
+            missing,
+            unexpected,
+        });
+    }
     Ok(LoadReport {
         applied: result.applied.len(),
-        missing: result.missing.into_iter().map(|(p, _)| p).collect(),
-        unused: result.unused,
+        missing,
+        unexpected,
+        ignored,
     })
 }

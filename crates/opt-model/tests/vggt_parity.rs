@@ -1,181 +1,118 @@
 //! VGGT (aggregator, camera head, depth and point DPT heads) against the reference
-//! (fixtures/vggt-tiny): weights loaded by their PyTorch key names, every output —
-//! `aggregated_tokens.{i}`, `pose_enc.{i}`, the decoded cameras, depth, point map and their
-//! confidences — within 1e-4 (relative to max(1, |ref|) for outputs in pixels or metres).
+//! (fixtures/vggt-tiny): the model is built from the fixture's config.toml, its weights are
+//! loaded strictly by their PyTorch key names, and every output — `aggregated_tokens.{i}`,
+//! `pose_enc.{i}`, the decoded cameras, depth, point map and their confidences — must be within
+//! 1e-4 (relative to max(1, max|ref|) for outputs in pixels or scene units).
 
 use burn::tensor::{Device, Tensor};
 use opt_fixtures::{TensorFile, folder, values};
-use opt_geometry::{ImageSize, batched::cameras_from_pose_encoding};
-use opt_model::checkpoint::load_safetensors;
-use opt_model::vggt::{
-    AggregatorConfig, CameraHeadConfig, DptActivation, DptHeadConfig, REFERENCE_RENAMES,
-};
+use opt_model::checkpoint::{CheckpointError, LoadMode};
+use opt_model::vggt::VggtConfig;
 
-/// Reads `key = integer` lines of the fixture's config.toml.
-fn config_value(text: &str, key: &str) -> usize {
-    text.lines()
-        .filter_map(|l| l.split_once('='))
-        .find(|(k, _)| k.trim() == key)
-        .and_then(|(_, v)| v.trim().parse().ok())
-        .unwrap_or_else(|| panic!("config.toml has no integer '{key}'"))
+fn max_rel_diff(got: &[f32], want: &[f32]) -> f32 {
+    assert_eq!(got.len(), want.len());
+    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    got.iter()
+        .zip(want)
+        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()))
+        / scale
 }
 
 #[test]
 fn vggt_tiny_matches_the_reference() {
     let dir = folder("vggt-tiny");
-    let text = std::fs::read_to_string(dir.join("config.toml")).expect("config.toml");
-    let c = |k| config_value(&text, k);
-    let config = AggregatorConfig::new(
-        c("embed_dim"),
-        c("depth"),
-        c("num_heads"),
-        c("dino_depth"),
-        c("dino_num_heads"),
-    )
-    .with_img_size(c("img_size"))
-    .with_patch_size(c("patch_size"))
-    .with_num_register_tokens(c("num_register_tokens"));
+    let config = VggtConfig::from_toml_file(&dir.join("config.toml")).unwrap();
     let device = Device::flex();
-    let mut aggregator = config.init(&device);
-    let report = load_safetensors(
-        &mut aggregator,
-        &dir.join("weights.safetensors"),
-        &[("^aggregator\\.", "")],
-    )
-    .unwrap();
-    assert!(report.missing.is_empty(), "missing: {:?}", report.missing);
-    assert!(
-        report
-            .unused
-            .iter()
-            .all(|k| !k.starts_with("patch_embed") && !k.contains("_blocks")),
-        "unused: {:?}",
-        report.unused
-    );
+    let mut model = config.init(&device);
+    let report = model
+        .load_reference(&dir.join("weights.safetensors"), LoadMode::Strict)
+        .unwrap();
+    assert!(report.missing.is_empty() && report.unexpected.is_empty());
 
     let io = TensorFile::open(&dir.join("io.safetensors"));
     let images: Tensor<5> = io.tensor("images", &device);
-    let [_, _, _, h, w] = images.dims();
-    let outputs = aggregator.forward(images);
-    let last = outputs.last().cloned().expect("at least one layer");
-    let patch_start = aggregator.patch_start_idx();
-    assert_eq!(outputs.len(), c("depth"));
-    let mut worst = 0.0f32;
-    for (i, out) in outputs.iter().cloned().enumerate() {
-        let key = format!("aggregated_tokens.{i}");
-        assert_eq!(out.dims().to_vec(), io.shape(&key), "{key} shape");
-        let got = values(out);
-        let want = io.f32(&key);
-        let diff = got
-            .iter()
-            .zip(&want)
-            .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()));
-        println!("{key}: max |Δ| = {diff:.3e}");
-        worst = worst.max(diff);
+    let out = model.forward(images);
+    let mut checks: Vec<(String, Vec<f32>)> = Vec::new();
+    assert_eq!(out.aggregated_tokens.len(), config.depth);
+    for (i, t) in out.aggregated_tokens.iter().enumerate() {
+        checks.push((format!("aggregated_tokens.{i}"), values(t.clone())));
     }
-    assert!(
-        worst <= 1e-4,
-        "aggregated tokens differ by {worst:.3e} (> 1e-4)"
-    );
+    assert_eq!(out.pose_enc.len(), config.camera_iterations);
+    for (i, t) in out.pose_enc.iter().enumerate() {
+        checks.push((format!("pose_enc.{i}"), values(t.clone())));
+    }
+    checks.push(("depth".into(), values(out.depth.clone())));
+    checks.push(("depth_conf".into(), values(out.depth_conf.clone())));
+    checks.push(("world_points".into(), values(out.world_points.clone())));
+    checks.push((
+        "world_points_conf".into(),
+        values(out.world_points_conf.clone()),
+    ));
+    checks.push(("extrinsics".into(), values(out.extrinsics.clone())));
+    checks.push(("intrinsics".into(), values(out.intrinsics.clone())));
+    assert_eq!(out.depth.dims().to_vec(), io.shape("depth"));
+    assert_eq!(out.world_points.dims().to_vec(), io.shape("world_points"));
 
-    // Camera head on the last layer, then the decoded cameras.
-    let camera = CameraHeadConfig::new(2 * c("embed_dim"))
-        .with_trunk_depth(c("camera_trunk_depth"))
-        .with_num_heads(c("camera_num_heads"));
-    let mut head = camera.init(&device);
-    let mut renames = vec![("^camera_head\\.", "")];
-    renames.extend_from_slice(REFERENCE_RENAMES);
-    let report = load_safetensors(&mut head, &dir.join("weights.safetensors"), &renames).unwrap();
-    assert!(
-        report.missing.is_empty(),
-        "camera head missing: {:?}",
-        report.missing
-    );
-    let encodings = head.forward(last, c("camera_iterations"));
     let mut worst = 0.0f32;
-    for (i, enc) in encodings.iter().enumerate() {
-        let key = format!("pose_enc.{i}");
-        let diff = max_diff(&values(enc.clone()), &io.f32(&key));
-        println!("{key}: max |Δ| = {diff:.3e}");
-        worst = worst.max(diff);
-    }
-    let (extrinsics, intrinsics) =
-        cameras_from_pose_encoding(encodings.last().cloned().unwrap(), ImageSize::new(h, w));
-    for (key, t) in [("extrinsics", extrinsics), ("intrinsics", intrinsics)] {
-        let want = io.f32(key);
-        // Intrinsics are in pixels: compare relative to their magnitude.
-        let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        let diff = max_diff(&values(t), &want) / scale;
+    for (key, got) in &checks {
+        let diff = max_rel_diff(got, &io.f32(key));
         println!("{key}: max |Δ|/max(1, max|ref|) = {diff:.3e}");
         worst = worst.max(diff);
     }
     assert!(
         worst <= 1e-4,
-        "camera outputs differ by {worst:.3e} (> 1e-4)"
+        "VGGT outputs differ from the reference by {worst:.3e} (> 1e-4)"
     );
-
-    // Depth and point-map DPT heads.
-    let list = |k: &str| -> Vec<usize> {
-        let line = text
-            .lines()
-            .find(|l| l.split('=').next().is_some_and(|n| n.trim() == k))
-            .unwrap_or_else(|| panic!("config.toml has no '{k}'"));
-        let inner = line
-            .split('=')
-            .nth(1)
-            .unwrap()
-            .trim()
-            .trim_matches(|ch| ch == '[' || ch == ']');
-        inner
-            .split(',')
-            .map(|v| v.trim().parse().unwrap())
-            .collect()
-    };
-    let oc = list("dpt_out_channels");
-    let li = list("dpt_layer_idx");
-    let mut worst = 0.0f32;
-    for (prefix, output_dim, activation, value_key, conf_key) in [
-        ("depth_head", 2, DptActivation::Exp, "depth", "depth_conf"),
-        (
-            "point_head",
-            4,
-            DptActivation::InvLog,
-            "world_points",
-            "world_points_conf",
-        ),
-    ] {
-        let mut head = DptHeadConfig::new(2 * c("embed_dim"), output_dim, activation)
-            .with_features(c("dpt_features"))
-            .with_out_channels([oc[0], oc[1], oc[2], oc[3]])
-            .with_layer_idx([li[0], li[1], li[2], li[3]])
-            .with_patch_size(c("patch_size"))
-            .init(&device);
-        let strip = format!("^{prefix}\\.");
-        let mut renames = vec![(strip.as_str(), "")];
-        renames.extend_from_slice(REFERENCE_RENAMES);
-        let report =
-            load_safetensors(&mut head, &dir.join("weights.safetensors"), &renames).unwrap();
-        assert!(
-            report.missing.is_empty(),
-            "{prefix} missing: {:?}",
-            report.missing
-        );
-        let (v, confidence) = head.forward(&outputs, (h, w), patch_start);
-        for (key, got) in [(value_key, values(v)), (conf_key, values(confidence))] {
-            let want = io.f32(key);
-            assert_eq!(got.len(), want.len(), "{key} size");
-            let scale = want.iter().fold(1.0f32, |m, x| m.max(x.abs()));
-            let diff = max_diff(&got, &want) / scale;
-            println!("{key}: max |Δ|/max(1, max|ref|) = {diff:.3e}");
-            worst = worst.max(diff);
-        }
-    }
-    assert!(worst <= 1e-4, "DPT outputs differ by {worst:.3e} (> 1e-4)");
 }
 
-fn max_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()))
+#[test]
+fn a_checkpoint_of_another_size_is_refused_with_every_key_listed() {
+    let dir = folder("vggt-tiny");
+    let mut config = VggtConfig::from_toml_file(&dir.join("config.toml")).unwrap();
+    config.depth += 1; // one more frame/global block than the file has
+    config.dpt_layer_idx = [0, 1, 0, 1];
+    let mut model = config.init(&Device::flex());
+    let strict = model.load_reference(&dir.join("weights.safetensors"), LoadMode::Strict);
+    let Err(CheckpointError::Mismatch {
+        missing,
+        unexpected,
+        ..
+    }) = strict
+    else {
+        panic!("a strict load of a mismatched checkpoint must fail");
+    };
+    let extra = config.depth - 1;
+    assert!(
+        missing
+            .iter()
+            .any(|k| k.starts_with(&format!("aggregator.frame_blocks.{extra}."))),
+        "{missing:?}"
+    );
+    assert!(
+        missing
+            .iter()
+            .any(|k| k.starts_with(&format!("aggregator.global_blocks.{extra}."))),
+        "{missing:?}"
+    );
+    assert!(unexpected.is_empty(), "{unexpected:?}");
+    let lenient = model
+        .load_reference(&dir.join("weights.safetensors"), LoadMode::Lenient)
+        .unwrap();
+    assert_eq!(lenient.missing, missing);
+    assert!(lenient.applied > 0);
+
+    let wrong = dir.join("config.toml");
+    let err = model
+        .load_reference(&wrong, LoadMode::Lenient)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("unknown checkpoint format") && err.contains("config.toml"),
+        "{err}"
+    );
+    let err = model
+        .load_reference(&dir.join("nope.safetensors"), LoadMode::Lenient)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no such file"), "{err}");
 }

@@ -3,13 +3,17 @@
 
 mod aggregator;
 mod camera_head;
+mod config;
 mod dinov2;
 mod dpt_head;
+mod model;
 
 pub use aggregator::{Aggregator, AggregatorConfig, IMAGENET_MEAN, IMAGENET_STD};
 pub use camera_head::{CameraHead, CameraHeadConfig, POSE_ENCODING_DIM, activate_pose};
+pub use config::{ModelConfigError, VggtConfig};
 pub use dinov2::{DinoV2, DinoV2Config, PatchEmbed};
 pub use dpt_head::{DptActivation, DptHead, DptHeadConfig, FusionBlock, ResidualConvUnit, Scratch};
+pub use model::{TRACK_HEAD_PREFIX, Vggt, VggtOutput};
 
 /// Key renames from the reference state dict to this crate's parameter paths, for
 /// [`crate::checkpoint::load_safetensors`]: indices into PyTorch `Sequential`/`ModuleList`s that hold
