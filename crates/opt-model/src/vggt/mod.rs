@@ -15,17 +15,45 @@ pub use dinov2::{DinoV2, DinoV2Config, PatchEmbed};
 pub use dpt_head::{DptActivation, DptHead, DptHeadConfig, FusionBlock, ResidualConvUnit, Scratch};
 pub use model::{TRACK_HEAD_PREFIX, Vggt, VggtOutput};
 
-/// Key renames from the reference state dict to this crate's parameter paths, for
-/// [`crate::checkpoint::load_safetensors`]: indices into PyTorch `Sequential`/`ModuleList`s that hold
-/// parameter-free layers (`poseLN_modulation.1`, `resize_layers.3`, `output_conv2.2`) and
-/// camel-case names (`resConfUnit1`).
-pub const REFERENCE_RENAMES: &[(&str, &str)] = &[
-    (r"poseLN_modulation\.1\.", "pose_ln_modulation."),
-    (r"resize_layers\.0\.", "resize0."),
-    (r"resize_layers\.1\.", "resize1."),
-    (r"resize_layers\.3\.", "resize3."),
-    (r"output_conv2\.0\.", "output_conv2_0."),
-    (r"output_conv2\.2\.", "output_conv2_2."),
-    (r"resConfUnit1\.", "res_conf_unit1."),
-    (r"resConfUnit2\.", "res_conf_unit2."),
+/// Reference key fragments and the parameter paths of this crate that differ from them:
+/// indices into PyTorch `Sequential`/`ModuleList`s that hold parameter-free layers
+/// (`poseLN_modulation.1`, `resize_layers.3`, `output_conv2.2`) and camel-case names
+/// (`resConfUnit1`). Each pair is `(reference, crate)`; both directions derive from this table.
+pub const REFERENCE_KEY_NAMES: &[(&str, &str)] = &[
+    ("poseLN_modulation.1.", "pose_ln_modulation."),
+    ("resize_layers.0.", "resize0."),
+    ("resize_layers.1.", "resize1."),
+    ("resize_layers.3.", "resize3."),
+    ("output_conv2.0.", "output_conv2_0."),
+    ("output_conv2.2.", "output_conv2_2."),
+    ("resConfUnit1.", "res_conf_unit1."),
+    ("resConfUnit2.", "res_conf_unit2."),
 ];
+
+/// The `(regex, replacement)` renames that turn reference keys into this crate's paths, for
+/// [`crate::checkpoint::import_checkpoint`].
+pub fn reference_renames() -> Vec<(String, String)> {
+    REFERENCE_KEY_NAMES
+        .iter()
+        .map(|(r, c)| (regex_escape(r), (*c).to_string()))
+        .collect()
+}
+
+/// This crate's parameter path → the reference key.
+pub fn to_reference_key(path: &str) -> String {
+    REFERENCE_KEY_NAMES
+        .iter()
+        .fold(path.to_string(), |k, (r, c)| k.replace(c, r))
+}
+
+fn regex_escape(s: &str) -> String {
+    s.chars()
+        .flat_map(|ch| {
+            if ".+*?()|[]{}^$\\".contains(ch) {
+                vec!['\\', ch]
+            } else {
+                vec![ch]
+            }
+        })
+        .collect()
+}

@@ -4,7 +4,11 @@ use opt_geometry::{ImageSize, batched::cameras_from_pose_encoding};
 
 use std::path::Path;
 
-use super::{Aggregator, CameraHead, DptActivation, DptHead, REFERENCE_RENAMES, VggtConfig};
+use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot};
+
+use super::{
+    Aggregator, CameraHead, DptActivation, DptHead, VggtConfig, reference_renames, to_reference_key,
+};
 use crate::checkpoint::{CheckpointError, LoadMode, LoadReport, import_checkpoint};
 
 /// Key prefix of the released checkpoint's track head, which this model does not include.
@@ -69,7 +73,24 @@ impl Vggt {
         path: &Path,
         mode: LoadMode,
     ) -> Result<LoadReport, CheckpointError> {
-        import_checkpoint(self, path, REFERENCE_RENAMES, &[TRACK_HEAD_PREFIX], mode)
+        let renames = reference_renames();
+        let pairs: Vec<(&str, &str)> = renames
+            .iter()
+            .map(|(a, b)| (a.as_str(), b.as_str()))
+            .collect();
+        import_checkpoint(self, path, &pairs, &[TRACK_HEAD_PREFIX], mode)
+    }
+
+    /// Every parameter under its reference key with its PyTorch shape (linear weights
+    /// `[out, in]`), sorted by key: the state dict this model reads and writes.
+    pub fn reference_state_dict_shapes(&self) -> Vec<(String, Vec<usize>)> {
+        let mut out: Vec<(String, Vec<usize>)> = self
+            .collect(None, Some(Box::new(BurnToPyTorchAdapter)), true)
+            .into_iter()
+            .map(|t| (to_reference_key(&t.name), t.shape.to_vec()))
+            .collect();
+        out.sort();
+        out
     }
 
     /// Images `[B, S, 3, H, W]` in [0, 1] (H, W multiples of the patch size) → every output.
