@@ -24,6 +24,8 @@ struct Cli {
 enum Command {
     /// List the compiled backends and the device a run would use.
     Devices,
+    /// Run VGGT on images: cameras, depth, point maps and every aggregator layer.
+    Geometry(commands::geometry::GeometryArgs),
     /// Write synthetic multi-view scenes with exact ground truth in the NOCS REAL layout.
     Synth(commands::synth::SynthArgs),
     /// Micro-benchmarks (numbers for docs/benchmarks.md).
@@ -42,6 +44,10 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Synth(args) => commands::synth::run(args),
+        Command::Geometry(args) => {
+            let device = device::select_device(cli.device.as_deref())?;
+            commands::geometry::run(args, &device)
+        }
         Command::Bench(bench) => {
             let device = device::select_device(cli.device.as_deref())?;
             commands::bench::run(bench, &device)

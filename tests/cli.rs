@@ -121,3 +121,93 @@ fn synth_writes_the_nocs_layout_and_refuses_to_clobber() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown family 'teapot'"));
 }
+
+#[test]
+fn geometry_reproduces_the_reference_outputs_of_the_fixture() {
+    let fixture = opt_fixtures::folder("vggt-tiny");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("geometry.safetensors");
+    let run = opt(&[
+        "geometry",
+        "--weights",
+        fixture.join("weights.safetensors").to_str().unwrap(),
+        "--model-config",
+        fixture.join("config.toml").to_str().unwrap(),
+        "--input",
+        fixture.join("io.safetensors").to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let ours = opt_fixtures::TensorFile::open(&out);
+    let reference = opt_fixtures::TensorFile::open(&fixture.join("io.safetensors"));
+    let mut keys = 0;
+    for key in reference.tensors.keys().filter(|k| *k != "images") {
+        assert_eq!(ours.shape(key), reference.shape(key), "{key}");
+        let want = reference.f32(key);
+        let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        opt_fixtures::assert_close(key, &ours.f32(key), &want, 1e-4 * scale, 0.0);
+        keys += 1;
+    }
+    assert!(keys >= 8, "only {keys} outputs compared");
+}
+
+#[test]
+fn geometry_preprocesses_image_files_and_names_bad_inputs() {
+    let fixture = opt_fixtures::folder("vggt-tiny");
+    let dir = tempfile::tempdir().unwrap();
+    let mut frames = Vec::new();
+    for i in 0..2u32 {
+        let path = dir.path().join(format!("frame{i}.png"));
+        let mut img = image::RgbImage::new(320, 240);
+        for (x, y, p) in img.enumerate_pixels_mut() {
+            *p = image::Rgb([(x + 40 * i) as u8, y as u8, 128]);
+        }
+        img.save(&path).unwrap();
+        frames.push(path);
+    }
+    let out = dir.path().join("geometry.safetensors");
+    let weights = fixture.join("weights.safetensors");
+    let config = fixture.join("config.toml");
+    let mut args = vec![
+        "geometry",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--model-config",
+        config.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--input",
+    ];
+    args.extend(frames.iter().map(|p| p.to_str().unwrap()));
+    let run = opt(&args);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    // 240 · 518/320 = 388.5 → 392 rows after rounding to a multiple of 14.
+    assert_eq!(
+        opt_fixtures::TensorFile::open(&out).shape("depth"),
+        vec![1, 2, 392, 518, 1]
+    );
+
+    let missing = dir.path().join("missing.png");
+    let bad = opt(&[
+        "geometry",
+        "--weights",
+        weights.to_str().unwrap(),
+        "--model-config",
+        config.to_str().unwrap(),
+        "--output",
+        out.to_str().unwrap(),
+        "--input",
+        missing.to_str().unwrap(),
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("missing.png"));
+}

@@ -1,4 +1,5 @@
 //! One module per `opt` subcommand.
 
 pub mod bench;
+pub mod geometry;
 pub mod synth;

@@ -7,5 +7,6 @@
 
 pub mod categories;
 pub mod synth;
+pub mod vggt_input;
 
 pub use categories::{Category, CategoryTable, HOUSECAT6D, NOCS, Symmetry};

@@ -10,6 +10,7 @@ pub mod batched;
 pub mod camera;
 pub mod error;
 pub mod relative;
+pub mod resample;
 pub mod rotation;
 pub mod transform;
 pub mod umeyama;

@@ -9,7 +9,7 @@ mod rope;
 
 pub use attention::{Attention, AttentionConfig};
 pub use block::{Block, BlockConfig};
-pub use interpolate::{bicubic_aa_weights, resize_bicubic_aa};
+pub use interpolate::resize_bicubic_aa;
 pub use layer_scale::{LayerScale, LayerScaleConfig};
 pub use mlp::{Mlp, MlpConfig};
 pub use rope::{Rope2d, grid_positions};
