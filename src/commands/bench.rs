@@ -20,6 +20,27 @@ pub enum BenchCommand {
     Umeyama(UmeyamaArgs),
     /// Synthetic frames per second on one thread (rendering only, no disk).
     Synth(SynthBenchArgs),
+    /// VGGT forward (aggregator + heads), optionally the aggregator's forward+backward.
+    Vggt(VggtBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct VggtBenchArgs {
+    /// Model sizes: a TOML model config; the VGGT-1B preset when omitted.
+    #[arg(long)]
+    model_config: Option<std::path::PathBuf>,
+    /// Frames per sample.
+    #[arg(long, default_value_t = 2)]
+    frames: usize,
+    /// Square image size (multiple of 14).
+    #[arg(long, default_value_t = 518)]
+    size: usize,
+    /// Timed runs (after one warm-up run).
+    #[arg(long, default_value_t = 1)]
+    runs: usize,
+    /// Also time forward+backward through the aggregator (on an autodiff device).
+    #[arg(long)]
+    backward: bool,
 }
 
 #[derive(Args, Debug)]
@@ -75,6 +96,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
         BenchCommand::Block(args) => block(args, device),
         BenchCommand::Umeyama(args) => umeyama(args),
         BenchCommand::Synth(args) => synth(args),
+        BenchCommand::Vggt(args) => vggt(args, device),
     }
 }
 
@@ -231,5 +253,75 @@ fn synth(args: SynthBenchArgs) -> Result<()> {
         args.frames as f64 / elapsed,
         pixels as f64 / args.frames as f64
     );
+    Ok(())
+}
+
+/// Peak resident memory of this process (Linux `VmHWM`), in MiB.
+fn peak_memory_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
+}
+
+fn vggt(args: VggtBenchArgs, device: &Device) -> Result<()> {
+    use opt_model::vggt::VggtConfig;
+    let config = match &args.model_config {
+        Some(path) => VggtConfig::from_toml_file(path)?,
+        None => VggtConfig::vggt_1b(),
+    };
+    ensure!(args.size % config.patch_size == 0, "--size must be a multiple of {}", config.patch_size);
+    ensure!(args.frames > 0 && args.runs > 0, "--frames and --runs must be at least 1");
+    let start = Instant::now();
+    let model = config.init(device);
+    let init_s = start.elapsed().as_secs_f64();
+    let shape = [1, args.frames, 3, args.size, args.size];
+    let images = Tensor::<5>::random(shape, Distribution::Uniform(0.0, 1.0), device);
+    let mut times = Vec::new();
+    for run in 0..=args.runs {
+        let start = Instant::now();
+        let out = model.forward(images.clone());
+        let checksum = out.depth.sum().into_scalar::<f32>() + out.world_points.sum().into_scalar::<f32>();
+        ensure!(checksum.is_finite(), "non-finite VGGT output");
+        if run > 0 || args.runs == 0 {
+            times.push(start.elapsed().as_secs_f64());
+        }
+    }
+    println!(
+        "vggt forward: device {device:?}, embed {} depth {}, {} frames of {}x{}: median {:.2} s/forward (model init {:.1} s), peak memory {:.0} MiB",
+        config.embed_dim,
+        config.depth,
+        args.frames,
+        args.size,
+        args.size,
+        median(times),
+        init_s,
+        peak_memory_mib().unwrap_or(f64::NAN)
+    );
+    if args.backward {
+        let ad = device.clone().autodiff();
+        let aggregator = config.aggregator().init(&ad);
+        let images = Tensor::<5>::random(shape, Distribution::Uniform(0.0, 1.0), &ad);
+        let mut times = Vec::new();
+        for run in 0..=args.runs {
+            let start = Instant::now();
+            let layers = aggregator.forward(images.clone());
+            let loss = layers.last().cloned().expect("layers").square().mean();
+            let grads = loss.backward();
+            let g = aggregator.camera_token.grad(&grads).context("no gradient reached the camera token")?;
+            ensure!(g.abs().sum().into_scalar::<f32>().is_finite(), "non-finite gradient");
+            if run > 0 {
+                times.push(start.elapsed().as_secs_f64());
+            }
+        }
+        println!(
+            "aggregator forward+backward: {} frames of {}x{}: median {:.2} s/step, peak memory {:.0} MiB",
+            args.frames,
+            args.size,
+            args.size,
+            median(times),
+            peak_memory_mib().unwrap_or(f64::NAN)
+        );
+    }
     Ok(())
 }
