@@ -270,8 +270,15 @@ fn vggt(args: VggtBenchArgs, device: &Device) -> Result<()> {
         Some(path) => VggtConfig::from_toml_file(path)?,
         None => VggtConfig::vggt_1b(),
     };
-    ensure!(args.size % config.patch_size == 0, "--size must be a multiple of {}", config.patch_size);
-    ensure!(args.frames > 0 && args.runs > 0, "--frames and --runs must be at least 1");
+    ensure!(
+        args.size % config.patch_size == 0,
+        "--size must be a multiple of {}",
+        config.patch_size
+    );
+    ensure!(
+        args.frames > 0 && args.runs > 0,
+        "--frames and --runs must be at least 1"
+    );
     let start = Instant::now();
     let model = config.init(device);
     let init_s = start.elapsed().as_secs_f64();
@@ -281,7 +288,8 @@ fn vggt(args: VggtBenchArgs, device: &Device) -> Result<()> {
     for run in 0..=args.runs {
         let start = Instant::now();
         let out = model.forward(images.clone());
-        let checksum = out.depth.sum().into_scalar::<f32>() + out.world_points.sum().into_scalar::<f32>();
+        let checksum =
+            out.depth.sum().into_scalar::<f32>() + out.world_points.sum().into_scalar::<f32>();
         ensure!(checksum.is_finite(), "non-finite VGGT output");
         if run > 0 || args.runs == 0 {
             times.push(start.elapsed().as_secs_f64());
@@ -308,8 +316,14 @@ fn vggt(args: VggtBenchArgs, device: &Device) -> Result<()> {
             let layers = aggregator.forward(images.clone());
             let loss = layers.last().cloned().expect("layers").square().mean();
             let grads = loss.backward();
-            let g = aggregator.camera_token.grad(&grads).context("no gradient reached the camera token")?;
-            ensure!(g.abs().sum().into_scalar::<f32>().is_finite(), "non-finite gradient");
+            let g = aggregator
+                .camera_token
+                .grad(&grads)
+                .context("no gradient reached the camera token")?;
+            ensure!(
+                g.abs().sum().into_scalar::<f32>().is_finite(),
+                "non-finite gradient"
+            );
             if run > 0 {
                 times.push(start.elapsed().as_secs_f64());
             }

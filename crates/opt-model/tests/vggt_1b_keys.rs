@@ -57,3 +57,34 @@ fn vggt_1b_preset_matches_the_released_state_dict() {
         ours.len()
     );
 }
+
+/// Writes a random VGGT-1B with the reference names (4.8 GB) and loads it back strictly.
+/// Run by hand: `cargo test --release -p opt-model --test vggt_1b_keys -- --ignored`.
+#[test]
+#[ignore = "writes a 4.8 GB checkpoint; run by hand"]
+fn vggt_1b_round_trips_through_a_reference_state_dict() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("vggt-1b.safetensors");
+    let device = Device::flex();
+    let start = std::time::Instant::now();
+    VggtConfig::vggt_1b()
+        .init(&device)
+        .save_reference(&path)
+        .unwrap();
+    let bytes = std::fs::metadata(&path).unwrap().len();
+    println!(
+        "wrote {bytes} bytes in {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
+    let start = std::time::Instant::now();
+    let mut model = VggtConfig::vggt_1b().init(&device);
+    let report = model
+        .load_reference(&path, opt_model::checkpoint::LoadMode::Strict)
+        .unwrap();
+    println!(
+        "loaded {} tensors strictly in {:.1} s",
+        report.applied,
+        start.elapsed().as_secs_f64()
+    );
+    assert_eq!(report.applied, 1403);
+}

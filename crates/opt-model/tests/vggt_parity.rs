@@ -116,3 +116,31 @@ fn a_checkpoint_of_another_size_is_refused_with_every_key_listed() {
         .to_string();
     assert!(err.contains("no such file"), "{err}");
 }
+
+#[test]
+fn saved_weights_have_the_reference_keys_layouts_and_values() {
+    let dir = folder("vggt-tiny");
+    let config = VggtConfig::from_toml_file(&dir.join("config.toml")).unwrap();
+    let device = Device::flex();
+    let mut model = config.init(&device);
+    model
+        .load_reference(&dir.join("weights.safetensors"), LoadMode::Strict)
+        .unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let saved = tmp.path().join("vggt.safetensors");
+    model.save_reference(&saved).unwrap();
+    let ours = TensorFile::open(&saved);
+    let reference = TensorFile::open(&dir.join("weights.safetensors"));
+    let keys = |f: &TensorFile| f.tensors.keys().cloned().collect::<Vec<_>>();
+    assert_eq!(keys(&ours), keys(&reference));
+    for key in reference.tensors.keys() {
+        assert_eq!(ours.shape(key), reference.shape(key), "{key}");
+        assert!(
+            ours.f32(key) == reference.f32(key),
+            "{key} changed in the round trip"
+        );
+    }
+    let mut again = config.init(&device);
+    let report = again.load_reference(&saved, LoadMode::Strict).unwrap();
+    assert_eq!(report.applied, reference.tensors.len());
+}

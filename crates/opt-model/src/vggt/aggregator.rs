@@ -38,6 +38,10 @@ pub struct AggregatorConfig {
     /// LayerScale initial value of the frame/global blocks.
     #[config(default = 0.01)]
     pub init_values: f64,
+    /// OPT's mask token: a learned colour (3 values, after ImageNet normalisation) that
+    /// replaces background pixels before the patch embedding. VGGT checkpoints have none.
+    #[config(default = false)]
+    pub use_mask_token: bool,
 }
 
 /// VGGT's alternating-attention aggregator: DINOv2 patch tokens of every frame, a camera token and
@@ -56,6 +60,8 @@ pub struct Aggregator {
     pub camera_token: Param<Tensor<4>>,
     /// `[1, 2, R, C]`: likewise for the register tokens.
     pub register_token: Param<Tensor<4>>,
+    /// `[1, 1, 3]`: OPT's background colour token (`aggregator.mask_token`), if enabled.
+    pub mask_token: Option<Param<Tensor<3>>>,
     patch_size: usize,
     rope_frequency: f64,
 }
@@ -84,6 +90,13 @@ impl AggregatorConfig {
             global_blocks: (0..self.depth).map(|_| block.init(device)).collect(),
             camera_token: random([1, 2, 1, c]),
             register_token: random([1, 2, self.num_register_tokens, c]),
+            mask_token: self.use_mask_token.then(|| {
+                Param::from_tensor(Tensor::random(
+                    [1, 1, 3],
+                    Distribution::Normal(0.0, 1e-6),
+                    device,
+                ))
+            }),
             patch_size: self.patch_size,
             rope_frequency: self.rope_frequency,
         }
@@ -116,11 +129,32 @@ impl Aggregator {
     /// `[B, S, T, 2C]` tensor per layer, `concat(frame output, global output)`, with
     /// `T = patch_start_idx + (H/p)(W/p)` tokens per frame.
     pub fn forward(&self, images: Tensor<5>) -> Vec<Tensor<4>> {
+        self.forward_masked(images, None)
+    }
+
+    /// As [`Aggregator::forward`], with object masks `[B, S, H, W]` (> 0.5 = object): where the
+    /// mask is background, the normalised pixel is replaced by the mask token (OPT). Without a
+    /// mask token, or without masks, the images are used as they are.
+    pub fn forward_masked(&self, images: Tensor<5>, masks: Option<Tensor<4>>) -> Vec<Tensor<4>> {
         let [b, s, _, h, w] = images.dims();
         let device = images.device();
         let mean = Tensor::<1>::from_floats(IMAGENET_MEAN, &device).reshape([1, 1, 3, 1, 1]);
         let std = Tensor::<1>::from_floats(IMAGENET_STD, &device).reshape([1, 1, 3, 1, 1]);
-        let images = ((images - mean) / std).reshape([b * s, 3, h, w]);
+        let mut images = (images - mean) / std;
+        if let (Some(token), Some(masks)) = (&self.mask_token, masks) {
+            assert_eq!(
+                masks.dims(),
+                [b, s, h, w],
+                "masks must be [B, S, H, W] like the images"
+            );
+            let background = masks
+                .lower_equal_elem(0.5)
+                .unsqueeze_dim::<5>(2)
+                .repeat_dim(2, 3);
+            let colour = token.val().reshape([1, 1, 3, 1, 1]).expand([b, s, 3, h, w]);
+            images = images.mask_where(background, colour);
+        }
+        let images = images.reshape([b * s, 3, h, w]);
         let patches = self.patch_embed.forward(images);
         let [_, p, c] = patches.dims();
         let tokens = Tensor::cat(
@@ -155,5 +189,59 @@ impl Aggregator {
             x = g.reshape([b * s, t, c]);
         }
         outputs
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny(mask: bool) -> AggregatorConfig {
+        AggregatorConfig::new(32, 1, 2, 1, 2).with_use_mask_token(mask)
+    }
+
+    #[test]
+    fn background_pixels_do_not_matter_under_the_mask_token() {
+        let device = Device::flex();
+        let agg = tiny(true).init(&device);
+        let a = Tensor::<5>::random([1, 2, 3, 28, 42], Distribution::Uniform(0.0, 1.0), &device);
+        let noise =
+            Tensor::<5>::random([1, 2, 3, 28, 42], Distribution::Uniform(0.0, 1.0), &device);
+        // Object in the left half of every frame; the right half differs between the inputs.
+        let mask_data: Vec<f32> = (0..2 * 28 * 42)
+            .map(|i| if i % 42 < 21 { 1.0 } else { 0.0 })
+            .collect();
+        let mask = Tensor::<4>::from_data(
+            burn::tensor::TensorData::new(mask_data, [1, 2, 28, 42]),
+            &device,
+        );
+        let keep = mask.clone().unsqueeze_dim::<5>(2).repeat_dim(2, 3);
+        let b = a.clone() * keep.clone() + noise * (keep.neg() + 1.0);
+        let ya = agg.forward_masked(a.clone(), Some(mask.clone()));
+        let yb = agg.forward_masked(b.clone(), Some(mask));
+        let d = (ya[0].clone() - yb[0].clone())
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(d < 1e-5, "background changed the tokens by {d}");
+        let unmasked = (agg.forward(a)[0].clone() - agg.forward(b)[0].clone())
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert!(unmasked > 1e-3, "without masks the images must differ");
+    }
+
+    #[test]
+    fn masks_are_ignored_without_a_mask_token() {
+        let device = Device::flex();
+        let agg = tiny(false).init(&device);
+        assert!(agg.mask_token.is_none());
+        let x = Tensor::<5>::random([1, 1, 3, 14, 14], Distribution::Uniform(0.0, 1.0), &device);
+        let m = Tensor::<4>::zeros([1, 1, 14, 14], &device);
+        let d = (agg.forward_masked(x.clone(), Some(m))[0].clone() - agg.forward(x)[0].clone())
+            .abs()
+            .max()
+            .into_scalar::<f32>();
+        assert_eq!(d, 0.0);
     }
 }

@@ -4,10 +4,11 @@ use opt_geometry::{ImageSize, batched::cameras_from_pose_encoding};
 
 use std::path::Path;
 
-use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot};
+use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
 
 use super::{
-    Aggregator, CameraHead, DptActivation, DptHead, VggtConfig, reference_renames, to_reference_key,
+    Aggregator, CameraHead, DptActivation, DptHead, REFERENCE_KEY_NAMES, VggtConfig,
+    reference_renames, to_reference_key,
 };
 use crate::checkpoint::{CheckpointError, LoadMode, LoadReport, import_checkpoint};
 
@@ -79,6 +80,29 @@ impl Vggt {
             .map(|(a, b)| (a.as_str(), b.as_str()))
             .collect();
         import_checkpoint(self, path, &pairs, &[TRACK_HEAD_PREFIX], mode)
+    }
+
+    /// Writes the weights as a `.safetensors` state dict with the reference PyTorch key names and
+    /// layouts (loadable by `safetensors.torch.load_file` + `VGGT.load_state_dict`, and by
+    /// [`Vggt::load_reference`]). Written to a temporary file first, then renamed.
+    pub fn save_reference(&self, path: &Path) -> Result<(), CheckpointError> {
+        let tmp = path.with_extension("safetensors.tmp");
+        let mut store = SafetensorsStore::from_file(&tmp)
+            .with_to_adapter(BurnToPyTorchAdapter)
+            .skip_enum_variants(true)
+            .overwrite(true);
+        for (reference, ours) in REFERENCE_KEY_NAMES {
+            store = store.with_key_remapping(ours.replace('.', "\\."), *reference);
+        }
+        self.save_into(&mut store)
+            .map_err(|e| CheckpointError::Read {
+                path: tmp.clone(),
+                message: format!("cannot write: {e}"),
+            })?;
+        std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Read {
+            path: path.to_path_buf(),
+            message: format!("cannot move {} into place: {e}", tmp.display()),
+        })
     }
 
     /// Every parameter under its reference key with its PyTorch shape (linear weights
