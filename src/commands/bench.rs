@@ -271,7 +271,7 @@ fn vggt(args: VggtBenchArgs, device: &Device) -> Result<()> {
         None => VggtConfig::vggt_1b(),
     };
     ensure!(
-        args.size % config.patch_size == 0,
+        args.size.is_multiple_of(config.patch_size),
         "--size must be a multiple of {}",
         config.patch_size
     );

@@ -85,7 +85,7 @@ pub fn run(args: GeometryArgs, device: &Device) -> Result<()> {
     let images = read_images(&args.input, device)?;
     let [_, _, _, h, w] = images.dims();
     ensure!(
-        h % config.patch_size == 0 && w % config.patch_size == 0,
+        h.is_multiple_of(config.patch_size) && w.is_multiple_of(config.patch_size),
         "image size {h}×{w} is not a multiple of the patch size {}",
         config.patch_size
     );
