@@ -1,13 +1,15 @@
 //! The training losses of OPT-Pose (DESIGN.md §5) as functions of Burn tensors, device-agnostic
 //! and differentiable, each matching the reference `training/loss.py` including its quirks.
 //!
-//! Present so far: [`absolute_scale`] (the RGB-D metric translation/size loss) and the shared
-//! [`sanitize`] guard. The remaining terms are added by the losses issue.
+//! Present so far: [`absolute_scale`] (the RGB-D metric translation/size loss), [`camera`]
+//! (VGGT's camera loss) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
 
 pub mod absolute_scale;
+pub mod camera;
 pub mod sanitize;
 
 pub use absolute_scale::{
     AbsoluteScaleLoss, AbsoluteScaleLossConfig, RegressionKind, absolute_scale_loss,
 };
+pub use camera::{CameraLoss, CameraLossConfig, camera_loss, valid_camera_batches};
 pub use sanitize::check_and_fix_inf_nan;
