@@ -2,14 +2,18 @@
 //! and differentiable, each matching the reference `training/loss.py` including its quirks.
 //!
 //! Present so far: [`absolute_scale`] (the RGB-D metric translation/size loss), [`camera`]
-//! (VGGT's camera loss) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
+//! (VGGT's camera loss), [`infonce`] (supervised InfoNCE) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
 
 pub mod absolute_scale;
 pub mod camera;
+pub mod infonce;
 pub mod sanitize;
 
 pub use absolute_scale::{
     AbsoluteScaleLoss, AbsoluteScaleLossConfig, RegressionKind, absolute_scale_loss,
 };
 pub use camera::{CameraLoss, CameraLossConfig, camera_loss, valid_camera_batches};
+pub use infonce::{
+    InfoNceConfig, PositiveMode, anchors_with_positives, positive_mask, supervised_infonce,
+};
 pub use sanitize::check_and_fix_inf_nan;
