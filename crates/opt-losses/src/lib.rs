@@ -2,11 +2,13 @@
 //! and differentiable, each matching the reference `training/loss.py` including its quirks.
 //!
 //! Present so far: [`absolute_scale`] (the RGB-D metric translation/size loss), [`camera`]
-//! (VGGT's camera loss), [`infonce`] (supervised InfoNCE) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
+//! (VGGT's camera loss), [`infonce`] (supervised InfoNCE), [`reconstruction`]
+//! (Chamfer + offset norm) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
 
 pub mod absolute_scale;
 pub mod camera;
 pub mod infonce;
+pub mod reconstruction;
 pub mod sanitize;
 
 pub use absolute_scale::{
@@ -15,5 +17,8 @@ pub use absolute_scale::{
 pub use camera::{CameraLoss, CameraLossConfig, camera_loss, valid_camera_batches};
 pub use infonce::{
     InfoNceConfig, PositiveMode, anchors_with_positives, positive_mask, supervised_infonce,
+};
+pub use reconstruction::{
+    ReconstructionLoss, ReconstructionLossConfig, chamfer_distance, reconstruction_loss,
 };
 pub use sanitize::check_and_fix_inf_nan;
