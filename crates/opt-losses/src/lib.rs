@@ -3,12 +3,14 @@
 //!
 //! Present so far: [`absolute_scale`] (the RGB-D metric translation/size loss), [`camera`]
 //! (VGGT's camera loss), [`infonce`] (supervised InfoNCE), [`reconstruction`]
-//! (Chamfer + offset norm), [`keypoint`] (diversity + coverage) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
+//! (Chamfer + offset norm), [`keypoint`] (diversity + coverage) and
+//! [`normalize`] (VGGT's ground-truth normalisation) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
 
 pub mod absolute_scale;
 pub mod camera;
 pub mod infonce;
 pub mod keypoint;
+pub mod normalize;
 pub mod reconstruction;
 pub mod sanitize;
 
@@ -20,6 +22,7 @@ pub use infonce::{
     InfoNceConfig, PositiveMode, anchors_with_positives, positive_mask, supervised_infonce,
 };
 pub use keypoint::{DiversityKind, KeypointLoss, KeypointLossConfig, keypoint_losses};
+pub use normalize::{NormalizedGroundTruth, normalize_vggt_ground_truth};
 pub use reconstruction::{
     ReconstructionLoss, ReconstructionLossConfig, chamfer_distance, reconstruction_loss,
 };
