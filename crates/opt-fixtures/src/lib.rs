@@ -238,3 +238,57 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32)
         );
     }
 }
+
+/// One fixture case: its name, its JSON description and its tensors.
+pub struct Case {
+    pub name: String,
+    pub meta: serde_json::Value,
+    pub io: TensorFile,
+}
+
+/// Every `<name>.json` + `<name>.io.safetensors` case of a folder whose name starts with
+/// `prefix`; fails when there is none.
+pub fn cases_with_prefix(folder_name: &str, prefix: &str) -> Vec<Case> {
+    let found: Vec<Case> = cases(folder_name, ".json")
+        .into_iter()
+        .filter(|(name, _)| name.starts_with(prefix))
+        .map(|(name, path)| {
+            let io = TensorFile::open(&path.with_file_name(format!("{name}.io.safetensors")));
+            Case {
+                meta: json(&path),
+                io,
+                name,
+            }
+        })
+        .collect();
+    assert!(
+        !found.is_empty(),
+        "no '{prefix}*' case in fixture folder {folder_name}"
+    );
+    found
+}
+
+/// The gradient rule of the loss fixtures: `|got − want| ≤ 1e-4 · max|want|` (floor 1e-8).
+/// `got = None` (no gradient reached the input) counts as zeros.
+pub fn assert_grad_close(what: &str, got: Option<Vec<f32>>, want: &[f32]) {
+    let got = got.unwrap_or_else(|| vec![0.0; want.len()]);
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-8);
+    assert_close(what, &got, want, 1e-4 * scale, 0.0);
+}
+
+/// Maximum of `|got − want|` divided by `max(1, max|want|)`: the figure the model parity tests
+/// print and bound (outputs in pixels or scene units are compared relative to their size).
+pub fn max_rel_diff(got: &[f32], want: &[f32]) -> f32 {
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{} values, expected {}",
+        got.len(),
+        want.len()
+    );
+    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+    got.iter()
+        .zip(want)
+        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()))
+        / scale
+}

@@ -2,21 +2,14 @@
 //! outputs and gradients of the total and of each term w.r.t. every input.
 
 use burn::tensor::{Device, Tensor};
-use opt_fixtures::{TensorFile, assert_close, cases, json, values};
+use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_losses::{AbsoluteScaleLoss, AbsoluteScaleLossConfig, RegressionKind, absolute_scale_loss};
 
 const INPUTS: [&str; 4] = ["abs_translation", "abs_size", "abs_extrinsics", "sizes"];
 
 #[test]
 fn absolute_scale_loss_matches_every_case() {
-    let found: Vec<_> = cases("opt-losses", ".json")
-        .into_iter()
-        .filter(|(name, _)| name.starts_with("absolute_scale_loss"))
-        .collect();
-    assert!(!found.is_empty(), "no absolute_scale_loss case");
-    for (name, json_path) in found {
-        let meta = json(&json_path);
-        let io = TensorFile::open(&json_path.with_file_name(format!("{name}.io.safetensors")));
+    for Case { name, meta, io } in cases_with_prefix("opt-losses", "absolute_scale_loss") {
         let args = &meta["args"];
         let kind = match args["loss_type"].as_str().expect("args.loss_type") {
             "l1" => RegressionKind::L1,
@@ -71,10 +64,7 @@ fn absolute_scale_loss_matches_every_case() {
             ];
             for (input, got) in INPUTS.iter().zip(got) {
                 let key = format!("{prefix}.{input}");
-                let want = io.f32(&key);
-                let got = got.unwrap_or_else(|| vec![0.0; want.len()]);
-                let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-8);
-                assert_close(&format!("{name} {key}"), &got, &want, 1e-4 * scale, 0.0);
+                assert_grad_close(&format!("{name} {key}"), got, &io.f32(&key));
             }
         }
     }

@@ -2,20 +2,13 @@
 //! rule, the GT encoding, every term and the gradients of each w.r.t. every input.
 
 use burn::tensor::{Device, Tensor};
-use opt_fixtures::{TensorFile, Values, assert_close, cases, json, values};
+use opt_fixtures::{Case, Values, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_geometry::ImageSize;
 use opt_losses::{CameraLossConfig, RegressionKind, camera_loss, valid_camera_batches};
 
 #[test]
 fn camera_loss_matches_every_case() {
-    let found: Vec<_> = cases("opt-losses", ".json")
-        .into_iter()
-        .filter(|(n, _)| n.starts_with("vggt_camera_loss"))
-        .collect();
-    assert!(!found.is_empty());
-    for (name, json_path) in found {
-        let meta = json(&json_path);
-        let io = TensorFile::open(&json_path.with_file_name(format!("{name}.io.safetensors")));
+    for Case { name, meta, io } in cases_with_prefix("opt-losses", "vggt_camera_loss") {
         let args = &meta["args"];
         let n = args["n_stages"].as_u64().expect("n_stages") as usize;
         let hw = args["image_hw"].as_array().expect("image_hw");
@@ -106,10 +99,7 @@ fn camera_loss_matches_every_case() {
             got.push(("intrinsics".into(), intr.grad(&grads).map(values)));
             for (input, g) in got {
                 let key = format!("{prefix}.{input}");
-                let want = io.f32(&key);
-                let g = g.unwrap_or_else(|| vec![0.0; want.len()]);
-                let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-8);
-                assert_close(&format!("{name} {key}"), &g, &want, 1e-4 * scale, 0.0);
+                assert_grad_close(&format!("{name} {key}"), g, &io.f32(&key));
             }
         }
     }

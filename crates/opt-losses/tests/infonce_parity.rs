@@ -3,7 +3,9 @@
 //! combined objective).
 
 use burn::tensor::{Device, Tensor};
-use opt_fixtures::{TensorFile, Values, assert_close, cases, json, values};
+use opt_fixtures::{
+    Case, TensorFile, Values, assert_close, assert_grad_close, cases_with_prefix, values,
+};
 use opt_losses::{
     InfoNceConfig, PositiveMode, anchors_with_positives, positive_mask, supervised_infonce,
 };
@@ -25,14 +27,7 @@ fn bools(io: &TensorFile, key: &str) -> Vec<bool> {
 
 #[test]
 fn infonce_matches_every_case() {
-    let found: Vec<_> = cases("opt-losses", ".json")
-        .into_iter()
-        .filter(|(n, _)| n.starts_with("infonce_log"))
-        .collect();
-    assert!(found.len() >= 2, "expected logsum and logavg cases");
-    for (name, json_path) in found {
-        let meta = json(&json_path);
-        let io = TensorFile::open(&json_path.with_file_name(format!("{name}.io.safetensors")));
+    for Case { name, meta, io } in cases_with_prefix("opt-losses", "infonce_log") {
         let args = &meta["args"];
         let mode = match args["positive_mode"].as_str().expect("positive_mode") {
             "logsum" => PositiveMode::LogSum,
@@ -83,10 +78,7 @@ fn infonce_matches_every_case() {
             if !io.has(key) {
                 continue;
             }
-            let want = io.f32(key);
-            let g = g.unwrap_or_else(|| vec![0.0; want.len()]);
-            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-8);
-            assert_close(&format!("{name} {key}"), &g, &want, 1e-4 * scale, 0.0);
+            assert_grad_close(&format!("{name} {key}"), g, &io.f32(key));
         }
     }
 }

@@ -2,19 +2,12 @@
 //! diagnostics are not reproduced).
 
 use burn::tensor::{Device, Tensor};
-use opt_fixtures::{TensorFile, assert_close, cases, json, values};
+use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_losses::{DiversityKind, KeypointLossConfig, keypoint_losses};
 
 #[test]
 fn keypoint_losses_match_every_case() {
-    let found: Vec<_> = cases("opt-losses", ".json")
-        .into_iter()
-        .filter(|(n, _)| n.starts_with("keypoint_losses"))
-        .collect();
-    assert!(!found.is_empty());
-    for (name, json_path) in found {
-        let meta = json(&json_path);
-        let io = TensorFile::open(&json_path.with_file_name(format!("{name}.io.safetensors")));
+    for Case { name, meta, io } in cases_with_prefix("opt-losses", "keypoint_losses") {
         let kw = &meta["args"]["kwargs"];
         let f = |k: &str| kw[k].as_f64().unwrap_or_else(|| panic!("{name}: {k}"));
         let kind = match kw["diversity_loss_type"]
@@ -70,13 +63,11 @@ fn keypoint_losses_match_every_case() {
                 if !io.has(&key) {
                     continue;
                 }
-                let want = io.f32(&key);
-                let got = t
-                    .grad(&grads)
-                    .map(values)
-                    .unwrap_or_else(|| vec![0.0; want.len()]);
-                let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-8);
-                assert_close(&format!("{name} {key}"), &got, &want, 1e-4 * scale, 0.0);
+                assert_grad_close(
+                    &format!("{name} {key}"),
+                    t.grad(&grads).map(values),
+                    &io.f32(&key),
+                );
             }
             let key = format!("{prefix}.sizes");
             if io.has(&key) {

@@ -1,19 +1,12 @@
 //! `normalize_vggt_ground_truth` against every `vggt_normalize_gt*` case of fixtures/opt-losses.
 
 use burn::tensor::Device;
-use opt_fixtures::{TensorFile, assert_close, cases, json, values};
+use opt_fixtures::{Case, assert_close, cases_with_prefix, values};
 use opt_losses::normalize_vggt_ground_truth;
 
 #[test]
 fn normalisation_matches_every_case() {
-    let found: Vec<_> = cases("opt-losses", ".json")
-        .into_iter()
-        .filter(|(n, _)| n.starts_with("vggt_normalize_gt"))
-        .collect();
-    assert!(!found.is_empty());
-    for (name, json_path) in found {
-        let meta = json(&json_path);
-        let io = TensorFile::open(&json_path.with_file_name(format!("{name}.io.safetensors")));
+    for Case { name, meta, io } in cases_with_prefix("opt-losses", "vggt_normalize_gt") {
         let scale = meta["args"]["scale_by_points"]
             .as_bool()
             .expect("scale_by_points");

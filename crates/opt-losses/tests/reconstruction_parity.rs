@@ -1,19 +1,12 @@
 //! `reconstruction_loss` against every `reconstruction_loss*` case of fixtures/opt-losses.
 
 use burn::tensor::{Device, Tensor};
-use opt_fixtures::{TensorFile, assert_close, cases, json, values};
+use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_losses::{ReconstructionLossConfig, reconstruction_loss};
 
 #[test]
 fn reconstruction_loss_matches_every_case() {
-    let found: Vec<_> = cases("opt-losses", ".json")
-        .into_iter()
-        .filter(|(n, _)| n.starts_with("reconstruction_loss"))
-        .collect();
-    assert!(!found.is_empty());
-    for (name, json_path) in found {
-        let meta = json(&json_path);
-        let io = TensorFile::open(&json_path.with_file_name(format!("{name}.io.safetensors")));
+    for Case { name, meta, io } in cases_with_prefix("opt-losses", "reconstruction_loss") {
         let kwargs = &meta["args"]["kwargs"];
         let config = ReconstructionLossConfig::new()
             .with_weight(kwargs["weight"].as_f64().expect("weight"))
@@ -56,13 +49,11 @@ fn reconstruction_loss_matches_every_case() {
                 .zip(&inputs)
             {
                 let key = format!("{prefix}.{input}");
-                let want = io.f32(&key);
-                let got = t
-                    .grad(&grads)
-                    .map(values)
-                    .unwrap_or_else(|| vec![0.0; want.len()]);
-                let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-8);
-                assert_close(&format!("{name} {key}"), &got, &want, 1e-4 * scale, 0.0);
+                assert_grad_close(
+                    &format!("{name} {key}"),
+                    t.grad(&grads).map(values),
+                    &io.f32(&key),
+                );
             }
         }
     }

@@ -5,18 +5,9 @@
 //! 1e-4 (relative to max(1, max|ref|) for outputs in pixels or scene units).
 
 use burn::tensor::{Device, Tensor};
-use opt_fixtures::{TensorFile, folder, values};
+use opt_fixtures::{TensorFile, folder, max_rel_diff, values};
 use opt_model::checkpoint::{CheckpointError, LoadMode};
 use opt_model::vggt::VggtConfig;
-
-fn max_rel_diff(got: &[f32], want: &[f32]) -> f32 {
-    assert_eq!(got.len(), want.len());
-    let scale = want.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-    got.iter()
-        .zip(want)
-        .fold(0.0f32, |m, (a, b)| m.max((a - b).abs()))
-        / scale
-}
 
 #[test]
 fn vggt_tiny_matches_the_reference() {
