@@ -30,6 +30,9 @@ pub enum GeometryError {
     /// RANSAC found no hypothesis with enough inliers.
     #[error("RANSAC found no consensus: best hypothesis had {best} inliers, {needed} needed")]
     NoConsensus { best: usize, needed: usize },
+    /// A symmetry code outside the reference's table.
+    #[error("invalid symmetry: {reason}")]
+    InvalidSymmetry { reason: String },
     /// Camera parameters that cannot describe a pinhole camera.
     #[error("invalid camera: {reason}")]
     InvalidCamera { reason: String },

@@ -12,6 +12,7 @@ pub mod error;
 pub mod relative;
 pub mod resample;
 pub mod rotation;
+pub mod symmetry;
 pub mod transform;
 pub mod umeyama;
 
@@ -22,6 +23,7 @@ pub use camera::{
 pub use error::{GeometryError, Result};
 pub use relative::{RelativePose, ViewCorrespondences, two_step_relative_pose};
 pub use rotation::{geodesic_angle, rotation_from_6d};
+pub use symmetry::{AxisSymmetry, SymmetryCodes};
 pub use transform::{Sa3, Se3, Sim3};
 pub use umeyama::{
     RansacConfig, RansacFit, ransac_umeyama, umeyama_batched, umeyama_se3, umeyama_sim3,

@@ -2,7 +2,9 @@
 //! `build_pos_mask_from_batch`).
 
 use burn::config::Config;
-use burn::tensor::{Bool, Int, Tensor, TensorData};
+use burn::tensor::{Int, Tensor, TensorData};
+
+use crate::util::{bool_mask, logsumexp_rows};
 
 /// How the positives of a row are reduced.
 #[derive(Config, Debug, Copy, PartialEq, Eq)]
@@ -64,20 +66,6 @@ pub fn anchors_with_positives(mask: &[bool], n: usize) -> Vec<bool> {
         .collect()
 }
 
-/// A device bool mask from host flags (through a comparison, so every backend stores it natively).
-fn bool_mask(flags: &[bool], shape: [usize; 2], device: &burn::tensor::Device) -> Tensor<2, Bool> {
-    let ones: Vec<f32> = flags.iter().map(|f| if *f { 1.0 } else { 0.0 }).collect();
-    Tensor::<2>::from_data(TensorData::new(ones, shape), device).greater_elem(0.5)
-}
-
-/// `logsumexp` over the entries of each row where `drop` is false.
-fn masked_logsumexp(x: Tensor<2>, drop: Tensor<2, Bool>) -> Tensor<1> {
-    let [n, _] = x.dims();
-    let x = x.mask_fill(drop, f32::NEG_INFINITY);
-    let m = x.clone().max_dim(1).detach();
-    ((x - m.clone()).exp().sum_dim(1).log() + m).reshape([n])
-}
-
 /// Supervised InfoNCE of embeddings `z` `[N, D]` with a positive mask (`N × N`, from
 /// [`positive_mask`]) and optional positive weights `[N, N]`:
 /// `z` L2-normalised, `logits = z zᵀ/τ` minus each row's max, denominator = logsumexp over
@@ -109,7 +97,10 @@ pub fn supervised_infonce(
     let self_flags: Vec<bool> = (0..n * n).map(|k| k / n == k % n).collect();
     let pos = bool_mask(positives, [n, n], &device);
     let not_pos = bool_mask(&not_pos_flags, [n, n], &device);
-    let denominator = masked_logsumexp(logits.clone(), bool_mask(&self_flags, [n, n], &device));
+    let denominator = logsumexp_rows(
+        logits.clone(),
+        Some(bool_mask(&self_flags, [n, n], &device)),
+    );
     let pos_logits = match (config.mode, weights) {
         (PositiveMode::LogSum, None) => logits,
         (PositiveMode::LogSum, Some(w)) => {
@@ -125,9 +116,9 @@ pub fn supervised_infonce(
         }
     };
     let rows = Tensor::<1, Int>::from_data(TensorData::new(valid.clone(), [valid.len()]), &device);
-    let numerator = masked_logsumexp(
+    let numerator = logsumexp_rows(
         pos_logits.select(0, rows.clone()),
-        not_pos.select(0, rows.clone()),
+        Some(not_pos.select(0, rows.clone())),
     );
     (numerator - denominator.select(0, rows)).mean().neg()
 }

@@ -12,7 +12,9 @@ pub mod infonce;
 pub mod keypoint;
 pub mod normalize;
 pub mod reconstruction;
+pub mod regression;
 pub mod sanitize;
+mod util;
 
 pub use absolute_scale::{
     AbsoluteScaleLoss, AbsoluteScaleLossConfig, RegressionKind, absolute_scale_loss,
@@ -25,5 +27,9 @@ pub use keypoint::{DiversityKind, KeypointLoss, KeypointLossConfig, keypoint_los
 pub use normalize::{NormalizedGroundTruth, normalize_vggt_ground_truth};
 pub use reconstruction::{
     ReconstructionLoss, ReconstructionLossConfig, chamfer_distance, reconstruction_loss,
+};
+pub use regression::{
+    GradientLoss, RegressionLoss, RegressionLossConfig, depth_loss, filter_by_quantile, point_loss,
+    quantile_nearest, regression_loss,
 };
 pub use sanitize::check_and_fix_inf_nan;
