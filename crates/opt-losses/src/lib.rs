@@ -11,6 +11,7 @@ pub mod camera;
 pub mod infonce;
 pub mod keypoint;
 pub mod normalize;
+pub mod pose;
 pub mod reconstruction;
 pub mod regression;
 pub mod sanitize;
@@ -25,6 +26,10 @@ pub use infonce::{
 };
 pub use keypoint::{DiversityKind, KeypointLoss, KeypointLossConfig, keypoint_losses};
 pub use normalize::{NormalizedGroundTruth, normalize_vggt_ground_truth};
+pub use pose::{
+    PoseLoss, PoseLossConfig, RotationDistance, codes_per_row, pose_loss,
+    symmetric_rotation_distances, symmetry_aware_rotation_loss,
+};
 pub use reconstruction::{
     ReconstructionLoss, ReconstructionLossConfig, chamfer_distance, reconstruction_loss,
 };

@@ -65,5 +65,8 @@ pub(crate) fn connected_zero<const D: usize>(anchor: &Tensor<D>) -> Tensor<1> {
 pub(crate) fn norm_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let squared = x.square().sum_dim(D - 1);
     let zero = squared.clone().equal_elem(0.0);
-    squared.mask_fill(zero.clone(), 1.0).sqrt().mask_fill(zero, 0.0)
+    squared
+        .mask_fill(zero.clone(), 1.0)
+        .sqrt()
+        .mask_fill(zero, 0.0)
 }
