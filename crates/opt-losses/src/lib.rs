@@ -10,6 +10,7 @@ pub mod absolute_scale;
 pub mod camera;
 pub mod infonce;
 pub mod keypoint;
+pub mod nocs;
 pub mod normalize;
 pub mod pose;
 pub mod reconstruction;
@@ -25,6 +26,9 @@ pub use infonce::{
     InfoNceConfig, PositiveMode, anchors_with_positives, positive_mask, supervised_infonce,
 };
 pub use keypoint::{DiversityKind, KeypointLoss, KeypointLossConfig, keypoint_losses};
+pub use nocs::{
+    NocsLoss, NocsLossConfig, analytical_nocs_ground_truth, heatmap_nocs_ground_truth, nocs_loss,
+};
 pub use normalize::{NormalizedGroundTruth, normalize_vggt_ground_truth};
 pub use pose::{
     PoseLoss, PoseLossConfig, RotationDistance, codes_per_row, pose_loss,
