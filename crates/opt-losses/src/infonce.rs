@@ -4,7 +4,8 @@
 use burn::config::Config;
 use burn::tensor::{Int, Tensor, TensorData};
 
-use crate::util::{bool_mask, logsumexp_rows};
+use crate::sanitize::check_and_fix_inf_nan;
+use crate::util::{bool_mask, index_tensor, logsumexp_rows};
 
 /// How the positives of a row are reduced.
 #[derive(Config, Debug, Copy, PartialEq, Eq)]
@@ -121,6 +122,217 @@ pub fn supervised_infonce(
         Some(not_pos.select(0, rows.clone())),
     );
     (numerator - denominator.select(0, rows)).mean().neg()
+}
+
+/// Settings of the InfoNCE block of the combined objective (HouseCat6D: weight 1.0, τ 0.1,
+/// log-average positives, instance-consistency weight 0.05).
+#[derive(Config, Debug)]
+pub struct InfoNceBlockConfig {
+    /// Weight of the InfoNCE term in the objective.
+    #[config(default = 1.0)]
+    pub weight: f64,
+    /// Weight of the instance-consistency (variance) term; 0 disables it.
+    #[config(default = 0.05)]
+    pub instance_weight: f64,
+    /// The contrastive loss itself.
+    #[config(default = "InfoNceConfig::new().with_mode(PositiveMode::LogAvg)")]
+    pub infonce: InfoNceConfig,
+}
+
+/// Latents of every device of a data-parallel step, concatenated in device order, for the
+/// contrastive term over the global batch.
+///
+/// `z` `[N_total, D]` holds this device's rows **with** their graph (rows `local`) and the other
+/// devices' rows detached, as the reference's all-gather builds it; `seq_ids` and `categories`
+/// cover all `N_total` rows (each used only when its length matches, as in the reference; no
+/// categories means every row is its own category).
+#[derive(Debug, Clone)]
+pub struct GatheredLatents {
+    /// All rows, local ones differentiable.
+    pub z: Tensor<2>,
+    /// This device's rows within `z`.
+    pub local: std::ops::Range<usize>,
+    /// Instance ids of all rows.
+    pub seq_ids: Option<Vec<i64>>,
+    /// Category names of all rows.
+    pub categories: Option<Vec<String>>,
+}
+
+/// Diagnostics of the contrastive term (no gradient): NaN where undefined.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct InfoNceStats {
+    /// Mean number of positives per anchor row.
+    pub pos_count: f32,
+    /// Mean cosine similarity of positive pairs.
+    pub pos_sim: f32,
+    /// Mean cosine similarity of negative pairs (off-diagonal, not positive).
+    pub neg_sim: f32,
+    /// `pos_sim − neg_sim`.
+    pub gap: f32,
+}
+
+/// The terms of [`infonce_block`].
+#[derive(Debug, Clone)]
+pub struct InfoNceTerms {
+    /// `check_and_fix_inf_nan(InfoNCE)` (`loss_infonce`), `[1]`.
+    pub infonce: Tensor<1>,
+    /// `check_and_fix_inf_nan(instance variance)` (`loss_instance_consistency`), when the
+    /// instance ids are known and the weight is positive.
+    pub instance: Option<Tensor<1>>,
+    /// `weight·infonce + instance_weight·instance`.
+    pub weighted: Tensor<1>,
+    /// Diagnostics.
+    pub stats: InfoNceStats,
+}
+
+/// Mean over instances seen more than once of the mean squared distance of their (normalised)
+/// embeddings `z` `[N, D]` to the instance centroid (`instance_variance_loss`); 0 when no
+/// instance repeats.
+pub fn instance_variance_loss(z: Tensor<2>, seq_ids: &[i64]) -> Tensor<1> {
+    let [n, d] = z.dims();
+    assert_eq!(seq_ids.len(), n, "one instance id per embedding");
+    let device = z.device();
+    let mut groups: std::collections::BTreeMap<i64, Vec<usize>> = Default::default();
+    for (i, id) in seq_ids.iter().enumerate() {
+        groups.entry(*id).or_default().push(i);
+    }
+    let mut total: Option<Tensor<1>> = None;
+    let mut count = 0usize;
+    for rows in groups.values().filter(|r| r.len() > 1) {
+        let zi = z.clone().select(0, index_tensor(rows, &device));
+        let mu = zi.clone().mean_dim(0).expand([rows.len(), d]);
+        let term = (zi - mu).square().sum_dim(1).mean();
+        total = Some(match total {
+            None => term,
+            Some(t) => t + term,
+        });
+        count += 1;
+    }
+    match total {
+        None => Tensor::zeros([1], &device),
+        Some(t) => t / count.max(1) as f64,
+    }
+}
+
+fn l2_normalise(z: Tensor<2>) -> Tensor<2> {
+    let norm = z.clone().square().sum_dim(1).sqrt().clamp_min(1e-12);
+    z / norm
+}
+
+fn mean_or_nan(values: impl Iterator<Item = f32>) -> f32 {
+    let (sum, n) = values.fold((0.0f64, 0usize), |(s, n), v| (s + v as f64, n + 1));
+    if n == 0 {
+        f32::NAN
+    } else {
+        (sum / n as f64) as f32
+    }
+}
+
+/// The InfoNCE block of the reference's `MultitaskLoss` for object embeddings `z_obj`
+/// `[B, S, D]`: positives from `seq_ids` (`B·S` entries; any other length is ignored) or
+/// `categories` (`B·S`, or `B` repeated over the views), the supervised InfoNCE over the local
+/// batch — or, with `gathered`, over every device's latents with only this device's rows as
+/// anchors — and the instance-consistency term on the local, L2-normalised embeddings
+/// (`seq_ids` of length `B` are repeated over the views for it).
+pub fn infonce_block(
+    z_obj: Tensor<3>,
+    seq_ids: Option<&[i64]>,
+    categories: Option<&[String]>,
+    gathered: Option<GatheredLatents>,
+    config: &InfoNceBlockConfig,
+) -> InfoNceTerms {
+    let [b, s, d] = z_obj.dims();
+    let n_local = b * s;
+    let z_local = z_obj.reshape([n_local, d]);
+    let (z_all, positives, anchors) = match gathered {
+        None => {
+            let mask = positive_mask(n_local, seq_ids, categories);
+            (z_local.clone(), mask, vec![true; n_local])
+        }
+        Some(g) => {
+            let n = g.z.dims()[0];
+            assert!(
+                g.local.end <= n && g.local.len() == n_local,
+                "local rows of the gathered latents"
+            );
+            let names = g
+                .categories
+                .clone()
+                .filter(|c| c.len() == n)
+                .unwrap_or_else(|| (0..n).map(|i| format!("sample_{i}")).collect());
+            let mut mask = positive_mask(n, g.seq_ids.as_deref(), Some(&names));
+            let anchors: Vec<bool> = (0..n).map(|i| g.local.contains(&i)).collect();
+            for i in 0..n {
+                if !anchors[i] {
+                    mask[i * n..(i + 1) * n].iter_mut().for_each(|p| *p = false);
+                }
+            }
+            (g.z, mask, anchors)
+        }
+    };
+    let n = z_all.dims()[0];
+    let infonce = check_and_fix_inf_nan(supervised_infonce(
+        z_all.clone(),
+        &positives,
+        None,
+        &config.infonce,
+    ));
+
+    let sim = {
+        let zn = l2_normalise(z_all.detach());
+        zn.clone().matmul(zn.transpose())
+    };
+    let sim = sim
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("similarities");
+    let anchor_rows: Vec<usize> = (0..n).filter(|&i| anchors[i]).collect();
+    let pos_count = mean_or_nan(
+        anchor_rows
+            .iter()
+            .map(|&i| positives[i * n..(i + 1) * n].iter().filter(|p| **p).count() as f32),
+    );
+    let pos_sim = mean_or_nan((0..n * n).filter(|&k| positives[k]).map(|k| sim[k]));
+    let neg_sim = mean_or_nan(
+        (0..n * n)
+            .filter(|&k| anchors[k / n] && k / n != k % n && !positives[k])
+            .map(|k| sim[k]),
+    );
+    let stats = InfoNceStats {
+        pos_count,
+        pos_sim,
+        neg_sim,
+        gap: pos_sim - neg_sim,
+    };
+
+    let instance_ids: Option<Vec<i64>> = seq_ids.and_then(|ids| {
+        if ids.len() == b && s > 1 {
+            Some(
+                ids.iter()
+                    .flat_map(|id| std::iter::repeat_n(*id, s))
+                    .collect(),
+            )
+        } else if ids.len() == n_local {
+            Some(ids.to_vec())
+        } else {
+            None
+        }
+    });
+    let instance = (config.instance_weight > 0.0)
+        .then_some(instance_ids)
+        .flatten()
+        .map(|ids| check_and_fix_inf_nan(instance_variance_loss(l2_normalise(z_local), &ids)));
+    let mut weighted = infonce.clone() * config.weight;
+    if let Some(inst) = &instance {
+        weighted = weighted + inst.clone() * config.instance_weight;
+    }
+    InfoNceTerms {
+        infonce,
+        instance,
+        weighted,
+        stats,
+    }
 }
 
 #[cfg(test)]

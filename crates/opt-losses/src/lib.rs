@@ -23,7 +23,9 @@ pub use absolute_scale::{
 };
 pub use camera::{CameraLoss, CameraLossConfig, camera_loss, valid_camera_batches};
 pub use infonce::{
-    InfoNceConfig, PositiveMode, anchors_with_positives, positive_mask, supervised_infonce,
+    GatheredLatents, InfoNceBlockConfig, InfoNceConfig, InfoNceStats, InfoNceTerms, PositiveMode,
+    anchors_with_positives, infonce_block, instance_variance_loss, positive_mask,
+    supervised_infonce,
 };
 pub use keypoint::{DiversityKind, KeypointLoss, KeypointLossConfig, keypoint_losses};
 pub use nocs::{
