@@ -12,6 +12,20 @@ pub enum Symmetry {
     ContinuousYUnlessHandleVisible,
 }
 
+impl Symmetry {
+    /// The per-axis symmetry codes the losses take (`[0, 1, 0]` for continuous about y); a
+    /// mug-like class is symmetric only when its handle is not visible.
+    pub fn codes(self, handle_visible: bool) -> opt_geometry::SymmetryCodes {
+        match self {
+            Symmetry::ContinuousY => opt_geometry::SymmetryCodes::CONTINUOUS_Y,
+            Symmetry::ContinuousYUnlessHandleVisible if !handle_visible => {
+                opt_geometry::SymmetryCodes::CONTINUOUS_Y
+            }
+            _ => opt_geometry::SymmetryCodes::NONE,
+        }
+    }
+}
+
 /// One category of a benchmark.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Category {
@@ -91,6 +105,24 @@ pub const HOUSECAT6D: CategoryTable = CategoryTable {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn symmetry_codes_of_the_tables() {
+        let bottle = NOCS.by_name("bottle").unwrap().symmetry;
+        assert_eq!(bottle.codes(false).codes(), [0, 1, 0]);
+        let mug = NOCS.by_name("mug").unwrap().symmetry;
+        assert_eq!(mug.codes(true).codes(), [0, 0, 0]);
+        assert_eq!(mug.codes(false).codes(), [0, 1, 0]);
+        assert_eq!(
+            NOCS.by_name("laptop")
+                .unwrap()
+                .symmetry
+                .codes(false)
+                .codes(),
+            [0, 0, 0]
+        );
+    }
+
     use super::*;
 
     #[test]

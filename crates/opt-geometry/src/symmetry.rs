@@ -180,22 +180,19 @@ mod tests {
         let g = SymmetryCodes::from_codes([0, 3, 0])
             .unwrap()
             .discrete_group_f32();
-        let half = g[1];
         let want = [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]];
-        for i in 0..3 {
-            for j in 0..3 {
-                assert!((half[i][j] - want[i][j]).abs() < 1e-6);
-            }
+        for (got, want) in g[1].iter().flatten().zip(want.iter().flatten()) {
+            assert!((got - want).abs() < 1e-6);
         }
         for r in SymmetryCodes::from_codes([2, 3, 2])
             .unwrap()
             .discrete_group_f32()
         {
             let rtr = matmul3(&transpose(&r), &r);
-            for i in 0..3 {
-                for j in 0..3 {
+            for (i, row) in rtr.iter().enumerate() {
+                for (j, v) in row.iter().enumerate() {
                     let id = if i == j { 1.0 } else { 0.0 };
-                    assert!((rtr[i][j] - id).abs() < 1e-5);
+                    assert!((v - id).abs() < 1e-5);
                 }
             }
         }

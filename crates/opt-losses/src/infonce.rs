@@ -169,6 +169,9 @@ pub struct InfoNceStats {
     pub neg_sim: f32,
     /// `pos_sim − neg_sim`.
     pub gap: f32,
+    /// Anchor rows with at least one positive — the rows the loss averages over; 0 means the
+    /// term is a constant 0 for this batch.
+    pub anchors: usize,
 }
 
 /// The terms of [`infonce_block`].
@@ -304,6 +307,10 @@ pub fn infonce_block(
         pos_sim,
         neg_sim,
         gap: pos_sim - neg_sim,
+        anchors: anchors_with_positives(&positives, n)
+            .iter()
+            .filter(|a| **a)
+            .count(),
     };
 
     let instance_ids: Option<Vec<i64>> = seq_ids.and_then(|ids| {
@@ -378,5 +385,76 @@ mod tests {
         assert!((loss - expected).abs() < 1e-6, "{loss} vs {expected}");
         let empty = supervised_infonce(z, &[false; 9], None, &InfoNceConfig::new());
         assert_eq!(empty.into_scalar::<f32>(), 0.0);
+    }
+
+    /// The paper's formula, one scalar at a time: for each anchor i with positives P(i),
+    /// `−log(Σ_{p∈P(i)} e^{s_ip/τ} / Σ_{a≠i} e^{s_ia/τ})`, averaged over anchors with positives.
+    fn scalar_infonce(z: &[Vec<f64>], positives: &[bool], tau: f64) -> f64 {
+        let n = z.len();
+        let unit: Vec<Vec<f64>> = z
+            .iter()
+            .map(|v| {
+                let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+                v.iter().map(|x| x / norm).collect()
+            })
+            .collect();
+        let sim =
+            |i: usize, j: usize| -> f64 { unit[i].iter().zip(&unit[j]).map(|(a, b)| a * b).sum() };
+        let (mut total, mut count) = (0.0, 0);
+        for i in 0..n {
+            let pos: f64 = (0..n)
+                .filter(|&j| positives[i * n + j])
+                .map(|j| (sim(i, j) / tau).exp())
+                .sum();
+            if pos == 0.0 {
+                continue;
+            }
+            let all: f64 = (0..n)
+                .filter(|&j| j != i)
+                .map(|j| (sim(i, j) / tau).exp())
+                .sum();
+            total += -(pos / all).ln();
+            count += 1;
+        }
+        total / count as f64
+    }
+
+    #[test]
+    fn matches_a_scalar_implementation_on_random_inputs() {
+        let device = Device::flex();
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 40) as f64 / (1u64 << 24) as f64) * 2.0 - 1.0
+        };
+        for trial in 0..5 {
+            let (n, d) = (8, 6);
+            let z: Vec<Vec<f64>> = (0..n).map(|_| (0..d).map(|_| next()).collect()).collect();
+            let ids: Vec<i64> = (0..n as i64).map(|i| (i + trial) % 3).collect();
+            let names: Vec<String> = (0..n)
+                .map(|i| {
+                    if i % 4 == 0 {
+                        "mug".into()
+                    } else {
+                        format!("c{i}")
+                    }
+                })
+                .collect();
+            let mask = positive_mask(n, Some(&ids), Some(&names));
+            let flat: Vec<f32> = z.iter().flatten().map(|v| *v as f32).collect();
+            let zt = Tensor::<2>::from_data(TensorData::new(flat, [n, d]), &device);
+            for tau in [0.1, 0.5] {
+                let config = InfoNceConfig::new().with_temperature(tau);
+                let got = supervised_infonce(zt.clone(), &mask, None, &config).into_scalar::<f32>()
+                    as f64;
+                let want = scalar_infonce(&z, &mask, tau);
+                assert!(
+                    (got - want).abs() < 1e-4 * want.abs().max(1.0),
+                    "trial {trial} τ {tau}: {got} vs {want}"
+                );
+            }
+        }
     }
 }

@@ -1,10 +1,11 @@
 //! The training losses of OPT-Pose (DESIGN.md §5) as functions of Burn tensors, device-agnostic
 //! and differentiable, each matching the reference `training/loss.py` including its quirks.
 //!
-//! Present so far: [`absolute_scale`] (the RGB-D metric translation/size loss), [`camera`]
-//! (VGGT's camera loss), [`infonce`] (supervised InfoNCE), [`reconstruction`]
-//! (Chamfer + offset norm), [`keypoint`] (diversity + coverage) and
-//! [`normalize`] (VGGT's ground-truth normalisation) and the shared [`sanitize`] guard. The remaining terms are added by the losses issue.
+//! Every term of DESIGN.md §5: [`camera`], [`regression`] (depth and point maps), [`nocs`],
+//! [`keypoint`], [`reconstruction`], [`pose`], [`infonce`], [`absolute_scale`],
+//! [`relative_scale`], combined by [`objective`] under the reference's key names; plus
+//! [`normalize`] (VGGT's ground-truth normalisation) and the shared [`sanitize`] guard. Formulas
+//! and quirks: `docs/training.md`.
 
 pub mod absolute_scale;
 pub mod camera;
@@ -12,9 +13,11 @@ pub mod infonce;
 pub mod keypoint;
 pub mod nocs;
 pub mod normalize;
+pub mod objective;
 pub mod pose;
 pub mod reconstruction;
 pub mod regression;
+pub mod relative_scale;
 pub mod sanitize;
 mod util;
 
@@ -32,6 +35,7 @@ pub use nocs::{
     NocsLoss, NocsLossConfig, analytical_nocs_ground_truth, heatmap_nocs_ground_truth, nocs_loss,
 };
 pub use normalize::{NormalizedGroundTruth, normalize_vggt_ground_truth};
+pub use objective::{Objective, ObjectiveConfig};
 pub use pose::{
     PoseLoss, PoseLossConfig, RotationDistance, codes_per_row, pose_loss,
     symmetric_rotation_distances, symmetry_aware_rotation_loss,
@@ -43,4 +47,5 @@ pub use regression::{
     GradientLoss, RegressionLoss, RegressionLossConfig, depth_loss, filter_by_quantile, point_loss,
     quantile_nearest, regression_loss,
 };
+pub use relative_scale::{RelativeScaleLossConfig, relative_scale_loss};
 pub use sanitize::check_and_fix_inf_nan;

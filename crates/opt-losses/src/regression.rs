@@ -83,6 +83,9 @@ pub struct RegressionLoss {
     pub reg: Tensor<1>,
     /// Spatial term (`loss_grad_*`), zero when disabled or undefined.
     pub grad: Tensor<1>,
+    /// Valid pixels the terms were computed on (0 when skipped for having fewer than
+    /// [`MIN_VALID_PIXELS`]).
+    pub valid_pixels: usize,
 }
 
 impl RegressionLoss {
@@ -189,6 +192,7 @@ pub fn regression_loss(
             conf: zero.clone(),
             reg: zero,
             grad,
+            valid_pixels: 0,
         };
     }
     let index = index_tensor(&valid, &device);
@@ -216,6 +220,7 @@ pub fn regression_loss(
         conf: reduce(aleatoric),
         reg: reduce(err),
         grad,
+        valid_pixels: n,
     }
 }
 
@@ -260,6 +265,7 @@ fn guarded(
             conf: zero.clone(),
             reg: zero.clone(),
             grad: zero,
+            valid_pixels: 0,
         };
     }
     regression_loss(pred, gt, mask, conf, config)

@@ -74,7 +74,9 @@ fn run_head(head: Head, prefix: &str) {
         };
         let s = head.suffix();
         let (loss, ..) = run();
-        let RegressionLoss { conf, reg, grad } = loss.clone();
+        let RegressionLoss {
+            conf, reg, grad, ..
+        } = loss.clone();
         for (key, t) in [
             (format!("loss_conf_{s}"), conf),
             (format!("loss_reg_{s}"), reg),
