@@ -8,8 +8,10 @@
 use std::path::{Path, PathBuf};
 
 use burn::store::{
-    ApplyResult, ModuleSnapshot, PyTorchToBurnAdapter, PytorchStore, SafetensorsStore,
+    ApplyResult, ModuleAdapter, ModuleContext, ModuleSnapshot, PyTorchToBurnAdapter, PytorchStore,
+    SafetensorsStore,
 };
+use burn::tensor::{DType, Shape, TensorData};
 use thiserror::Error;
 
 /// How strictly a checkpoint must match the module.
@@ -75,6 +77,36 @@ fn read_err(path: &Path, message: impl ToString) -> CheckpointError {
     }
 }
 
+/// Suffix of BatchNorm's step counter, a PyTorch buffer unused in evaluation and absent from
+/// Burn's BatchNorm; skipped on import (reported as ignored).
+pub const BATCH_NORM_COUNTER: &str = "num_batches_tracked";
+
+/// Turns 0-d tensors (PyTorch scalars such as `obj_encoder.z_obj_mix_logit`) into `[1]`, the
+/// shape Burn parameters take.
+#[derive(Debug, Clone, Default)]
+pub struct ScalarAsVectorAdapter;
+
+impl ModuleAdapter for ScalarAsVectorAdapter {
+    fn adapt(
+        &self,
+        tensor: burn::store::burn_pack::Tensor,
+        _ctx: ModuleContext<'_>,
+    ) -> burn::store::burn_pack::Tensor {
+        if !tensor.shape.is_empty() || tensor.dtype != DType::F32 {
+            return tensor;
+        }
+        let name = tensor.name.clone();
+        burn::store::bridge::map_data(tensor, name, DType::F32, Shape::new([1]), |data| {
+            let v = data.try_to_vec::<f32>().unwrap_or_default();
+            TensorData::new(v, [1])
+        })
+    }
+
+    fn clone_box(&self) -> Box<dyn ModuleAdapter> {
+        Box::new(self.clone())
+    }
+}
+
 /// Imports a reference checkpoint into `module`.
 ///
 /// `renames` are `(regex, replacement)` pairs applied to the file's keys in order;
@@ -99,7 +131,7 @@ pub fn import_checkpoint<M: ModuleSnapshot>(
     let result: ApplyResult = match extension.as_str() {
         "safetensors" => {
             let mut store = SafetensorsStore::from_file(path)
-                .with_from_adapter(PyTorchToBurnAdapter)
+                .with_from_adapter(PyTorchToBurnAdapter.chain(ScalarAsVectorAdapter))
                 .allow_partial(true)
                 .validate(true);
             for (from, to) in renames {
@@ -160,10 +192,10 @@ pub fn import_checkpoint<M: ModuleSnapshot>(
             details,
         });
     }
-    let (ignored, unexpected): (Vec<String>, Vec<String>) = result
-        .unused
-        .into_iter()
-        .partition(|k| ignored_prefixes.iter().any(|p| k.starts_with(p)));
+    let (ignored, unexpected): (Vec<String>, Vec<String>) =
+        result.unused.into_iter().partition(|k| {
+            k.ends_with(BATCH_NORM_COUNTER) || ignored_prefixes.iter().any(|p| k.starts_with(p))
+        });
     let missing: Vec<String> = result.missing.into_iter().map(|(p, _)| p).collect();
     if mode == LoadMode::Strict && (!missing.is_empty() || !unexpected.is_empty()) {
         return Err(CheckpointError::Mismatch {

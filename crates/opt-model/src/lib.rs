@@ -9,4 +9,5 @@
 
 pub mod checkpoint;
 pub mod layers;
+pub mod object;
 pub mod vggt;

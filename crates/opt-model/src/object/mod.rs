@@ -1,0 +1,129 @@
+//! The object branch of OPT-Pose (DESIGN.md §4): everything between the VGGT backbone and the
+//! poses — keypoint detection on the sampled points, visual–geometric fusion, cross-frame
+//! attention, the object embedding, NOCS, pose/size, reconstruction and scale heads — with the
+//! reference PyTorch parameter names (`opt/models/vggt.py`, `opt/heads/*`).
+
+mod cross_frame_attention;
+mod keypoint_detector;
+mod mha;
+mod nocs_head;
+mod object_embedding;
+mod pose_head;
+mod reconstructor;
+mod rel_scale_head;
+mod visual_geo_fusion;
+
+pub use cross_frame_attention::{
+    CrossFrameAttention, CrossFrameAttentionConfig, EncoderLayer, frame_encoding,
+};
+pub use keypoint_detector::{KeypointDetector, KeypointDetectorConfig, Keypoints};
+pub use mha::{MultiheadAttention, MultiheadAttentionConfig};
+pub use nocs_head::{
+    NocsPredictor, NocsPredictorConfig, SelfAttnBlock, SelfAttnLayer, bin_centres,
+};
+pub use object_embedding::{
+    ObjectEmbeddingHead, ObjectEmbeddingHeadConfig, l2_normalize, pool_over_views,
+};
+pub use pose_head::{ObjectPose, PoseHead, PoseHeadConfig};
+pub use reconstructor::{Reconstructor, ReconstructorConfig};
+pub use rel_scale_head::{RelScaleHead, RelScaleHeadConfig};
+pub use visual_geo_fusion::{
+    VisualGeoFusion, VisualGeoFusionBlock, VisualGeoFusionConfig, gather_points, knn_indices,
+};
+
+/// Reference `nn.Sequential`s whose layers are fields of the parent module here: reference
+/// `<name>.<i>.` is this crate's `<name>_<i>.`.
+pub const INLINE_SEQUENTIALS: &[&str] = &[
+    "ffn",
+    "fc_in",
+    "fc_delta_1",
+    "fuse_mlp",
+    "out_mlp",
+    "obj_attn_proj",
+    "z_mlp",
+    "nocs_mlp",
+    "mlp",
+];
+
+/// Reference `nn.Sequential`s that are their own struct here: reference `<name>.<i>.` is this
+/// crate's `<name>.l_<i>.`.
+pub const STRUCT_SEQUENTIALS: &[&str] = &[
+    "fc_delta",
+    "fc_delta_l",
+    "fc_delta_abs",
+    "pts_mlp1",
+    "pts_mlp2",
+    "pose_mlp1",
+    "pose_mlp2",
+    "film_kpt",
+    "film_global",
+    "rotation_estimator",
+    "translation_estimator",
+    "size_estimator",
+    "pos_enc",
+    "shape_decoder",
+    "visual_proj",
+    "roi_proj",
+    "z_proj",
+    "meta_proj",
+    "anchor_fuse",
+    "delta_fuse",
+];
+
+/// Reference names Rust cannot spell as fields, `(reference, crate)`.
+pub const OBJECT_KEY_NAMES: &[(&str, &str)] = &[
+    ("SA_modules.", "sa_modules."),
+    ("FP_modules.", "fp_modules."),
+];
+
+/// The `(regex, replacement)` renames that turn reference keys of the object branch into this
+/// crate's parameter paths (for [`crate::checkpoint::import_checkpoint`]).
+pub fn object_renames() -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    for name in INLINE_SEQUENTIALS {
+        out.push((
+            format!(r"(^|\.){name}\.(\d+)\."),
+            format!("${{1}}{name}_${{2}}."),
+        ));
+    }
+    for name in STRUCT_SEQUENTIALS {
+        out.push((
+            format!(r"(^|\.){name}\.(\d+)\."),
+            format!("${{1}}{name}.l_${{2}}."),
+        ));
+    }
+    for (reference, ours) in OBJECT_KEY_NAMES {
+        out.push((
+            format!(r"(^|\.){}", reference.replace('.', r"\.")),
+            format!("${{1}}{ours}"),
+        ));
+    }
+    out
+}
+
+/// The inverse renames (crate path → reference key), for export.
+pub fn object_renames_to_reference() -> Vec<(String, String)> {
+    let mut out = Vec::new();
+    // Longer names first, so `fc_delta_1_0.` is not read as `fc_delta` + `_1`.
+    let mut inline: Vec<&str> = INLINE_SEQUENTIALS.to_vec();
+    inline.sort_by_key(|n| std::cmp::Reverse(n.len()));
+    for name in inline {
+        out.push((
+            format!(r"(^|\.){name}_(\d+)\."),
+            format!("${{1}}{name}.${{2}}."),
+        ));
+    }
+    for name in STRUCT_SEQUENTIALS {
+        out.push((
+            format!(r"(^|\.){name}\.l_(\d+)\."),
+            format!("${{1}}{name}.${{2}}."),
+        ));
+    }
+    for (reference, ours) in OBJECT_KEY_NAMES {
+        out.push((
+            format!(r"(^|\.){}", ours.replace('.', r"\.")),
+            format!("${{1}}{reference}"),
+        ));
+    }
+    out
+}
