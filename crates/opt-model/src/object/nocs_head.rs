@@ -245,7 +245,7 @@ mod tests {
     #[test]
     fn bins_cover_the_unit_cube_and_outputs_stay_inside() {
         let c = bin_centres(64);
-        assert!((c[0] + 0.5 + 1.0 / 128.0).abs() < 1e-7);
+        assert!((c[0] + 0.5 - 1.0 / 128.0).abs() < 1e-7);
         assert!((c[63] - (0.5 - 1.0 / 128.0)).abs() < 1e-7);
         let device = Device::flex();
         let head = NocsPredictorConfig::new(8, 6).with_hidden(16).init(&device);
