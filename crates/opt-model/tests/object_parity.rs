@@ -40,12 +40,11 @@ fn load<M: ModuleSnapshot>(module: &mut M, case: &Case) {
     assert!(report.applied > 0, "{}: nothing loaded", case.name);
 }
 
+/// The case's tolerance; the folder README's `1e-5 + 1e-5·|x|` where the case states none.
 fn tol(case: &Case) -> (f32, f32) {
     let t = &case.meta["tolerance"];
-    (
-        t["atol"].as_f64().expect("atol") as f32,
-        t["rtol"].as_f64().expect("rtol") as f32,
-    )
+    let get = |k: &str| t[k].as_f64().unwrap_or(1e-5) as f32;
+    (get("atol"), get("rtol"))
 }
 
 fn check<const D: usize>(case: &Case, key: &str, got: Tensor<D>) {
@@ -294,5 +293,177 @@ fn rel_scale_head_matches_the_reference() {
         );
         check(&case, "out.log_scale", log_scale);
         check(&case, "out.confidence", confidence);
+    }
+}
+
+fn as_usize(v: Vec<i64>) -> Vec<usize> {
+    v.into_iter().map(|x| x as usize).collect()
+}
+
+/// Rows `[b]` of a `[B, N, 3]` host array.
+fn batch_rows(all: &[f32], b: usize, n: usize) -> &[f32] {
+    &all[b * n * 3..(b + 1) * n * 3]
+}
+
+#[test]
+fn pointnet2_ops_match_the_cuda_semantics() {
+    for case in cases_with_prefix("opt-heads", "pointnet2_ops") {
+        let io = &case.io;
+        for group in ["fps", "fps_exhaust", "fps_ties"] {
+            let shape = io.shape(&format!("{group}.xyz"));
+            let (b, n) = (shape[0], shape[1]);
+            let xyz = io.f32(&format!("{group}.xyz"));
+            let m = io.i64(&format!("{group}.npoint"))[0] as usize;
+            let got: Vec<usize> = (0..b)
+                .flat_map(|i| furthest_point_sample(batch_rows(&xyz, i, n), m))
+                .collect();
+            assert_eq!(
+                got,
+                as_usize(io.i64(&format!("{group}.idx"))),
+                "{} {group}",
+                case.name
+            );
+        }
+        let shape = io.shape("fps.xyz");
+        let (b, n) = (shape[0], shape[1]);
+        let xyz = io.f32("fps.xyz");
+        let new_xyz = io.f32("ball_query.new_xyz");
+        let m = io.shape("ball_query.new_xyz")[1];
+        let radius = io.f32("ball_query.radius")[0];
+        let ns = io.i64("ball_query.nsample")[0] as usize;
+        let got: Vec<usize> = (0..b)
+            .flat_map(|i| {
+                ball_query(
+                    radius,
+                    ns,
+                    batch_rows(&xyz, i, n),
+                    batch_rows(&new_xyz, i, m),
+                )
+            })
+            .collect();
+        assert_eq!(
+            got,
+            as_usize(io.i64("ball_query.idx")),
+            "{} ball_query",
+            case.name
+        );
+
+        let unknown = io.f32("three_nn.unknown");
+        let nu = io.shape("three_nn.unknown")[1];
+        let (mut d2, mut idx, mut w) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..b {
+            let (d, id) = three_nn(batch_rows(&unknown, i, nu), batch_rows(&new_xyz, i, m));
+            w.extend(interpolation_weights(&d));
+            d2.extend(d);
+            idx.extend(id);
+        }
+        assert_eq!(
+            idx,
+            as_usize(io.i64("three_nn.idx")),
+            "{} three_nn",
+            case.name
+        );
+        let (atol, rtol) = tol(&case);
+        assert_close(
+            &format!("{} three_nn.dist2", case.name),
+            &d2,
+            &io.f32("three_nn.dist2"),
+            atol,
+            rtol,
+        );
+        assert_close(
+            &format!("{} three_nn.weight", case.name),
+            &w,
+            &io.f32("three_nn.weight"),
+            atol,
+            rtol,
+        );
+
+        // The gathers: group_points and three_interpolate on the stored indices and weights.
+        let device = Device::flex();
+        let fps_xyz: Tensor<3> = io.tensor("fps.xyz", &device);
+        let fps_idx = io.int_tensor::<2>("fps.idx", &device);
+        let [bf, mf] = fps_idx.dims();
+        let picked = gather_points(fps_xyz, fps_idx.reshape([bf, mf, 1]))
+            .reshape([bf, mf, 3])
+            .swap_dims(1, 2);
+        check(&case, "gather.out", picked);
+        let feats: Tensor<3> = io.tensor("group.features", &device); // [B, C, N]
+        let ball = io.int_tensor::<3>("ball_query.idx", &device);
+        let grouped = gather_points(feats.swap_dims(1, 2), ball).permute([0, 3, 1, 2]);
+        check(&case, "group.out", grouped);
+        let known: Tensor<3> = io.tensor("three_interpolate.features", &device); // [B, C, m]
+        let nn = io.int_tensor::<3>("three_nn.idx", &device);
+        let weight: Tensor<3> = io.tensor("three_nn.weight", &device);
+        let g = gather_points(known.swap_dims(1, 2), nn); // [B, n, 3, C]
+        let [bb, nn_, _, cc] = g.dims();
+        let f = g * weight.unsqueeze_dim::<4>(3).expand([bb, nn_, 3, cc]);
+        let interp = (f.clone().narrow(2, 0, 1) + f.clone().narrow(2, 1, 1) + f.narrow(2, 2, 1))
+            .reshape([bb, nn_, cc])
+            .swap_dims(1, 2);
+        check(&case, "three_interpolate.out", interp);
+    }
+}
+
+#[test]
+fn pointnet2_msg_matches_the_reference() {
+    for case in cases_with_prefix("opt-heads", "pointnet2_msg") {
+        let c = &case.meta["constructor"];
+        let radii: Vec<Vec<f64>> = c["radii_list"]
+            .as_array()
+            .expect("radii_list")
+            .iter()
+            .map(|l| {
+                l.as_array()
+                    .expect("radii")
+                    .iter()
+                    .map(|r| r.as_f64().expect("radius"))
+                    .collect()
+            })
+            .collect();
+        let lists = |key: &str| -> Vec<Vec<usize>> {
+            c[key]
+                .as_array()
+                .unwrap_or_else(|| panic!("{key}"))
+                .iter()
+                .map(|l| {
+                    l.as_array()
+                        .expect("list")
+                        .iter()
+                        .map(|v| v.as_u64().expect("int") as usize)
+                        .collect()
+                })
+                .collect()
+        };
+        let device = Device::flex();
+        let mut net = PointNet2MsgConfig::new(radii, usize_of(c, "dim_in"))
+            .with_npoints(usizes(c, "npoints"))
+            .with_nsamples(usizes(c, "nsamples"))
+            .with_sa_mlps(lists("sa_mlps"))
+            .with_fp_mlps(lists("fp_mlps"))
+            .init(&device);
+        load(&mut net, &case);
+        let pc: Tensor<3> = case.io.tensor("in.pointcloud", &device);
+        let [_, _, ch] = pc.dims();
+        let xyz = pc.clone().narrow(2, 0, 3);
+        let feats = pc.narrow(2, 3, ch - 3).swap_dims(1, 2);
+        let (out, sel) = net.forward_with_selections(xyz, feats);
+        for (l, fps) in sel.fps.iter().enumerate() {
+            assert_eq!(
+                fps,
+                &as_usize(case.io.i64(&format!("debug.sa{l}.fps_idx"))),
+                "{} sa{l} fps",
+                case.name
+            );
+            for (s, ball) in sel.balls[l].iter().enumerate() {
+                let key = format!("debug.sa{l}.scale{s}.ball_idx");
+                assert_eq!(ball, &as_usize(case.io.i64(&key)), "{} {key}", case.name);
+            }
+        }
+        for (l, nn) in sel.three_nn.iter().enumerate() {
+            let key = format!("debug.fp{l}.three_nn_idx");
+            assert_eq!(nn, &as_usize(case.io.i64(&key)), "{} {key}", case.name);
+        }
+        check(&case, "out.features", out);
     }
 }

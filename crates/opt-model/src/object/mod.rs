@@ -8,6 +8,7 @@ mod keypoint_detector;
 mod mha;
 mod nocs_head;
 mod object_embedding;
+mod pointnet2;
 mod pose_head;
 mod reconstructor;
 mod rel_scale_head;
@@ -23,6 +24,11 @@ pub use nocs_head::{
 };
 pub use object_embedding::{
     ObjectEmbeddingHead, ObjectEmbeddingHeadConfig, l2_normalize, pool_over_views,
+};
+pub use pointnet2::{
+    ConvBnRelu, FeaturePropagation, PointNet2Msg, PointNet2MsgConfig, PointNet2Selections,
+    SetAbstractionMsg, SharedMlp, ball_query, furthest_point_sample, interpolation_weights,
+    three_nn,
 };
 pub use pose_head::{ObjectPose, PoseHead, PoseHeadConfig};
 pub use reconstructor::{Reconstructor, ReconstructorConfig};
@@ -80,6 +86,18 @@ pub const OBJECT_KEY_NAMES: &[(&str, &str)] = &[
 /// crate's parameter paths (for [`crate::checkpoint::import_checkpoint`]).
 pub fn object_renames() -> Vec<(String, String)> {
     let mut out = Vec::new();
+    // PointNet++ shared MLPs: `mlp.{3k}` is the k-th convolution, `mlp.{3k+1}` its BatchNorm.
+    for k in 0..SHARED_MLP_MAX_LAYERS {
+        for (offset, part) in [(0, "conv"), (1, "bn")] {
+            out.push((
+                format!(
+                    r"((?:SA_modules\.\d+\.mlps\.\d+|FP_modules\.\d+\.mlp)\.)mlp\.{}\.",
+                    3 * k + offset
+                ),
+                format!("${{1}}layers.{k}.{part}."),
+            ));
+        }
+    }
     for name in INLINE_SEQUENTIALS {
         out.push((
             format!(r"(^|\.){name}\.(\d+)\."),
@@ -101,9 +119,20 @@ pub fn object_renames() -> Vec<(String, String)> {
     out
 }
 
+/// Most layers of a PointNet++ shared MLP that the key renames cover.
+pub const SHARED_MLP_MAX_LAYERS: usize = 8;
+
 /// The inverse renames (crate path → reference key), for export.
 pub fn object_renames_to_reference() -> Vec<(String, String)> {
     let mut out = Vec::new();
+    for k in 0..SHARED_MLP_MAX_LAYERS {
+        for (offset, part) in [(0, "conv"), (1, "bn")] {
+            out.push((
+                format!(r"\.layers\.{k}\.{part}\."),
+                format!(".mlp.{}.", 3 * k + offset),
+            ));
+        }
+    }
     // Longer names first, so `fc_delta_1_0.` is not read as `fc_delta` + `_1`.
     let mut inline: Vec<&str> = INLINE_SEQUENTIALS.to_vec();
     inline.sort_by_key(|n| std::cmp::Reverse(n.len()));
