@@ -3,6 +3,7 @@
 //! attention, the object embedding, NOCS, pose/size, reconstruction and scale heads — with the
 //! reference PyTorch parameter names (`opt/models/vggt.py`, `opt/heads/*`).
 
+mod absolute_scale_head;
 mod cross_frame_attention;
 mod keypoint_detector;
 mod mha;
@@ -12,8 +13,12 @@ mod pointnet2;
 mod pose_head;
 mod reconstructor;
 mod rel_scale_head;
+mod sampling;
 mod visual_geo_fusion;
 
+pub use absolute_scale_head::{
+    AbsoluteScaleHead, AbsoluteScaleHeadConfig, PointMlp, scale_from_absolute,
+};
 pub use cross_frame_attention::{
     CrossFrameAttention, CrossFrameAttentionConfig, EncoderLayer, frame_encoding,
 };
@@ -30,9 +35,10 @@ pub use pointnet2::{
     SetAbstractionMsg, SharedMlp, ball_query, furthest_point_sample, interpolation_weights,
     three_nn,
 };
-pub use pose_head::{ObjectPose, PoseHead, PoseHeadConfig};
+pub use pose_head::{ConvPair, Estimator, LinearPair, ObjectPose, PoseHead, PoseHeadConfig};
 pub use reconstructor::{Reconstructor, ReconstructorConfig};
 pub use rel_scale_head::{RelScaleHead, RelScaleHeadConfig};
+pub use sampling::{gather_pixels, sample_indices, sample_mask_pixels};
 pub use visual_geo_fusion::{
     VisualGeoFusion, VisualGeoFusionBlock, VisualGeoFusionConfig, gather_points, knn_indices,
 };
@@ -74,6 +80,8 @@ pub const STRUCT_SEQUENTIALS: &[&str] = &[
     "meta_proj",
     "anchor_fuse",
     "delta_fuse",
+    "t_mlp",
+    "s_mlp",
 ];
 
 /// Reference names Rust cannot spell as fields, `(reference, crate)`.

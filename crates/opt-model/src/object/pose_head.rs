@@ -107,7 +107,8 @@ pub struct LinearPair {
 }
 
 impl LinearPair {
-    fn new(i: usize, h: usize, o: usize, device: &Device) -> Self {
+    /// `i → h → o`.
+    pub fn new(i: usize, h: usize, o: usize, device: &Device) -> Self {
         Self {
             l_0: LinearConfig::new(i, h).init(device),
             l_2: LinearConfig::new(h, o).init(device),
