@@ -10,4 +10,5 @@
 pub mod checkpoint;
 pub mod layers;
 pub mod object;
+pub mod opt_pose;
 pub mod vggt;

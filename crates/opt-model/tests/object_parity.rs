@@ -467,3 +467,114 @@ fn pointnet2_msg_matches_the_reference() {
         check(&case, "out.features", out);
     }
 }
+
+/// The whole model, sized from the fixtures' constructors, takes every fixture weight file
+/// through `OptPose::load_reference` under the full-model key names: each file's tensors all
+/// land (none unexpected), so the reference checkpoint import covers the object branch.
+#[test]
+fn full_model_imports_every_object_branch_weight_file() {
+    use opt_model::opt_pose::OptPoseConfig;
+    let ctor =
+        |name: &str| cases_with_prefix("opt-heads", name).remove(0).meta["constructor"].clone();
+    let kd = ctor("keypoint_detector");
+    let fusion = ctor("visual_geo_fusion");
+    let nocs = ctor("nocs_predictor");
+    let pose = ctor("pose_head");
+    let recon = ctor("reconstructor");
+    let rel = ctor("rel_scale_head");
+    let pn = ctor("pointnet2_msg");
+    let d = usize_of(&kd, "query_dim");
+    let mut config = OptPoseConfig::tiny();
+    config.num_keypoints = usize_of(&kd, "kpt_num");
+    config.feature_dim = d;
+    config.fusion_k = usizes(&fusion, "K_list");
+    config.visual_features = usize_of(&rel, "visual_dim");
+    config.nocs = NocsPredictorConfig::new(d, usize_of(&nocs, "d_obj"))
+        .with_bins(usize_of(&nocs, "bins_num"))
+        .with_hidden(usize_of(&nocs, "hidden"));
+    config.pose = PoseHeadConfig::new(d, usize_of(&pose, "d_obj"))
+        .with_pts_hidden(usize_of(&pose, "pts_hidden"))
+        .with_pts_out(usize_of(&pose, "pts_out"))
+        .with_pose_hidden(usize_of(&pose, "pose_hidden"))
+        .with_pose_local(usize_of(&pose, "pose_local"))
+        .with_pose_global(usize_of(&pose, "pose_global"))
+        .with_film_hidden(usize_of(&pose, "film_hidden"))
+        .with_est_hidden(usizes(&pose, "est_hidden"));
+    config.reconstructor = ReconstructorConfig::new(usize_of(&recon, "ndim"))
+        .with_pts_per_kpt(usize_of(&recon, "pts_per_kpt"))
+        .with_pos_enc_hidden(usizes(&recon, "pos_enc_hidden"))
+        .with_decoder_hidden(usize_of(&recon, "decoder_hidden"));
+    config.relative_scale = Some(
+        RelScaleHeadConfig::new(usize_of(&rel, "z_obj_dim"), usize_of(&rel, "visual_dim"))
+            .with_meta_dim(usize_of(&rel, "meta_dim"))
+            .with_hidden_dim(usize_of(&rel, "hidden_dim")),
+    );
+    let lists = |key: &str| -> Vec<Vec<usize>> {
+        pn[key]
+            .as_array()
+            .expect("list")
+            .iter()
+            .map(|l| {
+                l.as_array()
+                    .expect("list")
+                    .iter()
+                    .map(|v| v.as_u64().expect("int") as usize)
+                    .collect()
+            })
+            .collect()
+    };
+    let radii: Vec<Vec<f64>> = pn["radii_list"]
+        .as_array()
+        .expect("radii")
+        .iter()
+        .map(|l| {
+            l.as_array()
+                .expect("radii")
+                .iter()
+                .map(|r| r.as_f64().expect("radius"))
+                .collect()
+        })
+        .collect();
+    let pointnet = PointNet2MsgConfig::new(radii, usize_of(&pn, "dim_in"))
+        .with_npoints(usizes(&pn, "npoints"))
+        .with_nsamples(usizes(&pn, "nsamples"))
+        .with_sa_mlps(lists("sa_mlps"))
+        .with_fp_mlps(lists("fp_mlps"));
+    config.absolute_scale = Some(AbsoluteScaleHeadConfig::new(
+        d,
+        usize_of(&pn, "dim_in") - 3,
+        pointnet,
+    ));
+    config.validate().expect("fixture-sized config");
+    let device = Device::flex();
+    let mut model = config.init(&device);
+    for name in [
+        "keypoint_detector",
+        "visual_geo_fusion",
+        "cross_frame_attn",
+        "obj_encoder",
+        "nocs_predictor",
+        "pose_head",
+        "reconstructor",
+        "rel_scale_head",
+        "pointnet2_msg",
+    ] {
+        let case = cases_with_prefix("opt-heads", name).remove(0);
+        let path = folder("opt-heads").join(format!("{}.weights.safetensors", case.name));
+        let report = model
+            .load_reference(&path, LoadMode::Lenient)
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let expected = case.meta["weights"]
+            .as_object()
+            .expect("weights")
+            .keys()
+            .filter(|k| !k.ends_with("num_batches_tracked"))
+            .count();
+        assert!(
+            report.unexpected.is_empty(),
+            "{name}: unexpected {:?}",
+            report.unexpected
+        );
+        assert_eq!(report.applied, expected, "{name}: tensors applied");
+    }
+}

@@ -1,0 +1,230 @@
+//! The whole OPT-Pose model at a tiny size: shapes of every output in single- and multi-view,
+//! RGB and RGB-D modes; gradients reach every trainable parameter and none of a frozen module's;
+//! the keypoint pose augmentation leaves evaluation untouched; relative poses come out of the
+//! two-step Umeyama.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::{Device, Distribution, Gradients, Tensor};
+use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput};
+
+const H: usize = 56;
+const W: usize = 56;
+const K: usize = 32;
+
+fn batch(b: usize, s: usize, device: &Device, rgbd: bool) -> OptPoseInput {
+    let images = Tensor::<5>::random([b, s, 3, H, W], Distribution::Uniform(0.0, 1.0), device);
+    // A centred square object mask.
+    let mut mask = vec![0f32; b * s * H * W];
+    for f in 0..b * s {
+        for r in 14..42 {
+            for c in 14..42 {
+                mask[f * H * W + r * W + c] = 1.0;
+            }
+        }
+    }
+    let masks = Tensor::<4>::from_data(burn::tensor::TensorData::new(mask, [b, s, H, W]), device);
+    let mut input = OptPoseInput::new(images);
+    input.masks = Some(masks);
+    input.num_points = K;
+    if rgbd {
+        input.sensor_depth = Some(Tensor::random(
+            [b, s, H, W],
+            Distribution::Uniform(0.6, 0.9),
+            device,
+        ));
+    }
+    input
+}
+
+/// A scalar touching every output, so every used parameter gets a gradient.
+fn everything(out: &OptPoseOutput) -> Tensor<1> {
+    let mut total = out.nocs.clone().mean()
+        + out.pose.rotation.clone().mean()
+        + out.pose.translation.clone().mean()
+        + out.pose.size.clone().mean()
+        + out.recon_model.clone().mean()
+        + out.z_obj.clone().mean()
+        + out.depth.clone().mean()
+        + out.depth_conf.clone().mean()
+        + out.world_points.clone().mean()
+        + out.world_points_conf.clone().mean()
+        + out.pose_enc.last().unwrap().clone().mean();
+    for t in [&out.abs_translation, &out.abs_size].into_iter().flatten() {
+        total = total + t.clone().mean();
+    }
+    for t in [&out.log_scale_rgb, &out.scale_confidence]
+        .into_iter()
+        .flatten()
+    {
+        total = total + t.clone().mean();
+    }
+    total
+}
+
+/// Every float parameter's path and whether it is trainable and received a non-zero gradient.
+struct GradSurvey<'a> {
+    grads: &'a Gradients,
+    path: Vec<String>,
+    seen: Vec<(String, bool, bool)>,
+}
+
+impl ModuleVisitor for GradSurvey<'_> {
+    fn enter_module(&mut self, name: &str, _container: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let tensor = param.val();
+        let trainable = tensor.is_require_grad();
+        let nonzero = tensor
+            .grad(self.grads)
+            .map(|g| g.abs().sum().into_scalar::<f32>() > 0.0)
+            .unwrap_or(false);
+        self.seen.push((self.path.join("."), trainable, nonzero));
+    }
+}
+
+#[test]
+fn tiny_model_outputs_have_the_documented_shapes() {
+    let device = Device::flex();
+    let config = OptPoseConfig::tiny();
+    let model = config.init(&device);
+    let m = model.num_keypoints();
+    for (s, rgbd) in [(1, false), (2, true), (3, false)] {
+        let out = model.forward(batch(1, s, &device, rgbd), ForwardMode::Eval { seed: 1 });
+        assert_eq!(out.depth.dims(), [1, s, H, W, 1]);
+        assert_eq!(out.world_points.dims(), [1, s, H, W, 3]);
+        assert_eq!(out.choose.dims(), [1, s, K]);
+        assert_eq!(out.heat_map.dims(), [1, s, m, K]);
+        assert_eq!(out.keypoints.dims(), [1, s, m, 3]);
+        assert_eq!(out.nocs.dims(), [1, s, m, 3]);
+        assert_eq!(out.z_obj.dims(), [1, s, config.feature_dim]);
+        assert_eq!(out.pose.rotation.dims(), [1, s, 3, 3]);
+        assert_eq!(
+            out.recon_model.dims(),
+            [1, s, 3, m * config.reconstructor.pts_per_kpt]
+        );
+        assert_eq!(
+            out.abs_translation.is_some(),
+            rgbd,
+            "absolute scale only with depth"
+        );
+        assert_eq!(out.derived_scale.is_some(), rgbd);
+        assert!(out.log_scale_rgb.is_some());
+        let nocs = out.nocs.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert!(nocs.iter().all(|v| v.is_finite() && v.abs() <= 0.5));
+        // Every sampled pixel lies in the mask.
+        let choose = out
+            .choose
+            .clone()
+            .into_data()
+            .convert::<i64>()
+            .try_into_vec::<i64>()
+            .unwrap();
+        assert!(choose.iter().all(|i| {
+            let (r, c) = ((*i as usize) / W, (*i as usize) % W);
+            (14..42).contains(&r) && (14..42).contains(&c)
+        }));
+        let poses = out.absolute_poses(out.metric_scale().as_deref());
+        assert_eq!(poses[0].len(), s);
+        if s > 1 {
+            let rel = out.relative_poses();
+            assert_eq!(rel[0].len(), s - 1);
+        }
+    }
+}
+
+#[test]
+fn multi_view_pools_one_pose_and_single_view_does_not() {
+    let device = Device::flex();
+    let mut config = OptPoseConfig::tiny();
+    let input = batch(1, 2, &device, false);
+    let mv = config
+        .init(&device)
+        .forward(input.clone(), ForwardMode::Eval { seed: 2 });
+    let t = mv.pose.translation.into_data().try_to_vec::<f32>().unwrap();
+    assert_eq!(&t[0..3], &t[3..6], "one pose repeated over the views");
+    config.pose.multi_view_aggregation = false;
+    config.cross_frame_z_obj = false;
+    let sv = config
+        .init(&device)
+        .forward(input, ForwardMode::Eval { seed: 2 });
+    let r = sv.pose.r6.dims();
+    assert_eq!(r, [2, 6], "one pose per frame");
+}
+
+#[test]
+fn gradients_reach_every_trainable_parameter_and_no_frozen_one() {
+    let device = Device::flex().autodiff();
+    let mut model: OptPose = OptPoseConfig::tiny().init(&device);
+    // The FiLM projections and the rotation output start at zero weight (identity / identity
+    // rotation, as the reference), which blocks the gradient of the layers before them at step
+    // 0; give them random weights so that every path carries a gradient.
+    let randomise = |l: &Linear| {
+        let [i, o] = l.weight.dims();
+        LinearConfig::new(i, o).init(&device)
+    };
+    model.pose_head.film_kpt.l_2 = randomise(&model.pose_head.film_kpt.l_2);
+    model.pose_head.film_global.l_2 = randomise(&model.pose_head.film_global.l_2);
+    model.pose_head.rotation_estimator.l_4 = randomise(&model.pose_head.rotation_estimator.l_4);
+    let model = model
+        .freeze(&["aggregator", "depth_head"])
+        .expect("known modules");
+    assert!(model.clone().freeze(&["nope"]).is_err());
+    let out = model.forward(batch(1, 2, &device, true), ForwardMode::Train { seed: 3 });
+    let loss = everything(&out);
+    assert!(loss.clone().into_scalar::<f32>().is_finite());
+    let grads = loss.backward();
+    let mut survey = GradSurvey {
+        grads: &grads,
+        path: Vec::new(),
+        seen: Vec::new(),
+    };
+    model.visit(&mut survey);
+    let mut missing = Vec::new();
+    for (path, trainable, nonzero) in &survey.seen {
+        let frozen = path.starts_with("aggregator") || path.starts_with("depth_head");
+        if frozen {
+            assert!(
+                !trainable && !nonzero,
+                "frozen parameter {path} is trainable or got a gradient"
+            );
+        } else if *trainable && !nonzero {
+            missing.push(path.clone());
+        }
+    }
+    assert!(
+        missing.is_empty(),
+        "trainable parameters without gradient: {missing:?}"
+    );
+    assert!(survey.seen.len() > 100);
+}
+
+#[test]
+fn augmentation_only_in_training_and_eval_is_deterministic() {
+    let device = Device::flex();
+    let model = OptPoseConfig::tiny().init(&device);
+    let input = batch(1, 2, &device, false);
+    let a = model.forward(input.clone(), ForwardMode::Eval { seed: 5 });
+    let b = model.forward(input.clone(), ForwardMode::Eval { seed: 5 });
+    let d = (a.pose.translation.clone() - b.pose.translation.clone())
+        .abs()
+        .max()
+        .into_scalar::<f32>();
+    assert_eq!(d, 0.0);
+    // Training with augmentation changes the pose head's input; the undone pose stays close to
+    // the un-augmented one only approximately, but its rotation is still a rotation.
+    let t = model.forward(input, ForwardMode::Train { seed: 5 });
+    let r = t.pose.rotation.clone().narrow(1, 0, 1).reshape([3, 3]);
+    let rtr = r.clone().transpose().matmul(r);
+    let err = (rtr - Tensor::<2>::eye(3, &device))
+        .abs()
+        .max()
+        .into_scalar::<f32>();
+    assert!(err < 1e-4, "{err}");
+}
