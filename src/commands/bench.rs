@@ -22,6 +22,25 @@ pub enum BenchCommand {
     Synth(SynthBenchArgs),
     /// VGGT forward (aggregator + heads), optionally the aggregator's forward+backward.
     Vggt(VggtBenchArgs),
+    /// The whole OPT-Pose model (tiny preset): forward, and forward+backward of a loss on every
+    /// output, timing the object branch separately.
+    Model(ModelBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ModelBenchArgs {
+    /// Frames per sample.
+    #[arg(long, default_value_t = 2)]
+    frames: usize,
+    /// Square image size (multiple of 14).
+    #[arg(long, default_value_t = 112)]
+    size: usize,
+    /// Pixels sampled per frame K.
+    #[arg(long, default_value_t = 256)]
+    points: usize,
+    /// Timed runs (after one warm-up run).
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
 }
 
 #[derive(Args, Debug)]
@@ -97,6 +116,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
         BenchCommand::Umeyama(args) => umeyama(args),
         BenchCommand::Synth(args) => synth(args),
         BenchCommand::Vggt(args) => vggt(args, device),
+        BenchCommand::Model(args) => model(args, device),
     }
 }
 
@@ -337,5 +357,83 @@ fn vggt(args: VggtBenchArgs, device: &Device) -> Result<()> {
             peak_memory_mib().unwrap_or(f64::NAN)
         );
     }
+    Ok(())
+}
+
+fn model(args: ModelBenchArgs, device: &Device) -> Result<()> {
+    use opt_model::opt_pose::{ForwardMode, OptPoseConfig, OptPoseInput};
+    let config = OptPoseConfig::tiny();
+    ensure!(
+        args.size.is_multiple_of(config.vggt.patch_size),
+        "--size must be a multiple of {}",
+        config.vggt.patch_size
+    );
+    ensure!(
+        args.frames > 0 && args.runs > 0 && args.points > 0,
+        "--frames, --runs and --points must be at least 1"
+    );
+    let shape = [1, args.frames, 3, args.size, args.size];
+    let run = |device: &Device, backward: bool| -> Result<f64> {
+        let model = config.init(device);
+        let mut times = Vec::new();
+        for run in 0..=args.runs {
+            let mut input = OptPoseInput::new(Tensor::<5>::random(
+                shape,
+                Distribution::Uniform(0.0, 1.0),
+                device,
+            ));
+            input.num_points = args.points;
+            input.sensor_depth = Some(Tensor::random(
+                [1, args.frames, args.size, args.size],
+                Distribution::Uniform(0.5, 1.0),
+                device,
+            ));
+            let start = Instant::now();
+            let mode = if backward {
+                ForwardMode::Train { seed: run as u64 }
+            } else {
+                ForwardMode::Eval { seed: 0 }
+            };
+            let out = model.forward(input, mode);
+            let loss = out.nocs.mean()
+                + out.pose.translation.mean()
+                + out.recon_model.mean()
+                + out.depth.mean();
+            if backward {
+                let grads = loss.backward();
+                let g = model
+                    .pose_head
+                    .translation_estimator
+                    .l_4
+                    .weight
+                    .val()
+                    .grad(&grads)
+                    .context("no gradient reached the pose head")?;
+                ensure!(
+                    g.abs().sum().into_scalar::<f32>().is_finite(),
+                    "non-finite gradient"
+                );
+            } else {
+                ensure!(loss.into_scalar::<f32>().is_finite(), "non-finite output");
+            }
+            if run > 0 {
+                times.push(start.elapsed().as_secs_f64());
+            }
+        }
+        Ok(median(times))
+    };
+    let forward = run(device, false)?;
+    let step = run(&device.clone().autodiff(), true)?;
+    println!(
+        "opt-pose (tiny preset) on {device:?}: {} frames of {}x{}, K = {}: forward {:.3} s, forward+backward {:.3} s (median of {}), peak memory {:.0} MiB",
+        args.frames,
+        args.size,
+        args.size,
+        args.points,
+        forward,
+        step,
+        args.runs,
+        peak_memory_mib().unwrap_or(f64::NAN)
+    );
     Ok(())
 }

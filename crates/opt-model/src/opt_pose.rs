@@ -34,7 +34,7 @@ use serde::{Deserialize, Serialize};
 use crate::checkpoint::{CheckpointError, LoadMode, LoadReport, import_checkpoint};
 use crate::object::{
     AbsoluteScaleHead, AbsoluteScaleHeadConfig, CrossFrameAttention, CrossFrameAttentionConfig,
-    KeypointDetector, KeypointDetectorConfig, NocsPredictor, NocsPredictorConfig,
+    GeometricEncoder, KeypointDetector, KeypointDetectorConfig, NocsPredictor, NocsPredictorConfig,
     ObjectEmbeddingHead, ObjectEmbeddingHeadConfig, ObjectPose, PointNet2Msg, PointNet2MsgConfig,
     PoseHead, PoseHeadConfig, Reconstructor, ReconstructorConfig, RelScaleHead, RelScaleHeadConfig,
     VisualGeoFusion, VisualGeoFusionConfig, gather_pixels, object_renames, pool_over_views,
@@ -679,7 +679,7 @@ impl OptPose {
         .swap_dims(1, 2);
         let pts_local = self
             .pts_projector
-            .forward(self.geometric_encoder.forward(pts_flat.clone(), geo_in));
+            .forward(self.geometric_encoder.encode(pts_flat.clone(), geo_in));
 
         // 4. Keypoints → NOCS → pose.
         let kp = self

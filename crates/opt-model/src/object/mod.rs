@@ -31,9 +31,9 @@ pub use object_embedding::{
     ObjectEmbeddingHead, ObjectEmbeddingHeadConfig, l2_normalize, pool_over_views,
 };
 pub use pointnet2::{
-    ConvBnRelu, FeaturePropagation, PointNet2Msg, PointNet2MsgConfig, PointNet2Selections,
-    SetAbstractionMsg, SharedMlp, ball_query, furthest_point_sample, interpolation_weights,
-    three_nn,
+    ConvBnRelu, FeaturePropagation, GeometricEncoder, PointNet2Msg, PointNet2MsgConfig,
+    PointNet2Selections, SetAbstractionMsg, SharedMlp, ball_query, furthest_point_sample,
+    interpolation_weights, three_nn,
 };
 pub use pose_head::{ConvPair, Estimator, LinearPair, ObjectPose, PoseHead, PoseHeadConfig};
 pub use reconstructor::{Reconstructor, ReconstructorConfig};

@@ -327,6 +327,31 @@ fn host(t: &Tensor<3>) -> Vec<f32> {
         .expect("float values")
 }
 
+/// A geometric point encoder of the object branch: per-point features from positions and
+/// per-point attributes. PointNet++ MSG implements it here; the paper's Sonata would be a
+/// second implementation behind the same interface.
+pub trait GeometricEncoder {
+    /// Channels of the per-point output.
+    fn out_channels(&self) -> usize;
+
+    /// `xyz` `[B, N, 3]` and `features` `[B, C_in, N]` → `[B, out_channels, N]`.
+    fn encode(&self, xyz: Tensor<3>, features: Tensor<3>) -> Tensor<3>;
+}
+
+impl GeometricEncoder for PointNet2Msg {
+    fn out_channels(&self) -> usize {
+        self.fp_modules
+            .first()
+            .and_then(|fp| fp.mlp.layers.last())
+            .map(|l| l.bn.gamma.dims()[0])
+            .unwrap_or(0)
+    }
+
+    fn encode(&self, xyz: Tensor<3>, features: Tensor<3>) -> Tensor<3> {
+        self.forward(xyz, features)
+    }
+}
+
 /// The discrete selections of one forward pass (for inspection and the parity test).
 #[derive(Debug, Clone, Default)]
 pub struct PointNet2Selections {
