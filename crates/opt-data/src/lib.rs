@@ -6,6 +6,7 @@
 //! synthetic generator are added by their issues.
 
 pub mod categories;
+pub mod pickle;
 pub mod synth;
 pub mod vggt_input;
 
