@@ -6,8 +6,11 @@
 //! synthetic generator are added by their issues.
 
 pub mod categories;
+pub mod formats;
 pub mod pickle;
+pub mod record;
 pub mod synth;
 pub mod vggt_input;
 
 pub use categories::{Category, CategoryTable, HOUSECAT6D, NOCS, Symmetry};
+pub use record::{FrameRecord, ObjectRecord};

@@ -1,0 +1,10 @@
+//! Readers of the real dataset formats (DESIGN.md §7), each producing
+//! [`crate::record::FrameRecord`]s and failing with a [`DataError`] that names the file.
+
+mod error;
+mod image_io;
+pub mod nocs;
+
+pub use error::DataError;
+pub use image_io::{read_gray16, read_mask8, read_rgb8};
+pub use nocs::{NocsDataset, NocsFrameId, NocsSource};

@@ -1,0 +1,645 @@
+//! NOCS CAMERA25 / REAL275 (and the synthetic scenes written in the REAL layout), read as the
+//! reference loaders do (NOCS `dataset.py`, SPD `annotate_*`, DPDN/AG-Pose readers):
+//!
+//! - `XXXX_color.png` RGB; `XXXX_depth.png` uint16 mm (REAL) or the 3-channel CAMERA encoding
+//!   (`G·256 + R`), `XXXX_composed.png` (CAMERA composed depth) preferred when present;
+//! - `XXXX_mask.png` instance ids, 255 = background (the file's red channel for colour files);
+//! - `XXXX_coord.png` NOCS: `x = R/255 − ½`, `y = G/255 − ½`, `z = ½ − B/255`;
+//! - `XXXX_meta.txt` `inst_id class_id model` (REAL/synthetic) or `inst_id class_id synset
+//!   model_id` (CAMERA); class 0 = distractor (skipped);
+//! - ground truth from the SPD `XXXX_label.pkl`, else the synthetic `XXXX_gt.json`, else the
+//!   NOCS results pickle `gts/<split>/results_<…>.pkl`.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix3, Vector3};
+use opt_geometry::Intrinsics;
+
+use super::error::{DataError, inconsistent, io, parse};
+use super::image_io::{read_mask8, read_rgb8};
+use crate::categories::NOCS;
+use crate::pickle::{ArrayData, PickleValue, read_pickle};
+use crate::record::{FrameRecord, ObjectRecord};
+
+/// REAL275 intrinsics (hard-coded in the reference code).
+pub const REAL_INTRINSICS: [f64; 4] = [591.0125, 590.16775, 322.525, 244.11084];
+/// CAMERA25 intrinsics.
+pub const CAMERA_INTRINSICS: [f64; 4] = [577.5, 577.5, 319.5, 239.5];
+
+/// Which NOCS source a folder holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NocsSource {
+    /// REAL275 (`Real/<split>/scene_*`).
+    Real,
+    /// CAMERA25 (`CAMERA/<split>/<5 digits>`).
+    Camera,
+    /// Synthetic scenes of `opt synth` (`<split>/scene_*`, `_gt.json`).
+    Synthetic,
+}
+
+/// One frame of a NOCS dataset.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NocsFrameId {
+    /// Scene folder name.
+    pub scene: String,
+    /// Four-digit frame prefix.
+    pub frame: String,
+}
+
+/// A split of a NOCS-format dataset.
+#[derive(Debug, Clone)]
+pub struct NocsDataset {
+    source: NocsSource,
+    split: String,
+    split_dir: PathBuf,
+    models_dir: PathBuf,
+    gts_dir: PathBuf,
+    frames: Vec<NocsFrameId>,
+}
+
+impl NocsDataset {
+    /// Opens a split under the dataset root (`root/Real/<split>`, `root/CAMERA/<split>` or, for
+    /// synthetic scenes, `root/<split>`) and lists its frames (those with a colour image).
+    pub fn open(root: &Path, source: NocsSource, split: &str) -> Result<Self, DataError> {
+        let split_dir = match source {
+            NocsSource::Real => root.join("Real").join(split),
+            NocsSource::Camera => root.join("CAMERA").join(split),
+            NocsSource::Synthetic => root.join(split),
+        };
+        let (models_dir, gts_dir) = match source {
+            NocsSource::Real => (
+                root.join("obj_models").join(format!("real_{split}")),
+                root.join("gts").join(format!("real_{split}")),
+            ),
+            NocsSource::Camera | NocsSource::Synthetic => (
+                root.join("obj_models").join(split),
+                root.join("gts").join(split),
+            ),
+        };
+        let mut scenes: Vec<PathBuf> = std::fs::read_dir(&split_dir)
+            .map_err(|e| io(&split_dir, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_dir())
+            .collect();
+        scenes.sort();
+        let mut frames = Vec::new();
+        for scene in scenes {
+            let name = scene
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or_default()
+                .to_string();
+            let mut ids: Vec<String> = std::fs::read_dir(&scene)
+                .map_err(|e| io(&scene, e))?
+                .filter_map(|e| e.ok())
+                .filter_map(|e| {
+                    e.file_name()
+                        .to_str()?
+                        .strip_suffix("_color.png")
+                        .map(str::to_string)
+                })
+                .collect();
+            ids.sort();
+            frames.extend(ids.into_iter().map(|frame| NocsFrameId {
+                scene: name.clone(),
+                frame,
+            }));
+        }
+        Ok(Self {
+            source,
+            split: split.to_string(),
+            split_dir,
+            models_dir,
+            gts_dir,
+            frames,
+        })
+    }
+
+    /// The frames, sorted by scene then frame.
+    pub fn frames(&self) -> &[NocsFrameId] {
+        &self.frames
+    }
+
+    fn dataset_name(&self) -> &'static str {
+        match self.source {
+            NocsSource::Real => "nocs_real",
+            NocsSource::Camera => "nocs_camera",
+            NocsSource::Synthetic => "synthetic",
+        }
+    }
+
+    /// Loads one frame.
+    pub fn load(&self, id: &NocsFrameId) -> Result<FrameRecord, DataError> {
+        let base = self.split_dir.join(&id.scene);
+        let file = |suffix: &str| base.join(format!("{}_{suffix}", id.frame));
+        let color_path = file("color.png");
+        let (width, height, rgb) = read_rgb8(&color_path)?;
+        let check = |path: &Path, w: usize, h: usize| {
+            if (w, h) == (width, height) {
+                Ok(())
+            } else {
+                Err(inconsistent(
+                    path,
+                    format!("{w}×{h} does not match the colour image's {width}×{height}"),
+                ))
+            }
+        };
+        let depth = self.read_depth(&base, &id.frame)?;
+        if let Some((path, w, h, _)) = &depth {
+            check(path, *w, *h)?;
+        }
+        let mask_path = file("mask.png");
+        let (mw, mh, mask) = read_mask8(&mask_path)?;
+        check(&mask_path, mw, mh)?;
+        let instances: Vec<u32> = mask
+            .iter()
+            .map(|v| if *v == 255 { 0 } else { *v as u32 })
+            .collect();
+        let coord_path = file("coord.png");
+        let nocs = if coord_path.is_file() {
+            let (cw, ch, c) = read_rgb8(&coord_path)?;
+            check(&coord_path, cw, ch)?;
+            Some(
+                c.chunks(3)
+                    .zip(&instances)
+                    .map(|(p, inst)| {
+                        if *inst == 0 {
+                            [0.0; 3]
+                        } else {
+                            [
+                                p[0] as f32 / 255.0 - 0.5,
+                                p[1] as f32 / 255.0 - 0.5,
+                                0.5 - p[2] as f32 / 255.0,
+                            ]
+                        }
+                    })
+                    .collect(),
+            )
+        } else {
+            None
+        };
+        let meta_path = file("meta.txt");
+        let meta = read_meta(&meta_path, self.source)?;
+        let (objects, intrinsics) = self.ground_truth(&base, id, &meta)?;
+        for o in &objects {
+            if !meta.iter().any(|m| m.instance_id == o.instance_id) {
+                return Err(inconsistent(
+                    &meta_path,
+                    format!("no line for annotated instance {}", o.instance_id),
+                ));
+            }
+        }
+        Ok(FrameRecord {
+            dataset: self.dataset_name().to_string(),
+            scene: id.scene.clone(),
+            frame: id.frame.clone(),
+            color_path,
+            width,
+            height,
+            rgb,
+            depth: depth.map(|(_, _, _, d)| d),
+            instances,
+            nocs,
+            intrinsics,
+            objects,
+        })
+    }
+
+    fn read_depth(
+        &self,
+        base: &Path,
+        frame: &str,
+    ) -> Result<Option<(PathBuf, usize, usize, Vec<f32>)>, DataError> {
+        let composed = base.join(format!("{frame}_composed.png"));
+        let plain = base.join(format!("{frame}_depth.png"));
+        let path = if composed.is_file() { composed } else { plain };
+        if !path.is_file() {
+            return Err(io(&path, "no such file"));
+        }
+        let img = image::ImageReader::open(&path)
+            .map_err(|e| io(&path, e))?
+            .decode()
+            .map_err(|e| DataError::Image {
+                path: path.clone(),
+                message: format!("cannot decode: {e}"),
+            })?;
+        let (w, h) = (img.width() as usize, img.height() as usize);
+        let mm: Vec<u16> = match img {
+            image::DynamicImage::ImageLuma16(g) => g.into_raw(),
+            image::DynamicImage::ImageRgb8(c) => c
+                .pixels()
+                .map(|p| p.0[1] as u16 * 256 + p.0[0] as u16)
+                .collect(),
+            image::DynamicImage::ImageRgba8(c) => c
+                .pixels()
+                .map(|p| p.0[1] as u16 * 256 + p.0[0] as u16)
+                .collect(),
+            other => {
+                return Err(DataError::Image {
+                    path,
+                    message: format!(
+                        "depth must be 16-bit grey or 8-bit 3-channel, found {:?}",
+                        other.color()
+                    ),
+                });
+            }
+        };
+        Ok(Some((
+            path,
+            w,
+            h,
+            mm.iter().map(|v| *v as f32 / 1000.0).collect(),
+        )))
+    }
+
+    fn ground_truth(
+        &self,
+        base: &Path,
+        id: &NocsFrameId,
+        meta: &[MetaLine],
+    ) -> Result<(Vec<ObjectRecord>, Intrinsics), DataError> {
+        let fixed = |k: [f64; 4]| Intrinsics::new(k[0], k[1], k[2], k[3]).expect("valid constants");
+        let default_k = match self.source {
+            NocsSource::Camera => fixed(CAMERA_INTRINSICS),
+            _ => fixed(REAL_INTRINSICS),
+        };
+        let label = base.join(format!("{}_label.pkl", id.frame));
+        if label.is_file() {
+            return Ok((self.from_label(&label, meta)?, default_k));
+        }
+        let gt_json = base.join(format!("{}_gt.json", id.frame));
+        if gt_json.is_file() {
+            return from_gt_json(&gt_json, meta);
+        }
+        let prefix = match self.source {
+            NocsSource::Real => format!("real_{}", self.split),
+            _ => self.split.clone(),
+        };
+        let gts = self
+            .gts_dir
+            .join(format!("results_{prefix}_{}_{}.pkl", id.scene, id.frame));
+        if gts.is_file() {
+            return Ok((from_results(&gts, meta)?, default_k));
+        }
+        Err(io(
+            &label,
+            format!(
+                "no ground truth: neither this label nor {} nor {}",
+                gt_json.display(),
+                gts.display()
+            ),
+        ))
+    }
+
+    fn from_label(&self, path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
+        let dict = read_pickle(path)?;
+        let field = |name: &str| {
+            dict_get(&dict, name)
+                .ok_or_else(|| inconsistent(path, format!("label has no '{name}'")))
+        };
+        let class_ids = ints(field("class_ids")?, path, "class_ids")?;
+        let instance_ids = ints(field("instance_ids")?, path, "instance_ids")?;
+        let n = class_ids.len();
+        let rotations = floats(field("rotations")?, path, "rotations", n * 9)?;
+        let translations = floats(field("translations")?, path, "translations", n * 3)?;
+        let scales = floats(field("scales")?, path, "scales", n)?;
+        let size = floats(field("size")?, path, "size", n * 3)?;
+        let bboxes = dict_get(&dict, "bboxes")
+            .map(|b| ints(b, path, "bboxes"))
+            .transpose()?;
+        let handles = dict_get(&dict, "handle_visibility")
+            .map(|h| ints(h, path, "handle_visibility"))
+            .transpose()?;
+        (0..n)
+            .map(|i| {
+                let inst = instance_ids
+                    .get(i)
+                    .copied()
+                    .ok_or_else(|| inconsistent(path, "fewer instance_ids than class_ids"))?
+                    as u32;
+                let unit = Vector3::new(size[i * 3], size[i * 3 + 1], size[i * 3 + 2]);
+                let model = meta
+                    .iter()
+                    .find(|m| m.instance_id == inst)
+                    .map(|m| m.model.clone())
+                    .unwrap_or_default();
+                Ok(object(
+                    inst,
+                    class_ids[i] as u32,
+                    model,
+                    Matrix3::from_row_slice(&rotations[i * 9..i * 9 + 9]),
+                    Vector3::new(
+                        translations[i * 3],
+                        translations[i * 3 + 1],
+                        translations[i * 3 + 2],
+                    ),
+                    unit * scales[i],
+                    scales[i],
+                    handles
+                        .as_ref()
+                        .is_none_or(|h| h.get(i).is_none_or(|v| *v != 0)),
+                    bboxes.as_ref().map(|b| bbox(&b[i * 4..i * 4 + 4])),
+                ))
+            })
+            .collect()
+    }
+
+    /// Metric extents of a model from `obj_models` (REAL/synthetic: metric `.txt`; CAMERA:
+    /// `bbox.txt` of the unit-diagonal box, returned as unit extents).
+    pub fn model_extent(&self, model: &str) -> Result<Vector3<f64>, DataError> {
+        let path = match self.source {
+            NocsSource::Camera => self.models_dir.join(model).join("bbox.txt"),
+            _ => self.models_dir.join(format!("{model}.txt")),
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| io(&path, e))?;
+        let rows: Vec<Vec<f64>> = text
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .enumerate()
+            .map(|(i, l)| {
+                l.split_whitespace()
+                    .map(|v| {
+                        v.parse::<f64>()
+                            .map_err(|_| parse(&path, i + 1, format!("'{v}' is not a number")))
+                    })
+                    .collect()
+            })
+            .collect::<Result<_, _>>()?;
+        match (self.source, rows.as_slice()) {
+            (NocsSource::Camera, [max, min, ..]) if max.len() == 3 && min.len() == 3 => Ok(
+                Vector3::new(max[0] - min[0], max[1] - min[1], max[2] - min[2]),
+            ),
+            (_, [e, ..]) if e.len() == 3 => Ok(Vector3::new(e[0], e[1], e[2])),
+            _ => Err(parse(&path, 1, "expected three extents")),
+        }
+    }
+}
+
+/// One line of a NOCS meta file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MetaLine {
+    /// Mask value.
+    pub instance_id: u32,
+    /// Class id (0 = distractor).
+    pub class_id: u32,
+    /// Model name (CAMERA: `synset/model_id`).
+    pub model: String,
+}
+
+/// Reads a meta file; a line that does not fit the layout is an error naming it.
+pub fn read_meta(path: &Path, source: NocsSource) -> Result<Vec<MetaLine>, DataError> {
+    let text = std::fs::read_to_string(path).map_err(|e| io(path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let parts: Vec<&str> = line.split_whitespace().collect();
+        if parts.is_empty() {
+            continue;
+        }
+        let expected = if source == NocsSource::Camera { 4 } else { 3 };
+        if parts.len() < expected {
+            return Err(parse(
+                path,
+                i + 1,
+                format!(
+                    "expected {expected} fields, found {}: '{line}'",
+                    parts.len()
+                ),
+            ));
+        }
+        let num = |s: &str, what: &str| {
+            s.parse::<u32>()
+                .map_err(|_| parse(path, i + 1, format!("{what} '{s}' is not an integer")))
+        };
+        let model = if source == NocsSource::Camera {
+            format!("{}/{}", parts[2], parts[3])
+        } else {
+            parts[2].to_string()
+        };
+        out.push(MetaLine {
+            instance_id: num(parts[0], "instance id")?,
+            class_id: num(parts[1], "class id")?,
+            model,
+        });
+    }
+    Ok(out)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn object(
+    instance_id: u32,
+    class_id: u32,
+    model: String,
+    rotation: Matrix3<f64>,
+    translation: Vector3<f64>,
+    size: Vector3<f64>,
+    nocs_scale: f64,
+    handle_visible: bool,
+    bbox: Option<[u32; 4]>,
+) -> ObjectRecord {
+    let category = NOCS.by_id(class_id);
+    ObjectRecord {
+        instance_id,
+        class_id,
+        class_name: category
+            .map(|c| c.name.to_string())
+            .unwrap_or_else(|| format!("class_{class_id}")),
+        instance_key: model,
+        rotation,
+        translation,
+        size,
+        nocs_scale,
+        symmetry: category
+            .map(|c| c.symmetry.codes(handle_visible))
+            .unwrap_or(opt_geometry::SymmetryCodes::NONE),
+        bbox,
+    }
+}
+
+fn bbox(v: &[i64]) -> [u32; 4] {
+    [v[0] as u32, v[1] as u32, v[2] as u32, v[3] as u32]
+}
+
+fn dict_get<'a>(v: &'a PickleValue, key: &str) -> Option<&'a PickleValue> {
+    match v {
+        PickleValue::Dict(pairs) => pairs
+            .iter()
+            .find(|(k, _)| matches!(k, PickleValue::Str(s) if s == key))
+            .map(|(_, v)| v),
+        _ => None,
+    }
+}
+
+fn ints(v: &PickleValue, path: &Path, what: &str) -> Result<Vec<i64>, DataError> {
+    let bad = || inconsistent(path, format!("'{what}' is not a list or array of integers"));
+    match v {
+        PickleValue::Array(a) => match &a.data {
+            ArrayData::Int(x) => Ok(x.clone()),
+            ArrayData::UInt(x) => Ok(x.iter().map(|v| *v as i64).collect()),
+            _ => Err(bad()),
+        },
+        PickleValue::List(items) | PickleValue::Tuple(items) => items
+            .iter()
+            .map(|i| match i {
+                PickleValue::Int(x) => Ok(*x as i64),
+                PickleValue::Scalar(_, ArrayData::Int(x)) if x.len() == 1 => Ok(x[0]),
+                _ => Err(bad()),
+            })
+            .collect(),
+        _ => Err(bad()),
+    }
+}
+
+fn floats(
+    v: &PickleValue,
+    path: &Path,
+    what: &str,
+    expected: usize,
+) -> Result<Vec<f64>, DataError> {
+    let values = match v {
+        PickleValue::Array(a) => a.to_f64(),
+        _ => None,
+    }
+    .ok_or_else(|| inconsistent(path, format!("'{what}' is not a numeric array")))?;
+    if values.len() != expected {
+        return Err(inconsistent(
+            path,
+            format!("'{what}' has {} values, expected {expected}", values.len()),
+        ));
+    }
+    Ok(values)
+}
+
+/// sRT → (R, t, s) with `s = ∛det(sR)`.
+fn split_srt(m: &[f64]) -> (Matrix3<f64>, Vector3<f64>, f64) {
+    let sr = Matrix3::new(m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]);
+    let s = sr.determinant().cbrt();
+    (sr / s, Vector3::new(m[3], m[7], m[11]), s)
+}
+
+fn from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
+    let dict = read_pickle(path)?;
+    let field = |name: &str| {
+        dict_get(&dict, name).ok_or_else(|| inconsistent(path, format!("results have no '{name}'")))
+    };
+    let class_ids = ints(field("gt_class_ids")?, path, "gt_class_ids")?;
+    let n = class_ids.len();
+    let rts = floats(field("gt_RTs")?, path, "gt_RTs", n * 16)?;
+    let scales = floats(field("gt_scales")?, path, "gt_scales", n * 3)?;
+    let bboxes = ints(field("gt_bboxes")?, path, "gt_bboxes")?;
+    let handles = dict_get(&dict, "gt_handle_visibility")
+        .map(|h| ints(h, path, "gt_handle_visibility"))
+        .transpose()?;
+    let annotated: Vec<&MetaLine> = meta.iter().filter(|m| m.class_id != 0).collect();
+    if annotated.len() != n {
+        return Err(inconsistent(
+            path,
+            format!(
+                "{n} objects but the meta file lists {} annotated instances",
+                annotated.len()
+            ),
+        ));
+    }
+    Ok((0..n)
+        .map(|i| {
+            let (r, t, s) = split_srt(&rts[i * 16..i * 16 + 16]);
+            let unit = Vector3::new(scales[i * 3], scales[i * 3 + 1], scales[i * 3 + 2]);
+            object(
+                annotated[i].instance_id,
+                class_ids[i] as u32,
+                annotated[i].model.clone(),
+                r,
+                t,
+                unit * s,
+                s,
+                handles.as_ref().is_none_or(|h| h[i] != 0),
+                bboxes.get(i * 4..i * 4 + 4).map(bbox),
+            )
+        })
+        .collect())
+}
+
+fn from_gt_json(
+    path: &Path,
+    meta: &[MetaLine],
+) -> Result<(Vec<ObjectRecord>, Intrinsics), DataError> {
+    let text = std::fs::read_to_string(path).map_err(|e| io(path, e))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| parse(path, e.line(), e.to_string()))?;
+    let num = |x: &serde_json::Value, what: &str| {
+        x.as_f64()
+            .ok_or_else(|| inconsistent(path, format!("'{what}' is not a number")))
+    };
+    let k = &v["intrinsics"];
+    let intrinsics = Intrinsics::new(
+        num(&k["fx"], "fx")?,
+        num(&k["fy"], "fy")?,
+        num(&k["cx"], "cx")?,
+        num(&k["cy"], "cy")?,
+    )
+    .map_err(|e| inconsistent(path, e.to_string()))?;
+    let vec3 = |x: &serde_json::Value, what: &str| -> Result<Vector3<f64>, DataError> {
+        let a = x
+            .as_array()
+            .filter(|a| a.len() == 3)
+            .ok_or_else(|| inconsistent(path, format!("'{what}' is not 3 numbers")))?;
+        Ok(Vector3::new(
+            num(&a[0], what)?,
+            num(&a[1], what)?,
+            num(&a[2], what)?,
+        ))
+    };
+    let mut objects = Vec::new();
+    for o in v["objects"]
+        .as_array()
+        .ok_or_else(|| inconsistent(path, "no 'objects' list"))?
+    {
+        let class_id = o["class_id"]
+            .as_u64()
+            .ok_or_else(|| inconsistent(path, "object without class_id"))?
+            as u32;
+        if class_id == 0 {
+            continue;
+        }
+        let inst = o["instance_id"]
+            .as_u64()
+            .ok_or_else(|| inconsistent(path, "object without instance_id"))?
+            as u32;
+        let rows = o["rotation"]
+            .as_array()
+            .filter(|r| r.len() == 3)
+            .ok_or_else(|| inconsistent(path, "'rotation' is not 3×3"))?;
+        let mut r = Matrix3::zeros();
+        for (i, row) in rows.iter().enumerate() {
+            let row = vec3(row, "rotation")?;
+            for j in 0..3 {
+                r[(i, j)] = row[j];
+            }
+        }
+        let bbox = o["bbox_y1x1y2x2"].as_array().map(|b| {
+            let g = |i: usize| b.get(i).and_then(|x| x.as_u64()).unwrap_or(0) as u32;
+            [g(0), g(1), g(2), g(3)]
+        });
+        let model = o["model_name"]
+            .as_str()
+            .map(str::to_string)
+            .or_else(|| {
+                meta.iter()
+                    .find(|m| m.instance_id == inst)
+                    .map(|m| m.model.clone())
+            })
+            .unwrap_or_default();
+        let handle = o["handle_visibility"].as_u64().unwrap_or(1) != 0;
+        objects.push(object(
+            inst,
+            class_id,
+            model,
+            r,
+            vec3(&o["translation"], "translation")?,
+            vec3(&o["metric_size"], "metric_size")?,
+            num(&o["scale"], "scale")?,
+            handle,
+            bbox,
+        ));
+    }
+    Ok((objects, intrinsics))
+}
