@@ -205,11 +205,7 @@ impl NocsDataset {
         })
     }
 
-    fn read_depth(
-        &self,
-        base: &Path,
-        frame: &str,
-    ) -> Result<Option<(PathBuf, usize, usize, Vec<f32>)>, DataError> {
+    fn read_depth(&self, base: &Path, frame: &str) -> Result<Option<DepthFile>, DataError> {
         let composed = base.join(format!("{frame}_composed.png"));
         let plain = base.join(format!("{frame}_depth.png"));
         let path = if composed.is_file() { composed } else { plain };
@@ -265,7 +261,7 @@ impl NocsDataset {
         };
         let label = base.join(format!("{}_label.pkl", id.frame));
         if label.is_file() {
-            return Ok((self.from_label(&label, meta)?, default_k));
+            return Ok((Self::objects_from_label(&label, meta)?, default_k));
         }
         let gt_json = base.join(format!("{}_gt.json", id.frame));
         if gt_json.is_file() {
@@ -279,7 +275,7 @@ impl NocsDataset {
             .gts_dir
             .join(format!("results_{prefix}_{}_{}.pkl", id.scene, id.frame));
         if gts.is_file() {
-            return Ok((from_results(&gts, meta)?, default_k));
+            return Ok((objects_from_results(&gts, meta)?, default_k));
         }
         Err(io(
             &label,
@@ -291,7 +287,7 @@ impl NocsDataset {
         ))
     }
 
-    fn from_label(&self, path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
+    fn objects_from_label(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
         let dict = read_pickle(path)?;
         let field = |name: &str| {
             dict_get(&dict, name)
@@ -374,6 +370,9 @@ impl NocsDataset {
         }
     }
 }
+
+/// A decoded depth file: its path, width, height and metres.
+type DepthFile = (PathBuf, usize, usize, Vec<f32>);
 
 /// One line of a NOCS meta file.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -516,7 +515,7 @@ fn split_srt(m: &[f64]) -> (Matrix3<f64>, Vector3<f64>, f64) {
     (sr / s, Vector3::new(m[3], m[7], m[11]), s)
 }
 
-fn from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
+fn objects_from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
     let dict = read_pickle(path)?;
     let field = |name: &str| {
         dict_get(&dict, name).ok_or_else(|| inconsistent(path, format!("results have no '{name}'")))
