@@ -3,151 +3,13 @@
 //! decoded NOCS map and depth give the pose back by Umeyama, the NOCS results pickles give the
 //! same objects as the labels, and corrupted copies fail naming the file.
 
-use std::path::{Path, PathBuf};
+mod common;
 
-use nalgebra::{Matrix3, Vector3};
+use std::path::Path;
+
+use common::{check_frame, datasets, truth};
+use nalgebra::Vector3;
 use opt_data::formats::{DataError, NocsDataset, NocsSource};
-use opt_data::{FrameRecord, ObjectRecord};
-use opt_geometry::{geodesic_angle, umeyama_sim3};
-use serde_json::Value;
-
-fn datasets() -> PathBuf {
-    opt_fixtures::folder("datasets")
-}
-
-fn truth() -> Value {
-    opt_fixtures::json(&datasets().join("ground_truth.json"))
-}
-
-fn mat(v: &Value) -> Matrix3<f64> {
-    let r: Vec<f64> = v
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|row| row.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
-        .collect();
-    Matrix3::from_row_slice(&r)
-}
-
-fn vec3(v: &Value) -> Vector3<f64> {
-    let a: Vec<f64> = v
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
-    Vector3::new(a[0], a[1], a[2])
-}
-
-/// Compares a loaded frame with its `ground_truth.json` entry.
-fn check_frame(name: &str, record: &FrameRecord, dataset: &Value, frame: &Value) {
-    let k = &dataset["intrinsics"];
-    let close = |a: f64, b: f64, tol: f64, what: &str| {
-        assert!((a - b).abs() <= tol, "{name} {what}: {a} vs {b}")
-    };
-    close(record.intrinsics.fx, k["fx"].as_f64().unwrap(), 1e-9, "fx");
-    close(record.intrinsics.fy, k["fy"].as_f64().unwrap(), 1e-9, "fy");
-    close(record.intrinsics.cx, k["cx"].as_f64().unwrap(), 1e-9, "cx");
-    close(record.intrinsics.cy, k["cy"].as_f64().unwrap(), 1e-9, "cy");
-    assert_eq!(
-        record.width as u64,
-        k["width"].as_u64().unwrap(),
-        "{name} width"
-    );
-    assert_eq!(
-        record.height as u64,
-        k["height"].as_u64().unwrap(),
-        "{name} height"
-    );
-    let objects = frame["objects"].as_array().unwrap();
-    assert_eq!(record.objects.len(), objects.len(), "{name}: object count");
-    for want in objects {
-        let id = want["instance_id"].as_u64().unwrap() as u32;
-        let got: &ObjectRecord = record
-            .objects
-            .iter()
-            .find(|o| o.instance_id == id)
-            .unwrap_or_else(|| panic!("{name}: no instance {id}"));
-        let what = |w: &str| format!("instance {id} {w}");
-        assert_eq!(
-            got.class_id as u64,
-            want["class_id"].as_u64().unwrap(),
-            "{name} {}",
-            what("class")
-        );
-        let angle = geodesic_angle(&got.rotation, &mat(&want["R"])).to_degrees();
-        assert!(angle < 1e-3, "{name} {}: {angle}°", what("rotation"));
-        assert!(
-            (got.translation - vec3(&want["t_m"])).norm() < 1e-6,
-            "{name} {}",
-            what("translation")
-        );
-        let extent = vec3(&want["extent_m"]);
-        assert!(
-            (got.size - extent).norm() < 1e-5 * extent.norm().max(1.0),
-            "{name} {}: {:?} vs {extent:?}",
-            what("size"),
-            got.size
-        );
-        close(
-            got.nocs_scale,
-            want["nocs_scale"].as_f64().unwrap(),
-            1e-6,
-            &what("nocs scale"),
-        );
-        let b: Vec<u32> = want["bbox_y1x1y2x2"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|x| x.as_u64().unwrap() as u32)
-            .collect();
-        assert_eq!(
-            got.bbox,
-            Some([b[0], b[1], b[2], b[3]]),
-            "{name} {}",
-            what("bbox")
-        );
-        let visible = record.instances.iter().filter(|v| **v == id).count();
-        assert_eq!(
-            visible as u64,
-            want["pixels_visible"].as_u64().unwrap(),
-            "{name} {}",
-            what("visible pixels")
-        );
-        assert_eq!(
-            record.valid_pixels(id).len() as u64,
-            want["pixels_visible_with_depth"].as_u64().unwrap(),
-            "{name} {}",
-            what("pixels with depth")
-        );
-        if let Some(nocs) = &record.nocs {
-            // Umeyama from the decoded NOCS map to the back-projected depth gives the pose.
-            let depth = record.depth.as_ref().expect("depth");
-            let (src, dst): (Vec<Vector3<f64>>, Vec<Vector3<f64>>) = record
-                .valid_pixels(id)
-                .into_iter()
-                .map(|i| {
-                    let n = nocs[i];
-                    let p = record.intrinsics.unproject(
-                        (i % record.width) as f64,
-                        (i / record.width) as f64,
-                        depth[i] as f64,
-                    );
-                    (Vector3::new(n[0] as f64, n[1] as f64, n[2] as f64), p)
-                })
-                .unzip();
-            let fit = umeyama_sim3(&src, &dst, None).expect("fit");
-            let rot = geodesic_angle(&fit.rotation, &got.rotation).to_degrees();
-            let t = (fit.translation - got.translation).norm() * 1000.0;
-            let s = (fit.scale / got.nocs_scale - 1.0).abs() * 100.0;
-            assert!(
-                rot < 0.5 && t < 2.0 && s < 0.5,
-                "{name} {}: {rot}°, {t} mm, {s} %",
-                what("NOCS Umeyama")
-            );
-        }
-    }
-}
 
 fn check_dataset(key: &str, source: NocsSource, split: &str) {
     let t = truth();
@@ -265,4 +127,68 @@ fn corrupted_files_give_errors_naming_them() {
         std::fs::remove_file(scene.join("0000_mask.png")).unwrap();
     });
     assert!(missing.to_string().contains("0000_mask.png"), "{missing}");
+}
+
+#[test]
+fn synthetic_scenes_round_trip_through_the_nocs_reader() {
+    use opt_data::synth::{SynthConfig, generate_sample, write_nocs_scene};
+    use opt_geometry::{ImageSize, geodesic_angle};
+    let config = SynthConfig {
+        size: ImageSize::new(96, 128),
+        views: 2,
+        ..SynthConfig::default()
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let samples: Vec<_> = (0..2).map(|seed| generate_sample(&config, seed)).collect();
+    for (i, s) in samples.iter().enumerate() {
+        write_nocs_scene(dir.path(), "train", i, s).unwrap();
+    }
+    let ds = NocsDataset::open(dir.path(), NocsSource::Synthetic, "train").unwrap();
+    assert_eq!(ds.frames().len(), 4);
+    for id in ds.frames() {
+        let record = ds.load(id).unwrap_or_else(|e| panic!("{e}"));
+        let scene: usize = id.scene.trim_start_matches("scene_").parse().unwrap();
+        let frame: usize = id.frame.parse().unwrap();
+        let truth = &samples[scene].views[frame];
+        assert_eq!((record.width, record.height), (128, 96));
+        assert!((record.intrinsics.fx - truth.intrinsics.fx).abs() < 1e-9);
+        let annotated: Vec<_> = truth
+            .objects
+            .iter()
+            .filter(|o| o.category_id.is_some())
+            .collect();
+        assert_eq!(record.objects.len(), annotated.len());
+        for want in annotated {
+            let got = record
+                .objects
+                .iter()
+                .find(|o| o.instance_id == want.instance_id as u32)
+                .unwrap();
+            assert_eq!(got.class_id, want.category_id.unwrap());
+            assert!(geodesic_angle(&got.rotation, &want.pose.rotation) < 1e-9);
+            assert!((got.translation - want.pose.translation).norm() < 1e-9);
+            assert!((got.size - want.metric_size()).norm() < 1e-9);
+            assert!((got.nocs_scale - want.pose.scale).abs() < 1e-9);
+            assert_eq!(got.instance_key, want.model_name);
+        }
+        // Depth to the millimetre, masks exactly, NOCS to the 8-bit step.
+        let depth = record.depth.as_ref().unwrap();
+        for (a, b) in depth.iter().zip(&truth.depth) {
+            assert!((a - b).abs() <= 0.0005 + 1e-6, "{a} vs {b}");
+        }
+        for (a, b) in record.instances.iter().zip(&truth.mask) {
+            assert_eq!(*a, if *b == 255 { 0 } else { *b as u32 });
+        }
+        let nocs = record.nocs.as_ref().unwrap();
+        for (i, (a, b)) in nocs.iter().zip(&truth.nocs).enumerate() {
+            if truth.mask[i] != 255 {
+                for c in 0..3 {
+                    assert!(
+                        (a[c] - b[c]).abs() <= 0.5 / 255.0 + 1e-6,
+                        "pixel {i}: {a:?} vs {b:?}"
+                    );
+                }
+            }
+        }
+    }
 }

@@ -2,9 +2,11 @@
 //! [`crate::record::FrameRecord`]s and failing with a [`DataError`] that names the file.
 
 mod error;
+pub mod housecat6d;
 mod image_io;
 pub mod nocs;
 
 pub use error::DataError;
+pub use housecat6d::{HouseCat6dDataset, HouseCatFrameId};
 pub use image_io::{read_gray16, read_mask8, read_rgb8};
 pub use nocs::{NocsDataset, NocsFrameId, NocsSource};
