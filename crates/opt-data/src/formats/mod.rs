@@ -5,8 +5,10 @@ mod error;
 pub mod housecat6d;
 mod image_io;
 pub mod nocs;
+pub mod omni6dpose;
 
 pub use error::DataError;
 pub use housecat6d::{HouseCat6dDataset, HouseCatFrameId};
 pub use image_io::{read_gray16, read_mask8, read_rgb8};
 pub use nocs::{NocsDataset, NocsFrameId, NocsSource};
+pub use omni6dpose::{Omni6dPoseDataset, OmniSubset, bbox_of};
