@@ -1,14 +1,18 @@
 //! Readers of the real dataset formats (DESIGN.md §7), each producing
 //! [`crate::record::FrameRecord`]s and failing with a [`DataError`] that names the file.
 
+pub mod bop;
 mod error;
 pub mod housecat6d;
 mod image_io;
 pub mod nocs;
 pub mod omni6dpose;
+pub mod ply;
 
+pub use bop::{BopScene, ModelInfo, read_models_info};
 pub use error::DataError;
 pub use housecat6d::{HouseCat6dDataset, HouseCatFrameId};
 pub use image_io::{read_gray16, read_mask8, read_rgb8};
 pub use nocs::{NocsDataset, NocsFrameId, NocsSource};
 pub use omni6dpose::{Omni6dPoseDataset, OmniSubset, bbox_of};
+pub use ply::{Mesh, read_ply};

@@ -110,12 +110,14 @@ pub fn check_frame(name: &str, record: &FrameRecord, dataset: &Value, frame: &Va
             "{name} {}",
             what("visible pixels")
         );
-        assert_eq!(
-            record.valid_pixels(id).len() as u64,
-            want["pixels_visible_with_depth"].as_u64().unwrap(),
-            "{name} {}",
-            what("pixels with depth")
-        );
+        if let Some(with_depth) = want["pixels_visible_with_depth"].as_u64() {
+            assert_eq!(
+                record.valid_pixels(id).len() as u64,
+                with_depth,
+                "{name} {}",
+                what("pixels with depth")
+            );
+        }
         if let Some(nocs) = &record.nocs {
             // Umeyama from the decoded NOCS map to the back-projected depth gives the pose.
             let depth = record.depth.as_ref().expect("depth");
