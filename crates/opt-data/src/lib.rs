@@ -6,8 +6,10 @@
 //! synthetic generator are added by their issues.
 
 pub mod categories;
+pub mod crop;
 pub mod formats;
 pub mod pickle;
+pub mod pipeline;
 pub mod record;
 pub mod synth;
 pub mod vggt_input;

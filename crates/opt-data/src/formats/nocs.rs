@@ -120,6 +120,19 @@ impl NocsDataset {
         &self.frames
     }
 
+    /// The annotated instances of a frame from its meta file alone: `(model, instance id)`.
+    pub fn meta_instances(&self, id: &NocsFrameId) -> Result<Vec<(String, u32)>, DataError> {
+        let path = self
+            .split_dir
+            .join(&id.scene)
+            .join(format!("{}_meta.txt", id.frame));
+        Ok(read_meta(&path, self.source)?
+            .into_iter()
+            .filter(|m| m.class_id != 0)
+            .map(|m| (m.model, m.instance_id))
+            .collect())
+    }
+
     fn dataset_name(&self) -> &'static str {
         match self.source {
             NocsSource::Real => "nocs_real",
