@@ -28,6 +28,9 @@ enum Command {
     Geometry(commands::geometry::GeometryArgs),
     /// Write synthetic multi-view scenes with exact ground truth in the NOCS REAL layout.
     Synth(commands::synth::SynthArgs),
+    /// Inspect datasets on disk.
+    #[command(subcommand)]
+    Data(commands::data::DataCommand),
     /// Micro-benchmarks (numbers for docs/benchmarks.md).
     #[command(subcommand)]
     Bench(commands::bench::BenchCommand),
@@ -44,6 +47,7 @@ fn main() -> Result<()> {
             Ok(())
         }
         Command::Synth(args) => commands::synth::run(args),
+        Command::Data(command) => commands::data::run(command),
         Command::Geometry(args) => {
             let device = device::select_device(cli.device.as_deref())?;
             commands::geometry::run(args, &device)

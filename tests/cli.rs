@@ -211,3 +211,57 @@ fn geometry_preprocesses_image_files_and_names_bad_inputs() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("missing.png"));
 }
+
+#[test]
+fn data_check_counts_a_fixture_dataset_and_names_bad_files() {
+    let root = opt_fixtures::folder("datasets").join("nocs");
+    let root_s = root.to_str().unwrap();
+    let out = opt(&[
+        "data",
+        "check",
+        "--format",
+        "nocs-real",
+        "--root",
+        root_s,
+        "--split",
+        "test",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("2 frames loaded, 6 objects"), "{stdout}");
+    assert!(stdout.contains("laptop"), "{stdout}");
+
+    // A copy with a truncated colour image: the check fails and names the file.
+    let dir = tempfile::tempdir().unwrap();
+    for sub in ["Real/test/scene_1", "gts/real_test", "obj_models/real_test"] {
+        std::fs::create_dir_all(dir.path().join(sub)).unwrap();
+        for e in std::fs::read_dir(root.join(sub)).unwrap() {
+            let p = e.unwrap().path();
+            std::fs::copy(&p, dir.path().join(sub).join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    let color = dir.path().join("Real/test/scene_1/0001_color.png");
+    let bytes = std::fs::read(&color).unwrap();
+    std::fs::write(&color, &bytes[..100]).unwrap();
+    let out = opt(&[
+        "data",
+        "check",
+        "--format",
+        "nocs-real",
+        "--root",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("bad:") && stdout.contains("0001_color.png"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("1 frames loaded"), "{stdout}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}

@@ -22,9 +22,34 @@ pub enum BenchCommand {
     Synth(SynthBenchArgs),
     /// VGGT forward (aggregator + heads), optionally the aggregator's forward+backward.
     Vggt(VggtBenchArgs),
+    /// The data pipeline on synthetic scenes written to disk: samples per second (read, crop,
+    /// sample, augment, batch).
+    Data(DataBenchArgs),
     /// The whole OPT-Pose model (tiny preset): forward, and forward+backward of a loss on every
     /// output, timing the object branch separately.
     Model(ModelBenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct DataBenchArgs {
+    /// Scenes to write (each with --views frames).
+    #[arg(long, default_value_t = 8)]
+    scenes: usize,
+    /// Views per sample.
+    #[arg(long, default_value_t = 2)]
+    views: usize,
+    /// Crop side.
+    #[arg(long, default_value_t = 518)]
+    size: usize,
+    /// Pixels per view.
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
+    /// Loader threads.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Samples per batch.
+    #[arg(long, default_value_t = 2)]
+    batch: usize,
 }
 
 #[derive(Args, Debug)]
@@ -117,6 +142,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
         BenchCommand::Synth(args) => synth(args),
         BenchCommand::Vggt(args) => vggt(args, device),
         BenchCommand::Model(args) => model(args, device),
+        BenchCommand::Data(args) => data(args, device),
     }
 }
 
@@ -434,6 +460,79 @@ fn model(args: ModelBenchArgs, device: &Device) -> Result<()> {
         step,
         args.runs,
         peak_memory_mib().unwrap_or(f64::NAN)
+    );
+    Ok(())
+}
+
+fn data(args: DataBenchArgs, device: &Device) -> Result<()> {
+    use burn::data::dataloader::batcher::Batcher;
+    use opt_data::crop::{Augmentations, CropConfig};
+    use opt_data::formats::{NocsDataset, NocsSource};
+    use opt_data::pipeline::{
+        BadDataPolicy, MultiViewDataset, OptPoseBatcher, Prefetcher, group_consecutive,
+    };
+    use opt_data::synth::write_nocs_scene;
+    use std::sync::Arc;
+    ensure!(
+        args.scenes > 0 && args.views > 0 && args.batch > 0,
+        "--scenes, --views and --batch must be at least 1"
+    );
+    let dir = std::env::temp_dir().join(format!("opt-bench-data-{}", std::process::id()));
+    let config = SynthConfig {
+        size: ImageSize::new(480, 640),
+        views: args.views,
+        ..SynthConfig::default()
+    };
+    for scene in 0..args.scenes {
+        write_nocs_scene(
+            &dir,
+            "bench",
+            scene,
+            &generate_sample(&config, scene as u64),
+        )?;
+    }
+    let source = Arc::new(NocsDataset::open(&dir, NocsSource::Synthetic, "bench")?);
+    let groups = group_consecutive(source.as_ref(), args.views)?;
+    let samples = groups.len();
+    let set = Arc::new(MultiViewDataset::new(
+        source,
+        groups,
+        CropConfig {
+            size: args.size,
+            ..CropConfig::default()
+        },
+        args.points,
+        Some(Augmentations::default()),
+        0,
+    ));
+    let start = Instant::now();
+    let mut items = Vec::new();
+    let mut batches = 0;
+    for item in Prefetcher::new(
+        set,
+        (0..samples).collect(),
+        0,
+        args.workers,
+        2 * args.workers,
+        BadDataPolicy::FailFast,
+    ) {
+        items.push(item?);
+        if items.len() == args.batch {
+            let batch = OptPoseBatcher.batch(std::mem::take(&mut items), device);
+            ensure!(batch.images.dims()[0] == args.batch, "batch size");
+            batches += 1;
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let _ = std::fs::remove_dir_all(&dir);
+    println!(
+        "data pipeline: {samples} samples of {} views (640x480 → {}², K = {}), {} workers, {batches} batches: {:.1} samples/s ({:.3} s)",
+        args.views,
+        args.size,
+        args.points,
+        args.workers,
+        samples as f64 / secs,
+        secs
     );
     Ok(())
 }

@@ -1,0 +1,162 @@
+//! `opt data`: inspect datasets on disk.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand, ValueEnum};
+use opt_data::formats::{
+    BopScene, HouseCat6dDataset, NocsDataset, NocsSource, Omni6dPoseDataset, OmniSubset,
+};
+use opt_data::pipeline::{BopScenes, FrameSource};
+
+#[derive(Subcommand, Debug)]
+pub enum DataCommand {
+    /// Load every frame of a dataset: counts per class, frames, objects, and every bad file.
+    Check(CheckArgs),
+}
+
+/// On-disk dataset formats.
+#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Format {
+    /// NOCS REAL275 (`ROOT/Real/<split>`).
+    NocsReal,
+    /// NOCS CAMERA25 (`ROOT/CAMERA/<split>`).
+    NocsCamera,
+    /// Synthetic scenes of `opt synth` (`ROOT/<split>`).
+    Synthetic,
+    /// HouseCat6D scene folders.
+    Housecat6d,
+    /// Omni6DPose ROPE (real).
+    Rope,
+    /// Omni6DPose SOPE (synthetic).
+    Sope,
+    /// BOP (`ROOT/<split>/<scene>`, `ROOT/models`).
+    Bop,
+}
+
+#[derive(Args, Debug)]
+pub struct CheckArgs {
+    /// Dataset format.
+    #[arg(long, value_enum)]
+    format: Format,
+    /// Dataset root.
+    #[arg(long)]
+    root: PathBuf,
+    /// Split (NOCS: test/train/val; BOP: test/train; synthetic: the folder name).
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Omni6DPose object metadata file (default: ROOT/../Meta/obj_meta.json, or
+    /// real_obj_meta.json for ROPE).
+    #[arg(long)]
+    object_meta: Option<PathBuf>,
+}
+
+pub fn run(command: DataCommand) -> Result<()> {
+    match command {
+        DataCommand::Check(args) => check(args),
+    }
+}
+
+/// Opens a dataset of `format` under `root`.
+pub fn open_source(
+    format: Format,
+    root: &Path,
+    split: &str,
+    object_meta: Option<&Path>,
+) -> Result<Arc<dyn FrameSource>> {
+    let ctx = || format!("cannot open {} as {format:?}", root.display());
+    Ok(match format {
+        Format::NocsReal => {
+            Arc::new(NocsDataset::open(root, NocsSource::Real, split).with_context(ctx)?)
+        }
+        Format::NocsCamera => {
+            Arc::new(NocsDataset::open(root, NocsSource::Camera, split).with_context(ctx)?)
+        }
+        Format::Synthetic => {
+            Arc::new(NocsDataset::open(root, NocsSource::Synthetic, split).with_context(ctx)?)
+        }
+        Format::Housecat6d => Arc::new(HouseCat6dDataset::open(root).with_context(ctx)?),
+        Format::Rope | Format::Sope => {
+            let (subset, name) = match format {
+                Format::Rope => (OmniSubset::Rope, "real_obj_meta.json"),
+                _ => (OmniSubset::Sope, "obj_meta.json"),
+            };
+            let meta = match object_meta {
+                Some(p) => p.to_path_buf(),
+                None => root.parent().unwrap_or(root).join("Meta").join(name),
+            };
+            Arc::new(Omni6dPoseDataset::open(root, subset, &meta).with_context(ctx)?)
+        }
+        Format::Bop => {
+            let split_dir = root.join(split);
+            let mut scenes: Vec<PathBuf> = std::fs::read_dir(&split_dir)
+                .with_context(|| format!("cannot list {}", split_dir.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.join("scene_gt.json").is_file())
+                .collect();
+            scenes.sort();
+            let models = root.join("models");
+            let scenes = scenes
+                .iter()
+                .map(|s| BopScene::open(s, &models))
+                .collect::<Result<Vec<_>, _>>()
+                .with_context(ctx)?;
+            Arc::new(BopScenes(scenes))
+        }
+    })
+}
+
+fn check(args: CheckArgs) -> Result<()> {
+    let source = open_source(
+        args.format,
+        &args.root,
+        &args.split,
+        args.object_meta.as_deref(),
+    )?;
+    let mut per_class: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    let mut objects = 0;
+    let mut bad = Vec::new();
+    let mut frames = 0;
+    for i in 0..source.len() {
+        match source.load(i) {
+            Ok(frame) => {
+                frames += 1;
+                for o in &frame.objects {
+                    objects += 1;
+                    let entry = per_class.entry(o.class_name.clone()).or_default();
+                    entry.0 += 1;
+                    if frame.instances.iter().any(|v| *v == o.instance_id) {
+                        entry.1 += 1;
+                    }
+                }
+            }
+            Err(e) => bad.push(e.to_string()),
+        }
+    }
+    println!(
+        "{} ({}): {} frames loaded, {} objects",
+        args.root.display(),
+        source.name(),
+        frames,
+        objects
+    );
+    println!("{:<24} {:>8} {:>8}", "class", "objects", "visible");
+    for (class, (n, visible)) in &per_class {
+        println!("{class:<24} {n:>8} {visible:>8}");
+    }
+    if bad.is_empty() {
+        println!("no bad file");
+        Ok(())
+    } else {
+        for e in &bad {
+            println!("bad: {e}");
+        }
+        bail!(
+            "{} of {} frames could not be loaded",
+            bad.len(),
+            source.len()
+        )
+    }
+}
