@@ -127,7 +127,7 @@ fn check(args: CheckArgs) -> Result<()> {
                     objects += 1;
                     let entry = per_class.entry(o.class_name.clone()).or_default();
                     entry.0 += 1;
-                    if frame.instances.iter().any(|v| *v == o.instance_id) {
+                    if frame.instances.contains(&o.instance_id) {
                         entry.1 += 1;
                     }
                 }
