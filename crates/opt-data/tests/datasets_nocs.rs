@@ -192,3 +192,33 @@ fn synthetic_scenes_round_trip_through_the_nocs_reader() {
         }
     }
 }
+
+#[test]
+fn list_files_select_frames_and_composed_depth_is_preferred() {
+    let dir = copy_real(|scene| {
+        // A composed depth (16-bit grey, mm) twice the plain one: the reader must take it.
+        let (w, h, mm) = opt_data::formats::read_gray16(&scene.join("0000_depth.png")).unwrap();
+        let doubled: Vec<u16> = mm.iter().map(|v| v.saturating_mul(2)).collect();
+        let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w as u32, h as u32, doubled)
+            .unwrap();
+        img.save(scene.join("0000_composed.png")).unwrap();
+    });
+    let list = dir.path().join("Real/test_list.txt");
+    std::fs::write(&list, "test/scene_1/0000\n").unwrap();
+    let ds = NocsDataset::open_list(dir.path(), NocsSource::Real, "test", &list).unwrap();
+    assert_eq!(ds.frames().len(), 1);
+    let plain = NocsDataset::open(&datasets().join("nocs"), NocsSource::Real, "test").unwrap();
+    let a = ds.load(&ds.frames()[0]).unwrap();
+    let b = plain.load(&plain.frames()[0]).unwrap();
+    let (da, db) = (a.depth.unwrap(), b.depth.unwrap());
+    let i = da.iter().position(|d| *d > 0.0).unwrap();
+    assert!((da[i] - 2.0 * db[i]).abs() < 1e-6);
+    std::fs::write(&list, "test/scene_1/0007\n").unwrap();
+    let err = NocsDataset::open_list(dir.path(), NocsSource::Real, "test", &list)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("test_list.txt") && err.contains("line 1"),
+        "{err}"
+    );
+}

@@ -115,6 +115,57 @@ impl NocsDataset {
         })
     }
 
+    /// Opens a split as [`NocsDataset::open`] but takes the frames from a NOCS/SPD list file
+    /// (`test_list.txt`, `train_list_all.txt`, …): one frame per line, `<split>/<scene>/<frame>`
+    /// (optionally prefixed by `Real/` or `CAMERA/`). A line naming a frame without a colour
+    /// image is an error naming the list and the line.
+    pub fn open_list(
+        root: &Path,
+        source: NocsSource,
+        split: &str,
+        list: &Path,
+    ) -> Result<Self, DataError> {
+        let mut ds = Self::open(root, source, split)?;
+        let text = std::fs::read_to_string(list).map_err(|e| io(list, e))?;
+        let mut frames = Vec::new();
+        for (i, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() {
+                continue;
+            }
+            let parts: Vec<&str> = line.split('/').filter(|p| !p.is_empty()).collect();
+            if parts.len() < 2 {
+                return Err(parse(
+                    list,
+                    i + 1,
+                    format!("expected '<split>/<scene>/<frame>', found '{line}'"),
+                ));
+            }
+            let id = NocsFrameId {
+                scene: parts[parts.len() - 2].to_string(),
+                frame: parts[parts.len() - 1].to_string(),
+            };
+            if !ds
+                .split_dir
+                .join(&id.scene)
+                .join(format!("{}_color.png", id.frame))
+                .is_file()
+            {
+                return Err(parse(
+                    list,
+                    i + 1,
+                    format!(
+                        "frame '{line}' has no colour image in {}",
+                        ds.split_dir.display()
+                    ),
+                ));
+            }
+            frames.push(id);
+        }
+        ds.frames = frames;
+        Ok(ds)
+    }
+
     /// The frames, sorted by scene then frame.
     pub fn frames(&self) -> &[NocsFrameId] {
         &self.frames
