@@ -275,6 +275,11 @@ impl MultiViewDataset {
         self.groups.len()
     }
 
+    /// The view groups, one per sample.
+    pub fn groups(&self) -> &[ViewGroup] {
+        &self.groups
+    }
+
     /// Whether there is no sample.
     pub fn is_empty(&self) -> bool {
         self.groups.is_empty()
@@ -572,5 +577,172 @@ fn push_3x4(out: &mut Vec<f32>, r: &Matrix3<f64>, t: &Vector3<f64>) {
             out.push(r[(i, j)] as f32);
         }
         out.push(t[i] as f32);
+    }
+}
+
+/// Synthetic scenes generated on the fly (deterministic by seed), as a [`FrameSource`]: frame
+/// `i` is view `i % views` of scene `i / views`. Scenes are rendered once and kept.
+pub struct SyntheticSource {
+    config: crate::synth::SynthConfig,
+    scenes: usize,
+    seed: u64,
+    cache: std::sync::Mutex<BTreeMap<usize, Arc<crate::synth::MultiViewSample>>>,
+}
+
+impl SyntheticSource {
+    /// `scenes` scenes of `config.views` views, scene `s` drawn with seed `seed + s`.
+    pub fn new(config: crate::synth::SynthConfig, scenes: usize, seed: u64) -> Self {
+        Self {
+            config,
+            scenes,
+            seed,
+            cache: std::sync::Mutex::new(BTreeMap::new()),
+        }
+    }
+
+    fn sample(&self, scene: usize) -> Arc<crate::synth::MultiViewSample> {
+        if let Some(s) = self.cache.lock().expect("cache lock").get(&scene) {
+            return s.clone();
+        }
+        let s = Arc::new(crate::synth::generate_sample(
+            &self.config,
+            self.seed + scene as u64,
+        ));
+        self.cache
+            .lock()
+            .expect("cache lock")
+            .insert(scene, s.clone());
+        s
+    }
+}
+
+/// A rendered synthetic frame as a [`FrameRecord`] (distractors left out of the objects).
+pub fn synthetic_frame_record(
+    frame: &crate::synth::Frame,
+    scene: usize,
+    view: usize,
+) -> FrameRecord {
+    use crate::categories::NOCS;
+    let objects = frame
+        .objects
+        .iter()
+        .filter_map(|o| {
+            let class_id = o.category_id?;
+            let category = NOCS.by_id(class_id)?;
+            Some(crate::record::ObjectRecord {
+                instance_id: o.instance_id as u32,
+                class_id,
+                class_name: category.name.to_string(),
+                instance_key: o.model_name.clone(),
+                rotation: o.pose.rotation,
+                translation: o.pose.translation,
+                size: o.metric_size(),
+                nocs_scale: o.pose.scale,
+                symmetry: if o.symmetric {
+                    SymmetryCodes::CONTINUOUS_Y
+                } else {
+                    SymmetryCodes::NONE
+                },
+                bbox: o.bbox,
+            })
+        })
+        .collect();
+    FrameRecord {
+        dataset: "synthetic".into(),
+        scene: format!("scene_{scene}"),
+        frame: format!("{view:04}"),
+        color_path: PathBuf::from(format!("<synthetic scene {scene} view {view}>")),
+        width: frame.size.width,
+        height: frame.size.height,
+        rgb: frame.rgb.iter().flatten().copied().collect(),
+        depth: Some(frame.depth.clone()),
+        instances: frame
+            .mask
+            .iter()
+            .map(|m| if *m == 255 { 0 } else { *m as u32 })
+            .collect(),
+        nocs: Some(frame.nocs.clone()),
+        intrinsics: frame.intrinsics,
+        objects,
+    }
+}
+
+impl FrameSource for SyntheticSource {
+    fn name(&self) -> String {
+        "synthetic".into()
+    }
+    fn len(&self) -> usize {
+        self.scenes * self.config.views
+    }
+    fn scene(&self, i: usize) -> String {
+        format!("scene_{}", i / self.config.views)
+    }
+    fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
+        let (scene, view) = (i / self.config.views, i % self.config.views);
+        Ok(synthetic_frame_record(
+            &self.sample(scene).views[view],
+            scene,
+            view,
+        ))
+    }
+    fn instances(&self, i: usize) -> Result<Vec<(String, u32)>, DataError> {
+        let (scene, view) = (i / self.config.views, i % self.config.views);
+        Ok(self.sample(scene).views[view]
+            .objects
+            .iter()
+            .filter(|o| o.category_id.is_some())
+            .map(|o| (o.model_name.clone(), o.instance_id as u32))
+            .collect())
+    }
+}
+
+/// Several sources as one (frame indices concatenated; scenes prefixed by the source index so
+/// groups never mix sources).
+pub struct ConcatSource {
+    sources: Vec<Arc<dyn FrameSource>>,
+    offsets: Vec<usize>,
+}
+
+impl ConcatSource {
+    /// Concatenates `sources` in order.
+    pub fn new(sources: Vec<Arc<dyn FrameSource>>) -> Self {
+        let mut offsets = Vec::with_capacity(sources.len());
+        let mut total = 0;
+        for s in &sources {
+            offsets.push(total);
+            total += s.len();
+        }
+        Self { sources, offsets }
+    }
+
+    /// `(source, local index)` of global frame `i`.
+    pub fn locate(&self, i: usize) -> (usize, usize) {
+        let s = self.offsets.partition_point(|o| *o <= i) - 1;
+        (s, i - self.offsets[s])
+    }
+}
+
+impl FrameSource for ConcatSource {
+    fn name(&self) -> String {
+        self.sources
+            .iter()
+            .map(|s| s.name())
+            .collect::<Vec<_>>()
+            .join("+")
+    }
+    fn len(&self) -> usize {
+        self.sources.iter().map(|s| s.len()).sum()
+    }
+    fn scene(&self, i: usize) -> String {
+        let (s, j) = self.locate(i);
+        format!("{s}:{}", self.sources[s].scene(j))
+    }
+    fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
+        let (s, j) = self.locate(i);
+        self.sources[s].load(j)
+    }
+    fn instances(&self, i: usize) -> Result<Vec<(String, u32)>, DataError> {
+        let (s, j) = self.locate(i);
+        self.sources[s].instances(j)
     }
 }

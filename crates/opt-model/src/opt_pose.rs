@@ -81,6 +81,23 @@ pub struct OptPoseConfig {
     /// The object-branch points are clamped to ±this (normalised units), as the reference does
     /// before its point encoder.
     pub point_clamp: f64,
+    /// Where the object branch takes its points from.
+    #[serde(default)]
+    pub point_source: PointSource,
+}
+
+/// The points the object branch (keypoints, NOCS, pose) works on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointSource {
+    /// The paper: the predicted point map (frame 0's camera, VGGT's normalised units), centred
+    /// on the mean over all views.
+    #[default]
+    PointMap,
+    /// AG-Pose's choice: the sensor depth back-projected with the known intrinsics (metres,
+    /// each view's camera frame), centred per view; poses come out per frame and metric, so
+    /// multi-view pose aggregation must be off.
+    SensorDepth,
 }
 
 /// Reference radii of the geometric encoders (AG-Pose), metres.
@@ -114,6 +131,7 @@ impl OptPoseConfig {
             )),
             relative_scale: Some(RelScaleHeadConfig::new(d, 256)),
             point_clamp: 5.0,
+            point_source: PointSource::PointMap,
             vggt,
         }
     }
@@ -160,6 +178,7 @@ impl OptPoseConfig {
             ),
             relative_scale: Some(RelScaleHeadConfig::new(d, 32).with_hidden_dim(32)),
             point_clamp: 5.0,
+            point_source: PointSource::PointMap,
         }
     }
 
@@ -206,6 +225,10 @@ impl OptPoseConfig {
         check(
             self.reconstructor.ndim == d,
             format!("reconstructor.ndim must equal feature_dim {d}"),
+        )?;
+        check(
+            !(self.point_source == PointSource::SensorDepth && self.pose.multi_view_aggregation),
+            "point_source = sensor_depth gives per-frame points: set pose.multi_view_aggregation = false".into(),
         )?;
         if let Some(a) = &self.absolute_scale {
             check(
@@ -293,6 +316,8 @@ pub struct OptPose {
     num_keypoints: usize,
     cross_frame_z_obj: bool,
     point_clamp: f64,
+    #[module(skip)]
+    point_source: PointSource,
 }
 
 /// What the model reads. Only `images` is required.
@@ -376,8 +401,11 @@ pub struct OptPoseOutput {
     pub choose: Tensor<3, Int>,
     /// Point-map points at the pixels `[B, S, K, 3]` (`pts_3d_pm`).
     pub points_pm: Tensor<4>,
-    /// Their mean over all views and pixels `[B, S, 1, 3]` (`center_pm`).
+    /// The centre of the object-branch points `[B, S, 1, 3]`: the point-map mean over all views
+    /// and pixels (`center_pm`), or each view's sensor-point mean.
     pub center_pm: Tensor<4>,
+    /// The object-branch points at the pixels `[B, S, K, 3]` (`points_pm`, or the sensor points).
+    pub branch_points: Tensor<4>,
     /// Depth points at the pixels, each view's camera frame `[B, S, K, 3]` (`pts_3d_cam`).
     pub points_cam: Tensor<4>,
     /// Colours `[B, S, K, 3]`.
@@ -558,6 +586,7 @@ impl OptPose {
             num_keypoints: config.num_keypoints,
             cross_frame_z_obj: config.cross_frame_z_obj,
             point_clamp: config.point_clamp,
+            point_source: config.point_source,
         }
     }
 
@@ -645,13 +674,30 @@ impl OptPose {
             choose.clone(),
         );
         let points_pm = gather_pixels(world_points.clone(), choose.clone());
-        let center_pm = points_pm
-            .clone()
-            .mean_dim(2)
-            .mean_dim(1)
-            .expand([b, s, 1, 3]);
+        let branch_points = match self.point_source {
+            PointSource::PointMap => points_pm.clone(),
+            PointSource::SensorDepth => {
+                let sensor = input
+                    .sensor_depth
+                    .clone()
+                    .expect("point_source = sensor_depth needs sensor depth in the input");
+                let k_known = input
+                    .intrinsics
+                    .clone()
+                    .expect("point_source = sensor_depth needs the intrinsics in the input");
+                gather_pixels(depth_to_camera_points(sensor, k_known), choose.clone())
+            }
+        };
+        let center_pm = match self.point_source {
+            PointSource::PointMap => branch_points
+                .clone()
+                .mean_dim(2)
+                .mean_dim(1)
+                .expand([b, s, 1, 3]),
+            PointSource::SensorDepth => branch_points.clone().mean_dim(2),
+        };
         let bs = b * s;
-        let pts = (points_pm.clone() - center_pm.clone().expand([b, s, k, 3]))
+        let pts = (branch_points.clone() - center_pm.clone().expand([b, s, k, 3]))
             .detach()
             .clamp(-self.point_clamp, self.point_clamp);
         let pts_flat = pts.reshape([bs, k, 3]);
@@ -837,6 +883,7 @@ impl OptPose {
             choose,
             points_pm,
             center_pm,
+            branch_points,
             points_cam,
             colors,
             normals,

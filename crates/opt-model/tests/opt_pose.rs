@@ -162,6 +162,30 @@ fn multi_view_pools_one_pose_and_single_view_does_not() {
 fn gradients_reach_every_trainable_parameter_and_no_frozen_one() {
     let device = Device::flex().autodiff();
     let mut model: OptPose = OptPoseConfig::tiny().init(&device);
+    // The zero-initialised output layers themselves are trained from step 0.
+    {
+        let out = model.forward(batch(1, 2, &device, true), ForwardMode::Train { seed: 3 });
+        let grads = everything(&out).backward();
+        for (name, w) in [
+            ("film_kpt.l_2", model.pose_head.film_kpt.l_2.weight.val()),
+            (
+                "film_global.l_2",
+                model.pose_head.film_global.l_2.weight.val(),
+            ),
+            (
+                "rotation_estimator.l_4",
+                model.pose_head.rotation_estimator.l_4.weight.val(),
+            ),
+        ] {
+            let g = w
+                .grad(&grads)
+                .unwrap_or_else(|| panic!("{name} gets no gradient"));
+            assert!(
+                g.abs().sum().into_scalar::<f32>() > 0.0,
+                "{name}: zero gradient"
+            );
+        }
+    }
     // The FiLM projections and the rotation output start at zero weight (identity / identity
     // rotation, as the reference), which blocks the gradient of the layers before them at step
     // 0; give them random weights so that every path carries a gradient.

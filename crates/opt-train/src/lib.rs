@@ -4,6 +4,13 @@
 //! Present so far: [`schedule`], the warm-up + cosine learning-rate schedule of the reference
 //! configs. The rest is added by the training issue.
 
+pub mod config;
 pub mod schedule;
+pub mod trainer;
 
+pub use config::{ConfigError, TrainConfig, apply_overrides};
 pub use schedule::{ScheduleError, WarmupCosine};
+pub use trainer::{
+    LoopState, RunData, TrainError, TrainSummary, epoch_order, evaluate, list_checkpoints,
+    load_weights, model_config, model_input, objective, pose_accuracy, run_data, train,
+};

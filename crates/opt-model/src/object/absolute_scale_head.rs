@@ -102,7 +102,8 @@ impl AbsoluteScaleHeadConfig {
             .expect("PointNet++ feature-propagation widths");
         let fused = pn_out + self.z_proj_dim;
         let mut t_mlp = PointMlp::new(fused, &self.mlp_hidden, self.dropout, device);
-        t_mlp.l_7.bias = t_mlp.l_7.bias.map(|b| b.map(|t| t.zeros_like()));
+        // A fresh parameter (a mapped one would not be tracked for gradients).
+        t_mlp.l_7.bias = Some(burn::module::Param::from_tensor(Tensor::zeros([3], device)));
         AbsoluteScaleHead {
             pn2msg: self.pointnet.init(device),
             z_proj: LinearPair::new(self.z_obj_dim, self.z_proj_dim, self.z_proj_dim, device),

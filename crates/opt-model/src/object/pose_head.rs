@@ -4,7 +4,7 @@
 //! and per-axis size; per frame or pooled over the views (one canonical → frame-0 pose).
 
 use burn::config::Config;
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
@@ -168,11 +168,14 @@ fn identity_film(layer: Linear, channels: usize, device: &Device) -> Linear {
     let [i, o] = layer.weight.dims();
     let mut bias = vec![0f32; o];
     bias[..channels].iter_mut().for_each(|b| *b = 1.0);
+    // Fresh parameters: a `Param::map`ped tensor would not be tracked for gradients.
+    let _ = layer;
     Linear {
-        weight: layer.weight.map(|_| Tensor::zeros([i, o], device)),
-        bias: layer
-            .bias
-            .map(|b| b.map(|_| Tensor::from_data(TensorData::new(bias, [o]), device))),
+        weight: Param::from_tensor(Tensor::zeros([i, o], device)),
+        bias: Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(bias, [o]),
+            device,
+        ))),
     }
 }
 
@@ -189,12 +192,10 @@ impl PoseHeadConfig {
         let mut rotation = Estimator::new(self.pose_global, &self.est_hidden, 6, device);
         let [i, o] = rotation.l_4.weight.dims();
         rotation.l_4 = Linear {
-            weight: rotation.l_4.weight.map(|_| Tensor::zeros([i, o], device)),
-            bias: rotation.l_4.bias.map(|b| {
-                b.map(|_| {
-                    Tensor::from_data(TensorData::new(vec![1f32, 0., 0., 0., 1., 0.], [6]), device)
-                })
-            }),
+            weight: Param::from_tensor(Tensor::zeros([i, o], device)),
+            bias: Some(Param::from_tensor({
+                Tensor::from_data(TensorData::new(vec![1f32, 0., 0., 0., 1., 0.], [6]), device)
+            })),
         };
         PoseHead {
             pts_mlp1: ConvPair::new(3, self.pts_hidden, self.pts_out, device),

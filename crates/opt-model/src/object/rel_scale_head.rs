@@ -95,7 +95,8 @@ impl RelScaleHeadConfig {
         let head = || {
             let l = LinearConfig::new(h, 1).init(device);
             Linear {
-                bias: l.bias.map(|b| b.map(|t| t.zeros_like())),
+                // A fresh parameter (a mapped one would not be tracked for gradients).
+                bias: Some(burn::module::Param::from_tensor(Tensor::zeros([1], device))),
                 weight: l.weight,
             }
         };

@@ -1,0 +1,575 @@
+//! The training configuration: one TOML file, `--set a.b=v` overrides, validation with errors
+//! naming the key, and the resolved file saved in the run folder.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+/// A configuration that cannot be used.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    /// The file is missing or unreadable.
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    /// TOML syntax or a key of the wrong type / unknown key.
+    #[error("{origin}: {message}")]
+    Parse { origin: String, message: String },
+    /// A `--set` that is not `key.path=value`.
+    #[error("--set '{0}': expected key.path=value")]
+    Override(String),
+    /// A value outside its range.
+    #[error("{origin}: {key}: {message}")]
+    Invalid {
+        origin: String,
+        key: String,
+        message: String,
+    },
+}
+
+/// Run control.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run folder (checkpoints, metrics, the resolved config).
+    pub output_dir: PathBuf,
+    /// Seed of data order, augmentation, pixels and the keypoint augmentation.
+    #[serde(default)]
+    pub seed: u64,
+    /// Optimizer steps.
+    pub steps: usize,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Log every N steps (metrics.jsonl).
+    #[serde(default = "default_log_every")]
+    pub log_every: usize,
+    /// Validate every N steps (0 = only at the end).
+    #[serde(default)]
+    pub eval_every: usize,
+    /// Checkpoint every N steps (0 = only at the end).
+    #[serde(default)]
+    pub checkpoint_every: usize,
+    /// Checkpoints kept (older ones are deleted).
+    #[serde(default = "default_keep_last")]
+    pub keep_last: usize,
+    /// Stop after this many consecutive non-finite losses (each such step is skipped).
+    #[serde(default = "default_max_bad_steps")]
+    pub max_bad_steps: usize,
+}
+
+fn default_log_every() -> usize {
+    10
+}
+fn default_keep_last() -> usize {
+    3
+}
+fn default_max_bad_steps() -> usize {
+    5
+}
+
+/// Model choice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// `tiny` (tests, CPU quickstart) or `paper` (VGGT-1B and the reference heads).
+    pub preset: String,
+    /// `point_map` (the paper) or `sensor_depth` (AG-Pose: sensor points, per-frame metric poses).
+    #[serde(default = "default_point_source")]
+    pub point_source: String,
+    /// One pooled pose per sample (the paper); must be false with `sensor_depth`.
+    #[serde(default)]
+    pub multi_view_pose: Option<bool>,
+    /// Keypoints M (preset default when absent).
+    #[serde(default)]
+    pub num_keypoints: Option<usize>,
+    /// Modules to freeze (see `opt_model::opt_pose::FREEZABLE`).
+    #[serde(default)]
+    pub freeze: Vec<String>,
+    /// Initial weights: an opt-pose checkpoint folder or a reference `.safetensors`/`.pt`.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
+}
+
+fn default_point_source() -> String {
+    "point_map".into()
+}
+
+/// Synthetic scenes generated on the fly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SyntheticSection {
+    /// Training scenes.
+    pub train_scenes: usize,
+    /// Held-out validation scenes (other seeds).
+    pub val_scenes: usize,
+    /// Rendered width.
+    #[serde(default = "default_width")]
+    pub width: usize,
+    /// Rendered height.
+    #[serde(default = "default_height")]
+    pub height: usize,
+    /// Distractor objects per scene.
+    #[serde(default)]
+    pub distractors: usize,
+}
+
+fn default_width() -> usize {
+    160
+}
+fn default_height() -> usize {
+    120
+}
+
+/// A dataset on disk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceSection {
+    /// `nocs-real`, `nocs-camera`, `synthetic`, `housecat6d`, `rope`, `sope`, `bop`.
+    pub format: String,
+    /// Root folder.
+    pub root: PathBuf,
+    /// Split.
+    #[serde(default = "default_split")]
+    pub split: String,
+    /// Validation split (held out); none = no validation from this source.
+    #[serde(default)]
+    pub val_split: Option<String>,
+    /// Mixing weight (samples are drawn in proportion).
+    #[serde(default = "default_weight")]
+    pub weight: f64,
+    /// Omni6DPose object metadata.
+    #[serde(default)]
+    pub object_meta: Option<PathBuf>,
+}
+
+fn default_split() -> String {
+    "train".into()
+}
+fn default_weight() -> f64 {
+    1.0
+}
+
+/// Data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// Views per sample S.
+    pub views: usize,
+    /// Pixels per view K.
+    pub points: usize,
+    /// Crop side (a multiple of the patch size, 14).
+    pub image_size: usize,
+    /// Loader threads.
+    #[serde(default = "default_workers")]
+    pub workers: usize,
+    /// Colour jitter and depth noise.
+    #[serde(default = "default_true")]
+    pub augment: bool,
+    /// Skip bad samples (counted) instead of stopping.
+    #[serde(default = "default_true")]
+    pub skip_bad: bool,
+    /// Synthetic scenes.
+    #[serde(default)]
+    pub synthetic: Option<SyntheticSection>,
+    /// Datasets on disk.
+    #[serde(default)]
+    pub sources: Vec<SourceSection>,
+    /// Validation samples per evaluation.
+    #[serde(default = "default_eval_samples")]
+    pub eval_samples: usize,
+}
+
+fn default_workers() -> usize {
+    2
+}
+fn default_true() -> bool {
+    true
+}
+fn default_eval_samples() -> usize {
+    16
+}
+
+/// Optimizer groups (DESIGN.md §6: heads 5e-4 / 1e-2, the rest 5e-7 / 0.05).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimSection {
+    /// Module-path patterns (regular expressions) of the head group.
+    #[serde(default = "default_head_patterns")]
+    pub head_patterns: Vec<String>,
+    /// Peak learning rate of the heads.
+    #[serde(default = "default_heads_lr")]
+    pub heads_lr: f64,
+    /// Weight decay of the heads.
+    #[serde(default = "default_heads_wd")]
+    pub heads_weight_decay: f64,
+    /// Peak learning rate of the rest (the backbone).
+    #[serde(default = "default_backbone_lr")]
+    pub backbone_lr: f64,
+    /// Weight decay of the rest.
+    #[serde(default = "default_backbone_wd")]
+    pub backbone_weight_decay: f64,
+    /// Warm-up fraction of the steps (linear from peak/100), then cosine to peak/100.
+    #[serde(default = "default_warmup")]
+    pub warmup: f64,
+    /// Gradient clipping: maximal total norm per group (0 = off).
+    #[serde(default = "default_clip")]
+    pub clip_norm: f64,
+}
+
+fn default_head_patterns() -> Vec<String> {
+    [
+        "^nocs_head",
+        "^pose_head",
+        "^visual_geo_fusion",
+        "^keypoint_detector",
+        "^obj_encoder",
+        "^cross_frame_attn",
+        "^reconstructor",
+        "^visual_projector",
+        "^pts_projector",
+        "^geometric_encoder",
+        "^absolute_scale_head",
+        "^rel_scale_head",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+fn default_heads_lr() -> f64 {
+    5e-4
+}
+fn default_heads_wd() -> f64 {
+    1e-2
+}
+fn default_backbone_lr() -> f64 {
+    5e-7
+}
+fn default_backbone_wd() -> f64 {
+    0.05
+}
+fn default_warmup() -> f64 {
+    0.05
+}
+fn default_clip() -> f64 {
+    1.0
+}
+
+impl Default for OptimSection {
+    fn default() -> Self {
+        toml::from_str("").expect("every field has a default")
+    }
+}
+
+/// Loss multipliers (DESIGN.md §5; 0 disables a term).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossSection {
+    /// Camera.
+    #[serde(default = "w5")]
+    pub camera: f64,
+    /// Depth.
+    #[serde(default = "w1")]
+    pub depth: f64,
+    /// Point map.
+    #[serde(default = "w1")]
+    pub point: f64,
+    /// NOCS.
+    #[serde(default = "w2")]
+    pub nocs: f64,
+    /// Keypoint regularisers (× (5·diversity + 2·coverage)).
+    #[serde(default = "w04")]
+    pub keypoint: f64,
+    /// Reconstruction Chamfer.
+    #[serde(default = "w10")]
+    pub reconstruction: f64,
+    /// Pose.
+    #[serde(default = "w1")]
+    pub pose: f64,
+    /// InfoNCE.
+    #[serde(default = "w1")]
+    pub infonce: f64,
+    /// Absolute scale (RGB-D).
+    #[serde(default = "w1")]
+    pub absolute_scale: f64,
+    /// Relative log-scale (RGB).
+    #[serde(default = "w1")]
+    pub relative_scale: f64,
+    /// Soft-min temperature of the symmetry-aware rotation loss. The reference's 0.05 (its
+    /// default; the HouseCat6D config does not set it) gives symmetric objects a constant
+    /// rotation term with no gradient (docs/training.md); 0 takes the hard minimum.
+    #[serde(default = "default_tau")]
+    pub pose_soft_min_temperature: f64,
+}
+
+fn default_tau() -> f64 {
+    0.05
+}
+
+fn w1() -> f64 {
+    1.0
+}
+fn w2() -> f64 {
+    2.0
+}
+fn w5() -> f64 {
+    5.0
+}
+fn w04() -> f64 {
+    0.4
+}
+fn w10() -> f64 {
+    10.0
+}
+
+impl Default for LossSection {
+    fn default() -> Self {
+        toml::from_str("").expect("every field has a default")
+    }
+}
+
+/// The whole training configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Run control.
+    pub run: RunConfig,
+    /// Model.
+    pub model: ModelSection,
+    /// Data.
+    pub data: DataSection,
+    /// Optimizer.
+    #[serde(default)]
+    pub optim: OptimSection,
+    /// Losses.
+    #[serde(default)]
+    pub loss: LossSection,
+}
+
+/// Applies `key.path=value` overrides to a TOML tree (the value is parsed as TOML, falling back
+/// to a string).
+pub fn apply_overrides(
+    mut root: toml::Value,
+    overrides: &[String],
+) -> Result<toml::Value, ConfigError> {
+    for item in overrides {
+        let (key, value) = item
+            .split_once('=')
+            .ok_or_else(|| ConfigError::Override(item.clone()))?;
+        let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+            .ok()
+            .and_then(|t| t.get("v").cloned())
+            .unwrap_or_else(|| toml::Value::String(value.to_string()));
+        let parts: Vec<&str> = key.split('.').collect();
+        if parts.iter().any(|p| p.is_empty()) {
+            return Err(ConfigError::Override(item.clone()));
+        }
+        let mut node = &mut root;
+        for p in &parts[..parts.len() - 1] {
+            let table = node
+                .as_table_mut()
+                .ok_or_else(|| ConfigError::Override(item.clone()))?;
+            node = table
+                .entry(p.to_string())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        }
+        node.as_table_mut()
+            .ok_or_else(|| ConfigError::Override(item.clone()))?
+            .insert(parts[parts.len() - 1].to_string(), value);
+    }
+    Ok(root)
+}
+
+impl TrainConfig {
+    /// Parses TOML text with overrides; `origin` names the source in errors.
+    pub fn from_toml_str(
+        text: &str,
+        origin: &str,
+        overrides: &[String],
+    ) -> Result<Self, ConfigError> {
+        let tree: toml::Value = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        let tree = apply_overrides(tree, overrides)?;
+        let config: TrainConfig =
+            tree.try_into()
+                .map_err(|e: toml::de::Error| ConfigError::Parse {
+                    origin: origin.to_string(),
+                    message: e.to_string(),
+                })?;
+        config.validate(origin)?;
+        Ok(config)
+    }
+
+    /// Reads a TOML file with overrides.
+    pub fn from_file(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Io {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
+        Self::from_toml_str(&text, &path.display().to_string(), overrides)
+    }
+
+    /// The resolved configuration as TOML.
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("the configuration serialises")
+    }
+
+    /// Checks ranges, naming the key.
+    pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
+        let bad = |key: &str, message: &str| {
+            Err(ConfigError::Invalid {
+                origin: origin.to_string(),
+                key: key.to_string(),
+                message: message.to_string(),
+            })
+        };
+        if self.run.steps == 0 {
+            return bad("run.steps", "must be at least 1");
+        }
+        if self.run.batch_size == 0 {
+            return bad("run.batch_size", "must be at least 1");
+        }
+        if self.data.views == 0 {
+            return bad("data.views", "must be at least 1");
+        }
+        if self.data.points == 0 {
+            return bad("data.points", "must be at least 1");
+        }
+        if self.data.image_size == 0 || !self.data.image_size.is_multiple_of(14) {
+            return bad(
+                "data.image_size",
+                "must be a positive multiple of the patch size 14",
+            );
+        }
+        if !matches!(self.model.preset.as_str(), "tiny" | "paper") {
+            return bad("model.preset", "must be 'tiny' or 'paper'");
+        }
+        if !matches!(
+            self.model.point_source.as_str(),
+            "point_map" | "sensor_depth"
+        ) {
+            return bad(
+                "model.point_source",
+                "must be 'point_map' or 'sensor_depth'",
+            );
+        }
+        if self.model.point_source == "sensor_depth" && self.model.multi_view_pose == Some(true) {
+            return bad(
+                "model.multi_view_pose",
+                "must be false with point_source = 'sensor_depth' (per-frame points)",
+            );
+        }
+        if self.data.synthetic.is_none() && self.data.sources.is_empty() {
+            return bad(
+                "data",
+                "needs [data.synthetic] or at least one [[data.sources]]",
+            );
+        }
+        for (i, s) in self.data.sources.iter().enumerate() {
+            if !matches!(
+                s.format.as_str(),
+                "nocs-real" | "nocs-camera" | "synthetic" | "housecat6d" | "rope" | "sope" | "bop"
+            ) {
+                return bad(&format!("data.sources[{i}].format"), "unknown format");
+            }
+            if s.weight.is_nan() || s.weight <= 0.0 {
+                return bad(&format!("data.sources[{i}].weight"), "must be positive");
+            }
+        }
+        if !(0.0..1.0).contains(&self.optim.warmup) {
+            return bad("optim.warmup", "must be in [0, 1)");
+        }
+        for (key, v) in [
+            ("optim.heads_lr", self.optim.heads_lr),
+            ("optim.backbone_lr", self.optim.backbone_lr),
+        ] {
+            if v.is_nan() || v < 0.0 {
+                return bad(key, "must be non-negative");
+            }
+        }
+        for p in &self.optim.head_patterns {
+            if regex_ok(p).is_err() {
+                return bad(
+                    "optim.head_patterns",
+                    &format!("'{p}' is not a regular expression"),
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+fn regex_ok(p: &str) -> Result<(), ()> {
+    burn::module::ParamGroup::from_regex(p)
+        .map(|_| ())
+        .map_err(|_| ())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+[run]
+output_dir = "runs/x"
+steps = 10
+batch_size = 2
+[model]
+preset = "tiny"
+[data]
+views = 2
+points = 64
+image_size = 56
+[data.synthetic]
+train_scenes = 4
+val_scenes = 2
+"#;
+
+    #[test]
+    fn defaults_overrides_and_round_trip() {
+        let c = TrainConfig::from_toml_str(
+            MINIMAL,
+            "test",
+            &["run.steps=20".into(), "optim.heads_lr=1e-3".into()],
+        )
+        .unwrap();
+        assert_eq!(c.run.steps, 20);
+        assert_eq!(c.optim.heads_lr, 1e-3);
+        assert_eq!(c.loss.nocs, 2.0);
+        assert_eq!(c.optim.backbone_weight_decay, 0.05);
+        let again = TrainConfig::from_toml_str(&c.to_toml(), "resolved", &[]).unwrap();
+        assert_eq!(again, c);
+    }
+
+    #[test]
+    fn errors_name_the_key() {
+        let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["data.image_size=50".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cfg.toml") && e.contains("data.image_size"),
+            "{e}"
+        );
+        let e =
+            TrainConfig::from_toml_str(&format!("{MINIMAL}\n[loss]\nnoc = 1.0\n"), "cfg.toml", &[])
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("noc"), "unknown key named: {e}");
+        let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.steps".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("run.steps"), "{e}");
+        let e = TrainConfig::from_toml_str(
+            MINIMAL,
+            "cfg.toml",
+            &[
+                "model.point_source=\"sensor_depth\"".into(),
+                "model.multi_view_pose=true".into(),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("model.multi_view_pose"), "{e}");
+    }
+}

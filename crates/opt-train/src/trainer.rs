@@ -1,0 +1,916 @@
+//! The training loop: data → OPT-Pose → the paper's objective → AdamW per parameter group
+//! (warm-up + cosine, clipping by total norm per group) with a NaN guard, periodic validation
+//! with pose metrics, metrics.jsonl, and atomic, resumable checkpoints.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::data::dataloader::batcher::Batcher;
+use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use burn::tensor::{Device, Tensor};
+use nalgebra::{Matrix3, Vector3};
+use opt_data::crop::{Augmentations, CropConfig};
+use opt_data::pipeline::{
+    BadDataPolicy, ConcatSource, FrameSource, MultiViewDataset, MultiViewItem, OptPoseBatch,
+    OptPoseBatcher, Prefetcher, SyntheticSource, group_consecutive,
+};
+use opt_data::synth::SynthConfig;
+use opt_eval::{PoseAccuracy, rotation_error_deg, translation_error_cm};
+use opt_geometry::{ImageSize, SymmetryCodes};
+use opt_losses::{
+    AbsoluteScaleLossConfig, CameraLossConfig, GradientLoss, InfoNceBlockConfig,
+    KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
+    ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig, RotationDistance,
+    absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
+    normalize_vggt_ground_truth, point_loss, pose_loss, reconstruction_loss, relative_scale_loss,
+    valid_camera_batches,
+};
+use opt_model::opt_pose::{
+    ForwardMode, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput, PointSource,
+};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::config::TrainConfig;
+use crate::schedule::WarmupCosine;
+
+/// Why a run stopped.
+#[derive(Debug, Error)]
+pub enum TrainError {
+    /// Bad data under the fail-fast policy, or a source that cannot be opened.
+    #[error(transparent)]
+    Data(#[from] opt_data::formats::DataError),
+    /// A file of the run folder.
+    #[error("{path}: {message}")]
+    Io { path: PathBuf, message: String },
+    /// Too many consecutive non-finite losses.
+    #[error("{0} consecutive steps had a non-finite loss (last at step {1}); stopping")]
+    Diverged(usize, usize),
+    /// A configuration that does not build a model or a dataset.
+    #[error("{0}")]
+    Setup(String),
+}
+
+fn io_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// The model a configuration describes.
+pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
+    let mut m = match config.model.preset.as_str() {
+        "paper" => OptPoseConfig::paper(),
+        _ => OptPoseConfig::tiny(),
+    };
+    m.point_source = match config.model.point_source.as_str() {
+        "sensor_depth" => PointSource::SensorDepth,
+        _ => PointSource::PointMap,
+    };
+    m.pose.multi_view_aggregation = config
+        .model
+        .multi_view_pose
+        .unwrap_or(m.point_source == PointSource::PointMap);
+    if let Some(k) = config.model.num_keypoints {
+        m.num_keypoints = k;
+    }
+    if m.point_source == PointSource::SensorDepth {
+        // Per-frame metric poses: the embedding stays per frame as well.
+        m.cross_frame_z_obj = config.model.multi_view_pose.unwrap_or(false);
+    }
+    m.validate().map_err(TrainError::Setup)?;
+    Ok(m)
+}
+
+/// Parameter ids of the head group (paths matching a head pattern) and of the rest.
+fn split_groups(
+    model: &OptPose,
+    patterns: &[String],
+) -> Result<(Vec<ParamId>, Vec<ParamId>), TrainError> {
+    let regexes: Vec<burn::module::ParamGroup> = patterns
+        .iter()
+        .map(|p| {
+            burn::module::ParamGroup::from_regex(p)
+                .map_err(|e| TrainError::Setup(format!("optim.head_patterns: {e:?}")))
+        })
+        .collect::<Result<_, _>>()?;
+    struct Collect<'a> {
+        path: Vec<String>,
+        heads: Vec<ParamId>,
+        rest: Vec<ParamId>,
+        groups: &'a [burn::module::ParamGroup],
+    }
+    impl ModuleVisitor for Collect<'_> {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let path = self.path.join(".");
+            if self
+                .groups
+                .iter()
+                .any(|g| g.matches(&param.id, Some(&path)))
+            {
+                self.heads.push(param.id);
+            } else {
+                self.rest.push(param.id);
+            }
+        }
+    }
+    let mut c = Collect {
+        path: Vec::new(),
+        heads: Vec::new(),
+        rest: Vec::new(),
+        groups: &regexes,
+    };
+    model.visit(&mut c);
+    Ok((c.heads, c.rest))
+}
+
+/// Scales a group's gradients so that their total norm is at most `max_norm`; returns the norm
+/// before clipping.
+fn clip_group(grads: &mut GradientsParams, model: &OptPose, ids: &[ParamId], max_norm: f64) -> f64 {
+    struct Norm<'a> {
+        grads: &'a GradientsParams,
+        ids: &'a [ParamId],
+        sum: f64,
+    }
+    impl ModuleVisitor for Norm<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if self.ids.contains(&param.id)
+                && let Some(g) = self.grads.get::<D>(param.id)
+            {
+                self.sum += g.square().sum().into_scalar::<f32>() as f64;
+            }
+        }
+    }
+    let mut n = Norm {
+        grads,
+        ids,
+        sum: 0.0,
+    };
+    model.visit(&mut n);
+    let norm = n.sum.sqrt();
+    if max_norm > 0.0 && norm > max_norm {
+        let factor = max_norm / (norm + 1e-6);
+        struct Scale<'a> {
+            grads: &'a mut GradientsParams,
+            ids: &'a [ParamId],
+            factor: f64,
+        }
+        impl ModuleVisitor for Scale<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                if self.ids.contains(&param.id)
+                    && let Some(g) = self.grads.remove::<D>(param.id)
+                {
+                    self.grads.register(param.id, g * self.factor);
+                }
+            }
+        }
+        model.visit(&mut Scale { grads, ids, factor });
+    }
+    norm
+}
+
+/// The state a checkpoint restores besides the weights and optimizers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LoopState {
+    /// Optimizer steps done.
+    pub step: usize,
+    /// Data epoch.
+    pub epoch: u64,
+    /// Samples of the epoch's order consumed.
+    pub position: usize,
+    /// Consecutive non-finite steps.
+    pub bad_steps: usize,
+}
+
+/// A run's data: training samples (with their mixing order) and held-out validation samples.
+pub struct RunData {
+    train: Arc<MultiViewDataset>,
+    weights: Vec<f64>,
+    val: Option<Arc<MultiViewDataset>>,
+}
+
+fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn FrameSource>> {
+    let s = config.data.synthetic.as_ref()?;
+    let synth = SynthConfig {
+        size: ImageSize::new(s.height, s.width),
+        views: config.data.views,
+        distractors: s.distractors,
+        ..SynthConfig::default()
+    };
+    Some(Arc::new(SyntheticSource::new(synth, scenes, seed)))
+}
+
+/// Opens a configured dataset on disk for a split.
+pub type SourceOpener = dyn Fn(&crate::config::SourceSection, &str) -> Result<Arc<dyn FrameSource>, TrainError>;
+
+/// Builds the datasets of a configuration (`open_source` opens a dataset on disk).
+pub fn run_data(
+    config: &TrainConfig,
+    open_source: &SourceOpener,
+) -> Result<RunData, TrainError> {
+    let mut sources: Vec<(Arc<dyn FrameSource>, f64)> = Vec::new();
+    let mut val_sources: Vec<Arc<dyn FrameSource>> = Vec::new();
+    if let Some(s) = &config.data.synthetic {
+        sources.push((
+            synthetic(config, s.train_scenes, config.run.seed).expect("synthetic section"),
+            1.0,
+        ));
+        if s.val_scenes > 0 {
+            val_sources.push(
+                synthetic(config, s.val_scenes, config.run.seed + 1_000_000)
+                    .expect("synthetic section"),
+            );
+        }
+    }
+    for src in &config.data.sources {
+        sources.push((open_source(src, &src.split)?, src.weight));
+        if let Some(v) = &src.val_split {
+            val_sources.push(open_source(src, v)?);
+        }
+    }
+    let crop = CropConfig {
+        size: config.data.image_size,
+        ..CropConfig::default()
+    };
+    let concat = ConcatSource::new(sources.iter().map(|(s, _)| s.clone()).collect());
+    let groups = group_consecutive(&concat, config.data.views)?;
+    if groups.is_empty() {
+        return Err(TrainError::Setup(format!(
+            "the training data has no group of {} views of one object",
+            config.data.views
+        )));
+    }
+    let weights: Vec<f64> = groups
+        .iter()
+        .map(|g| sources[concat.locate(g.frames[0]).0].1)
+        .collect();
+    let aug = config.data.augment.then(Augmentations::default);
+    let train = Arc::new(MultiViewDataset::new(
+        Arc::new(concat),
+        groups,
+        crop.clone(),
+        config.data.points,
+        aug,
+        config.run.seed,
+    ));
+    let val = if val_sources.is_empty() {
+        None
+    } else {
+        let concat = ConcatSource::new(val_sources);
+        let mut groups = group_consecutive(&concat, config.data.views)?;
+        groups.truncate(config.data.eval_samples.max(1));
+        Some(Arc::new(MultiViewDataset::new(
+            Arc::new(concat),
+            groups,
+            crop,
+            config.data.points,
+            None,
+            config.run.seed + 7,
+        )))
+    };
+    Ok(RunData {
+        train,
+        weights,
+        val,
+    })
+}
+
+/// The sample order of an epoch: `len` draws in proportion to the weights (a plain shuffle when
+/// every weight is equal), deterministic in (seed, epoch).
+pub fn epoch_order(weights: &[f64], seed: u64, epoch: u64) -> Vec<usize> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xE90C_5EED ^ epoch.wrapping_mul(0x9E37_79B9));
+    if weights.iter().all(|w| (*w - weights[0]).abs() < 1e-12) {
+        let mut order: Vec<usize> = (0..weights.len()).collect();
+        order.shuffle(&mut rng);
+        return order;
+    }
+    let total: f64 = weights.iter().sum();
+    (0..weights.len())
+        .map(|_| {
+            let mut x = rng.random::<f64>() * total;
+            weights
+                .iter()
+                .position(|w| {
+                    x -= w;
+                    x <= 0.0
+                })
+                .unwrap_or(weights.len() - 1)
+        })
+        .collect()
+}
+
+/// The model input of a batch.
+pub fn model_input(batch: &OptPoseBatch) -> OptPoseInput {
+    let mut input = OptPoseInput::new(batch.images.clone());
+    input.masks = Some(batch.masks.clone());
+    input.choose = Some(batch.choose.clone());
+    input.sensor_depth = Some(batch.depth.clone());
+    input.intrinsics = Some(batch.intrinsics.clone());
+    input.nocs_map = batch.nocs.clone();
+    input.crop_boxes = Some(batch.crop_boxes.clone());
+    input
+}
+
+/// The paper's objective on one batch.
+pub fn objective(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    config: &TrainConfig,
+    point_source: PointSource,
+    multi_view: bool,
+) -> Objective {
+    let w = &config.loss;
+    let [b, s, _, h, wd] = batch.images.dims();
+    let device = batch.images.device();
+    let mult = ObjectiveConfig::new()
+        .with_camera(w.camera)
+        .with_depth(w.depth)
+        .with_point(w.point)
+        .with_nocs(w.nocs)
+        .with_pose(w.pose)
+        .with_absolute_scale(w.absolute_scale)
+        .with_relative_scale(w.relative_scale);
+    let mut objective = Objective::new();
+    let valid = batch.depth.clone().greater_elem(0.0);
+    // VGGT's ground-truth normalisation (relative to view 0, divided by the mean point norm).
+    let cam = opt_geometry::batched::depth_to_camera_points(
+        batch.depth.clone(),
+        batch.intrinsics.clone(),
+    );
+    let ext = batch.extrinsics.clone();
+    let r = ext.clone().narrow(3, 0, 3);
+    let t = ext.clone().narrow(3, 3, 1);
+    let flat = cam.clone().reshape([b, s, h * wd, 3]);
+    // world (= camera 0) = Rᵀ (p − t).
+    let world = (flat - t.swap_dims(2, 3).expand([b, s, h * wd, 3]))
+        .matmul(r)
+        .reshape([b, s, h, wd, 3]);
+    let norm =
+        normalize_vggt_ground_truth(ext, cam, world, batch.depth.clone(), valid.clone(), true);
+    if w.camera > 0.0 {
+        let valid_b = valid_camera_batches(valid.clone());
+        objective.camera(
+            camera_loss(
+                &out.pose_enc,
+                &valid_b,
+                norm.extrinsics.clone(),
+                batch.intrinsics.clone(),
+                ImageSize::new(h, wd),
+                &CameraLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    if w.depth > 0.0 {
+        objective.depth(
+            depth_loss(
+                out.depth.clone(),
+                out.depth_conf.clone(),
+                norm.depths.clone(),
+                valid.clone(),
+                &RegressionLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    if w.point > 0.0 {
+        objective.point(
+            point_loss(
+                out.world_points.clone(),
+                out.world_points_conf.clone(),
+                norm.world_points.clone(),
+                valid.clone(),
+                &RegressionLossConfig::new().with_gradient(GradientLoss::Grad),
+            ),
+            &mult,
+        );
+    }
+    if w.nocs > 0.0
+        && let Some(gt) = &out.kpt_nocs_gt
+    {
+        objective.nocs(
+            nocs_loss(
+                out.nocs.clone(),
+                gt.clone(),
+                Some(&batch.symmetry),
+                &NocsLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    let points_c =
+        out.branch_points.clone() - out.center_pm.clone().expand(out.branch_points.dims());
+    if w.keypoint > 0.0 {
+        objective.keypoints(keypoint_losses(
+            out.keypoints_centred.clone(),
+            points_c,
+            batch.sizes.clone(),
+            &KeypointLossConfig::new().with_keypoint_weight(w.keypoint),
+        ));
+    }
+    if w.reconstruction > 0.0 {
+        objective.reconstruction(reconstruction_loss(
+            out.recon_model.clone(),
+            out.recon_delta.clone(),
+            out.branch_points.clone(),
+            &ReconstructionLossConfig::new().with_weight(w.reconstruction),
+        ));
+    }
+    if w.pose > 0.0 {
+        let scale = (point_source == PointSource::PointMap).then(|| norm.scale.clone());
+        objective.pose(
+            pose_loss(
+                out.pose.rotation.clone(),
+                out.pose.translation.clone(),
+                out.pose.size.clone(),
+                batch.abs_extrinsics.clone(),
+                batch.sizes.clone(),
+                scale,
+                Some(&batch.symmetry),
+                &PoseLossConfig::new()
+                    .with_rotation_distance(RotationDistance::Frobenius)
+                    .with_soft_min_temperature(w.pose_soft_min_temperature)
+                    .with_multi_view_aggregation(multi_view),
+            ),
+            &mult,
+        );
+    }
+    if w.infonce > 0.0 {
+        objective.infonce(infonce_block(
+            out.z_obj.clone(),
+            Some(&batch.seq_ids),
+            Some(&batch.categories),
+            None,
+            &InfoNceBlockConfig::new().with_weight(w.infonce),
+        ));
+    }
+    if w.absolute_scale > 0.0
+        && let (Some(t_abs), Some(s_abs)) = (&out.abs_translation, &out.abs_size)
+    {
+        let gt_pose = batch.abs_extrinsics.clone();
+        objective.absolute_scale(
+            absolute_scale_loss(
+                t_abs.clone(),
+                s_abs.clone(),
+                gt_pose,
+                batch.sizes.clone(),
+                &AbsoluteScaleLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    if w.relative_scale > 0.0
+        && let Some(log_s) = &out.log_scale_rgb
+    {
+        objective.relative_scale(
+            relative_scale_loss(
+                log_s.clone(),
+                norm.scale.clone(),
+                &RelativeScaleLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    let _ = device;
+    objective
+}
+
+/// The metric pose of every view of a batch as the model predicts it, `[B·S]` (R, t).
+pub fn predicted_poses(
+    out: &OptPoseOutput,
+    point_source: PointSource,
+) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+    match point_source {
+        PointSource::SensorDepth => {
+            let [b, s, _, _] = out.pose.rotation.dims();
+            let r = out
+                .pose
+                .rotation
+                .clone()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .expect("rotation");
+            let t = out
+                .pose
+                .translation
+                .clone()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .expect("translation");
+            (0..b * s)
+                .map(|i| {
+                    (
+                        Matrix3::from_fn(|a, c| r[i * 9 + a * 3 + c] as f64),
+                        Vector3::new(t[i * 3] as f64, t[i * 3 + 1] as f64, t[i * 3 + 2] as f64),
+                    )
+                })
+                .collect()
+        }
+        PointSource::PointMap => {
+            let scale = out.metric_scale();
+            out.absolute_poses(scale.as_deref())
+                .into_iter()
+                .flatten()
+                .map(|p| (p.rotation, p.translation))
+                .collect()
+        }
+    }
+}
+
+/// Pose errors of every view against the batch's ground truth.
+pub fn pose_accuracy(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    point_source: PointSource,
+    acc: &mut PoseAccuracy,
+) {
+    let gt = batch
+        .abs_extrinsics
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("poses");
+    for (i, (r, t)) in predicted_poses(out, point_source).into_iter().enumerate() {
+        let g = &gt[i * 12..i * 12 + 12];
+        let rg = Matrix3::new(g[0], g[1], g[2], g[4], g[5], g[6], g[8], g[9], g[10]).cast::<f64>();
+        let tg = Vector3::new(g[3], g[7], g[11]).cast::<f64>();
+        let y_sym = batch.symmetry[i] == SymmetryCodes::CONTINUOUS_Y;
+        acc.add(
+            rotation_error_deg(&r, &rg, y_sym),
+            translation_error_cm(&t, &tg),
+        );
+    }
+}
+
+/// Validation: pose accuracy of the model on the held-out samples (evaluation mode).
+pub fn evaluate(
+    model: &OptPose,
+    val: &MultiViewDataset,
+    batch_size: usize,
+    point_source: PointSource,
+    device: &Device,
+) -> Result<PoseAccuracy, TrainError> {
+    let mut acc = PoseAccuracy::new();
+    let mut items: Vec<MultiViewItem> = Vec::new();
+    let flush = |items: &mut Vec<MultiViewItem>, acc: &mut PoseAccuracy| {
+        if items.is_empty() {
+            return;
+        }
+        let batch = OptPoseBatcher.batch(std::mem::take(items), device);
+        let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
+        pose_accuracy(&out, &batch, point_source, acc);
+    };
+    for i in 0..val.len() {
+        match val.get(i, 0) {
+            Ok(item) => items.push(item),
+            Err(_) => continue,
+        }
+        if items.len() == batch_size {
+            flush(&mut items, &mut acc);
+        }
+    }
+    flush(&mut items, &mut acc);
+    Ok(acc)
+}
+
+/// Writes a checkpoint atomically: everything goes to a temporary folder renamed into place.
+fn save_checkpoint(
+    dir: &Path,
+    model: &OptPose,
+    heads: &ModuleOptimizer,
+    backbone: &ModuleOptimizer,
+    state: &LoopState,
+    keep_last: usize,
+) -> Result<PathBuf, TrainError> {
+    let root = dir.join("checkpoints");
+    std::fs::create_dir_all(&root).map_err(|e| io_err(&root, e))?;
+    let final_dir = root.join(format!("step_{:08}", state.step));
+    let tmp = root.join(format!(".step_{:08}.tmp", state.step));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    let model_path = tmp.join("model.bpk");
+    model
+        .save_into(&mut BurnpackStore::from_file(&model_path).overwrite(true))
+        .map_err(|e| io_err(&model_path, e))?;
+    for (name, optim) in [("optim_heads.bin", heads), ("optim_backbone.bin", backbone)] {
+        let p = tmp.join(name);
+        optim
+            .to_record()
+            .save(&p)
+            .map_err(|e| io_err(&p, format!("{e:?}")))?;
+    }
+    let p = tmp.join("state.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(state).expect("state serialises"),
+    )
+    .map_err(|e| io_err(&p, e))?;
+    if final_dir.exists() {
+        std::fs::remove_dir_all(&final_dir).map_err(|e| io_err(&final_dir, e))?;
+    }
+    std::fs::rename(&tmp, &final_dir).map_err(|e| io_err(&final_dir, e))?;
+    let mut all = list_checkpoints(dir);
+    while all.len() > keep_last.max(1) {
+        let old = all.remove(0);
+        let _ = std::fs::remove_dir_all(&old);
+    }
+    Ok(final_dir)
+}
+
+/// Complete checkpoints of a run, oldest first.
+pub fn list_checkpoints(run_dir: &Path) -> Vec<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
+        .map(|r| {
+            r.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("step_"))
+                        && p.join("state.json").is_file()
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    dirs.sort();
+    dirs
+}
+
+/// Loads the weights of a checkpoint folder (or a `model.bpk`) into `model`.
+pub fn load_weights(model: &mut OptPose, path: &Path) -> Result<(), TrainError> {
+    let file = if path.is_dir() {
+        path.join("model.bpk")
+    } else {
+        path.to_path_buf()
+    };
+    if !file.is_file() {
+        return Err(io_err(&file, "no such checkpoint"));
+    }
+    let result = model
+        .load_from(&mut BurnpackStore::from_file(&file))
+        .map_err(|e| io_err(&file, e))?;
+    if !result.errors.is_empty() {
+        return Err(io_err(
+            &file,
+            format!(
+                "{} tensors do not fit the model: {:?}",
+                result.errors.len(),
+                result.errors
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps done in total (including before a resume).
+    pub steps: usize,
+    /// Validation at the start (step 0 or the resumed step) and at the end.
+    pub first_eval: Option<Vec<(String, f64)>>,
+    /// Validation at the end.
+    pub last_eval: Option<Vec<(String, f64)>>,
+    /// Loss (objective) of every step run here.
+    pub losses: Vec<f32>,
+    /// The last checkpoint written.
+    pub checkpoint: Option<PathBuf>,
+}
+
+/// Trains per `config` on `device` (an autodiff device). With `resume`, continues from the run
+/// folder's last checkpoint. `on_log` receives every log line (JSON).
+pub fn train(
+    config: &TrainConfig,
+    device: &Device,
+    resume: bool,
+    data: RunData,
+    on_log: &mut dyn FnMut(&serde_json::Value),
+) -> Result<TrainSummary, TrainError> {
+    let run_dir = config.run.output_dir.clone();
+    std::fs::create_dir_all(&run_dir).map_err(|e| io_err(&run_dir, e))?;
+    let resolved = run_dir.join("config.toml");
+    std::fs::write(&resolved, config.to_toml()).map_err(|e| io_err(&resolved, e))?;
+    let mcfg = model_config(config)?;
+    let point_source = mcfg.point_source;
+    let multi_view = mcfg.pose.multi_view_aggregation;
+    let mut model = mcfg.init(device);
+    if let Some(init) = &config.model.init {
+        if init.is_dir() || init.extension().and_then(|e| e.to_str()) == Some("bpk") {
+            load_weights(&mut model, init)?;
+        } else {
+            model
+                .load_reference(init, opt_model::checkpoint::LoadMode::Lenient)
+                .map_err(|e| TrainError::Setup(e.to_string()))?;
+        }
+    }
+    let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
+    model = model.freeze(&names).map_err(TrainError::Setup)?;
+    let (head_ids, backbone_ids) = split_groups(&model, &config.optim.head_patterns)?;
+    let mut heads = AdamWConfig::new()
+        .with_weight_decay(config.optim.heads_weight_decay as f32)
+        .init();
+    let mut backbone = AdamWConfig::new()
+        .with_weight_decay(config.optim.backbone_weight_decay as f32)
+        .init();
+    let mut state = LoopState {
+        step: 0,
+        epoch: 0,
+        position: 0,
+        bad_steps: 0,
+    };
+    if resume && let Some(last) = list_checkpoints(&run_dir).pop() {
+        load_weights(&mut model, &last)?;
+        let load = |name: &str| -> Result<OptimizerRecord, TrainError> {
+            let p = last.join(name);
+            OptimizerRecord::load(&p).map_err(|e| io_err(&p, format!("{e:?}")))
+        };
+        heads = heads.load_record(load("optim_heads.bin")?);
+        backbone = backbone.load_record(load("optim_backbone.bin")?);
+        let p = last.join("state.json");
+        let text = std::fs::read_to_string(&p).map_err(|e| io_err(&p, e))?;
+        state = serde_json::from_str(&text).map_err(|e| io_err(&p, e))?;
+    }
+    let steps = config.run.steps;
+    let sched = |peak: f64| {
+        WarmupCosine::new(peak / 100.0, peak, peak / 100.0, config.optim.warmup, steps)
+            .map_err(|e| TrainError::Setup(e.to_string()))
+    };
+    let (heads_lr, backbone_lr) = (
+        sched(config.optim.heads_lr)?,
+        sched(config.optim.backbone_lr)?,
+    );
+    let metrics_path = run_dir.join("metrics.jsonl");
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|e| io_err(&metrics_path, e))?;
+    let mut log = |line: serde_json::Value| -> Result<(), TrainError> {
+        writeln!(metrics, "{line}").map_err(|e| io_err(&metrics_path, e))?;
+        on_log(&line);
+        Ok(())
+    };
+    let eval = |model: &OptPose,
+                step: usize,
+                log: &mut dyn FnMut(serde_json::Value) -> Result<(), TrainError>|
+     -> Result<Option<Vec<(String, f64)>>, TrainError> {
+        let Some(val) = &data.val else {
+            return Ok(None);
+        };
+        let acc = evaluate(
+            &model.clone().valid(),
+            val,
+            config.run.batch_size,
+            point_source,
+            &device.clone(),
+        )?;
+        let summary = acc.summary();
+        let fields: serde_json::Map<String, serde_json::Value> = summary
+            .iter()
+            .map(|(k, v)| (k.clone(), serde_json::json!(v)))
+            .collect();
+        log(serde_json::json!({"step": step, "eval": fields, "objects": acc.len()}))?;
+        Ok(Some(summary))
+    };
+    let first_eval = eval(&model, state.step, &mut log)?;
+    let policy = if config.data.skip_bad {
+        BadDataPolicy::Skip
+    } else {
+        BadDataPolicy::FailFast
+    };
+    let mut losses = Vec::new();
+    let mut checkpoint = None;
+    let started = Instant::now();
+    let start_step = state.step;
+    let mut order = epoch_order(&data.weights, config.run.seed, state.epoch);
+    let mut loader = Prefetcher::new(
+        data.train.clone(),
+        order[state.position..].to_vec(),
+        state.epoch,
+        config.data.workers,
+        2 * config.data.workers.max(1),
+        policy,
+    );
+    while state.step < steps {
+        let mut items = Vec::with_capacity(config.run.batch_size);
+        while items.len() < config.run.batch_size {
+            match loader.next() {
+                Some(item) => {
+                    state.position += 1;
+                    items.push(item?);
+                }
+                None => {
+                    state.epoch += 1;
+                    state.position = 0;
+                    order = epoch_order(&data.weights, config.run.seed, state.epoch);
+                    loader = Prefetcher::new(
+                        data.train.clone(),
+                        order.clone(),
+                        state.epoch,
+                        config.data.workers,
+                        2 * config.data.workers.max(1),
+                        policy,
+                    );
+                }
+            }
+        }
+        let batch = OptPoseBatcher.batch(items, device);
+        let seed = config.run.seed ^ (state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
+        let out = model.forward(model_input(&batch), ForwardMode::Train { seed });
+        let objective = objective(&out, &batch, config, point_source, multi_view);
+        let (lr_h, lr_b) = (heads_lr.lr(state.step), backbone_lr.lr(state.step));
+        if !objective.is_finite() {
+            state.bad_steps += 1;
+            log(
+                serde_json::json!({"step": state.step, "skipped": "non-finite loss", "consecutive": state.bad_steps}),
+            )?;
+            if state.bad_steps >= config.run.max_bad_steps {
+                return Err(TrainError::Diverged(state.bad_steps, state.step));
+            }
+            state.step += 1;
+            continue;
+        }
+        state.bad_steps = 0;
+        let total = objective.total().expect("terms");
+        let value = total.clone().into_scalar::<f32>();
+        let mut grads = total.backward();
+        let mut head_grads = GradientsParams::from_params(&mut grads, &model, &head_ids);
+        let mut backbone_grads = GradientsParams::from_params(&mut grads, &model, &backbone_ids);
+        let norm_h = clip_group(&mut head_grads, &model, &head_ids, config.optim.clip_norm);
+        let norm_b = clip_group(
+            &mut backbone_grads,
+            &model,
+            &backbone_ids,
+            config.optim.clip_norm,
+        );
+        model = heads.step(lr_h, model, head_grads);
+        model = backbone.step(lr_b, model, backbone_grads);
+        state.step += 1;
+        losses.push(value);
+        if state.step.is_multiple_of(config.run.log_every.max(1)) || state.step == steps {
+            let mut line = serde_json::Map::new();
+            line.insert("step".into(), serde_json::json!(state.step));
+            line.insert("lr_heads".into(), serde_json::json!(lr_h));
+            line.insert("lr_backbone".into(), serde_json::json!(lr_b));
+            line.insert("grad_norm_heads".into(), serde_json::json!(norm_h));
+            line.insert("grad_norm_backbone".into(), serde_json::json!(norm_b));
+            for (k, v) in objective.scalars() {
+                line.insert(k, serde_json::json!(v));
+            }
+            let done = (state.step - start_step) as f64;
+            let eta = started.elapsed().as_secs_f64() / done * (steps - state.step) as f64;
+            line.insert("eta_s".into(), serde_json::json!(eta));
+            log(serde_json::Value::Object(line))?;
+        }
+        if config.run.eval_every > 0
+            && state.step.is_multiple_of(config.run.eval_every)
+            && state.step < steps
+        {
+            eval(&model, state.step, &mut log)?;
+        }
+        if (config.run.checkpoint_every > 0
+            && state.step.is_multiple_of(config.run.checkpoint_every))
+            || state.step == steps
+        {
+            checkpoint = Some(save_checkpoint(
+                &run_dir,
+                &model,
+                &heads,
+                &backbone,
+                &state,
+                config.run.keep_last,
+            )?);
+        }
+    }
+    let last_eval = eval(&model, state.step, &mut log)?;
+    let report = loader.report().clone();
+    if !report.skipped.is_empty() {
+        log(
+            serde_json::json!({"skipped_samples": report.skipped.len(), "first": report.skipped.first()}),
+        )?;
+    }
+    Ok(TrainSummary {
+        steps: state.step,
+        first_eval,
+        last_eval,
+        losses,
+        checkpoint,
+    })
+}

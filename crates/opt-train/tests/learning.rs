@@ -1,0 +1,154 @@
+//! It learns: a few dozen optimizer steps on a fixed synthetic batch reduce the pose error
+//! (measured with the NOCS rotation/translation errors, not only the loss); and the run loop
+//! writes metrics and a resumable checkpoint.
+
+use std::sync::Arc;
+
+use burn::data::dataloader::batcher::Batcher;
+use burn::optim::{AdamWConfig, GradientsParams};
+use burn::tensor::Device;
+use opt_data::crop::CropConfig;
+use opt_data::pipeline::{MultiViewDataset, OptPoseBatcher, SyntheticSource, group_consecutive};
+use opt_data::synth::SynthConfig;
+use opt_eval::PoseAccuracy;
+use opt_geometry::ImageSize;
+use opt_model::opt_pose::ForwardMode;
+use opt_train::{
+    TrainConfig, model_config, model_input, objective, pose_accuracy, run_data, train,
+};
+
+const CONFIG: &str = r#"
+[run]
+output_dir = "OUT"
+steps = 6
+batch_size = 2
+log_every = 2
+eval_every = 3
+checkpoint_every = 3
+keep_last = 2
+[model]
+preset = "tiny"
+point_source = "sensor_depth"
+[data]
+views = 2
+points = 64
+image_size = 56
+workers = 2
+eval_samples = 2
+[data.synthetic]
+train_scenes = 4
+val_scenes = 2
+width = 96
+height = 72
+[loss]
+pose_soft_min_temperature = 0.0
+[optim]
+heads_lr = 2e-3
+backbone_lr = 2e-5
+warmup = 0.0
+"#;
+
+fn config(out: &std::path::Path, overrides: &[String]) -> TrainConfig {
+    TrainConfig::from_toml_str(
+        &CONFIG.replace("OUT", out.to_str().unwrap()),
+        "test",
+        overrides,
+    )
+    .unwrap()
+}
+
+#[test]
+fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), &[]);
+    let synth = SynthConfig {
+        size: ImageSize::new(72, 96),
+        views: 2,
+        distractors: 0,
+        ..SynthConfig::default()
+    };
+    let source = Arc::new(SyntheticSource::new(synth, 2, 11));
+    let groups = group_consecutive(source.as_ref(), 2).unwrap();
+    let set = MultiViewDataset::new(
+        source,
+        groups,
+        CropConfig {
+            size: 56,
+            ..CropConfig::default()
+        },
+        64,
+        None,
+        0,
+    );
+    let items: Vec<_> = (0..set.len()).map(|i| set.get(i, 0).unwrap()).collect();
+    let device = Device::flex().autodiff();
+    let batch = OptPoseBatcher.batch(items, &device);
+    let mcfg = model_config(&cfg).unwrap();
+    let mut model = mcfg.init(&device);
+    let error = |model: &opt_model::opt_pose::OptPose| {
+        let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
+        let mut acc = PoseAccuracy::new();
+        pose_accuracy(&out, &batch, mcfg.point_source, &mut acc);
+        acc.mean()
+    };
+    let (rot0, trans0) = error(&model);
+    let mut optim = AdamWConfig::new().with_weight_decay(1e-2).init();
+    let mut losses = Vec::new();
+    for step in 0..40 {
+        let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: step });
+        let obj = objective(
+            &out,
+            &batch,
+            &cfg,
+            mcfg.point_source,
+            mcfg.pose.multi_view_aggregation,
+        );
+        assert!(obj.is_finite());
+        let total = obj.total().unwrap();
+        losses.push(total.clone().into_scalar::<f32>());
+        let grads = GradientsParams::from_grads(total.backward(), &model);
+        model = optim.step(2e-3, model, grads);
+    }
+    let (rot1, trans1) = error(&model);
+    assert!(
+        losses.last().unwrap() < &losses[0],
+        "loss {} → {}",
+        losses[0],
+        losses.last().unwrap()
+    );
+    assert!(
+        trans1 < 0.5 * trans0 && rot1 < rot0,
+        "pose error before {rot0:.1}° {trans0:.2} cm, after {rot1:.1}° {trans1:.2} cm"
+    );
+}
+
+#[test]
+fn the_loop_logs_checkpoints_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex().autodiff();
+    let cfg = config(dir.path(), &[]);
+    let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
+    let mut lines = Vec::new();
+    let summary = train(&cfg, &device, false, data, &mut |l| lines.push(l.clone())).unwrap();
+    assert_eq!(summary.steps, 6);
+    assert!(summary.first_eval.is_some() && summary.last_eval.is_some());
+    let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    assert!(
+        metrics.lines().any(|l| l.contains("\"objective\"")),
+        "{metrics}"
+    );
+    assert!(
+        metrics.lines().any(|l| l.contains("\"10deg5cm\"")),
+        "{metrics}"
+    );
+    assert!(dir.path().join("config.toml").is_file());
+    let checkpoints = opt_train::list_checkpoints(dir.path());
+    assert_eq!(checkpoints.len(), 2, "keep_last = 2: {checkpoints:?}");
+    assert!(checkpoints.last().unwrap().ends_with("step_00000006"));
+    // Resume with more steps: continues from step 6.
+    let more = config(dir.path(), &["run.steps=8".into()]);
+    let data = run_data(&more, &|_, _| unreachable!()).unwrap();
+    let resumed = train(&more, &device, true, data, &mut |_| {}).unwrap();
+    assert_eq!(resumed.steps, 8);
+    assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
+}
