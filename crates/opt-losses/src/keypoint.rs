@@ -65,7 +65,10 @@ fn distances(
         Some(keep) => sq.mask_fill(keep.clone().bool_not(), 1.0),
         None => sq,
     };
-    sq.sqrt()
+    // Coincident points (a keypoint on a sampled point once its heat map is sharp) have
+    // distance 0: give them torch's zero gradient instead of 0·∞ = NaN.
+    let zero = sq.clone().equal_elem(0.0);
+    sq.mask_fill(zero.clone(), 1.0).sqrt().mask_fill(zero, 0.0)
 }
 
 /// Diversity and coverage of predicted keypoints `[B, S, M, 3]` against the observed points

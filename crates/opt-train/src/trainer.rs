@@ -215,13 +215,11 @@ fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn F
 }
 
 /// Opens a configured dataset on disk for a split.
-pub type SourceOpener = dyn Fn(&crate::config::SourceSection, &str) -> Result<Arc<dyn FrameSource>, TrainError>;
+pub type SourceOpener =
+    dyn Fn(&crate::config::SourceSection, &str) -> Result<Arc<dyn FrameSource>, TrainError>;
 
 /// Builds the datasets of a configuration (`open_source` opens a dataset on disk).
-pub fn run_data(
-    config: &TrainConfig,
-    open_source: &SourceOpener,
-) -> Result<RunData, TrainError> {
+pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunData, TrainError> {
     let mut sources: Vec<(Arc<dyn FrameSource>, f64)> = Vec::new();
     let mut val_sources: Vec<Arc<dyn FrameSource>> = Vec::new();
     if let Some(s) = &config.data.synthetic {
