@@ -858,6 +858,17 @@ pub fn train(
             &backbone_ids,
             config.optim.clip_norm,
         );
+        if !(norm_h.is_finite() && norm_b.is_finite()) {
+            state.bad_steps += 1;
+            log(
+                serde_json::json!({"step": state.step, "skipped": "non-finite gradient", "consecutive": state.bad_steps}),
+            )?;
+            if state.bad_steps >= config.run.max_bad_steps {
+                return Err(TrainError::Diverged(state.bad_steps, state.step));
+            }
+            state.step += 1;
+            continue;
+        }
         model = heads.step(lr_h, model, head_grads);
         model = backbone.step(lr_b, model, backbone_grads);
         state.step += 1;
