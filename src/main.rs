@@ -28,6 +28,12 @@ enum Command {
     Geometry(commands::geometry::GeometryArgs),
     /// Write synthetic multi-view scenes with exact ground truth in the NOCS REAL layout.
     Synth(commands::synth::SynthArgs),
+    /// Train from a configuration file (or resume a run).
+    Train(commands::train::TrainArgs),
+    /// Fine-tune from a checkpoint (opt-pose or reference weights) on a new dataset.
+    Finetune(commands::train::FinetuneArgs),
+    /// Export a checkpoint: reference-named `.safetensors`, or Burn's `.bpk` record.
+    Export(commands::export::ExportArgs),
     /// Inspect datasets on disk.
     #[command(subcommand)]
     Data(commands::data::DataCommand),
@@ -48,6 +54,18 @@ fn main() -> Result<()> {
         }
         Command::Synth(args) => commands::synth::run(args),
         Command::Data(command) => commands::data::run(command),
+        Command::Train(args) => {
+            let device = device::select_device(cli.device.as_deref())?;
+            commands::train::run(args, &device)
+        }
+        Command::Finetune(args) => {
+            let device = device::select_device(cli.device.as_deref())?;
+            commands::train::finetune(args, &device)
+        }
+        Command::Export(args) => {
+            let device = device::select_device(cli.device.as_deref())?;
+            commands::export::run(args, &device)
+        }
         Command::Geometry(args) => {
             let device = device::select_device(cli.device.as_deref())?;
             commands::geometry::run(args, &device)

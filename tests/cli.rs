@@ -265,3 +265,175 @@ fn data_check_counts_a_fixture_dataset_and_names_bad_files() {
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "{stderr}");
 }
+
+/// `--set` overrides that shrink the quickstart to seconds.
+fn tiny_run(out: &std::path::Path, steps: usize) -> Vec<String> {
+    [
+        format!("run.output_dir={:?}", out.display().to_string()),
+        format!("run.steps={steps}"),
+        "run.batch_size=2".into(),
+        "run.log_every=1".into(),
+        "run.eval_every=0".into(),
+        "run.checkpoint_every=1".into(),
+        "data.points=32".into(),
+        "data.image_size=28".into(),
+        "data.workers=0".into(),
+        "data.eval_samples=2".into(),
+        "data.synthetic.train_scenes=4".into(),
+        "data.synthetic.val_scenes=2".into(),
+        "data.synthetic.width=64".into(),
+        "data.synthetic.height=48".into(),
+    ]
+    .into_iter()
+    .flat_map(|s| ["--set".to_string(), s])
+    .collect()
+}
+
+fn run_opt(args: &[String]) -> std::process::Output {
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    assert!(
+        out.status.success(),
+        "opt {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn metric_steps(run: &std::path::Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
+        .collect()
+}
+
+#[test]
+fn train_resumes_finetunes_and_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let base = ["train", "--config", "configs/quickstart.toml"].map(String::from);
+
+    // Two steps, then resume the same run to four.
+    let mut args = base.to_vec();
+    args.extend(tiny_run(&run, 2));
+    let out = run_opt(&args);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("validation after"));
+    assert!(run.join("config.toml").is_file());
+    assert!(run.join("checkpoints/step_00000002/model.bpk").is_file());
+    assert!(run.join("checkpoints/step_00000002/config.toml").is_file());
+    let mut args = vec![
+        "train".to_string(),
+        "--resume".into(),
+        run.display().to_string(),
+    ];
+    args.extend(["--set".to_string(), "run.steps=4".into()]);
+    run_opt(&args);
+    let steps: Vec<u64> = metric_steps(&run).iter().map(|s| s.0).collect();
+    assert_eq!(steps, [1, 2, 3, 4], "the resumed run continues at step 3");
+    let kept: Vec<_> = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(kept.len(), 2, "keep_last = 2: {kept:?}");
+
+    // Fine-tune from the checkpoint with a re-initialised pose head.
+    let ft = dir.path().join("ft");
+    let ckpt = run.join("checkpoints/step_00000004");
+    let mut args = vec![
+        "finetune".to_string(),
+        "--config".into(),
+        "configs/quickstart.toml".into(),
+        "--from".into(),
+        ckpt.display().to_string(),
+        "--reinit".into(),
+        "pose_head".into(),
+    ];
+    args.extend(tiny_run(&ft, 1));
+    run_opt(&args);
+    let resolved = std::fs::read_to_string(ft.join("config.toml")).unwrap();
+    assert!(resolved.contains("pose_head"), "{resolved}");
+    let mut args = vec!["finetune".to_string(), "--config".into()];
+    args.extend(["configs/quickstart.toml", "--from"].map(String::from));
+    args.extend([ckpt.display().to_string(), "--reinit".into(), "tail".into()]);
+    args.extend(tiny_run(&dir.path().join("bad"), 1));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("'tail'"));
+
+    // Export with reference key names; it loads back strictly and equals the checkpoint.
+    let st = dir.path().join("model.safetensors");
+    let args = ["export", "--checkpoint"].map(String::from);
+    let mut a = args.to_vec();
+    a.extend([
+        run.display().to_string(),
+        "--out".into(),
+        st.display().to_string(),
+    ]);
+    run_opt(&a);
+    let mut a = args.to_vec();
+    let bpk = dir.path().join("model.bpk");
+    a.extend([
+        ckpt.display().to_string(),
+        "--out".into(),
+        bpk.display().to_string(),
+    ]);
+    run_opt(&a);
+    let mut a = args.to_vec();
+    a.extend([
+        ckpt.display().to_string(),
+        "--out".into(),
+        "model.pt".into(),
+    ]);
+    let refs: Vec<&str> = a.iter().map(String::as_str).collect();
+    assert!(!opt(&refs).status.success());
+
+    let device = burn::tensor::Device::flex();
+    let config = opt_train::TrainConfig::from_file(&ckpt.join("config.toml"), &[]).unwrap();
+    let mcfg = opt_train::model_config(&config).unwrap();
+    let mut from_ckpt = mcfg.init(&device);
+    opt_train::load_weights(&mut from_ckpt, &bpk).unwrap();
+    let mut from_export = mcfg.init(&device);
+    let report = from_export
+        .load_reference(&st, opt_model::checkpoint::LoadMode::Strict)
+        .unwrap();
+    assert!(
+        report.missing.is_empty() && report.unexpected.is_empty(),
+        "{report:?}"
+    );
+    use burn::store::ModuleSnapshot;
+    let values = |m: &opt_model::opt_pose::OptPose| {
+        m.collect(None, None, false)
+            .iter()
+            .map(|t| {
+                let data = burn::store::bridge::to_data(t).unwrap();
+                (t.name.clone(), data.try_to_vec::<f32>().unwrap_or_default())
+            })
+            .collect::<std::collections::BTreeMap<_, _>>()
+    };
+    let (a, b) = (values(&from_ckpt), values(&from_export));
+    assert_eq!(a.len(), b.len());
+    assert!(a.len() > 100);
+    for (k, v) in &a {
+        assert_eq!(Some(v), b.get(k), "{k} differs after the export round trip");
+    }
+}
+
+#[test]
+fn train_names_a_bad_config_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut args = ["train", "--config", "configs/quickstart.toml"]
+        .map(String::from)
+        .to_vec();
+    args.extend(tiny_run(dir.path(), 1));
+    args.extend(["--set".to_string(), "optim.heads_lrr=1e-3".into()]);
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("heads_lrr"), "{err}");
+    let out = opt(&["train", "--config", "no/such.toml"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no/such.toml"));
+}

@@ -2,5 +2,7 @@
 
 pub mod bench;
 pub mod data;
+pub mod export;
 pub mod geometry;
 pub mod synth;
+pub mod train;

@@ -622,6 +622,68 @@ impl OptPose {
         )
     }
 
+    /// Writes the weights as a `.safetensors` state dict under the reference key names and
+    /// PyTorch layouts (linear weights `[out, in]`; `Sequential` indices restored), readable by
+    /// [`OptPose::load_reference`] and by Python's `safetensors`. Written to a temporary file,
+    /// then renamed. Parameters the reference stores 0-d (`obj_encoder.z_obj_mix_logit`) are
+    /// written as `[1]`. `geometric_encoder.*` (our PointNet++) has no reference counterpart.
+    pub fn save_reference(&self, path: &Path) -> Result<(), CheckpointError> {
+        use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
+        let tmp = path.with_extension("safetensors.tmp");
+        let mut store = SafetensorsStore::from_file(&tmp)
+            .with_to_adapter(BurnToPyTorchAdapter)
+            .skip_enum_variants(true)
+            .overwrite(true);
+        let mut renames = crate::object::object_renames_to_reference();
+        for (reference, ours) in crate::vggt::REFERENCE_KEY_NAMES {
+            renames.push((ours.replace('.', "\\."), reference.to_string()));
+        }
+        renames.push((
+            r"^visual_projector_0\.".into(),
+            "visual_projector.0.".into(),
+        ));
+        for (from, to) in &renames {
+            store = store.with_key_remapping(from.as_str(), to.as_str());
+        }
+        self.save_into(&mut store)
+            .map_err(|e| CheckpointError::Read {
+                path: tmp.clone(),
+                message: format!("cannot write: {e}"),
+            })?;
+        std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Read {
+            path: path.to_path_buf(),
+            message: format!("cannot move {} into place: {e}", tmp.display()),
+        })
+    }
+
+    /// Replaces the named top-level modules by those of `fresh` (a newly initialised model of
+    /// the same config): re-initialised heads for fine-tuning. Unknown names are an error.
+    pub fn reinit(mut self, names: &[&str], fresh: OptPose) -> Result<Self, String> {
+        for name in names {
+            match *name {
+                "nocs_head" => self.nocs_head = fresh.nocs_head.clone(),
+                "pose_head" => self.pose_head = fresh.pose_head.clone(),
+                "reconstructor" => self.reconstructor = fresh.reconstructor.clone(),
+                "keypoint_detector" => self.keypoint_detector = fresh.keypoint_detector.clone(),
+                "visual_geo_fusion" => self.visual_geo_fusion = fresh.visual_geo_fusion.clone(),
+                "obj_encoder" => self.obj_encoder = fresh.obj_encoder.clone(),
+                "cross_frame_attn" => self.cross_frame_attn = fresh.cross_frame_attn.clone(),
+                "absolute_scale_head" => {
+                    self.absolute_scale_head = fresh.absolute_scale_head.clone()
+                }
+                "rel_scale_head" => self.rel_scale_head = fresh.rel_scale_head.clone(),
+                "geometric_encoder" => self.geometric_encoder = fresh.geometric_encoder.clone(),
+                "camera_head" => self.camera_head = fresh.camera_head.clone(),
+                other => {
+                    return Err(format!(
+                        "cannot re-initialise '{other}': not a head of OPT-Pose"
+                    ));
+                }
+            }
+        }
+        Ok(self)
+    }
+
     /// Runs the model.
     ///
     /// # Panics

@@ -88,6 +88,9 @@ pub struct ModelSection {
     /// Initial weights: an opt-pose checkpoint folder or a reference `.safetensors`/`.pt`.
     #[serde(default)]
     pub init: Option<PathBuf>,
+    /// Heads re-initialised after loading `init` (fine-tuning on a new dataset).
+    #[serde(default)]
+    pub reinit: Vec<String>,
 }
 
 fn default_point_source() -> String {

@@ -1,8 +1,8 @@
 //! The training framework of OPT-Pose (DESIGN.md §6): configuration, optimizer parameter groups,
 //! learning-rate schedule, per-module gradient clipping, checkpoints and the loop.
 //!
-//! Present so far: [`schedule`], the warm-up + cosine learning-rate schedule of the reference
-//! configs. The rest is added by the training issue.
+//! [`config`] reads the TOML run configuration, [`schedule`] is the warm-up + cosine schedule of
+//! the reference configs and [`trainer`] the loop with its checkpoints (docs/training.md).
 
 pub mod config;
 pub mod schedule;

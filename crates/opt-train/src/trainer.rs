@@ -595,6 +595,7 @@ fn save_checkpoint(
     heads: &ModuleOptimizer,
     backbone: &ModuleOptimizer,
     state: &LoopState,
+    config_toml: &str,
     keep_last: usize,
 ) -> Result<PathBuf, TrainError> {
     let root = dir.join("checkpoints");
@@ -620,6 +621,8 @@ fn save_checkpoint(
         serde_json::to_string_pretty(state).expect("state serialises"),
     )
     .map_err(|e| io_err(&p, e))?;
+    let p = tmp.join("config.toml");
+    std::fs::write(&p, config_toml).map_err(|e| io_err(&p, e))?;
     if final_dir.exists() {
         std::fs::remove_dir_all(&final_dir).map_err(|e| io_err(&final_dir, e))?;
     }
@@ -717,6 +720,12 @@ pub fn train(
                 .load_reference(init, opt_model::checkpoint::LoadMode::Lenient)
                 .map_err(|e| TrainError::Setup(e.to_string()))?;
         }
+    }
+    if !config.model.reinit.is_empty() {
+        let names: Vec<&str> = config.model.reinit.iter().map(String::as_str).collect();
+        model = model
+            .reinit(&names, mcfg.init(device))
+            .map_err(TrainError::Setup)?;
     }
     let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
     model = model.freeze(&names).map_err(TrainError::Setup)?;
@@ -904,6 +913,7 @@ pub fn train(
                 &heads,
                 &backbone,
                 &state,
+                &config.to_toml(),
                 config.run.keep_last,
             )?);
         }

@@ -1,0 +1,139 @@
+//! `opt train`: train from a configuration file, or resume a run.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use burn::tensor::Device;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+use opt_train::{TrainConfig, TrainError, run_data, train};
+
+use crate::commands::data::{Format, open_source};
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Training configuration (TOML). With --resume, defaults to the run folder's config.toml.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override a configuration key: `--set run.steps=1000` (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// Continue the run in this folder from its last checkpoint.
+    #[arg(long, value_name = "RUN_DIR")]
+    resume: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct FinetuneArgs {
+    /// Training configuration (TOML) of the new dataset.
+    #[arg(long)]
+    config: PathBuf,
+    /// Initial weights: an opt-pose checkpoint folder (or its `model.bpk`) or a reference
+    /// `.safetensors`/`.pt` state dict.
+    #[arg(long, value_name = "CKPT")]
+    from: PathBuf,
+    /// Heads re-initialised after loading (`pose_head`, `nocs_head`, ...; repeatable).
+    #[arg(long, value_name = "MODULE")]
+    reinit: Vec<String>,
+    /// Override a configuration key (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
+/// `opt finetune`: `opt train` with `model.init` and `model.reinit` set from the arguments.
+pub fn finetune(args: FinetuneArgs, device: &Device) -> Result<()> {
+    if !args.from.exists() {
+        bail!("{}: no such checkpoint", args.from.display());
+    }
+    let mut overrides = vec![format!("model.init={:?}", args.from.display().to_string())];
+    if !args.reinit.is_empty() {
+        overrides.push(format!("model.reinit={:?}", args.reinit));
+    }
+    overrides.extend(args.overrides);
+    run(
+        TrainArgs {
+            config: Some(args.config),
+            overrides,
+            resume: None,
+        },
+        device,
+    )
+}
+
+fn format_of(name: &str) -> Option<Format> {
+    Some(match name {
+        "nocs-real" => Format::NocsReal,
+        "nocs-camera" => Format::NocsCamera,
+        "synthetic" => Format::Synthetic,
+        "housecat6d" => Format::Housecat6d,
+        "rope" => Format::Rope,
+        "sope" => Format::Sope,
+        "bop" => Format::Bop,
+        _ => return None,
+    })
+}
+
+pub fn run(args: TrainArgs, device: &Device) -> Result<()> {
+    let config_path = match (&args.config, &args.resume) {
+        (Some(c), _) => c.clone(),
+        (None, Some(run)) => run.join("config.toml"),
+        (None, None) => bail!("give --config FILE (or --resume RUN_DIR)"),
+    };
+    let mut overrides = args.overrides.clone();
+    if let Some(run) = &args.resume {
+        overrides.push(format!("run.output_dir={:?}", run.display().to_string()));
+    }
+    let config = TrainConfig::from_file(&config_path, &overrides)?;
+    let opener = |src: &opt_train::config::SourceSection, split: &str| {
+        let format = format_of(&src.format)
+            .ok_or_else(|| TrainError::Setup(format!("unknown format '{}'", src.format)))?;
+        open_source(format, &src.root, split, src.object_meta.as_deref())
+            .map_err(|e| TrainError::Setup(format!("{e:#}")))
+    };
+    let data = run_data(&config, &opener).context("cannot prepare the data")?;
+    let device = device.clone().autodiff();
+    let bar = ProgressBar::new(config.run.steps as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("template"),
+    );
+    let mut on_log = |line: &serde_json::Value| {
+        if let Some(step) = line["step"].as_u64() {
+            bar.set_position(step);
+        }
+        if let Some(obj) = line["objective"].as_f64() {
+            bar.set_message(format!(
+                "loss {obj:.4}  lr {:.2e}",
+                line["lr_heads"].as_f64().unwrap_or(0.0)
+            ));
+        }
+        if let Some(eval) = line.get("eval") {
+            bar.println(format!("step {}: validation {eval}", line["step"]));
+        }
+        if let Some(reason) = line.get("skipped") {
+            bar.println(format!("step {}: skipped ({reason})", line["step"]));
+        }
+    };
+    let summary = train(&config, &device, args.resume.is_some(), data, &mut on_log)
+        .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
+    bar.finish();
+    let show = |e: &Option<Vec<(String, f64)>>| {
+        e.as_ref()
+            .map(|v| {
+                v.iter()
+                    .map(|(k, x)| format!("{k} {x:.2}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            })
+            .unwrap_or_else(|| "no validation data".into())
+    };
+    println!("run: {}", config.run.output_dir.display());
+    println!("validation before: {}", show(&summary.first_eval));
+    println!("validation after:  {}", show(&summary.last_eval));
+    if let Some(c) = &summary.checkpoint {
+        println!("checkpoint: {}", c.display());
+    }
+    Ok(())
+}
