@@ -75,3 +75,19 @@ fn device_for(name: &str) -> Device {
         other => unreachable!("select_device checked that '{other}' is compiled in"),
     }
 }
+
+/// The device for training: as [`select_device`], but refusing backends that cannot
+/// differentiate OPT-Pose.
+pub fn select_training_device(name: Option<&str>) -> Result<Device> {
+    let device = select_device(name)?;
+    let chosen = name
+        .map(str::to_ascii_lowercase)
+        .or_else(|| compiled_backends().first().map(|n| n.to_string()));
+    if chosen.as_deref() == Some("ndarray") {
+        bail!(
+            "backend 'ndarray' cannot train OPT-Pose: Burn 0.22.1's ndarray backend has no backward \
+             pass for bilinear interpolation (the DPT heads); train with --device flex (or a GPU backend)"
+        );
+    }
+    Ok(device)
+}

@@ -55,11 +55,11 @@ fn main() -> Result<()> {
         Command::Synth(args) => commands::synth::run(args),
         Command::Data(command) => commands::data::run(command),
         Command::Train(args) => {
-            let device = device::select_device(cli.device.as_deref())?;
+            let device = device::select_training_device(cli.device.as_deref())?;
             commands::train::run(args, &device)
         }
         Command::Finetune(args) => {
-            let device = device::select_device(cli.device.as_deref())?;
+            let device = device::select_training_device(cli.device.as_deref())?;
             commands::train::finetune(args, &device)
         }
         Command::Export(args) => {

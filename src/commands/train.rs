@@ -92,7 +92,7 @@ pub fn run(args: TrainArgs, device: &Device) -> Result<()> {
     };
     let data = run_data(&config, &opener).context("cannot prepare the data")?;
     let device = device.clone().autodiff();
-    let bar = ProgressBar::new(config.run.steps as u64);
+    let bar = ProgressBar::new(config.total_steps(data.train_samples()) as u64);
     bar.set_style(
         ProgressStyle::with_template(
             "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",

@@ -36,8 +36,16 @@ pub struct RunConfig {
     /// Seed of data order, augmentation, pixels and the keypoint augmentation.
     #[serde(default)]
     pub seed: u64,
-    /// Optimizer steps.
+    /// Optimizer steps (give this or `epochs`).
+    #[serde(default)]
     pub steps: usize,
+    /// Passes over the training samples (give this or `steps`).
+    #[serde(default)]
+    pub epochs: usize,
+    /// Floating-point precision of training: `f32` (the only one available, see
+    /// docs/training.md).
+    #[serde(default = "default_precision")]
+    pub precision: String,
     /// Samples per step.
     pub batch_size: usize,
     /// Log every N steps (metrics.jsonl).
@@ -57,6 +65,9 @@ pub struct RunConfig {
     pub max_bad_steps: usize,
 }
 
+fn default_precision() -> String {
+    "f32".into()
+}
 fn default_log_every() -> usize {
     10
 }
@@ -214,9 +225,13 @@ pub struct OptimSection {
     /// Warm-up fraction of the steps (linear from peak/100), then cosine to peak/100.
     #[serde(default = "default_warmup")]
     pub warmup: f64,
-    /// Gradient clipping: maximal total norm per group (0 = off).
+    /// Gradient clipping: maximal joint norm of each module group's gradients (0 = off).
     #[serde(default = "default_clip")]
     pub clip_norm: f64,
+    /// Module-path patterns (regular expressions) that form one clipping group each; every other
+    /// parameter is clipped with its top-level module (`aggregator`, `camera_head`, ...).
+    #[serde(default)]
+    pub clip_modules: Vec<String>,
 }
 
 fn default_head_patterns() -> Vec<String> {
@@ -413,6 +428,16 @@ impl TrainConfig {
         Self::from_toml_str(&text, &path.display().to_string(), overrides)
     }
 
+    /// Optimizer steps of the run: `run.steps`, or `run.epochs` passes over
+    /// `samples_per_epoch` training samples in batches of `run.batch_size`.
+    pub fn total_steps(&self, samples_per_epoch: usize) -> usize {
+        if self.run.steps > 0 {
+            self.run.steps
+        } else {
+            (self.run.epochs * samples_per_epoch.div_ceil(self.run.batch_size)).max(1)
+        }
+    }
+
     /// The resolved configuration as TOML.
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("the configuration serialises")
@@ -427,8 +452,19 @@ impl TrainConfig {
                 message: message.to_string(),
             })
         };
-        if self.run.steps == 0 {
-            return bad("run.steps", "must be at least 1");
+        if (self.run.steps == 0) == (self.run.epochs == 0) {
+            return bad(
+                "run.steps",
+                "give exactly one of run.steps and run.epochs (at least 1)",
+            );
+        }
+        if self.run.precision != "f32" {
+            return bad(
+                "run.precision",
+                "only \"f32\" is available: Burn 0.22 has no mixed-precision autocast, and \
+                 training in bf16/f16 needs f32 master weights and loss scaling, which opt-train \
+                 does not implement (docs/training.md)",
+            );
         }
         if self.run.batch_size == 0 {
             return bad("run.batch_size", "must be at least 1");
@@ -574,5 +610,27 @@ val_scenes = 2
         .unwrap_err()
         .to_string();
         assert!(e.contains("model.multi_view_pose"), "{e}");
+        let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.precision=\"bf16\"".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("run.precision") && e.contains("autocast"), "{e}");
+        let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.epochs=2".into()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("run.epochs"), "steps and epochs together: {e}");
+    }
+
+    #[test]
+    fn epochs_give_the_step_count() {
+        let c = TrainConfig::from_toml_str(
+            MINIMAL,
+            "cfg.toml",
+            &["run.steps=0".into(), "run.epochs=3".into()],
+        )
+        .unwrap();
+        let per_epoch = 10usize.div_ceil(c.run.batch_size);
+        assert_eq!(c.total_steps(10), 3 * per_epoch);
+        let c = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &[]).unwrap();
+        assert_eq!(c.total_steps(10), c.run.steps);
     }
 }

@@ -4,10 +4,13 @@
 //! [`config`] reads the TOML run configuration, [`schedule`] is the warm-up + cosine schedule of
 //! the reference configs and [`trainer`] the loop with its checkpoints (docs/training.md).
 
+pub mod clipping;
 pub mod config;
 pub mod schedule;
+pub mod tensorboard;
 pub mod trainer;
 
+pub use clipping::ClipGroups;
 pub use config::{ConfigError, TrainConfig, apply_overrides};
 pub use schedule::{ScheduleError, WarmupCosine};
 pub use trainer::{

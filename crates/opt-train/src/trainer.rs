@@ -1,5 +1,5 @@
 //! The training loop: data → OPT-Pose → the paper's objective → AdamW per parameter group
-//! (warm-up + cosine, clipping by total norm per group) with a NaN guard, periodic validation
+//! (warm-up + cosine, clipping by the joint norm of each module group) with a NaN guard, periodic validation
 //! with pose metrics, metrics.jsonl, and atomic, resumable checkpoints.
 
 use std::io::Write;
@@ -36,6 +36,9 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+
+use crate::clipping::ClipGroups;
+use crate::tensorboard::{EventWriter, scalars_of_line};
 use thiserror::Error;
 
 use crate::config::TrainConfig;
@@ -138,51 +141,6 @@ fn split_groups(
     Ok((c.heads, c.rest))
 }
 
-/// Scales a group's gradients so that their total norm is at most `max_norm`; returns the norm
-/// before clipping.
-fn clip_group(grads: &mut GradientsParams, model: &OptPose, ids: &[ParamId], max_norm: f64) -> f64 {
-    struct Norm<'a> {
-        grads: &'a GradientsParams,
-        ids: &'a [ParamId],
-        sum: f64,
-    }
-    impl ModuleVisitor for Norm<'_> {
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if self.ids.contains(&param.id)
-                && let Some(g) = self.grads.get::<D>(param.id)
-            {
-                self.sum += g.square().sum().into_scalar::<f32>() as f64;
-            }
-        }
-    }
-    let mut n = Norm {
-        grads,
-        ids,
-        sum: 0.0,
-    };
-    model.visit(&mut n);
-    let norm = n.sum.sqrt();
-    if max_norm > 0.0 && norm > max_norm {
-        let factor = max_norm / (norm + 1e-6);
-        struct Scale<'a> {
-            grads: &'a mut GradientsParams,
-            ids: &'a [ParamId],
-            factor: f64,
-        }
-        impl ModuleVisitor for Scale<'_> {
-            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                if self.ids.contains(&param.id)
-                    && let Some(g) = self.grads.remove::<D>(param.id)
-                {
-                    self.grads.register(param.id, g * self.factor);
-                }
-            }
-        }
-        model.visit(&mut Scale { grads, ids, factor });
-    }
-    norm
-}
-
 /// The state a checkpoint restores besides the weights and optimizers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub struct LoopState {
@@ -201,6 +159,13 @@ pub struct RunData {
     train: Arc<MultiViewDataset>,
     weights: Vec<f64>,
     val: Option<Arc<MultiViewDataset>>,
+}
+
+impl RunData {
+    /// Training samples per epoch.
+    pub fn train_samples(&self) -> usize {
+        self.weights.len()
+    }
 }
 
 fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn FrameSource>> {
@@ -711,6 +676,9 @@ pub fn train(
     let mcfg = model_config(config)?;
     let point_source = mcfg.point_source;
     let multi_view = mcfg.pose.multi_view_aggregation;
+    // Initial weights depend on the seed only; each step re-seeds the device (below), so a
+    // resumed run draws what the uninterrupted one would have.
+    device.seed(config.run.seed);
     let mut model = mcfg.init(device);
     if let Some(init) = &config.model.init {
         if init.is_dir() || init.extension().and_then(|e| e.to_str()) == Some("bpk") {
@@ -727,9 +695,21 @@ pub fn train(
             .reinit(&names, mcfg.init(device))
             .map_err(TrainError::Setup)?;
     }
+    // Resumed weights keep the parameter ids they were saved with (burn-store restores them), and
+    // the optimizer state is keyed by those ids: load before the groups are formed.
+    let last = if resume {
+        list_checkpoints(&run_dir).pop()
+    } else {
+        None
+    };
+    if let Some(last) = &last {
+        load_weights(&mut model, last)?;
+    }
     let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
     model = model.freeze(&names).map_err(TrainError::Setup)?;
     let (head_ids, backbone_ids) = split_groups(&model, &config.optim.head_patterns)?;
+    let clip_groups =
+        ClipGroups::new(&model, &config.optim.clip_modules).map_err(TrainError::Setup)?;
     let mut heads = AdamWConfig::new()
         .with_weight_decay(config.optim.heads_weight_decay as f32)
         .init();
@@ -742,8 +722,7 @@ pub fn train(
         position: 0,
         bad_steps: 0,
     };
-    if resume && let Some(last) = list_checkpoints(&run_dir).pop() {
-        load_weights(&mut model, &last)?;
+    if let Some(last) = &last {
         let load = |name: &str| -> Result<OptimizerRecord, TrainError> {
             let p = last.join(name);
             OptimizerRecord::load(&p).map_err(|e| io_err(&p, format!("{e:?}")))
@@ -754,7 +733,7 @@ pub fn train(
         let text = std::fs::read_to_string(&p).map_err(|e| io_err(&p, e))?;
         state = serde_json::from_str(&text).map_err(|e| io_err(&p, e))?;
     }
-    let steps = config.run.steps;
+    let steps = config.total_steps(data.train_samples());
     let sched = |peak: f64| {
         WarmupCosine::new(peak / 100.0, peak, peak / 100.0, config.optim.warmup, steps)
             .map_err(|e| TrainError::Setup(e.to_string()))
@@ -769,8 +748,14 @@ pub fn train(
         .append(true)
         .open(&metrics_path)
         .map_err(|e| io_err(&metrics_path, e))?;
+    let mut events = EventWriter::create(&run_dir).map_err(|e| io_err(&run_dir, e))?;
     let mut log = |line: serde_json::Value| -> Result<(), TrainError> {
         writeln!(metrics, "{line}").map_err(|e| io_err(&metrics_path, e))?;
+        if let Some(step) = line["step"].as_u64() {
+            events
+                .scalars(step, &scalars_of_line(&line))
+                .map_err(|e| io_err(events.path(), e))?;
+        }
         on_log(&line);
         Ok(())
     };
@@ -840,6 +825,7 @@ pub fn train(
         }
         let batch = OptPoseBatcher.batch(items, device);
         let seed = config.run.seed ^ (state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
+        device.seed(seed);
         let out = model.forward(model_input(&batch), ForwardMode::Train { seed });
         let objective = objective(&out, &batch, config, point_source, multi_view);
         let (lr_h, lr_b) = (heads_lr.lr(state.step), backbone_lr.lr(state.step));
@@ -860,14 +846,12 @@ pub fn train(
         let mut grads = total.backward();
         let mut head_grads = GradientsParams::from_params(&mut grads, &model, &head_ids);
         let mut backbone_grads = GradientsParams::from_params(&mut grads, &model, &backbone_ids);
-        let norm_h = clip_group(&mut head_grads, &model, &head_ids, config.optim.clip_norm);
-        let norm_b = clip_group(
-            &mut backbone_grads,
+        let norms = clip_groups.clip(
             &model,
-            &backbone_ids,
+            &mut [&mut head_grads, &mut backbone_grads],
             config.optim.clip_norm,
         );
-        if !(norm_h.is_finite() && norm_b.is_finite()) {
+        if !norms.iter().all(|n| n.is_finite()) {
             state.bad_steps += 1;
             log(
                 serde_json::json!({"step": state.step, "skipped": "non-finite gradient", "consecutive": state.bad_steps}),
@@ -887,8 +871,11 @@ pub fn train(
             line.insert("step".into(), serde_json::json!(state.step));
             line.insert("lr_heads".into(), serde_json::json!(lr_h));
             line.insert("lr_backbone".into(), serde_json::json!(lr_b));
-            line.insert("grad_norm_heads".into(), serde_json::json!(norm_h));
-            line.insert("grad_norm_backbone".into(), serde_json::json!(norm_b));
+            let total: f64 = norms.iter().map(|n| n * n).sum();
+            line.insert("grad_norm".into(), serde_json::json!(total.sqrt()));
+            for (name, n) in clip_groups.names().iter().zip(&norms) {
+                line.insert(format!("grad_norm_{name}"), serde_json::json!(n));
+            }
             for (k, v) in objective.scalars() {
                 line.insert(k, serde_json::json!(v));
             }
