@@ -34,6 +34,8 @@ enum Command {
     Finetune(commands::train::FinetuneArgs),
     /// Export a checkpoint: reference-named `.safetensors`, or Burn's `.bpk` record.
     Export(commands::export::ExportArgs),
+    /// Redraw the PNG curves of a run from its metrics.jsonl.
+    Plots(commands::plots::PlotsArgs),
     /// Inspect datasets on disk.
     #[command(subcommand)]
     Data(commands::data::DataCommand),
@@ -54,6 +56,7 @@ fn main() -> Result<()> {
         }
         Command::Synth(args) => commands::synth::run(args),
         Command::Data(command) => commands::data::run(command),
+        Command::Plots(args) => commands::plots::run(args),
         Command::Train(args) => {
             let device = device::select_training_device(cli.device.as_deref())?;
             commands::train::run(args, &device)

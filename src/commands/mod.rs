@@ -4,5 +4,6 @@ pub mod bench;
 pub mod data;
 pub mod export;
 pub mod geometry;
+pub mod plots;
 pub mod synth;
 pub mod train;

@@ -165,7 +165,8 @@ mod tests {
         let _ = model;
         let w = grads.get::<2>(layer.weight.id).unwrap();
         let b = grads.get::<1>(layer.bias.as_ref().unwrap().id).unwrap();
-        (w.square().sum().into_scalar::<f32>() as f64 + b.square().sum().into_scalar::<f32>() as f64)
+        (w.square().sum().into_scalar::<f32>() as f64
+            + b.square().sum().into_scalar::<f32>() as f64)
             .sqrt()
     }
 

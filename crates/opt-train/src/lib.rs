@@ -6,6 +6,7 @@
 
 pub mod clipping;
 pub mod config;
+pub mod plots;
 pub mod schedule;
 pub mod tensorboard;
 pub mod trainer;

@@ -906,6 +906,7 @@ pub fn train(
         }
     }
     let last_eval = eval(&model, state.step, &mut log)?;
+    crate::plots::write_plots(&run_dir).map_err(|e| io_err(&run_dir.join("plots"), e))?;
     let report = loader.report().clone();
     if !report.skipped.is_empty() {
         log(
