@@ -10,21 +10,28 @@ use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 
 /// The clipping groups of a model: each parameter belongs to the first pattern (a regular
-/// expression on its module path, e.g. `^aggregator`) that matches it, else to the group of
-/// its top-level module.
+/// expression on its module path, e.g. `^aggregator`) that matches it, with that pattern's
+/// maximal norm, else to the group of its top-level module with the default maximal norm.
 #[derive(Debug, Clone)]
 pub struct ClipGroups {
     names: Vec<String>,
+    max_norms: Vec<f64>,
     of_param: HashMap<ParamId, usize>,
 }
 
 impl ClipGroups {
-    /// Groups the parameters of `model`. A pattern that is not a valid regular expression is an
-    /// error naming it.
-    pub fn new<M: Module>(model: &M, patterns: &[String]) -> Result<Self, String> {
+    /// Groups the parameters of `model` by `modules` (pattern, maximal norm); the rest is
+    /// clipped per top-level module at `default_max_norm`. A maximal norm of 0 disables clipping
+    /// of that group. A pattern that is not a valid regular expression is an error naming it.
+    pub fn new<M: Module>(
+        model: &M,
+        modules: &[(String, f64)],
+        default_max_norm: f64,
+    ) -> Result<Self, String> {
+        let patterns: Vec<String> = modules.iter().map(|(p, _)| p.clone()).collect();
         let regexes = patterns
             .iter()
-            .map(|p| regex::Regex::new(p).map_err(|e| format!("optim.clip_modules '{p}': {e}")))
+            .map(|p| regex::Regex::new(p).map_err(|e| format!("optim.clip '{p}': {e}")))
             .collect::<Result<Vec<_>, _>>()?;
         struct Assign<'a> {
             path: Vec<String>,
@@ -59,13 +66,24 @@ impl ClipGroups {
         let mut assign = Assign {
             path: Vec::new(),
             regexes: &regexes,
-            patterns,
+            patterns: &patterns,
             names: Vec::new(),
             of_param: HashMap::new(),
         };
         model.visit(&mut assign);
+        let max_norms = assign
+            .names
+            .iter()
+            .map(|n| {
+                modules
+                    .iter()
+                    .find(|(p, _)| p == n)
+                    .map_or(default_max_norm, |(_, m)| *m)
+            })
+            .collect();
         Ok(Self {
             names: assign.names,
+            max_norms,
             of_param: assign.of_param,
         })
     }
@@ -75,15 +93,15 @@ impl ClipGroups {
         &self.names
     }
 
+    /// Maximal norm of each group.
+    pub fn max_norms(&self) -> &[f64] {
+        &self.max_norms
+    }
+
     /// Clips the gradients held in `grads` (one container per optimizer group; a clipping group
-    /// may span several) so that each group's joint norm is at most `max_norm` (0 = no
-    /// clipping). Returns every group's norm before clipping (NaN/∞ when a gradient is).
-    pub fn clip<M: Module>(
-        &self,
-        model: &M,
-        grads: &mut [&mut GradientsParams],
-        max_norm: f64,
-    ) -> Vec<f64> {
+    /// may span several) so that each group's joint norm is at most its maximal norm. Returns
+    /// every group's norm before clipping (NaN/∞ when a gradient is).
+    pub fn clip<M: Module>(&self, model: &M, grads: &mut [&mut GradientsParams]) -> Vec<f64> {
         struct SumSquares<'a> {
             groups: &'a ClipGroups,
             grads: &'a [&'a mut GradientsParams],
@@ -108,12 +126,10 @@ impl ClipGroups {
         };
         model.visit(&mut sums);
         let norms: Vec<f64> = sums.sums.iter().map(|s| s.sqrt()).collect();
-        if max_norm <= 0.0 {
-            return norms;
-        }
         let factors: Vec<Option<f64>> = norms
             .iter()
-            .map(|&n| (n.is_finite() && n > max_norm).then(|| max_norm / (n + 1e-6)))
+            .zip(&self.max_norms)
+            .map(|(&n, &max)| (max > 0.0 && n.is_finite() && n > max).then(|| max / (n + 1e-6)))
             .collect();
         if factors.iter().all(Option::is_none) {
             return norms;
@@ -181,14 +197,20 @@ mod tests {
         let y = model.second.forward(model.first.forward(x));
         let loss = y.square().sum() * 100.0;
         let mut grads = GradientsParams::from_grads(loss.backward(), &model);
-        let groups = ClipGroups::new(&model, &[]).unwrap();
+        let groups = ClipGroups::new(&model, &[], 0.0).unwrap();
         assert_eq!(groups.names(), ["first", "second"]);
         let before = [
             grad_norm(&model, &grads, &model.first),
             grad_norm(&model, &grads, &model.second),
         ];
         let max = before[0].min(before[1]) * 0.5;
-        let norms = groups.clip(&model, &mut [&mut grads], max);
+        assert_eq!(
+            groups.clip(&model, &mut [&mut grads]),
+            before,
+            "0 = no clipping"
+        );
+        let groups = ClipGroups::new(&model, &[], max).unwrap();
+        let norms = groups.clip(&model, &mut [&mut grads]);
         for (n, b) in norms.iter().zip(before) {
             assert!((n - b).abs() <= 1e-6 * b, "{n} vs {b}");
         }
@@ -197,12 +219,14 @@ mod tests {
             assert!((after - max).abs() < 1e-4 * max, "{after} vs {max}");
         }
         // Patterns merge modules; a group under the limit is left alone.
-        let joint = ClipGroups::new(&model, &["^(first|second)".to_string()]).unwrap();
+        let joint =
+            ClipGroups::new(&model, &[("^(first|second)".to_string(), 10.0 * max)], max).unwrap();
         assert_eq!(joint.names().len(), 1);
-        let norms = joint.clip(&model, &mut [&mut grads], 10.0 * max);
+        assert_eq!(joint.max_norms(), [10.0 * max]);
+        let norms = joint.clip(&model, &mut [&mut grads]);
         assert!((norms[0] - 2f64.sqrt() * max).abs() < 1e-3 * max);
         let after = grad_norm(&model, &grads, &model.first);
         assert!((after - max).abs() < 1e-4 * max);
-        assert!(ClipGroups::new(&model, &["(".to_string()]).is_err());
+        assert!(ClipGroups::new(&model, &[("(".to_string(), 1.0)], 1.0).is_err());
     }
 }

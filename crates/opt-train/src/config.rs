@@ -225,13 +225,24 @@ pub struct OptimSection {
     /// Warm-up fraction of the steps (linear from peak/100), then cosine to peak/100.
     #[serde(default = "default_warmup")]
     pub warmup: f64,
-    /// Gradient clipping: maximal joint norm of each module group's gradients (0 = off).
+    /// Gradient clipping: maximal joint norm of the gradients of each top-level module
+    /// (`aggregator`, `camera_head`, ...) not matched by `clip` (0 = off).
     #[serde(default = "default_clip")]
     pub clip_norm: f64,
-    /// Module-path patterns (regular expressions) that form one clipping group each; every other
-    /// parameter is clipped with its top-level module (`aggregator`, `camera_head`, ...).
+    /// Clipping groups with their own maximal norm, `[[optim.clip]] pattern = "^camera_head"
+    /// max_norm = 0.5` (the reference clips camera and point at 0.5, NOCS and pose at 2.0).
     #[serde(default)]
-    pub clip_modules: Vec<String>,
+    pub clip: Vec<ClipSection>,
+}
+
+/// One gradient-clipping group.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClipSection {
+    /// Module-path pattern (regular expression) of the group.
+    pub pattern: String,
+    /// Maximal joint norm of the group's gradients (0 = off).
+    pub max_norm: f64,
 }
 
 fn default_head_patterns() -> Vec<String> {
@@ -456,6 +467,12 @@ impl TrainConfig {
             return bad(
                 "run.steps",
                 "give exactly one of run.steps and run.epochs (at least 1)",
+            );
+        }
+        if !(self.optim.clip_norm >= 0.0) || self.optim.clip.iter().any(|c| !(c.max_norm >= 0.0)) {
+            return bad(
+                "optim.clip_norm",
+                "maximal norms must be ≥ 0 (0 = no clipping)",
             );
         }
         if self.run.precision != "f32" {

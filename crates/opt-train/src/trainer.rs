@@ -708,8 +708,14 @@ pub fn train(
     let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
     model = model.freeze(&names).map_err(TrainError::Setup)?;
     let (head_ids, backbone_ids) = split_groups(&model, &config.optim.head_patterns)?;
-    let clip_groups =
-        ClipGroups::new(&model, &config.optim.clip_modules).map_err(TrainError::Setup)?;
+    let clip_modules: Vec<(String, f64)> = config
+        .optim
+        .clip
+        .iter()
+        .map(|c| (c.pattern.clone(), c.max_norm))
+        .collect();
+    let clip_groups = ClipGroups::new(&model, &clip_modules, config.optim.clip_norm)
+        .map_err(TrainError::Setup)?;
     let mut heads = AdamWConfig::new()
         .with_weight_decay(config.optim.heads_weight_decay as f32)
         .init();
@@ -846,11 +852,7 @@ pub fn train(
         let mut grads = total.backward();
         let mut head_grads = GradientsParams::from_params(&mut grads, &model, &head_ids);
         let mut backbone_grads = GradientsParams::from_params(&mut grads, &model, &backbone_ids);
-        let norms = clip_groups.clip(
-            &model,
-            &mut [&mut head_grads, &mut backbone_grads],
-            config.optim.clip_norm,
-        );
+        let norms = clip_groups.clip(&model, &mut [&mut head_grads, &mut backbone_grads]);
         if !norms.iter().all(|n| n.is_finite()) {
             state.bad_steps += 1;
             log(
@@ -874,6 +876,10 @@ pub fn train(
             let total: f64 = norms.iter().map(|n| n * n).sum();
             line.insert("grad_norm".into(), serde_json::json!(total.sqrt()));
             for (name, n) in clip_groups.names().iter().zip(&norms) {
+                let name: String = name
+                    .chars()
+                    .filter(|c| c.is_ascii_alphanumeric() || *c == '_')
+                    .collect();
                 line.insert(format!("grad_norm_{name}"), serde_json::json!(n));
             }
             for (k, v) in objective.scalars() {

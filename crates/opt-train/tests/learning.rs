@@ -13,49 +13,10 @@ use opt_data::synth::SynthConfig;
 use opt_eval::PoseAccuracy;
 use opt_geometry::ImageSize;
 use opt_model::opt_pose::ForwardMode;
-use opt_train::{
-    TrainConfig, model_config, model_input, objective, pose_accuracy, run_data, train,
-};
+use opt_train::{model_config, model_input, objective, pose_accuracy, run_data, train};
 
-const CONFIG: &str = r#"
-[run]
-output_dir = "OUT"
-steps = 6
-batch_size = 2
-log_every = 2
-eval_every = 3
-checkpoint_every = 3
-keep_last = 2
-[model]
-preset = "tiny"
-point_source = "sensor_depth"
-[data]
-views = 2
-points = 64
-image_size = 56
-workers = 2
-eval_samples = 2
-[data.synthetic]
-train_scenes = 4
-val_scenes = 2
-width = 96
-height = 72
-[loss]
-pose_soft_min_temperature = 0.0
-[optim]
-heads_lr = 2e-3
-backbone_lr = 2e-5
-warmup = 0.0
-"#;
-
-fn config(out: &std::path::Path, overrides: &[String]) -> TrainConfig {
-    TrainConfig::from_toml_str(
-        &CONFIG.replace("OUT", out.to_str().unwrap()),
-        "test",
-        overrides,
-    )
-    .unwrap()
-}
+mod common;
+use common::config;
 
 #[test]
 fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
@@ -151,62 +112,4 @@ fn the_loop_logs_checkpoints_and_resumes() {
     let resumed = train(&more, &device, true, data, &mut |_| {}).unwrap();
     assert_eq!(resumed.steps, 8);
     assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
-}
-
-/// Objective of every logged step, in order.
-fn logged_objectives(run: &std::path::Path) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
-        .collect()
-}
-
-#[test]
-fn a_killed_run_resumes_exactly() {
-    // ndarray cannot train OPT-Pose (Burn 0.22.1 has no bilinear-interpolation backward there);
-    // flex on the CPU is deterministic run to run.
-    let device = Device::flex().autodiff();
-    let overrides = [
-        "run.steps=6".to_string(),
-        "run.log_every=1".into(),
-        "run.checkpoint_every=3".into(),
-        "run.eval_every=0".into(),
-        "data.augment=true".into(),
-    ];
-    let whole = tempfile::tempdir().unwrap();
-    let cfg = config(whole.path(), &overrides);
-    let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    train(&cfg, &device, false, data, &mut |_| {}).unwrap();
-    let uninterrupted = logged_objectives(whole.path());
-    assert_eq!(uninterrupted.len(), 6);
-
-    // The same run killed after its step-3 checkpoint: later work is lost, then it resumes.
-    let killed = tempfile::tempdir().unwrap();
-    let cfg = config(killed.path(), &overrides);
-    let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    train(&cfg, &device, false, data, &mut |_| {}).unwrap();
-    std::fs::remove_dir_all(killed.path().join("checkpoints/step_00000006")).unwrap();
-    let metrics = killed.path().join("metrics.jsonl");
-    let kept: Vec<String> = std::fs::read_to_string(&metrics)
-        .unwrap()
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
-                .as_u64()
-                .is_some_and(|s| s <= 3)
-                && l.contains("objective")
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    std::fs::write(&metrics, kept.concat()).unwrap();
-    let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    let resumed = train(&cfg, &device, true, data, &mut |_| {}).unwrap();
-    assert_eq!(resumed.losses.len(), 3, "steps 4..6 ran again");
-    assert_eq!(
-        logged_objectives(killed.path()),
-        uninterrupted,
-        "the resumed loss trajectory equals the uninterrupted one"
-    );
 }
