@@ -77,7 +77,17 @@ pub fn open_source(
         Format::Synthetic => {
             Arc::new(NocsDataset::open(root, NocsSource::Synthetic, split).with_context(ctx)?)
         }
-        Format::Housecat6d => Arc::new(HouseCat6dDataset::open(root).with_context(ctx)?),
+        Format::Housecat6d => {
+            // The release keeps each split in its own folder (`train/`, `test/`, `val/`); a root
+            // without split folders is read as one split.
+            let dir = root.join(split);
+            let dir = if dir.is_dir() {
+                dir
+            } else {
+                root.to_path_buf()
+            };
+            Arc::new(HouseCat6dDataset::open(&dir).with_context(ctx)?)
+        }
         Format::Rope | Format::Sope => {
             let (subset, name) = match format {
                 Format::Rope => (OmniSubset::Rope, "real_obj_meta.json"),

@@ -1,22 +1,24 @@
-//! Per-module gradient clipping: the gradients of each module group are scaled so that their
-//! joint L2 norm is at most `max_norm` (PyTorch's `clip_grad_norm_` applied to each group's
-//! parameters, as the reference training loop does per module). Burn's
-//! `GradientClippingConfig::Norm` clips every tensor on its own, which is not the same.
+//! Per-module gradient clipping as the reference's `GradientClipper` does it: each configured
+//! group collects the parameters whose module path matches its pattern (the reference tests
+//! `module_name in name`; a regular expression with no anchor does the same), and the groups are
+//! clipped one after the other with `clip_grad_norm_`, so a parameter in two groups (`point`
+//! also matches `keypoint_detector`) is clipped by both. Parameters no group matches (the
+//! reference refuses to start) are clipped with their top-level module at the default norm.
+//! Burn's `GradientClippingConfig::Norm` clips every tensor on its own, which is not the same.
 
-use std::collections::HashMap;
+use std::collections::HashSet;
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 
-/// The clipping groups of a model: each parameter belongs to the first pattern (a regular
-/// expression on its module path, e.g. `^aggregator`) that matches it, with that pattern's
-/// maximal norm, else to the group of its top-level module with the default maximal norm.
+/// The clipping groups of a model, in the order they are applied: the configured patterns,
+/// then one group per top-level module holding the parameters no pattern matched.
 #[derive(Debug, Clone)]
 pub struct ClipGroups {
     names: Vec<String>,
     max_norms: Vec<f64>,
-    of_param: HashMap<ParamId, usize>,
+    members: Vec<HashSet<ParamId>>,
 }
 
 impl ClipGroups {
@@ -28,17 +30,15 @@ impl ClipGroups {
         modules: &[(String, f64)],
         default_max_norm: f64,
     ) -> Result<Self, String> {
-        let patterns: Vec<String> = modules.iter().map(|(p, _)| p.clone()).collect();
-        let regexes = patterns
+        let regexes = modules
             .iter()
-            .map(|p| regex::Regex::new(p).map_err(|e| format!("optim.clip '{p}': {e}")))
+            .map(|(p, _)| regex::Regex::new(p).map_err(|e| format!("optim.clip '{p}': {e}")))
             .collect::<Result<Vec<_>, _>>()?;
         struct Assign<'a> {
             path: Vec<String>,
             regexes: &'a [regex::Regex],
-            patterns: &'a [String],
-            names: Vec<String>,
-            of_param: HashMap<ParamId, usize>,
+            groups: &'a mut ClipGroups,
+            default_max_norm: f64,
         }
         impl ModuleVisitor for Assign<'_> {
             fn enter_module(&mut self, name: &str, _container: &str) {
@@ -49,46 +49,49 @@ impl ClipGroups {
             }
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
                 let path = self.path.join(".");
-                let name = match self.regexes.iter().position(|r| r.is_match(&path)) {
-                    Some(i) => self.patterns[i].clone(),
-                    None => self.path.first().cloned().unwrap_or_default(),
-                };
-                let index = match self.names.iter().position(|n| *n == name) {
-                    Some(i) => i,
-                    None => {
-                        self.names.push(name);
-                        self.names.len() - 1
+                let mut matched = false;
+                for (i, r) in self.regexes.iter().enumerate() {
+                    if r.is_match(&path) {
+                        self.groups.members[i].insert(param.id);
+                        matched = true;
                     }
-                };
-                self.of_param.insert(param.id, index);
+                }
+                if matched {
+                    return;
+                }
+                let top = self.path.first().cloned().unwrap_or_default();
+                let fallback = self.regexes.len()
+                    + match self.groups.names[self.regexes.len()..]
+                        .iter()
+                        .position(|n| *n == top)
+                    {
+                        Some(i) => i,
+                        None => {
+                            self.groups.names.push(top);
+                            self.groups.max_norms.push(self.default_max_norm);
+                            self.groups.members.push(HashSet::new());
+                            self.groups.names.len() - 1 - self.regexes.len()
+                        }
+                    };
+                self.groups.members[fallback].insert(param.id);
             }
         }
-        let mut assign = Assign {
+        let mut groups = ClipGroups {
+            names: modules.iter().map(|(p, _)| p.clone()).collect(),
+            max_norms: modules.iter().map(|(_, m)| *m).collect(),
+            members: vec![HashSet::new(); modules.len()],
+        };
+        model.visit(&mut Assign {
             path: Vec::new(),
             regexes: &regexes,
-            patterns: &patterns,
-            names: Vec::new(),
-            of_param: HashMap::new(),
-        };
-        model.visit(&mut assign);
-        let max_norms = assign
-            .names
-            .iter()
-            .map(|n| {
-                modules
-                    .iter()
-                    .find(|(p, _)| p == n)
-                    .map_or(default_max_norm, |(_, m)| *m)
-            })
-            .collect();
-        Ok(Self {
-            names: assign.names,
-            max_norms,
-            of_param: assign.of_param,
-        })
+            groups: &mut groups,
+            default_max_norm,
+        });
+        Ok(groups)
     }
 
-    /// Group names, in the order of [`ClipGroups::clip`]'s norms.
+    /// Group names (patterns, then top-level modules), in the order of [`ClipGroups::clip`]'s
+    /// norms.
     pub fn names(&self) -> &[String] {
         &self.names
     }
@@ -99,68 +102,69 @@ impl ClipGroups {
     }
 
     /// Clips the gradients held in `grads` (one container per optimizer group; a clipping group
-    /// may span several) so that each group's joint norm is at most its maximal norm. Returns
-    /// every group's norm before clipping (NaN/∞ when a gradient is).
+    /// may span several), group after group, so that each group's joint norm is at most its
+    /// maximal norm. Returns every group's norm before its clipping (NaN/∞ when a gradient
+    /// is); a group without gradients (frozen) has norm 0.
     pub fn clip<M: Module>(&self, model: &M, grads: &mut [&mut GradientsParams]) -> Vec<f64> {
         struct SumSquares<'a> {
-            groups: &'a ClipGroups,
+            members: &'a HashSet<ParamId>,
             grads: &'a [&'a mut GradientsParams],
-            sums: Vec<f64>,
+            sum: Option<Tensor<1>>,
         }
         impl ModuleVisitor for SumSquares<'_> {
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                let Some(&group) = self.groups.of_param.get(&param.id) else {
+                if !self.members.contains(&param.id) {
                     return;
-                };
+                }
                 for container in self.grads.iter() {
                     if let Some(g) = container.get::<D>(param.id) {
-                        self.sums[group] += g.square().sum().into_scalar::<f32>() as f64;
+                        let s = g.square().sum();
+                        self.sum = Some(match self.sum.take() {
+                            Some(acc) => acc + s,
+                            None => s,
+                        });
                     }
                 }
             }
         }
-        let mut sums = SumSquares {
-            groups: self,
-            grads,
-            sums: vec![0.0; self.names.len()],
-        };
-        model.visit(&mut sums);
-        let norms: Vec<f64> = sums.sums.iter().map(|s| s.sqrt()).collect();
-        let factors: Vec<Option<f64>> = norms
-            .iter()
-            .zip(&self.max_norms)
-            .map(|(&n, &max)| (max > 0.0 && n.is_finite() && n > max).then(|| max / (n + 1e-6)))
-            .collect();
-        if factors.iter().all(Option::is_none) {
-            return norms;
-        }
         struct Scale<'a, 'b> {
-            groups: &'a ClipGroups,
+            members: &'a HashSet<ParamId>,
             grads: &'a mut [&'b mut GradientsParams],
-            factors: &'a [Option<f64>],
+            factor: f64,
         }
         impl ModuleVisitor for Scale<'_, '_> {
             fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                let Some(factor) = self
-                    .groups
-                    .of_param
-                    .get(&param.id)
-                    .and_then(|&g| self.factors[g])
-                else {
+                if !self.members.contains(&param.id) {
                     return;
-                };
+                }
                 for container in self.grads.iter_mut() {
                     if let Some(g) = container.remove::<D>(param.id) {
-                        container.register(param.id, g * factor);
+                        container.register(param.id, g * self.factor);
                     }
                 }
             }
         }
-        model.visit(&mut Scale {
-            groups: self,
-            grads,
-            factors: &factors,
-        });
+        let mut norms = Vec::with_capacity(self.names.len());
+        for (members, &max) in self.members.iter().zip(&self.max_norms) {
+            let mut sum = SumSquares {
+                members,
+                grads,
+                sum: None,
+            };
+            model.visit(&mut sum);
+            // One device→host read per group.
+            let norm = sum
+                .sum
+                .map_or(0.0, |s| (s.into_scalar::<f32>() as f64).sqrt());
+            norms.push(norm);
+            if max > 0.0 && norm.is_finite() && norm > max {
+                model.visit(&mut Scale {
+                    members,
+                    grads,
+                    factor: max / (norm + 1e-6),
+                });
+            }
+        }
         norms
     }
 }
@@ -204,11 +208,10 @@ mod tests {
             grad_norm(&model, &grads, &model.second),
         ];
         let max = before[0].min(before[1]) * 0.5;
-        assert_eq!(
-            groups.clip(&model, &mut [&mut grads]),
-            before,
-            "0 = no clipping"
-        );
+        let unclipped = groups.clip(&model, &mut [&mut grads]);
+        for (n, b) in unclipped.iter().zip(before) {
+            assert!((n - b).abs() <= 1e-5 * b, "0 = no clipping: {n} vs {b}");
+        }
         let groups = ClipGroups::new(&model, &[], max).unwrap();
         let norms = groups.clip(&model, &mut [&mut grads]);
         for (n, b) in norms.iter().zip(before) {
@@ -227,6 +230,26 @@ mod tests {
         assert!((norms[0] - 2f64.sqrt() * max).abs() < 1e-3 * max);
         let after = grad_norm(&model, &grads, &model.first);
         assert!((after - max).abs() < 1e-4 * max);
+        // Overlapping groups apply in order, as the reference's substring matches do: `first`
+        // (at max/2) and then `first|second` (at max/2) clip `first` twice.
+        let overlapping = ClipGroups::new(
+            &model,
+            &[
+                ("first".to_string(), 0.5 * max),
+                ("first|second".to_string(), 0.5 * max),
+            ],
+            0.0,
+        )
+        .unwrap();
+        assert_eq!(overlapping.names().len(), 2, "no fallback group is left");
+        let norms = overlapping.clip(&model, &mut [&mut grads]);
+        assert!((norms[0] - max).abs() < 1e-3 * max);
+        let joint_before = (0.25 * max * max + max * max).sqrt();
+        assert!((norms[1] - joint_before).abs() < 1e-3 * max, "{norms:?}");
+        let first = grad_norm(&model, &grads, &model.first);
+        let second = grad_norm(&model, &grads, &model.second);
+        assert!((first.hypot(second) - 0.5 * max).abs() < 1e-3 * max);
+        assert!(first < second, "first was scaled twice");
         assert!(ClipGroups::new(&model, &[("(".to_string(), 1.0)], 1.0).is_err());
     }
 }

@@ -148,7 +148,7 @@ pub struct SourceSection {
     /// Validation split (held out); none = no validation from this source.
     #[serde(default)]
     pub val_split: Option<String>,
-    /// Mixing weight (samples are drawn in proportion).
+    /// Mixing weight (samples are drawn in proportion); 0 = a validation-only source.
     #[serde(default = "default_weight")]
     pub weight: f64,
     /// Omni6DPose object metadata.
@@ -529,9 +529,24 @@ impl TrainConfig {
             ) {
                 return bad(&format!("data.sources[{i}].format"), "unknown format");
             }
-            if s.weight.is_nan() || s.weight <= 0.0 {
-                return bad(&format!("data.sources[{i}].weight"), "must be positive");
+            if !(s.weight >= 0.0) {
+                return bad(
+                    &format!("data.sources[{i}].weight"),
+                    "must be ≥ 0 (0 = validation only)",
+                );
             }
+            if s.weight == 0.0 && s.val_split.is_none() {
+                return bad(
+                    &format!("data.sources[{i}].weight"),
+                    "0 (validation only) needs a val_split",
+                );
+            }
+        }
+        if self.data.synthetic.is_none() && self.data.sources.iter().all(|s| s.weight == 0.0) {
+            return bad(
+                "data.sources",
+                "no training data: add a source with a weight > 0",
+            );
         }
         if !(0.0..1.0).contains(&self.optim.warmup) {
             return bad("optim.warmup", "must be in [0, 1)");

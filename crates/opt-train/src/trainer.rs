@@ -200,7 +200,10 @@ pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunD
         }
     }
     for src in &config.data.sources {
-        sources.push((open_source(src, &src.split)?, src.weight));
+        // Weight 0: a validation-only source.
+        if src.weight > 0.0 {
+            sources.push((open_source(src, &src.split)?, src.weight));
+        }
         if let Some(v) = &src.val_split {
             val_sources.push(open_source(src, v)?);
         }
