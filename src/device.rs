@@ -91,3 +91,33 @@ pub fn select_training_device(name: Option<&str>) -> Result<Device> {
     }
     Ok(device)
 }
+
+/// `count` training devices of one backend (`count` = 1: [`select_training_device`]). GPU
+/// backends give their devices 0..count; the CPU backends have a single device.
+#[allow(unreachable_code)]
+pub fn select_training_devices(name: Option<&str>, count: usize) -> Result<Vec<Device>> {
+    let first = select_training_device(name)?;
+    if count <= 1 {
+        return Ok(vec![first]);
+    }
+    let chosen = name
+        .map(str::to_ascii_lowercase)
+        .or_else(|| compiled_backends().first().map(|n| n.to_string()))
+        .unwrap_or_default();
+    Ok(match chosen.as_str() {
+        #[cfg(feature = "cuda")]
+        "cuda" => (0..count).map(Device::cuda).collect(),
+        #[cfg(feature = "wgpu")]
+        "wgpu" => (0..count)
+            .map(|i| Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i)))
+            .collect(),
+        #[cfg(feature = "vulkan")]
+        "vulkan" => (0..count)
+            .map(|i| Device::vulkan(burn::tensor::DeviceKind::DiscreteGpu(i)))
+            .collect(),
+        other => bail!(
+            "--devices {count}: backend '{other}' has a single device; data-parallel training \
+             needs a GPU backend (cuda, wgpu, vulkan)"
+        ),
+    })
+}

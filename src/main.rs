@@ -58,12 +58,12 @@ fn main() -> Result<()> {
         Command::Data(command) => commands::data::run(command),
         Command::Plots(args) => commands::plots::run(args),
         Command::Train(args) => {
-            let device = device::select_training_device(cli.device.as_deref())?;
-            commands::train::run(args, &device)
+            let devices = device::select_training_devices(cli.device.as_deref(), args.devices)?;
+            commands::train::run(args, &devices)
         }
         Command::Finetune(args) => {
-            let device = device::select_training_device(cli.device.as_deref())?;
-            commands::train::finetune(args, &device)
+            let devices = device::select_training_devices(cli.device.as_deref(), args.devices)?;
+            commands::train::finetune(args, &devices)
         }
         Command::Export(args) => {
             let device = device::select_device(cli.device.as_deref())?;

@@ -437,3 +437,20 @@ fn train_names_a_bad_config_key() {
     let out = opt(&["train", "--config", "no/such.toml"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("no/such.toml"));
 }
+
+#[test]
+fn data_parallel_training_needs_a_gpu_backend() {
+    let out = opt(&[
+        "train",
+        "--config",
+        "configs/quickstart.toml",
+        "--devices",
+        "2",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("single device") && !err.contains("panicked"),
+        "{err}"
+    );
+}

@@ -6,7 +6,7 @@ use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use opt_train::{TrainConfig, TrainError, run_data, train};
+use opt_train::{TrainConfig, TrainError, run_data, train_on_devices};
 
 use crate::commands::data::{Format, open_source};
 
@@ -21,6 +21,9 @@ pub struct TrainArgs {
     /// Continue the run in this folder from its last checkpoint.
     #[arg(long, value_name = "RUN_DIR")]
     resume: Option<PathBuf>,
+    /// Devices to train on data-parallel (GPU backends: devices 0..N).
+    #[arg(long, default_value_t = 1)]
+    pub devices: usize,
 }
 
 #[derive(Args, Debug)]
@@ -38,10 +41,13 @@ pub struct FinetuneArgs {
     /// Override a configuration key (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
+    /// Devices to train on data-parallel (GPU backends: devices 0..N).
+    #[arg(long, default_value_t = 1)]
+    pub devices: usize,
 }
 
 /// `opt finetune`: `opt train` with `model.init` and `model.reinit` set from the arguments.
-pub fn finetune(args: FinetuneArgs, device: &Device) -> Result<()> {
+pub fn finetune(args: FinetuneArgs, devices: &[Device]) -> Result<()> {
     if !args.from.exists() {
         bail!("{}: no such checkpoint", args.from.display());
     }
@@ -55,8 +61,9 @@ pub fn finetune(args: FinetuneArgs, device: &Device) -> Result<()> {
             config: Some(args.config),
             overrides,
             resume: None,
+            devices: args.devices,
         },
-        device,
+        devices,
     )
 }
 
@@ -73,7 +80,7 @@ fn format_of(name: &str) -> Option<Format> {
     })
 }
 
-pub fn run(args: TrainArgs, device: &Device) -> Result<()> {
+pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
     let config_path = match (&args.config, &args.resume) {
         (Some(c), _) => c.clone(),
         (None, Some(run)) => run.join("config.toml"),
@@ -91,7 +98,7 @@ pub fn run(args: TrainArgs, device: &Device) -> Result<()> {
             .map_err(|e| TrainError::Setup(format!("{e:#}")))
     };
     let data = run_data(&config, &opener).context("cannot prepare the data")?;
-    let device = device.clone().autodiff();
+    let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
     let bar = ProgressBar::new(config.total_steps(data.train_samples()) as u64);
     bar.set_style(
         ProgressStyle::with_template(
@@ -116,7 +123,7 @@ pub fn run(args: TrainArgs, device: &Device) -> Result<()> {
             bar.println(format!("step {}: skipped ({reason})", line["step"]));
         }
     };
-    let summary = train(&config, &device, args.resume.is_some(), data, &mut on_log)
+    let summary = train_on_devices(&config, &devices, args.resume.is_some(), data, &mut on_log)
         .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
     bar.finish();
     let show = |e: &Option<Vec<(String, f64)>>| {

@@ -6,6 +6,7 @@
 
 pub mod clipping;
 pub mod config;
+pub mod data_parallel;
 pub mod plots;
 pub mod schedule;
 pub mod tensorboard;
@@ -16,5 +17,6 @@ pub use config::{ConfigError, TrainConfig, apply_overrides};
 pub use schedule::{ScheduleError, WarmupCosine};
 pub use trainer::{
     LoopState, RunData, TrainError, TrainSummary, epoch_order, evaluate, list_checkpoints,
-    load_weights, model_config, model_input, objective, pose_accuracy, run_data, train,
+    load_weights, model_config, model_input, objective, objective_with, optimizer_groups,
+    pose_accuracy, run_data, train, train_on_devices,
 };

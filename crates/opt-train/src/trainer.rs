@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use burn::data::dataloader::batcher::Batcher;
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
-use burn::optim::{AdamWConfig, GradientsParams, ModuleOptimizer, OptimizerRecord};
+use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::store::{BurnpackStore, ModuleSnapshot};
 use burn::tensor::{Device, Tensor};
 use nalgebra::{Matrix3, Vector3};
@@ -22,7 +22,7 @@ use opt_data::synth::SynthConfig;
 use opt_eval::{PoseAccuracy, rotation_error_deg, translation_error_cm};
 use opt_geometry::{ImageSize, SymmetryCodes};
 use opt_losses::{
-    AbsoluteScaleLossConfig, CameraLossConfig, GradientLoss, InfoNceBlockConfig,
+    AbsoluteScaleLossConfig, CameraLossConfig, GatheredLatents, GradientLoss, InfoNceBlockConfig,
     KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
     ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig, RotationDistance,
     absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
@@ -38,6 +38,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::clipping::ClipGroups;
+use crate::data_parallel::{StepGradients, step_gradients};
 use crate::tensorboard::{EventWriter, scalars_of_line};
 use thiserror::Error;
 
@@ -94,7 +95,7 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
 }
 
 /// Parameter ids of the head group (paths matching a head pattern) and of the rest.
-fn split_groups(
+pub fn optimizer_groups(
     model: &OptPose,
     patterns: &[String],
 ) -> Result<(Vec<ParamId>, Vec<ParamId>), TrainError> {
@@ -299,6 +300,19 @@ pub fn objective(
     point_source: PointSource,
     multi_view: bool,
 ) -> Objective {
+    objective_with(out, batch, config, point_source, multi_view, None)
+}
+
+/// [`objective`] with the InfoNCE term over latents gathered from every device (data-parallel
+/// training; `None` = this batch only).
+pub fn objective_with(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    config: &TrainConfig,
+    point_source: PointSource,
+    multi_view: bool,
+    gathered: Option<GatheredLatents>,
+) -> Objective {
     let w = &config.loss;
     let [b, s, _, h, wd] = batch.images.dims();
     let device = batch.images.device();
@@ -420,7 +434,7 @@ pub fn objective(
             out.z_obj.clone(),
             Some(&batch.seq_ids),
             Some(&batch.categories),
-            None,
+            gathered,
             &InfoNceBlockConfig::new().with_weight(w.infonce),
         ));
     }
@@ -672,6 +686,29 @@ pub fn train(
     data: RunData,
     on_log: &mut dyn FnMut(&serde_json::Value),
 ) -> Result<TrainSummary, TrainError> {
+    train_on_devices(config, std::slice::from_ref(device), resume, data, on_log)
+}
+
+/// [`train`] data-parallel over `devices` (autodiff devices of one backend; the first holds
+/// the weights, the optimizer and the validation; each step's batch is split across all of
+/// them, see [`crate::data_parallel`]).
+pub fn train_on_devices(
+    config: &TrainConfig,
+    devices: &[Device],
+    resume: bool,
+    data: RunData,
+    on_log: &mut dyn FnMut(&serde_json::Value),
+) -> Result<TrainSummary, TrainError> {
+    let Some(device) = devices.first() else {
+        return Err(TrainError::Setup("no device to train on".into()));
+    };
+    if devices.len() > config.run.batch_size {
+        return Err(TrainError::Setup(format!(
+            "run.batch_size = {} cannot be split across {} devices: give each at least one sample",
+            config.run.batch_size,
+            devices.len()
+        )));
+    }
     let run_dir = config.run.output_dir.clone();
     std::fs::create_dir_all(&run_dir).map_err(|e| io_err(&run_dir, e))?;
     let resolved = run_dir.join("config.toml");
@@ -710,7 +747,7 @@ pub fn train(
     }
     let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
     model = model.freeze(&names).map_err(TrainError::Setup)?;
-    let (head_ids, backbone_ids) = split_groups(&model, &config.optim.head_patterns)?;
+    let (head_ids, backbone_ids) = optimizer_groups(&model, &config.optim.head_patterns)?;
     let clip_modules: Vec<(String, f64)> = config
         .optim
         .clip
@@ -832,13 +869,25 @@ pub fn train(
                 }
             }
         }
-        let batch = OptPoseBatcher.batch(items, device);
         let seed = config.run.seed ^ (state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
-        device.seed(seed);
-        let out = model.forward(model_input(&batch), ForwardMode::Train { seed });
-        let objective = objective(&out, &batch, config, point_source, multi_view);
+        let step = step_gradients(
+            &model,
+            items,
+            devices,
+            seed,
+            config,
+            point_source,
+            multi_view,
+            (&head_ids, &backbone_ids),
+        );
         let (lr_h, lr_b) = (heads_lr.lr(state.step), backbone_lr.lr(state.step));
-        if !objective.is_finite() {
+        let Some(StepGradients {
+            heads: mut head_grads,
+            backbone: mut backbone_grads,
+            objective: value,
+            scalars,
+        }) = step
+        else {
             state.bad_steps += 1;
             log(
                 serde_json::json!({"step": state.step, "skipped": "non-finite loss", "consecutive": state.bad_steps}),
@@ -848,13 +897,8 @@ pub fn train(
             }
             state.step += 1;
             continue;
-        }
+        };
         state.bad_steps = 0;
-        let total = objective.total().expect("terms");
-        let value = total.clone().into_scalar::<f32>();
-        let mut grads = total.backward();
-        let mut head_grads = GradientsParams::from_params(&mut grads, &model, &head_ids);
-        let mut backbone_grads = GradientsParams::from_params(&mut grads, &model, &backbone_ids);
         let norms = clip_groups.clip(&model, &mut [&mut head_grads, &mut backbone_grads]);
         if !norms.iter().all(|n| n.is_finite()) {
             state.bad_steps += 1;
@@ -885,7 +929,7 @@ pub fn train(
                     .collect();
                 line.insert(format!("grad_norm_{name}"), serde_json::json!(n));
             }
-            for (k, v) in objective.scalars() {
+            for (k, v) in scalars {
                 line.insert(k, serde_json::json!(v));
             }
             let done = (state.step - start_step) as f64;

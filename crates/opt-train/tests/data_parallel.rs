@@ -1,0 +1,207 @@
+//! Data-parallel steps: the per-device backward passes, moved to the first device and summed,
+//! give the gradient of the whole batch's objective; and the loop trains over several devices.
+//! Here the "devices" are the CPU device twice (no machine here has two); the cross-device
+//! moves are then no-ops, everything else runs as on several GPUs.
+
+use std::sync::Arc;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor};
+use opt_data::crop::CropConfig;
+use opt_data::pipeline::{MultiViewDataset, OptPoseBatcher, SyntheticSource, group_consecutive};
+use opt_data::synth::SynthConfig;
+use opt_geometry::ImageSize;
+use opt_losses::GatheredLatents;
+use opt_model::opt_pose::ForwardMode;
+use opt_train::data_parallel::{shard_sizes, step_gradients};
+use opt_train::{
+    model_config, model_input, objective_with, optimizer_groups, run_data, train_on_devices,
+};
+
+use burn::data::dataloader::batcher::Batcher;
+
+mod common;
+use common::config;
+
+// One test function: the device RNG is process-global, and the two parts would race for it.
+#[test]
+fn data_parallel_training() {
+    per_device_gradients_sum_to_the_batch_gradient();
+    the_loop_trains_over_two_devices();
+}
+
+fn per_device_gradients_sum_to_the_batch_gradient() {
+    let dir = tempfile::tempdir().unwrap();
+    // The scale heads use dropout, whose masks come from the device RNG in the order the lazy
+    // backend evaluates them, which differs between the two computations: leave them out.
+    let cfg = config(
+        dir.path(),
+        &[
+            "loss.absolute_scale=0".into(),
+            "loss.relative_scale=0".into(),
+        ],
+    );
+    let synth = SynthConfig {
+        size: ImageSize::new(72, 96),
+        views: 2,
+        distractors: 0,
+        ..SynthConfig::default()
+    };
+    let source = Arc::new(SyntheticSource::new(synth, 3, 5));
+    let groups = group_consecutive(source.as_ref(), 2).unwrap();
+    let set = MultiViewDataset::new(
+        source,
+        groups,
+        CropConfig {
+            size: 56,
+            ..CropConfig::default()
+        },
+        64,
+        None,
+        0,
+    );
+    let items: Vec<_> = (0..set.len()).map(|i| set.get(i, 0).unwrap()).collect();
+    assert_eq!(items.len(), 3);
+    let device = Device::flex().autodiff();
+    let mcfg = model_config(&cfg).unwrap();
+    let model = mcfg.init(&device);
+    let (heads, backbone) = optimizer_groups(&model, &cfg.optim.head_patterns).unwrap();
+    let (ps, mv) = (mcfg.point_source, mcfg.pose.multi_view_aggregation);
+    let seed = 17;
+    let devices = [device.clone(), device.clone()];
+    let dp = step_gradients(
+        &model,
+        items.clone(),
+        &devices,
+        seed,
+        &cfg,
+        ps,
+        mv,
+        (&heads, &backbone),
+    )
+    .expect("finite");
+
+    // The same objective in one graph and one backward pass.
+    let sizes = shard_sizes(3, 2);
+    let shards = [items[..sizes[0]].to_vec(), items[sizes[0]..].to_vec()];
+    let runs: Vec<_> = shards
+        .iter()
+        .enumerate()
+        .map(|(i, shard)| {
+            let batch = OptPoseBatcher.batch(shard.clone(), &device);
+            device.seed(seed + i as u64);
+            let out = model.forward(
+                model_input(&batch),
+                ForwardMode::Train {
+                    seed: seed + i as u64,
+                },
+            );
+            (batch, out)
+        })
+        .collect();
+    let z: Vec<Tensor<2>> = runs
+        .iter()
+        .map(|(_, o)| {
+            let [b, s, d] = o.z_obj.dims();
+            o.z_obj.clone().reshape([b * s, d])
+        })
+        .collect();
+    let seq_ids: Vec<i64> = runs.iter().flat_map(|(b, _)| b.seq_ids.clone()).collect();
+    let cats: Vec<String> = runs
+        .iter()
+        .flat_map(|(b, _)| b.categories.clone())
+        .collect();
+    let rows0 = z[0].dims()[0];
+    let mut total: Option<Tensor<1>> = None;
+    for (i, (batch, out)) in runs.iter().enumerate() {
+        let all = if i == 0 {
+            Tensor::cat(vec![z[0].clone(), z[1].clone().detach()], 0)
+        } else {
+            Tensor::cat(vec![z[0].clone().detach(), z[1].clone()], 0)
+        };
+        let local = if i == 0 {
+            0..rows0
+        } else {
+            rows0..rows0 + z[1].dims()[0]
+        };
+        let gathered = GatheredLatents {
+            z: all,
+            local,
+            seq_ids: Some(seq_ids.clone()),
+            categories: Some(cats.clone()),
+        };
+        let obj = objective_with(out, batch, &cfg, ps, mv, Some(gathered));
+        let term = obj.total().unwrap() * (sizes[i] as f32 / 3.0);
+        total = Some(match total {
+            Some(t) => t + term,
+            None => term,
+        });
+    }
+    let total = total.unwrap();
+    let value = total.clone().into_scalar::<f32>();
+    assert!(
+        (value - dp.objective).abs() < 1e-4 * dp.objective.abs(),
+        "{value} vs {}",
+        dp.objective
+    );
+    let mut grads = total.backward();
+    let reference = GradientsParams::from_params(&mut grads, &model, &heads);
+
+    struct Compare<'a> {
+        a: &'a GradientsParams,
+        b: &'a GradientsParams,
+        compared: usize,
+        worst: f32,
+    }
+    impl ModuleVisitor for Compare<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let (Some(a), Some(b)) = (self.a.get::<D>(param.id), self.b.get::<D>(param.id)) else {
+                assert!(
+                    self.a.get::<D>(param.id).is_none() && self.b.get::<D>(param.id).is_none(),
+                    "a gradient exists on one side only"
+                );
+                return;
+            };
+            let scale = a.clone().abs().max().into_scalar::<f32>().max(1e-6);
+            let diff = (a - b).abs().max().into_scalar::<f32>() / scale;
+            self.worst = self.worst.max(diff);
+            self.compared += 1;
+        }
+    }
+    let mut c = Compare {
+        a: &reference,
+        b: &dp.heads,
+        compared: 0,
+        worst: 0.0,
+    };
+    model.visit(&mut c);
+    assert!(c.compared > 50, "{} head gradients compared", c.compared);
+    assert!(c.worst < 1e-3, "relative difference {}", c.worst);
+}
+
+fn the_loop_trains_over_two_devices() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(
+        dir.path(),
+        &["run.steps=3".into(), "run.eval_every=0".into()],
+    );
+    let device = Device::flex().autodiff();
+    let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
+    let summary = train_on_devices(
+        &cfg,
+        &[device.clone(), device.clone()],
+        false,
+        data,
+        &mut |_| {},
+    )
+    .unwrap();
+    assert_eq!(summary.losses.len(), 3);
+    assert!(summary.losses.iter().all(|l| l.is_finite()));
+    assert!(summary.checkpoint.is_some());
+
+    let too_many = vec![device; cfg.run.batch_size + 1];
+    let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
+    let err = train_on_devices(&cfg, &too_many, false, data, &mut |_| {}).unwrap_err();
+    assert!(err.to_string().contains("batch_size"), "{err}");
+}
