@@ -469,7 +469,10 @@ impl TrainConfig {
                 "give exactly one of run.steps and run.epochs (at least 1)",
             );
         }
-        if !(self.optim.clip_norm >= 0.0) || self.optim.clip.iter().any(|c| !(c.max_norm >= 0.0)) {
+        let non_negative = |x: f64| x >= 0.0;
+        if !non_negative(self.optim.clip_norm)
+            || self.optim.clip.iter().any(|c| !non_negative(c.max_norm))
+        {
             return bad(
                 "optim.clip_norm",
                 "maximal norms must be ≥ 0 (0 = no clipping)",
@@ -529,7 +532,7 @@ impl TrainConfig {
             ) {
                 return bad(&format!("data.sources[{i}].format"), "unknown format");
             }
-            if !(s.weight >= 0.0) {
+            if s.weight.is_nan() || s.weight < 0.0 {
                 return bad(
                     &format!("data.sources[{i}].weight"),
                     "must be ≥ 0 (0 = validation only)",

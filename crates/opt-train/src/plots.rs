@@ -39,6 +39,9 @@ pub fn read_series(metrics: &Path) -> std::io::Result<BTreeMap<String, Vec<(f64,
     Ok(series)
 }
 
+/// A named series of (step, value).
+type Series<'a> = (&'a String, &'a Vec<(f64, f64)>);
+
 /// Which figure a series belongs to.
 fn figure_of(tag: &str) -> &'static str {
     if tag.starts_with("eval/") {
@@ -55,7 +58,7 @@ fn figure_of(tag: &str) -> &'static str {
 /// Draws the plots of `run_dir/metrics.jsonl` into `run_dir/plots/`; returns the files written.
 pub fn write_plots(run_dir: &Path) -> std::io::Result<Vec<PathBuf>> {
     let series = read_series(&run_dir.join("metrics.jsonl"))?;
-    let mut figures: BTreeMap<&str, Vec<(&String, &Vec<(f64, f64)>)>> = BTreeMap::new();
+    let mut figures: BTreeMap<&str, Vec<Series>> = BTreeMap::new();
     for (tag, points) in &series {
         figures
             .entry(figure_of(tag))

@@ -168,8 +168,11 @@ fn masked_crc32c(data: &[u8]) -> u32 {
 mod tests {
     use super::*;
 
+    /// (step, scalars, file_version) of one event.
+    type Event = (Option<u64>, Vec<(String, f32)>, Option<String>);
+
     /// A reader for the records and the scalar events, written from the format description.
-    fn read_events(bytes: &[u8]) -> Vec<(Option<u64>, Vec<(String, f32)>, Option<String>)> {
+    fn read_events(bytes: &[u8]) -> Vec<Event> {
         fn varint(b: &[u8], i: &mut usize) -> u64 {
             let (mut v, mut shift) = (0u64, 0);
             loop {
