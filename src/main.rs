@@ -34,6 +34,8 @@ enum Command {
     Finetune(commands::train::FinetuneArgs),
     /// Export a checkpoint: reference-named `.safetensors`, or Burn's `.bpk` record.
     Export(commands::export::ExportArgs),
+    /// Evaluate result files of any method with a standard protocol (EVAL.md).
+    Metrics(commands::metrics::MetricsArgs),
     /// Redraw the PNG curves of a run from its metrics.jsonl.
     Plots(commands::plots::PlotsArgs),
     /// Inspect datasets on disk.
@@ -57,6 +59,7 @@ fn main() -> Result<()> {
         Command::Synth(args) => commands::synth::run(args),
         Command::Data(command) => commands::data::run(command),
         Command::Plots(args) => commands::plots::run(args),
+        Command::Metrics(args) => commands::metrics::run(args),
         Command::Train(args) => {
             let devices = device::select_training_devices(cli.device.as_deref(), args.devices)?;
             commands::train::run(args, &devices)

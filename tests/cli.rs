@@ -381,6 +381,26 @@ fn train_resumes_finetunes_and_exports() {
         bpk.display().to_string(),
     ]);
     run_opt(&a);
+    // `opt geometry` reads the VGGT part of the export (the object branch is skipped).
+    let fixture = opt_fixtures::folder("vggt-tiny");
+    let geometry = dir.path().join("geometry.safetensors");
+    let g = [
+        "geometry".to_string(),
+        "--weights".into(),
+        st.display().to_string(),
+        "--model-config".into(),
+        fixture.join("config.toml").display().to_string(),
+        "--input".into(),
+        fixture.join("io.safetensors").display().to_string(),
+        "--output".into(),
+        geometry.display().to_string(),
+    ];
+    let out = run_opt(&g);
+    assert!(
+        geometry.is_file(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     let mut a = args.to_vec();
     a.extend([
         ckpt.display().to_string(),
@@ -453,4 +473,82 @@ fn data_parallel_training_needs_a_gpu_backend() {
         err.contains("single device") && !err.contains("panicked"),
         "{err}"
     );
+}
+
+#[test]
+fn metrics_reads_nocs_result_pickles() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("map.json");
+    let results = "crates/opt-eval/tests/data/nocs_results";
+    let out = opt(&[
+        "metrics",
+        "--protocol",
+        "nocs",
+        "--results",
+        results,
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("legacy IoU") && stdout.contains("corrected IoU"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("mug") && stdout.contains("5deg2cm"),
+        "{stdout}"
+    );
+    let figures: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string("crates/opt-eval/tests/data/nocs_results_expected.json").unwrap(),
+    )
+    .unwrap();
+    for key in [
+        "iou25", "iou50", "iou75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm",
+    ] {
+        let (got, want) = (
+            figures["legacy"][key].as_f64(),
+            expected["legacy"][key].as_f64(),
+        );
+        assert!((got.unwrap() - want.unwrap()).abs() < 1e-6, "{key}");
+    }
+    // The fixture pickle (class NaN → null), and clear errors.
+    let fixture =
+        opt_fixtures::folder("pickle").join("nocs_results_real_test_scene_1_0000_proto2.pkl");
+    let out = opt(&[
+        "metrics",
+        "--protocol",
+        "nocs",
+        "--results",
+        fixture.to_str().unwrap(),
+        "--iou",
+        "legacy",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let bad = dir.path().join("bad.pkl");
+    std::fs::write(&bad, b"not a pickle").unwrap();
+    let out = opt(&[
+        "metrics",
+        "--protocol",
+        "nocs",
+        "--results",
+        bad.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("bad.pkl") && !err.contains("panicked"),
+        "{err}"
+    );
+    let out = opt(&["metrics", "--protocol", "omni6dpose", "--results", results]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented yet"));
 }

@@ -1,12 +1,16 @@
 //! The evaluation protocols of `shared/EVAL.md`, exactly as the reference code computes them,
 //! and the inference paths.
 //!
-//! Present so far: [`average_precision`] (the VOC all-point AP of the NOCS evaluation) and
+//! Present so far: [`average_precision`] (the VOC all-point AP of the NOCS evaluation),
 //! [`pose_error`] (NOCS rotation/translation errors and degree–centimetre accuracies, used by
-//! training validation). The other protocols are added by the evaluation issue.
+//! training validation), [`nocs`] (the NOCS / REAL275 / CAMERA25 mAP protocol and its HouseCat6D
+//! variant, legacy and corrected IoU) and [`results`] (NOCS result pickles). The other
+//! protocols are added by the evaluation issue.
 
 pub mod average_precision;
+pub mod nocs;
 pub mod pose_error;
+pub mod results;
 
 pub use average_precision::{ApError, voc_average_precision};
 pub use pose_error::{

@@ -43,6 +43,25 @@ pub use visual_geo_fusion::{
     VisualGeoFusion, VisualGeoFusionBlock, VisualGeoFusionConfig, gather_points, knn_indices,
 };
 
+/// Reference key prefixes of the object branch (every OPT-Pose module outside VGGT, plus the
+/// aggregator's background token): what a VGGT-only load of an OPT-Pose state dict skips.
+pub const OBJECT_BRANCH_PREFIXES: &[&str] = &[
+    "keypoint_detector.",
+    "visual_geo_fusion.",
+    "cross_frame_attn.",
+    "obj_encoder.",
+    "nocs_head.",
+    "pose_head.",
+    "reconstructor.",
+    "rel_scale_head.",
+    "absolute_scale_head.",
+    "geometric_encoder.",
+    "visual_projector.",
+    "pts_projector.",
+    "sonata_backbone.",
+    "aggregator.mask_token",
+];
+
 /// Reference `nn.Sequential`s whose layers are fields of the parent module here: reference
 /// `<name>.<i>.` is this crate's `<name>_<i>.`.
 pub const INLINE_SEQUENTIALS: &[&str] = &[

@@ -67,8 +67,9 @@ impl Vggt {
     }
 
     /// Loads a reference VGGT checkpoint (`.safetensors` or `.pt`) by its PyTorch key names.
-    /// The track head's keys are ignored (reported in [`LoadReport::ignored`]); in strict mode
-    /// any other missing or unexpected key is an error that lists them all.
+    /// The track head's keys and an OPT-Pose state dict's object branch are ignored (reported in
+    /// [`LoadReport::ignored`]); in strict mode any other missing or unexpected key is an error
+    /// that lists them all.
     pub fn load_reference(
         &mut self,
         path: &Path,
@@ -79,7 +80,11 @@ impl Vggt {
             .iter()
             .map(|(a, b)| (a.as_str(), b.as_str()))
             .collect();
-        import_checkpoint(self, path, &pairs, &[TRACK_HEAD_PREFIX], mode)
+        // An OPT-Pose state dict holds VGGT plus the object branch: the latter is skipped
+        // (reported as ignored), so `opt geometry` reads OPT-Pose exports too.
+        let mut ignored = vec![TRACK_HEAD_PREFIX];
+        ignored.extend_from_slice(crate::object::OBJECT_BRANCH_PREFIXES);
+        import_checkpoint(self, path, &pairs, &ignored, mode)
     }
 
     /// Writes the weights as a `.safetensors` state dict with the reference PyTorch key names and

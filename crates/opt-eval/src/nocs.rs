@@ -1,0 +1,713 @@
+//! The NOCS / CAMERA25 / REAL275 mAP protocol and its HouseCat6D variant (EVAL.md; NOCS
+//! `utils.py` `compute_mAP`, `compute_3d_matches`, `compute_RT_overlaps`,
+//! `compute_match_from_degree_cm`), reproduced with its quirks: the legacy IoU's per-corner
+//! min/max, strict IoU matching after a `<` early stop, pose matching restricted to the IoU-0.1
+//! matches and walked by `deg + cm`, the GT class deciding the rotation symmetry, and the VOC
+//! all-point AP.
+
+use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
+use opt_data::categories::CategoryTable;
+
+use crate::average_precision::voc_average_precision;
+use crate::pose_error::{rotation_error_deg, translation_error_cm};
+
+/// How the 3-D IoU is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum IouVariant {
+    /// The published numbers: min/max over the three coordinates of each corner (NOCS issue 47).
+    Legacy,
+    /// Axis-aligned boxes around the transformed corners (CATRE, LaPose `--real_iou`).
+    Corrected,
+}
+
+impl IouVariant {
+    /// `legacy` or `corrected`, as reports name it.
+    pub fn name(self) -> &'static str {
+        match self {
+            IouVariant::Legacy => "legacy",
+            IouVariant::Corrected => "corrected",
+        }
+    }
+}
+
+/// The ground truth and predictions of one image, as a NOCS result pickle holds them.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ImageResult {
+    /// Where it came from (reports name it).
+    pub image_path: String,
+    /// GT class ids (1-based).
+    pub gt_class_ids: Vec<u32>,
+    /// GT sRT, NOCS → camera (metres).
+    pub gt_rts: Vec<Matrix4<f64>>,
+    /// GT box sizes in NOCS units.
+    pub gt_scales: Vec<Vector3<f64>>,
+    /// GT handle visibility (mugs; 1 = visible).
+    pub gt_handle_visibility: Vec<bool>,
+    /// Predicted class ids.
+    pub pred_class_ids: Vec<u32>,
+    /// Prediction scores.
+    pub pred_scores: Vec<f64>,
+    /// Predicted sRT.
+    pub pred_rts: Vec<Matrix4<f64>>,
+    /// Predicted box sizes.
+    pub pred_scales: Vec<Vector3<f64>>,
+}
+
+/// A protocol: its categories and thresholds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Protocol {
+    /// Name in reports (`nocs`, `housecat6d`).
+    pub name: &'static str,
+    /// Categories (symmetries included).
+    pub categories: CategoryTable,
+    /// IoU thresholds reported.
+    pub iou_thresholds: Vec<f64>,
+    /// (degrees, centimetres) thresholds reported.
+    pub pose_thresholds: Vec<(f64, f64)>,
+    /// IoU whose matches pose matching is restricted to (NOCS: 0.1).
+    pub iou_pose_threshold: f64,
+}
+
+impl Protocol {
+    /// NOCS CAMERA25 / REAL275: IoU25/50/75, 5°2cm, 5°5cm, 10°2cm, 10°5cm.
+    pub fn nocs() -> Self {
+        Self {
+            name: "nocs",
+            categories: opt_data::categories::NOCS,
+            iou_thresholds: vec![0.25, 0.5, 0.75],
+            pose_thresholds: vec![(5.0, 2.0), (5.0, 5.0), (10.0, 2.0), (10.0, 5.0)],
+            iou_pose_threshold: 0.1,
+        }
+    }
+
+    /// HouseCat6D: IoU 10/25/50/75, degrees {5, 10} × shifts {2, 5, 10} cm.
+    pub fn housecat6d() -> Self {
+        let mut pose = Vec::new();
+        for d in [5.0, 10.0] {
+            for c in [2.0, 5.0, 10.0] {
+                pose.push((d, c));
+            }
+        }
+        Self {
+            name: "housecat6d",
+            categories: opt_data::categories::HOUSECAT6D,
+            iou_thresholds: vec![0.10, 0.25, 0.50, 0.75],
+            pose_thresholds: pose,
+            iou_pose_threshold: 0.1,
+        }
+    }
+}
+
+/// The 8 corners `±size/2` in the reference's order (`get_3d_bbox`).
+fn box_corners(size: &Vector3<f64>) -> [Vector3<f64>; 8] {
+    let (x, y, z) = (size.x / 2.0, size.y / 2.0, size.z / 2.0);
+    [
+        Vector3::new(x, y, z),
+        Vector3::new(x, y, -z),
+        Vector3::new(-x, y, z),
+        Vector3::new(-x, y, -z),
+        Vector3::new(x, -y, z),
+        Vector3::new(x, -y, -z),
+        Vector3::new(-x, -y, z),
+        Vector3::new(-x, -y, -z),
+    ]
+}
+
+fn transform(rt: &Matrix4<f64>, p: &Vector3<f64>) -> Vector3<f64> {
+    let h = rt * Vector4::new(p.x, p.y, p.z, 1.0);
+    Vector3::new(h.x / h.w, h.y / h.w, h.z / h.w)
+}
+
+/// Min and max "extent" vectors of a transformed box: per axis (3 values, corrected) or per
+/// corner (8 values, legacy).
+fn extents(rt: &Matrix4<f64>, size: &Vector3<f64>, variant: IouVariant) -> (Vec<f64>, Vec<f64>) {
+    let corners: Vec<Vector3<f64>> = box_corners(size).iter().map(|c| transform(rt, c)).collect();
+    match variant {
+        IouVariant::Legacy => corners.iter().map(|c| (c.min(), c.max())).unzip(),
+        IouVariant::Corrected => (0..3)
+            .map(|a| {
+                let v = corners.iter().map(|c| c[a]);
+                (
+                    v.clone().fold(f64::INFINITY, f64::min),
+                    v.fold(f64::NEG_INFINITY, f64::max),
+                )
+            })
+            .unzip(),
+    }
+}
+
+/// IoU of two boxes (size in NOCS units, placed by sRT) without symmetry.
+pub fn box_iou(
+    rt_1: &Matrix4<f64>,
+    size_1: &Vector3<f64>,
+    rt_2: &Matrix4<f64>,
+    size_2: &Vector3<f64>,
+    variant: IouVariant,
+) -> f64 {
+    let (min_1, max_1) = extents(rt_1, size_1, variant);
+    let (min_2, max_2) = extents(rt_2, size_2, variant);
+    let mut overlap = Vec::with_capacity(min_1.len());
+    for k in 0..min_1.len() {
+        overlap.push(max_1[k].min(max_2[k]) - min_1[k].max(min_2[k]));
+    }
+    let intersection = if overlap.iter().any(|&o| o < 0.0) {
+        0.0
+    } else {
+        overlap.iter().product::<f64>()
+    };
+    let volume = |lo: &[f64], hi: &[f64]| lo.iter().zip(hi).map(|(l, h)| h - l).product::<f64>();
+    intersection / (volume(&min_1, &max_1) + volume(&min_2, &max_2) - intersection)
+}
+
+/// Rotation about y by `theta` as a 4×4.
+fn y_rotation(theta: f64) -> Matrix4<f64> {
+    let (s, c) = theta.sin_cos();
+    Matrix4::new(
+        c, 0.0, s, 0.0, //
+        0.0, 1.0, 0.0, 0.0, //
+        -s, 0.0, c, 0.0, //
+        0.0, 0.0, 0.0, 1.0,
+    )
+}
+
+/// The reference's `compute_3d_iou_new(pred, gt, …)`: for symmetric cases (same class,
+/// symmetric about y — the mug only with its handle hidden) the maximum over 20 rotations of
+/// the prediction about its y axis.
+#[allow(clippy::too_many_arguments)]
+pub fn symmetric_box_iou(
+    pred_rt: &Matrix4<f64>,
+    pred_size: &Vector3<f64>,
+    gt_rt: &Matrix4<f64>,
+    gt_size: &Vector3<f64>,
+    pred_class: u32,
+    gt_class: u32,
+    handle_visible: bool,
+    categories: &CategoryTable,
+    variant: IouVariant,
+) -> f64 {
+    if pred_class == gt_class && categories.is_y_symmetric(pred_class, handle_visible) {
+        let n = 20;
+        (0..n)
+            .map(|i| {
+                let rotated =
+                    pred_rt * y_rotation(2.0 * std::f64::consts::PI * i as f64 / n as f64);
+                box_iou(&rotated, pred_size, gt_rt, gt_size, variant)
+            })
+            .fold(0.0, f64::max)
+    } else {
+        box_iou(pred_rt, pred_size, gt_rt, gt_size, variant)
+    }
+}
+
+/// Rotation (degrees, symmetry decided by the GT class) and translation (cm) errors of sRTs:
+/// R = sR / ∛det(sR).
+pub fn rt_errors(
+    pred_rt: &Matrix4<f64>,
+    gt_rt: &Matrix4<f64>,
+    gt_class: u32,
+    handle_visible: bool,
+    categories: &CategoryTable,
+) -> (f64, f64) {
+    let rotation = |m: &Matrix4<f64>| {
+        let sr: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into();
+        sr / sr.determinant().cbrt()
+    };
+    let translation = |m: &Matrix4<f64>| Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+    let y_symmetric = categories.is_y_symmetric(gt_class, handle_visible);
+    (
+        rotation_error_deg(&rotation(pred_rt), &rotation(gt_rt), y_symmetric),
+        translation_error_cm(&translation(pred_rt), &translation(gt_rt)),
+    )
+}
+
+/// Indices sorting `v` descending as NumPy's `argsort(v)[::-1]` (stable ascending, reversed).
+fn argsort_descending(v: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    order.reverse();
+    order
+}
+
+/// Per-class accumulation: for every threshold, the match flag and score of each prediction
+/// and the number of GT instances.
+#[derive(Debug, Clone, Default)]
+struct ClassMatches {
+    iou: Vec<(Vec<bool>, Vec<f64>, usize)>,
+    pose: Vec<(Vec<bool>, Vec<f64>, usize)>,
+}
+
+/// The mAP tables.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapReport {
+    /// Protocol name.
+    pub protocol: &'static str,
+    /// IoU variant used.
+    pub iou_variant: IouVariant,
+    /// Class names, in id order.
+    pub classes: Vec<&'static str>,
+    /// IoU thresholds.
+    pub iou_thresholds: Vec<f64>,
+    /// Pose thresholds.
+    pub pose_thresholds: Vec<(f64, f64)>,
+    /// AP per class (rows, id order) and IoU threshold; NaN for a class without GT.
+    pub iou_ap: Vec<Vec<f64>>,
+    /// AP per class and pose threshold.
+    pub pose_ap: Vec<Vec<f64>>,
+    /// Images evaluated.
+    pub images: usize,
+}
+
+impl MapReport {
+    /// Mean over the classes of one IoU threshold column (the reference's `np.mean`: NaN if a
+    /// class is NaN).
+    pub fn mean_iou_ap(&self, t: usize) -> f64 {
+        mean(self.iou_ap.iter().map(|r| r[t]))
+    }
+
+    /// Mean over the classes of one pose threshold column.
+    pub fn mean_pose_ap(&self, t: usize) -> f64 {
+        mean(self.pose_ap.iter().map(|r| r[t]))
+    }
+
+    /// Every figure under a stable key (`iou25`, `5deg2cm`, …; per class as `<class>/<key>`),
+    /// in percent.
+    pub fn figures(&self) -> Vec<(String, f64)> {
+        let iou_keys: Vec<String> = self
+            .iou_thresholds
+            .iter()
+            .map(|t| format!("iou{}", (t * 100.0).round() as i64))
+            .collect();
+        let pose_keys: Vec<String> = self
+            .pose_thresholds
+            .iter()
+            .map(|(d, c)| format!("{}deg{}cm", d, c))
+            .collect();
+        let mut out = Vec::new();
+        for (t, k) in iou_keys.iter().enumerate() {
+            out.push((k.clone(), 100.0 * self.mean_iou_ap(t)));
+        }
+        for (t, k) in pose_keys.iter().enumerate() {
+            out.push((k.clone(), 100.0 * self.mean_pose_ap(t)));
+        }
+        for (c, name) in self.classes.iter().enumerate() {
+            for (t, k) in iou_keys.iter().enumerate() {
+                out.push((format!("{name}/{k}"), 100.0 * self.iou_ap[c][t]));
+            }
+            for (t, k) in pose_keys.iter().enumerate() {
+                out.push((format!("{name}/{k}"), 100.0 * self.pose_ap[c][t]));
+            }
+        }
+        out
+    }
+}
+
+fn mean(v: impl Iterator<Item = f64>) -> f64 {
+    let v: Vec<f64> = v.collect();
+    v.iter().sum::<f64>() / v.len() as f64
+}
+
+/// Runs the protocol over every image.
+pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVariant) -> MapReport {
+    let categories = &protocol.categories;
+    let n_classes = categories.categories.len();
+    let mut iou_list = protocol.iou_thresholds.clone();
+    let pose_iou_index = match iou_list
+        .iter()
+        .position(|&t| (t - protocol.iou_pose_threshold).abs() < 1e-12)
+    {
+        Some(i) => i,
+        None => {
+            iou_list.push(protocol.iou_pose_threshold);
+            iou_list.len() - 1
+        }
+    };
+    let mut acc: Vec<ClassMatches> = (0..n_classes)
+        .map(|_| ClassMatches {
+            iou: vec![(Vec::new(), Vec::new(), 0); iou_list.len()],
+            pose: vec![(Vec::new(), Vec::new(), 0); protocol.pose_thresholds.len()],
+        })
+        .collect();
+    let mut images = 0;
+    for r in results {
+        if r.gt_class_ids.is_empty() && r.pred_class_ids.is_empty() {
+            continue;
+        }
+        images += 1;
+        for (ci, category) in categories.categories.iter().enumerate() {
+            let cls = category.id;
+            let gts: Vec<usize> = (0..r.gt_class_ids.len())
+                .filter(|&j| r.gt_class_ids[j] == cls)
+                .collect();
+            let preds: Vec<usize> = (0..r.pred_class_ids.len())
+                .filter(|&i| r.pred_class_ids[i] == cls)
+                .collect();
+            // Non-mug-like classes use handle visibility 1, as the reference sets it.
+            let handle = |j: usize| {
+                if category.symmetry
+                    == opt_data::categories::Symmetry::ContinuousYUnlessHandleVisible
+                {
+                    r.gt_handle_visibility.get(j).copied().unwrap_or(true)
+                } else {
+                    true
+                }
+            };
+            // Predictions by score, descending.
+            let scores: Vec<f64> = preds.iter().map(|&i| r.pred_scores[i]).collect();
+            let preds: Vec<usize> = argsort_descending(&scores)
+                .into_iter()
+                .map(|k| preds[k])
+                .collect();
+            let overlaps: Vec<Vec<f64>> = preds
+                .iter()
+                .map(|&i| {
+                    gts.iter()
+                        .map(|&j| {
+                            symmetric_box_iou(
+                                &r.pred_rts[i],
+                                &r.pred_scales[i],
+                                &r.gt_rts[j],
+                                &r.gt_scales[j],
+                                r.pred_class_ids[i],
+                                r.gt_class_ids[j],
+                                handle(j),
+                                categories,
+                                variant,
+                            )
+                        })
+                        .collect()
+                })
+                .collect();
+            let mut iou_pred_match = Vec::with_capacity(iou_list.len());
+            let mut iou_gt_match = Vec::with_capacity(iou_list.len());
+            for (t, &thres) in iou_list.iter().enumerate() {
+                let mut gt_match: Vec<Option<usize>> = vec![None; gts.len()];
+                let mut pred_match: Vec<Option<usize>> = vec![None; preds.len()];
+                for p in 0..preds.len() {
+                    for g in argsort_descending(&overlaps[p]) {
+                        if gt_match[g].is_some() {
+                            continue;
+                        }
+                        let iou = overlaps[p][g];
+                        if iou < thres {
+                            break;
+                        }
+                        if r.pred_class_ids[preds[p]] != r.gt_class_ids[gts[g]] {
+                            continue;
+                        }
+                        if iou > thres {
+                            gt_match[g] = Some(p);
+                            pred_match[p] = Some(g);
+                            break;
+                        }
+                    }
+                }
+                let entry = &mut acc[ci].iou[t];
+                entry.0.extend(pred_match.iter().map(Option::is_some));
+                entry.1.extend(preds.iter().map(|&i| r.pred_scores[i]));
+                entry.2 += gts.len();
+                iou_pred_match.push(pred_match);
+                iou_gt_match.push(gt_match);
+            }
+            // Pose matching among the IoU-0.1 matches.
+            let kept_preds: Vec<usize> = (0..preds.len())
+                .filter(|&p| iou_pred_match[pose_iou_index][p].is_some())
+                .collect();
+            let kept_gts: Vec<usize> = (0..gts.len())
+                .filter(|&g| iou_gt_match[pose_iou_index][g].is_some())
+                .collect();
+            let errors: Vec<Vec<(f64, f64)>> = kept_preds
+                .iter()
+                .map(|&p| {
+                    kept_gts
+                        .iter()
+                        .map(|&g| {
+                            let (i, j) = (preds[p], gts[g]);
+                            rt_errors(
+                                &r.pred_rts[i],
+                                &r.gt_rts[j],
+                                r.gt_class_ids[j],
+                                handle(j),
+                                categories,
+                            )
+                        })
+                        .collect()
+                })
+                .collect();
+            for (t, &(deg, cm)) in protocol.pose_thresholds.iter().enumerate() {
+                let mut gt_matched = vec![false; kept_gts.len()];
+                let mut pred_matched = vec![false; kept_preds.len()];
+                for p in 0..kept_preds.len() {
+                    let sums: Vec<f64> = errors[p].iter().map(|(d, c)| d + c).collect();
+                    let mut order: Vec<usize> = (0..sums.len()).collect();
+                    order.sort_by(|&a, &b| sums[a].total_cmp(&sums[b]));
+                    for g in order {
+                        if gt_matched[g]
+                            || r.pred_class_ids[preds[kept_preds[p]]]
+                                != r.gt_class_ids[gts[kept_gts[g]]]
+                        {
+                            continue;
+                        }
+                        let (d, c) = errors[p][g];
+                        if d > deg || c > cm {
+                            continue;
+                        }
+                        gt_matched[g] = true;
+                        pred_matched[p] = true;
+                        break;
+                    }
+                }
+                let entry = &mut acc[ci].pose[t];
+                entry.0.extend(pred_matched.iter().copied());
+                entry
+                    .1
+                    .extend(kept_preds.iter().map(|&p| r.pred_scores[preds[p]]));
+                entry.2 += kept_gts.len();
+            }
+        }
+    }
+    // No GT: the reference divides by zero — NaN with predictions, but AP 0 for a class with
+    // neither GT nor predictions (its padded precision/recall arrays give Σ = 0).
+    let ap = |(matched, scores, n_gt): &(Vec<bool>, Vec<f64>, usize)| {
+        if *n_gt == 0 && matched.is_empty() {
+            0.0
+        } else {
+            voc_average_precision(matched, scores, *n_gt).unwrap_or(f64::NAN)
+        }
+    };
+    MapReport {
+        protocol: protocol.name,
+        iou_variant: variant,
+        classes: categories.categories.iter().map(|c| c.name).collect(),
+        iou_thresholds: protocol.iou_thresholds.clone(),
+        pose_thresholds: protocol.pose_thresholds.clone(),
+        iou_ap: acc
+            .iter()
+            .map(|a| {
+                a.iou[..protocol.iou_thresholds.len()]
+                    .iter()
+                    .map(ap)
+                    .collect()
+            })
+            .collect(),
+        pose_ap: acc
+            .iter()
+            .map(|a| a.pose.iter().map(ap).collect())
+            .collect(),
+        images,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Rotation3;
+
+    fn srt(rotation: Matrix3<f64>, scale: f64, t: [f64; 3]) -> Matrix4<f64> {
+        let mut m = Matrix4::identity();
+        m.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(&(rotation * scale));
+        m[(0, 3)] = t[0];
+        m[(1, 3)] = t[1];
+        m[(2, 3)] = t[2];
+        m
+    }
+
+    fn cube() -> Vector3<f64> {
+        Vector3::new(0.2, 0.2, 0.2)
+    }
+
+    #[test]
+    fn identical_boxes_overlap_fully() {
+        let rt = srt(
+            Rotation3::from_euler_angles(0.3, -0.2, 0.9).into(),
+            0.7,
+            [0.1, -0.05, 0.8],
+        );
+        let size = Vector3::new(0.3, 0.5, 0.2);
+        for v in [IouVariant::Legacy, IouVariant::Corrected] {
+            assert!((box_iou(&rt, &size, &rt, &size, v) - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn legacy_iou_differs_from_the_corrected_one_as_the_bug_predicts() {
+        // Two 0.2 m cubes 1 m in front of the camera, 5 cm apart along x.
+        let a = srt(Matrix3::identity(), 1.0, [0.0, 0.0, 1.0]);
+        let b = srt(Matrix3::identity(), 1.0, [0.05, 0.0, 1.0]);
+        // Axis-aligned: 0.15·0.2·0.2 / (2·0.008 − 0.006).
+        let corrected = box_iou(&a, &cube(), &b, &cube(), IouVariant::Corrected);
+        assert!((corrected - 0.6).abs() < 1e-12, "{corrected}");
+        // Per corner, max = z and min = min(x, y): the 8 extents of the first box are
+        // [1, .8, 1.2, 1, 1.2, 1, 1.2, 1] (product 1.3824); the second's and the overlap's are
+        // [1, .8, 1.15, .95, 1.2, 1, 1.2, 1] (product 1.25856).
+        let legacy = box_iou(&a, &cube(), &b, &cube(), IouVariant::Legacy);
+        assert!((legacy - 1.25856 / 1.3824).abs() < 1e-12, "{legacy}");
+    }
+
+    #[test]
+    fn symmetric_classes_take_the_best_rotation_about_y() {
+        let nocs = opt_data::categories::NOCS;
+        let size = Vector3::new(0.2, 0.5, 0.1);
+        let gt = srt(Matrix3::identity(), 1.0, [0.0, 0.0, 1.0]);
+        let quarter: Matrix3<f64> =
+            Rotation3::from_axis_angle(&Vector3::y_axis(), 0.5 * std::f64::consts::PI).into();
+        let pred = srt(quarter, 1.0, [0.0, 0.0, 1.0]);
+        let v = IouVariant::Corrected;
+        let plain = box_iou(&pred, &size, &gt, &size, v);
+        assert!(plain < 0.6, "{plain}");
+        let bottle = nocs.by_name("bottle").unwrap().id;
+        let camera = nocs.by_name("camera").unwrap().id;
+        let mug = nocs.by_name("mug").unwrap().id;
+        let sym = |class, handle| {
+            symmetric_box_iou(&pred, &size, &gt, &size, class, class, handle, &nocs, v)
+        };
+        assert!(
+            (sym(bottle, true) - 1.0).abs() < 1e-9,
+            "step 5 of 20 is a quarter turn"
+        );
+        assert_eq!(sym(camera, true), plain);
+        assert_eq!(
+            sym(mug, true),
+            plain,
+            "a mug with a visible handle is not symmetric"
+        );
+        assert!((sym(mug, false) - 1.0).abs() < 1e-9);
+        // Different classes are never symmetric.
+        let mixed = symmetric_box_iou(&pred, &size, &gt, &size, bottle, camera, true, &nocs, v);
+        assert_eq!(mixed, plain);
+    }
+
+    #[test]
+    fn pose_errors_normalise_the_scale_and_follow_the_gt_symmetry() {
+        let nocs = opt_data::categories::NOCS;
+        let gt = srt(
+            Rotation3::from_euler_angles(0.1, 0.2, 0.3).into(),
+            0.3,
+            [0.0, 0.0, 1.0],
+        );
+        let about_z: Matrix3<f64> =
+            Rotation3::from_axis_angle(&Vector3::z_axis(), 10f64.to_radians()).into();
+        let about_y: Matrix3<f64> =
+            Rotation3::from_axis_angle(&Vector3::y_axis(), 40f64.to_radians()).into();
+        let r_gt: Matrix3<f64> = gt.fixed_view::<3, 3>(0, 0) / 0.3;
+        let pred_z = srt(r_gt * about_z, 0.25, [0.03, 0.0, 1.0]);
+        let pred_y = srt(r_gt * about_y, 0.25, [0.0, 0.0, 1.0]);
+        let camera = nocs.by_name("camera").unwrap().id;
+        let can = nocs.by_name("can").unwrap().id;
+        let (deg, cm) = rt_errors(&pred_z, &gt, camera, true, &nocs);
+        assert!(
+            (deg - 10.0).abs() < 1e-9 && (cm - 3.0).abs() < 1e-9,
+            "{deg} {cm}"
+        );
+        let (deg, _) = rt_errors(&pred_y, &gt, can, true, &nocs);
+        assert!(deg.abs() < 1e-6, "a can turned about its axis: {deg}");
+        let (deg, _) = rt_errors(&pred_y, &gt, camera, true, &nocs);
+        assert!((deg - 40.0).abs() < 1e-9);
+    }
+
+    /// One image with one object of every NOCS class, predicted exactly.
+    fn perfect_image() -> ImageResult {
+        let mut r = ImageResult::default();
+        for class in 1..=6u32 {
+            let rt = srt(
+                Rotation3::from_euler_angles(0.2 * class as f64, 0.1, -0.3).into(),
+                0.2,
+                [0.3 * class as f64, 0.0, 1.5],
+            );
+            let size = Vector3::new(0.5, 0.8, 0.4);
+            r.gt_class_ids.push(class);
+            r.gt_rts.push(rt);
+            r.gt_scales.push(size);
+            r.gt_handle_visibility.push(true);
+            r.pred_class_ids.push(class);
+            r.pred_scores.push(0.5 + 0.05 * class as f64);
+            r.pred_rts.push(rt);
+            r.pred_scales.push(size);
+        }
+        r
+    }
+
+    #[test]
+    fn exact_predictions_give_full_map_and_shifts_cost_what_they_should() {
+        let protocol = Protocol::nocs();
+        let report = evaluate(&[perfect_image()], &protocol, IouVariant::Legacy);
+        for (k, v) in report.figures().iter().filter(|(k, _)| !k.contains('/')) {
+            assert!((v - 100.0).abs() < 1e-9, "{k} = {v}");
+        }
+        // Move the laptop prediction 3 cm: it fails 2 cm but passes 5 cm.
+        let mut r = perfect_image();
+        r.pred_rts[4][(0, 3)] += 0.03;
+        let report = evaluate(&[r], &protocol, IouVariant::Corrected);
+        let figures: std::collections::HashMap<String, f64> =
+            report.figures().into_iter().collect();
+        assert!((figures["5deg2cm"] - 500.0 / 6.0).abs() < 1e-9);
+        assert!((figures["5deg5cm"] - 100.0).abs() < 1e-9);
+        assert!((figures["laptop/10deg2cm"]).abs() < 1e-9);
+        assert!((figures["laptop/iou25"] - 100.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_ranked_false_positive_gives_the_voc_ap() {
+        // Two bottles; predictions: TP (0.9), a far-away FP (0.8), TP (0.7):
+        // precision 1, 1/2, 2/3 at recall 1/2, 1/2, 1 → AP = 0.5·1 + 0.5·2/3.
+        let mut r = ImageResult::default();
+        let size = Vector3::new(0.3, 0.6, 0.3);
+        for (k, x) in [-0.2, 0.2].iter().enumerate() {
+            let rt = srt(Matrix3::identity(), 0.2, [*x, 0.0, 1.0]);
+            r.gt_class_ids.push(1);
+            r.gt_rts.push(rt);
+            r.gt_scales.push(size);
+            r.gt_handle_visibility.push(true);
+            r.pred_class_ids.push(1);
+            r.pred_scores.push([0.9, 0.7][k]);
+            r.pred_rts.push(rt);
+            r.pred_scales.push(size);
+        }
+        r.pred_class_ids.push(1);
+        r.pred_scores.push(0.8);
+        r.pred_rts
+            .push(srt(Matrix3::identity(), 0.2, [1.0, 1.0, 3.0]));
+        r.pred_scales.push(size);
+        let report = evaluate(&[r], &Protocol::nocs(), IouVariant::Legacy);
+        let want = 0.5 + 0.5 * 2.0 / 3.0;
+        assert!(
+            (report.iou_ap[0][1] - want).abs() < 1e-6,
+            "{:?}",
+            report.iou_ap[0]
+        );
+        // The FP never matched at IoU 0.1, so pose AP sees only the two matched pairs.
+        assert!((report.pose_ap[0][0] - 1.0).abs() < 1e-9);
+        // Classes with neither GT nor predictions score 0, as in the reference's mean.
+        assert_eq!(report.iou_ap[2][1], 0.0);
+    }
+
+    #[test]
+    fn housecat6d_reports_its_grid() {
+        let p = Protocol::housecat6d();
+        assert_eq!(p.iou_thresholds.len(), 4);
+        assert_eq!(p.pose_thresholds.len(), 6);
+        let report = evaluate(&[], &p, IouVariant::Legacy);
+        let keys: Vec<String> = report
+            .figures()
+            .into_iter()
+            .map(|(k, _)| k)
+            .filter(|k| !k.contains('/'))
+            .collect();
+        assert_eq!(
+            keys,
+            [
+                "iou10",
+                "iou25",
+                "iou50",
+                "iou75",
+                "5deg2cm",
+                "5deg5cm",
+                "5deg10cm",
+                "10deg2cm",
+                "10deg5cm",
+                "10deg10cm"
+            ]
+        );
+        assert_eq!(report.classes.len(), 10);
+    }
+}

@@ -1,0 +1,204 @@
+//! Result files of any method, in the reference formats: NOCS result pickles (`gt_*` / `pred_*`
+//! keys, one per image, as NOCS, SPD, DualPoseNet, AG-Pose and HouseCat6D's evaluation write
+//! them).
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix4, Vector3};
+use opt_data::pickle::{PickleValue, read_pickle};
+use thiserror::Error;
+
+use crate::nocs::ImageResult;
+
+/// A result file that cannot be used.
+#[derive(Debug, Error)]
+pub enum ResultsError {
+    /// The file or folder cannot be read.
+    #[error("{path}: {message}")]
+    Read { path: PathBuf, message: String },
+    /// A field is missing or has the wrong shape or type.
+    #[error("{path}: field '{field}': {message}")]
+    Field {
+        path: PathBuf,
+        field: String,
+        message: String,
+    },
+}
+
+fn dict_get<'a>(v: &'a PickleValue, key: &str) -> Option<&'a PickleValue> {
+    match v {
+        PickleValue::Dict(items) => items.iter().find_map(|(k, v)| match k {
+            PickleValue::Str(s) if s == key => Some(v),
+            _ => None,
+        }),
+        _ => None,
+    }
+}
+
+/// Values and shape of a numeric field (an array, a list of numbers or of arrays).
+fn numbers(v: &PickleValue) -> Option<(Vec<f64>, Vec<usize>)> {
+    match v {
+        PickleValue::Array(a) => Some((a.to_f64()?, a.shape.clone())),
+        PickleValue::List(items) | PickleValue::Tuple(items) => {
+            let mut data = Vec::new();
+            let mut inner: Option<Vec<usize>> = None;
+            for item in items {
+                let (d, s) = match item {
+                    PickleValue::Int(i) => (vec![*i as f64], vec![]),
+                    PickleValue::Float(f) => (vec![*f], vec![]),
+                    PickleValue::Bool(b) => (vec![f64::from(u8::from(*b))], vec![]),
+                    PickleValue::Scalar(_, d) => (d.to_f64()?, vec![]),
+                    other => numbers(other)?,
+                };
+                if inner.as_ref().is_some_and(|s0| *s0 != s) {
+                    return None;
+                }
+                inner = Some(s);
+                data.extend(d);
+            }
+            let mut shape = vec![items.len()];
+            shape.extend(inner.unwrap_or_default());
+            Some((data, shape))
+        }
+        PickleValue::Int(i) => Some((vec![*i as f64], vec![])),
+        PickleValue::Float(f) => Some((vec![*f], vec![])),
+        PickleValue::Scalar(_, d) => Some((d.to_f64()?, vec![])),
+        _ => None,
+    }
+}
+
+/// Reads one NOCS result pickle.
+pub fn read_nocs_result(path: &Path) -> Result<ImageResult, ResultsError> {
+    let value = read_pickle(path).map_err(|e| ResultsError::Read {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let field_err = |field: &str, message: String| ResultsError::Field {
+        path: path.to_path_buf(),
+        field: field.to_string(),
+        message,
+    };
+    // A field as rows of `per_row` numbers (`n` rows); an empty array of any shape is 0 rows.
+    let rows = |field: &str, per_row: usize| -> Result<Vec<Vec<f64>>, ResultsError> {
+        let v = dict_get(&value, field).ok_or_else(|| field_err(field, "missing".into()))?;
+        let (data, shape) =
+            numbers(v).ok_or_else(|| field_err(field, "not a numeric array".into()))?;
+        if data.is_empty() {
+            return Ok(Vec::new());
+        }
+        let row: usize = shape.iter().skip(1).product();
+        if row != per_row || shape.is_empty() {
+            return Err(field_err(
+                field,
+                format!("shape {shape:?}, expected [N, …] with {per_row} values per row"),
+            ));
+        }
+        Ok(data.chunks(per_row).map(<[f64]>::to_vec).collect())
+    };
+    let ids = |field: &str| -> Result<Vec<u32>, ResultsError> {
+        rows(field, 1)?
+            .into_iter()
+            .map(|r| {
+                let v = r[0];
+                if v >= 0.0 && v.fract() == 0.0 {
+                    Ok(v as u32)
+                } else {
+                    Err(field_err(
+                        field,
+                        format!("class id {v} is not a non-negative integer"),
+                    ))
+                }
+            })
+            .collect()
+    };
+    let matrices = |field: &str| -> Result<Vec<Matrix4<f64>>, ResultsError> {
+        Ok(rows(field, 16)?
+            .into_iter()
+            .map(|r| Matrix4::from_row_slice(&r))
+            .collect())
+    };
+    let vectors = |field: &str| -> Result<Vec<Vector3<f64>>, ResultsError> {
+        Ok(rows(field, 3)?
+            .into_iter()
+            .map(|r| Vector3::new(r[0], r[1], r[2]))
+            .collect())
+    };
+    let image_path = match dict_get(&value, "image_path") {
+        Some(PickleValue::Str(s)) => s.clone(),
+        _ => path.display().to_string(),
+    };
+    let result = ImageResult {
+        image_path,
+        gt_class_ids: ids("gt_class_ids")?,
+        gt_rts: matrices("gt_RTs")?,
+        gt_scales: vectors("gt_scales")?,
+        gt_handle_visibility: match dict_get(&value, "gt_handle_visibility") {
+            Some(_) => rows("gt_handle_visibility", 1)?
+                .into_iter()
+                .map(|r| r[0] != 0.0)
+                .collect(),
+            None => Vec::new(),
+        },
+        pred_class_ids: ids("pred_class_ids")?,
+        pred_scores: rows("pred_scores", 1)?.into_iter().map(|r| r[0]).collect(),
+        pred_rts: matrices("pred_RTs")?,
+        pred_scales: vectors("pred_scales")?,
+    };
+    let check = |field: &str, n: usize, want: usize| {
+        if n == want {
+            Ok(())
+        } else {
+            Err(field_err(field, format!("{n} entries for {want} objects")))
+        }
+    };
+    let n_gt = result.gt_class_ids.len();
+    check("gt_RTs", result.gt_rts.len(), n_gt)?;
+    check("gt_scales", result.gt_scales.len(), n_gt)?;
+    if !result.gt_handle_visibility.is_empty() {
+        check(
+            "gt_handle_visibility",
+            result.gt_handle_visibility.len(),
+            n_gt,
+        )?;
+    }
+    let n_pred = result.pred_class_ids.len();
+    check("pred_scores", result.pred_scores.len(), n_pred)?;
+    check("pred_RTs", result.pred_rts.len(), n_pred)?;
+    check("pred_scales", result.pred_scales.len(), n_pred)?;
+    if let Some(i) = result.pred_scores.iter().position(|s| s.is_nan()) {
+        return Err(field_err("pred_scores", format!("entry {i} is NaN")));
+    }
+    Ok(result)
+}
+
+/// Reads every `*.pkl` under `path` (a folder, searched recursively, in name order) or the one
+/// file `path`.
+pub fn read_nocs_results(path: &Path) -> Result<Vec<ImageResult>, ResultsError> {
+    if path.is_file() {
+        return Ok(vec![read_nocs_result(path)?]);
+    }
+    let mut files = Vec::new();
+    let mut stack = vec![path.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        let entries = std::fs::read_dir(&dir).map_err(|e| ResultsError::Read {
+            path: dir.clone(),
+            message: e.to_string(),
+        })?;
+        for entry in entries.flatten() {
+            let p = entry.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().and_then(|e| e.to_str()) == Some("pkl") {
+                files.push(p);
+            }
+        }
+    }
+    files.sort();
+    if files.is_empty() {
+        return Err(ResultsError::Read {
+            path: path.to_path_buf(),
+            message: "no .pkl result files".into(),
+        });
+    }
+    files.iter().map(|f| read_nocs_result(f)).collect()
+}

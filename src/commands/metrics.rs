@@ -1,0 +1,124 @@
+//! `opt metrics`: evaluate result files of any method with a standard protocol.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, ValueEnum};
+use opt_eval::nocs::{IouVariant, MapReport, Protocol, evaluate};
+use opt_eval::results::read_nocs_results;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ProtocolName {
+    /// NOCS CAMERA25 / REAL275 mAP (NOCS result pickles).
+    Nocs,
+    /// HouseCat6D mAP (result pickles with HouseCat6D class ids).
+    Housecat6d,
+    /// REAL275 scale-agnostic metrics (LaPose).
+    Real275ScaleAgnostic,
+    /// Omni6DPose AUC/VUS (cutoop).
+    Omni6dpose,
+    /// Relative pose (BOP VSD/MSSD/MSPD, ADD(S)).
+    Bop,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum IouChoice {
+    /// The published numbers (per-corner min/max, NOCS issue 47).
+    Legacy,
+    /// Per-axis min/max.
+    Corrected,
+    /// Both, legacy first.
+    Both,
+}
+
+#[derive(Args, Debug)]
+pub struct MetricsArgs {
+    /// Evaluation protocol.
+    #[arg(long, value_enum)]
+    protocol: ProtocolName,
+    /// Result files: a folder (searched recursively) or one file.
+    #[arg(long)]
+    results: PathBuf,
+    /// Which 3-D IoU (NOCS-style protocols).
+    #[arg(long, value_enum, default_value_t = IouChoice::Both)]
+    iou: IouChoice,
+    /// Write every figure (per class and mean, in %) as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+fn print_table(report: &MapReport) {
+    let figures = report.figures();
+    let mean_keys: Vec<&String> = figures
+        .iter()
+        .map(|(k, _)| k)
+        .filter(|k| !k.contains('/'))
+        .collect();
+    println!(
+        "{} mAP (%), {} IoU, {} images",
+        report.protocol,
+        report.iou_variant.name(),
+        report.images
+    );
+    print!("{:<10}", "class");
+    for k in &mean_keys {
+        print!("{k:>10}");
+    }
+    println!();
+    let value = |key: &str| {
+        figures
+            .iter()
+            .find(|(k, _)| k == key)
+            .map_or(f64::NAN, |(_, v)| *v)
+    };
+    for class in &report.classes {
+        print!("{class:<10}");
+        for k in &mean_keys {
+            print!("{:>10.1}", value(&format!("{class}/{k}")));
+        }
+        println!();
+    }
+    print!("{:<10}", "mean");
+    for k in &mean_keys {
+        print!("{:>10.1}", value(k));
+    }
+    println!();
+}
+
+pub fn run(args: MetricsArgs) -> Result<()> {
+    let protocol = match args.protocol {
+        ProtocolName::Nocs => Protocol::nocs(),
+        ProtocolName::Housecat6d => Protocol::housecat6d(),
+        other => bail!(
+            "protocol {other:?} is not implemented yet (EVAL.md); available: nocs, housecat6d"
+        ),
+    };
+    let results = read_nocs_results(&args.results)
+        .with_context(|| format!("reading results from {}", args.results.display()))?;
+    let variants = match args.iou {
+        IouChoice::Legacy => vec![IouVariant::Legacy],
+        IouChoice::Corrected => vec![IouVariant::Corrected],
+        IouChoice::Both => vec![IouVariant::Legacy, IouVariant::Corrected],
+    };
+    let mut json = serde_json::Map::new();
+    json.insert("protocol".into(), protocol.name.into());
+    json.insert("images".into(), results.len().into());
+    for (i, variant) in variants.iter().enumerate() {
+        let report = evaluate(&results, &protocol, *variant);
+        if i > 0 {
+            println!();
+        }
+        print_table(&report);
+        let figures: serde_json::Map<String, serde_json::Value> = report
+            .figures()
+            .into_iter()
+            .map(|(k, v)| (k, serde_json::json!(v.is_finite().then_some(v))))
+            .collect();
+        json.insert(variant.name().into(), figures.into());
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
