@@ -34,6 +34,8 @@ enum Command {
     Finetune(commands::train::FinetuneArgs),
     /// Export a checkpoint: reference-named `.safetensors`, or Burn's `.bpk` record.
     Export(commands::export::ExportArgs),
+    /// Run a checkpoint on views of one object: poses, cameras, relative poses, overlays.
+    Infer(commands::infer::InferArgs),
     /// Evaluate result files of any method with a standard protocol (EVAL.md).
     Metrics(commands::metrics::MetricsArgs),
     /// Redraw the PNG curves of a run from its metrics.jsonl.
@@ -60,6 +62,10 @@ fn main() -> Result<()> {
         Command::Data(command) => commands::data::run(command),
         Command::Plots(args) => commands::plots::run(args),
         Command::Metrics(args) => commands::metrics::run(args),
+        Command::Infer(args) => {
+            let device = device::select_device(cli.device.as_deref())?;
+            commands::infer::run(args, &device)
+        }
         Command::Train(args) => {
             let devices = device::select_training_devices(cli.device.as_deref(), args.devices)?;
             commands::train::run(args, &devices)

@@ -410,6 +410,8 @@ fn train_resumes_finetunes_and_exports() {
     let refs: Vec<&str> = a.iter().map(String::as_str).collect();
     assert!(!opt(&refs).status.success());
 
+    infer_on_a_synthetic_scene(&ckpt, dir.path());
+
     let device = burn::tensor::Device::flex();
     let config = opt_train::TrainConfig::from_file(&ckpt.join("config.toml"), &[]).unwrap();
     let mcfg = opt_train::model_config(&config).unwrap();
@@ -551,4 +553,169 @@ fn metrics_reads_nocs_result_pickles() {
     );
     let out = opt(&["metrics", "--protocol", "omni6dpose", "--results", results]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented yet"));
+}
+
+/// `opt infer` with a sensor-depth checkpoint on a scene `opt synth` wrote: JSON and overlays.
+fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
+    let data = dir.join("synth");
+    let data_s = data.display().to_string();
+    run_opt(
+        &[
+            "synth",
+            "--out",
+            data_s.as_str(),
+            "--scenes",
+            "1",
+            "--views",
+            "2",
+        ]
+        .map(String::from),
+    );
+    let scene = data.join("train/scene_0");
+    let gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scene.join("0000_gt.json")).unwrap())
+            .unwrap();
+    let k = &gt["intrinsics"];
+    let intrinsics = format!("{},{},{},{}", k["fx"], k["fy"], k["cx"], k["cy"]);
+    let file = |f: usize, kind: &str| {
+        scene
+            .join(format!("{f:04}_{kind}.png"))
+            .display()
+            .to_string()
+    };
+    let out = dir.join("infer");
+    let mut args: Vec<String> = ["infer", "--checkpoint"].map(String::from).to_vec();
+    args.push(ckpt.display().to_string());
+    args.push("--images".into());
+    args.extend([file(0, "color"), file(1, "color")]);
+    args.push("--depth".into());
+    args.extend([file(0, "depth"), file(1, "depth")]);
+    args.push("--mask".into());
+    args.extend([file(0, "mask"), file(1, "mask")]);
+    args.extend([
+        "--instance".into(),
+        "1".into(),
+        "--out".into(),
+        out.display().to_string(),
+    ]);
+    let mut with_k = args.clone();
+    with_k.extend(["--intrinsics".into(), intrinsics, "--ply".into()]);
+    run_opt(&with_k);
+    let result: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap()).unwrap();
+    let frames = result["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 2);
+    for (i, f) in frames.iter().enumerate() {
+        let t: Vec<f64> = serde_json::from_value(f["pose"]["translation"].clone()).unwrap();
+        let size: Vec<f64> = serde_json::from_value(f["pose"]["size"].clone()).unwrap();
+        assert!(t.iter().chain(&size).all(|v| v.is_finite()), "{f}");
+        assert_eq!(f["camera"]["intrinsics"]["source"], "given");
+        let overlay = image::open(out.join(format!("overlay_{i}.png"))).unwrap();
+        assert_eq!((overlay.width(), overlay.height()), (640, 480));
+        let original = image::open(file(i, "color")).unwrap();
+        assert_ne!(overlay.to_rgb8(), original.to_rgb8(), "the box is drawn");
+        assert!(out.join(format!("points_{i}.ply")).is_file());
+    }
+    assert_eq!(result["relative_poses"].as_array().unwrap().len(), 1);
+    assert_eq!(result["units"], "metres");
+    // A sensor-depth checkpoint refuses, with the reason, to run without intrinsics or depth.
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let err = opt(&refs);
+    let stderr = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        !err.status.success() && stderr.contains("--intrinsics"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    let (c0, c1) = (file(0, "color"), file(1, "color"));
+    let no_depth = [
+        "infer",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--images",
+        c0.as_str(),
+        c1.as_str(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let err = opt(&no_depth);
+    let stderr = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        !err.status.success() && stderr.contains("--depth"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn infer_with_a_point_map_checkpoint_uses_the_predicted_camera() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut args = ["train", "--config", "configs/quickstart.toml"]
+        .map(String::from)
+        .to_vec();
+    args.extend(tiny_run(&run, 1));
+    args.extend([
+        "--set".to_string(),
+        "model.point_source=\"point_map\"".into(),
+    ]);
+    run_opt(&args);
+    let data = dir.path().join("synth");
+    run_opt(
+        &[
+            "synth",
+            "--out",
+            data.to_str().unwrap(),
+            "--scenes",
+            "1",
+            "--views",
+            "2",
+        ]
+        .map(String::from),
+    );
+    let scene = data.join("train/scene_0");
+    let file = |f: usize| {
+        scene
+            .join(format!("{f:04}_color.png"))
+            .display()
+            .to_string()
+    };
+    let mask = |f: usize| scene.join(format!("{f:04}_mask.png")).display().to_string();
+    let out = dir.path().join("infer");
+    let args = [
+        "infer".to_string(),
+        "--checkpoint".into(),
+        run.display().to_string(),
+        "--images".into(),
+        file(0),
+        file(1),
+        "--mask".into(),
+        mask(0),
+        mask(1),
+        "--out".into(),
+        out.display().to_string(),
+    ];
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let run = opt(&refs);
+    if !run.status.success() {
+        // A camera head trained for one step may predict a zero field of view: that must be
+        // a clear error, not a panic or an infinite camera.
+        let stderr = String::from_utf8_lossy(&run.stderr);
+        assert!(
+            stderr.contains("--intrinsics") && !stderr.contains("panicked"),
+            "{stderr}"
+        );
+        return;
+    }
+    let result: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap()).unwrap();
+    let k = &result["frames"][0]["camera"]["intrinsics"];
+    assert_eq!(k["source"], "predicted");
+    assert!(
+        k["fx"].as_f64().unwrap().is_finite() && k["fx"].as_f64().unwrap() > 0.0,
+        "{k}"
+    );
+    assert!(out.join("overlay_1.png").is_file());
+    let t: Vec<f64> =
+        serde_json::from_value(result["frames"][1]["pose"]["translation"].clone()).unwrap();
+    assert!(t.iter().all(|v| v.is_finite()));
 }

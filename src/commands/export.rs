@@ -23,7 +23,7 @@ pub struct ExportArgs {
 }
 
 /// The checkpoint folder meant by `path`: itself, or the last checkpoint of a run folder.
-fn checkpoint_dir(path: &Path) -> Result<PathBuf> {
+pub fn checkpoint_dir(path: &Path) -> Result<PathBuf> {
     if path.join("model.bpk").is_file() {
         return Ok(path.to_path_buf());
     }
@@ -37,7 +37,7 @@ fn checkpoint_dir(path: &Path) -> Result<PathBuf> {
 }
 
 /// The configuration a checkpoint was trained with: its own `config.toml`, else its run's.
-fn checkpoint_config(dir: &Path) -> Result<TrainConfig> {
+pub fn checkpoint_config(dir: &Path) -> Result<TrainConfig> {
     let own = dir.join("config.toml");
     let path = if own.is_file() {
         own

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod data;
 pub mod export;
 pub mod geometry;
+pub mod infer;
 pub mod metrics;
 pub mod plots;
 pub mod synth;

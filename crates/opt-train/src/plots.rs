@@ -172,8 +172,8 @@ fn dot(img: &mut RgbImage, (x, y): (i64, i64), c: Rgb<u8>) {
     }
 }
 
-/// Bresenham's line.
-fn line(img: &mut RgbImage, (mut x, mut y): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>) {
+/// Bresenham's line from `a` to `b` (pixels outside the image are skipped).
+pub fn line(img: &mut RgbImage, (mut x, mut y): (i64, i64), (x1, y1): (i64, i64), c: Rgb<u8>) {
     let (dx, dy) = ((x1 - x).abs(), -(y1 - y).abs());
     let (sx, sy) = (if x < x1 { 1 } else { -1 }, if y < y1 { 1 } else { -1 });
     let mut err = dx + dy;
@@ -194,8 +194,8 @@ fn line(img: &mut RgbImage, (mut x, mut y): (i64, i64), (x1, y1): (i64, i64), c:
     }
 }
 
-/// 8×8 bitmap text (public-domain font8x8 glyphs, ASCII).
-fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, c: Rgb<u8>) {
+/// 8×8 bitmap text (public-domain font8x8 glyphs, ASCII) with its top-left corner at (x, y).
+pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, c: Rgb<u8>) {
     for (i, ch) in text.chars().enumerate() {
         let glyph = font8x8::legacy::BASIC_LEGACY
             .get(ch as usize)

@@ -4,7 +4,7 @@
 pub mod bop;
 mod error;
 pub mod housecat6d;
-mod image_io;
+pub mod image_io;
 pub mod nocs;
 pub mod omni6dpose;
 pub mod ply;

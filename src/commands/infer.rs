@@ -1,0 +1,448 @@
+//! `opt infer`: run a trained OPT-Pose on S views of one object and write what it predicts —
+//! per-frame absolute pose (R, t, size), cameras, relative poses between the frames and the
+//! metric scale — as JSON, with PNG overlays (projected 3-D box and axes) and optional PLY point
+//! maps.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail, ensure};
+use burn::data::dataloader::batcher::Batcher;
+use burn::tensor::{Device, Tensor};
+use clap::Args;
+use image::{Rgb, RgbImage};
+use nalgebra::{Matrix3, Vector3};
+use opt_data::crop::{CropConfig, ObjectCrop, crop_object};
+use opt_data::formats::image_io::{read_gray16, read_mask8, read_rgb8};
+use opt_data::pipeline::{MultiViewItem, OptPoseBatcher, sample_pixels};
+use opt_data::{FrameRecord, ObjectRecord};
+use opt_geometry::{Intrinsics, Sa3, SymmetryCodes};
+use opt_model::opt_pose::{ForwardMode, OptPoseOutput, PointSource};
+use opt_train::plots::{draw_text, line};
+use opt_train::{load_weights, model_config, model_input};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+
+use crate::commands::export::{checkpoint_config, checkpoint_dir};
+
+#[derive(Args, Debug)]
+pub struct InferArgs {
+    /// Checkpoint folder or run folder (its last checkpoint).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// The views of one object (frame 0 first).
+    #[arg(long, num_args = 1.., required = true)]
+    images: Vec<PathBuf>,
+    /// Depth images (16-bit PNG), one per view; required by sensor-depth checkpoints.
+    #[arg(long, num_args = 1..)]
+    depth: Vec<PathBuf>,
+    /// Units of the depth PNGs per metre (1000: millimetres).
+    #[arg(long, default_value_t = 1000.0)]
+    depth_scale: f64,
+    /// Object masks (8-bit PNG), one per view; without them the whole image is the object.
+    #[arg(long, num_args = 1..)]
+    mask: Vec<PathBuf>,
+    /// The object's id in the masks (default: every pixel that is neither 0 nor 255).
+    #[arg(long)]
+    instance: Option<u8>,
+    /// Known intrinsics of every view; without them the model's predicted field of view is used.
+    #[arg(long, value_name = "FX,FY,CX,CY")]
+    intrinsics: Option<String>,
+    /// Output folder: result.json, overlay_<i>.png (and points_<i>.ply with --ply).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write each view's point map (object pixels, frame 0's camera frame) as PLY.
+    #[arg(long)]
+    ply: bool,
+}
+
+fn parse_intrinsics(text: &str) -> Result<[f64; 4]> {
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|s| s.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .with_context(|| format!("--intrinsics '{text}': expected FX,FY,CX,CY numbers"))?;
+    ensure!(
+        v.len() == 4,
+        "--intrinsics '{text}': expected 4 numbers, got {}",
+        v.len()
+    );
+    Ok([v[0], v[1], v[2], v[3]])
+}
+
+/// One view read from disk and cropped around the object.
+struct View {
+    path: PathBuf,
+    rgb: RgbImage,
+    crop: ObjectCrop,
+}
+
+fn load_view(args: &InferArgs, i: usize, crop_config: &CropConfig) -> Result<View> {
+    let path = &args.images[i];
+    let (w, h, rgb) = read_rgb8(path).with_context(|| format!("reading {}", path.display()))?;
+    let depth = match args.depth.get(i) {
+        Some(p) => {
+            let (dw, dh, d) = read_gray16(p).with_context(|| format!("reading {}", p.display()))?;
+            ensure!(
+                (dw, dh) == (w, h),
+                "{}: {dw}×{dh}, but {} is {w}×{h}",
+                p.display(),
+                path.display()
+            );
+            Some(
+                d.iter()
+                    .map(|&v| (v as f64 / args.depth_scale) as f32)
+                    .collect(),
+            )
+        }
+        None => None,
+    };
+    let instances: Vec<u32> = match args.mask.get(i) {
+        Some(p) => {
+            let (mw, mh, m) = read_mask8(p).with_context(|| format!("reading {}", p.display()))?;
+            ensure!(
+                (mw, mh) == (w, h),
+                "{}: {mw}×{mh}, but {} is {w}×{h}",
+                p.display(),
+                path.display()
+            );
+            let object: Vec<u32> = m
+                .iter()
+                .map(|&v| match args.instance {
+                    Some(id) => u32::from(v == id),
+                    None => u32::from(v != 0 && v != 255),
+                })
+                .collect();
+            ensure!(
+                object.contains(&1),
+                "{}: no object pixel{}",
+                p.display(),
+                args.instance
+                    .map(|id| format!(" with id {id}"))
+                    .unwrap_or_default()
+            );
+            object
+        }
+        None => vec![1; w * h],
+    };
+    let intrinsics = match &args.intrinsics {
+        Some(text) => {
+            let [fx, fy, cx, cy] = parse_intrinsics(text)?;
+            Intrinsics::new(fx, fy, cx, cy).with_context(|| format!("--intrinsics '{text}'"))?
+        }
+        // Only places the crop; the model's predicted field of view is used instead.
+        None => Intrinsics::new(
+            w.max(h) as f64,
+            w.max(h) as f64,
+            w as f64 / 2.0,
+            h as f64 / 2.0,
+        )?,
+    };
+    let object = ObjectRecord {
+        instance_id: 1,
+        class_id: 0,
+        class_name: "object".into(),
+        instance_key: "object".into(),
+        rotation: Matrix3::identity(),
+        translation: Vector3::zeros(),
+        size: Vector3::new(1.0, 1.0, 1.0),
+        nocs_scale: 1.0,
+        symmetry: SymmetryCodes::NONE,
+        bbox: None,
+    };
+    let frame = FrameRecord {
+        dataset: "infer".into(),
+        scene: String::new(),
+        frame: i.to_string(),
+        color_path: path.clone(),
+        width: w,
+        height: h,
+        rgb: rgb.clone(),
+        depth,
+        instances,
+        nocs: None,
+        intrinsics,
+        objects: vec![object.clone()],
+    };
+    let crop = crop_object(&frame, &object, crop_config)
+        .with_context(|| format!("cropping the object in {}", path.display()))?;
+    let image = RgbImage::from_raw(w as u32, h as u32, rgb).context("image buffer")?;
+    Ok(View {
+        path: path.clone(),
+        rgb: image,
+        crop,
+    })
+}
+
+fn host(t: Tensor<4>) -> Vec<f64> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32 tensor")
+        .into_iter()
+        .map(f64::from)
+        .collect()
+}
+
+/// Per-frame absolute poses in each view's camera (metres where the checkpoint gives them).
+fn frame_poses(out: &OptPoseOutput, source: PointSource, views: usize) -> Vec<Sa3> {
+    match source {
+        PointSource::SensorDepth => {
+            let r = host(out.pose.rotation.clone());
+            let t = host(out.pose.translation.clone().unsqueeze_dim(0));
+            let s = host(out.pose.size.clone().unsqueeze_dim(0));
+            (0..views)
+                .map(|i| Sa3 {
+                    rotation: Matrix3::from_fn(|a, c| r[i * 9 + a * 3 + c]),
+                    translation: Vector3::new(t[i * 3], t[i * 3 + 1], t[i * 3 + 2]),
+                    size: Vector3::new(s[i * 3], s[i * 3 + 1], s[i * 3 + 2]),
+                })
+                .collect()
+        }
+        PointSource::PointMap => {
+            let scale = out.metric_scale();
+            out.absolute_poses(scale.as_deref())
+                .into_iter()
+                .next()
+                .unwrap_or_default()
+        }
+    }
+}
+
+fn mat3_json(m: &Matrix3<f64>) -> serde_json::Value {
+    json!(
+        (0..3)
+            .map(|r| (0..3).map(|c| m[(r, c)]).collect::<Vec<_>>())
+            .collect::<Vec<_>>()
+    )
+}
+
+fn vec3_json(v: &Vector3<f64>) -> serde_json::Value {
+    json!([v.x, v.y, v.z])
+}
+
+/// The 3-D box and axes of `pose`, projected with `k`, drawn on `img`.
+fn draw_pose(img: &mut RgbImage, pose: &Sa3, k: &Intrinsics) {
+    let corner = |sx: f64, sy: f64, sz: f64| {
+        pose.rotation * Vector3::new(sx * pose.size.x, sy * pose.size.y, sz * pose.size.z) / 2.0
+            + pose.translation
+    };
+    let project = |p: Vector3<f64>| {
+        k.project(&p)
+            .map(|(u, v)| (u.round() as i64, v.round() as i64))
+    };
+    let signs = [-1.0, 1.0];
+    let mut corners = Vec::new();
+    for &x in &signs {
+        for &y in &signs {
+            for &z in &signs {
+                corners.push(project(corner(x, y, z)));
+            }
+        }
+    }
+    let edges = Rgb([250, 210, 30]);
+    for a in 0..8usize {
+        for b in a + 1..8 {
+            // Edges join corners that differ in one coordinate.
+            if (a ^ b).count_ones() == 1
+                && let (Some(p), Some(q)) = (corners[a], corners[b])
+            {
+                thick_line(img, p, q, edges);
+            }
+        }
+    }
+    let centre = project(pose.translation);
+    for (axis, colour) in [
+        (0, Rgb([230, 30, 30])),
+        (1, Rgb([30, 200, 30])),
+        (2, Rgb([40, 80, 240])),
+    ] {
+        let mut d = Vector3::zeros();
+        d[axis] = 0.5 * pose.size.max();
+        if let (Some(c), Some(e)) = (centre, project(pose.translation + pose.rotation * d)) {
+            thick_line(img, c, e, colour);
+        }
+    }
+}
+
+fn thick_line(img: &mut RgbImage, a: (i64, i64), b: (i64, i64), c: Rgb<u8>) {
+    for (dx, dy) in [(0, 0), (1, 0), (0, 1)] {
+        line(img, (a.0 + dx, a.1 + dy), (b.0 + dx, b.1 + dy), c);
+    }
+}
+
+fn write_ply(path: &Path, points: &[(Vector3<f64>, [u8; 3])]) -> Result<()> {
+    let tmp = path.with_extension("ply.tmp");
+    let mut f = std::io::BufWriter::new(
+        std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?,
+    );
+    writeln!(
+        f,
+        "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header",
+        points.len()
+    )?;
+    for (p, c) in points {
+        writeln!(f, "{} {} {} {} {} {}", p.x, p.y, p.z, c[0], c[1], c[2])?;
+    }
+    f.flush()?;
+    drop(f);
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+pub fn run(args: InferArgs, device: &Device) -> Result<()> {
+    let n = args.images.len();
+    ensure!(
+        args.depth.is_empty() || args.depth.len() == n,
+        "{} depth images for {n} views",
+        args.depth.len()
+    );
+    ensure!(
+        args.mask.is_empty() || args.mask.len() == n,
+        "{} masks for {n} views",
+        args.mask.len()
+    );
+    let dir = checkpoint_dir(&args.checkpoint)?;
+    let config = checkpoint_config(&dir)?;
+    let mcfg = model_config(&config)?;
+    if mcfg.point_source == PointSource::SensorDepth && args.depth.is_empty() {
+        bail!(
+            "{}: this checkpoint reads sensor depth (model.point_source = \"sensor_depth\"): give --depth for every view",
+            dir.display()
+        );
+    }
+    if mcfg.point_source == PointSource::SensorDepth && args.intrinsics.is_none() {
+        bail!(
+            "{}: this checkpoint back-projects sensor depth with the camera: give --intrinsics FX,FY,CX,CY",
+            dir.display()
+        );
+    }
+    let mut model = mcfg.init(device);
+    load_weights(&mut model, &dir)?;
+    let crop_config = CropConfig {
+        size: config.data.image_size,
+        ..CropConfig::default()
+    };
+    let views: Vec<View> = (0..n)
+        .map(|i| load_view(&args, i, &crop_config))
+        .collect::<Result<_>>()?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let item = MultiViewItem {
+        choose: views
+            .iter()
+            .map(|v| sample_pixels(&v.crop.mask, config.data.points, &mut rng))
+            .collect(),
+        views: views.iter().map(|v| v.crop.clone()).collect(),
+        instance_key: "object".into(),
+        category: "object".into(),
+        files: args.images.clone(),
+    };
+    let batch = OptPoseBatcher.batch(vec![item], device);
+    let mut input = model_input(&batch);
+    if args.intrinsics.is_none() {
+        input.intrinsics = None;
+    }
+    if args.depth.is_empty() {
+        input.sensor_depth = None;
+    }
+    let out = model.forward(input, ForwardMode::Eval { seed: 0 });
+    let poses = frame_poses(&out, mcfg.point_source, n);
+    let crop_k = host(out.intrinsics.clone());
+    let extrinsics = host(out.extrinsics.clone());
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+
+    let mut frames = Vec::new();
+    let side = config.data.image_size;
+    let points = args
+        .ply
+        .then(|| host(out.world_points.clone().flatten::<4>(0, 1)));
+    for (i, view) in views.iter().enumerate() {
+        // The crop camera is the source camera scaled and shifted: back to source pixels.
+        let [x0, y0, window] = view.crop.window;
+        let r = window / side as f64;
+        let kk = &crop_k[i * 9..i * 9 + 9];
+        let predicted = Intrinsics::new(kk[0] * r, kk[4] * r, kk[2] * r + x0, kk[5] * r + y0)
+            .with_context(|| {
+                format!(
+                    "the model's predicted camera for {} is degenerate (an untrained camera head?): give --intrinsics FX,FY,CX,CY",
+                    view.path.display()
+                )
+            })?;
+        let (k, k_source) = match &args.intrinsics {
+            Some(text) => {
+                let [fx, fy, cx, cy] = parse_intrinsics(text)?;
+                (Intrinsics::new(fx, fy, cx, cy)?, "given")
+            }
+            None => (predicted, "predicted"),
+        };
+        let pose = &poses[i];
+        let mut overlay = view.rgb.clone();
+        draw_pose(&mut overlay, pose, &k);
+        draw_text(
+            &mut overlay,
+            6,
+            6,
+            &format!("view {i}"),
+            Rgb([255, 255, 255]),
+        );
+        let overlay_path = args.out.join(format!("overlay_{i}.png"));
+        overlay
+            .save(&overlay_path)
+            .with_context(|| format!("writing {}", overlay_path.display()))?;
+        let e = &extrinsics[i * 12..i * 12 + 12];
+        let mut frame = json!({
+            "image": view.path.display().to_string(),
+            "pose": {
+                "rotation": mat3_json(&pose.rotation),
+                "translation": vec3_json(&pose.translation),
+                "size": vec3_json(&pose.size),
+            },
+            "camera": {
+                "intrinsics": {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "source": k_source},
+                "predicted_intrinsics": {"fx": predicted.fx, "fy": predicted.fy, "cx": predicted.cx, "cy": predicted.cy},
+                "extrinsics_from_frame0": (0..3).map(|a| e[a * 4..a * 4 + 4].to_vec()).collect::<Vec<_>>(),
+            },
+            "crop_window": {"x0": x0, "y0": y0, "side": window},
+            "overlay": overlay_path.display().to_string(),
+        });
+        if let Some(points) = &points {
+            let hw = side * side;
+            let mut cloud = Vec::new();
+            for p in 0..hw {
+                if view.crop.mask[p] {
+                    let o = (i * hw + p) * 3;
+                    let c = [0, 1, 2].map(|j| (view.crop.rgb[p * 3 + j] * 255.0).round() as u8);
+                    cloud.push((Vector3::new(points[o], points[o + 1], points[o + 2]), c));
+                }
+            }
+            let ply = args.out.join(format!("points_{i}.ply"));
+            write_ply(&ply, &cloud)?;
+            frame["point_map"] = json!(ply.display().to_string());
+        }
+        frames.push(frame);
+    }
+    // Relative pose of the object between frame 0 and frame s (rigid part of T_s · T_0⁻¹).
+    let relative: Vec<serde_json::Value> = (1..n)
+        .map(|s| {
+            let (a, b) = (&poses[0], &poses[s]);
+            let rotation = b.rotation * a.rotation.transpose();
+            let translation = b.translation - rotation * a.translation;
+            json!({"from": 0, "to": s, "rotation": mat3_json(&rotation), "translation": vec3_json(&translation)})
+        })
+        .collect();
+    let result = json!({
+        "checkpoint": dir.display().to_string(),
+        "point_source": format!("{:?}", mcfg.point_source),
+        "units": if mcfg.point_source == PointSource::SensorDepth || out.metric_scale().is_some() { "metres" } else { "normalised" },
+        "metric_scale": out.metric_scale().and_then(|s| s.first().copied()),
+        "frames": frames,
+        "relative_poses": relative,
+    });
+    let path = args.out.join("result.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&result)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("{}", path.display());
+    Ok(())
+}
