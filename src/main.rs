@@ -34,6 +34,8 @@ enum Command {
     Finetune(commands::train::FinetuneArgs),
     /// Export a checkpoint: reference-named `.safetensors`, or Burn's `.bpk` record.
     Export(commands::export::ExportArgs),
+    /// Evaluate a checkpoint on a configuration's held-out data (NOCS / HouseCat6D mAP).
+    Eval(commands::eval::EvalArgs),
     /// Run a checkpoint on views of one object: poses, cameras, relative poses, overlays.
     Infer(commands::infer::InferArgs),
     /// Evaluate result files of any method with a standard protocol (EVAL.md).
@@ -62,6 +64,10 @@ fn main() -> Result<()> {
         Command::Data(command) => commands::data::run(command),
         Command::Plots(args) => commands::plots::run(args),
         Command::Metrics(args) => commands::metrics::run(args),
+        Command::Eval(args) => {
+            let device = device::select_device(cli.device.as_deref())?;
+            commands::eval::run(args, &device)
+        }
         Command::Infer(args) => {
             let device = device::select_device(cli.device.as_deref())?;
             commands::infer::run(args, &device)

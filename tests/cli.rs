@@ -412,6 +412,31 @@ fn train_resumes_finetunes_and_exports() {
 
     infer_on_a_synthetic_scene(&ckpt, dir.path());
 
+    // `opt eval` on the configuration's held-out synthetic scenes.
+    let json = dir.path().join("eval.json");
+    let mut e = vec![
+        "eval".to_string(),
+        "--config".into(),
+        "configs/quickstart.toml".into(),
+        "--checkpoint".into(),
+        ckpt.display().to_string(),
+        "--json".into(),
+        json.display().to_string(),
+    ];
+    e.extend(tiny_run(&dir.path().join("unused"), 1));
+    let out = run_opt(&e);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("legacy IoU") && stdout.contains("mean"),
+        "{stdout}"
+    );
+    let figures: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(figures["protocol"], "nocs");
+    for key in ["iou25", "5deg2cm", "10deg5cm"] {
+        assert!(figures["corrected"].get(key).is_some(), "{key}: {figures}");
+    }
+
     let device = burn::tensor::Device::flex();
     let config = opt_train::TrainConfig::from_file(&ckpt.join("config.toml"), &[]).unwrap();
     let mcfg = opt_train::model_config(&config).unwrap();

@@ -17,9 +17,9 @@ use opt_data::formats::image_io::{read_gray16, read_mask8, read_rgb8};
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher, sample_pixels};
 use opt_data::{FrameRecord, ObjectRecord};
 use opt_geometry::{Intrinsics, Sa3, SymmetryCodes};
-use opt_model::opt_pose::{ForwardMode, OptPoseOutput, PointSource};
+use opt_model::opt_pose::{ForwardMode, PointSource};
 use opt_train::plots::{draw_text, line};
-use opt_train::{load_weights, model_config, model_input};
+use opt_train::{load_weights, model_config, model_input, predicted_sa3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -185,31 +185,6 @@ fn host(t: Tensor<4>) -> Vec<f64> {
         .collect()
 }
 
-/// Per-frame absolute poses in each view's camera (metres where the checkpoint gives them).
-fn frame_poses(out: &OptPoseOutput, source: PointSource, views: usize) -> Vec<Sa3> {
-    match source {
-        PointSource::SensorDepth => {
-            let r = host(out.pose.rotation.clone());
-            let t = host(out.pose.translation.clone().unsqueeze_dim(0));
-            let s = host(out.pose.size.clone().unsqueeze_dim(0));
-            (0..views)
-                .map(|i| Sa3 {
-                    rotation: Matrix3::from_fn(|a, c| r[i * 9 + a * 3 + c]),
-                    translation: Vector3::new(t[i * 3], t[i * 3 + 1], t[i * 3 + 2]),
-                    size: Vector3::new(s[i * 3], s[i * 3 + 1], s[i * 3 + 2]),
-                })
-                .collect()
-        }
-        PointSource::PointMap => {
-            let scale = out.metric_scale();
-            out.absolute_poses(scale.as_deref())
-                .into_iter()
-                .next()
-                .unwrap_or_default()
-        }
-    }
-}
-
 fn mat3_json(m: &Matrix3<f64>) -> serde_json::Value {
     json!(
         (0..3)
@@ -347,7 +322,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
         input.sensor_depth = None;
     }
     let out = model.forward(input, ForwardMode::Eval { seed: 0 });
-    let poses = frame_poses(&out, mcfg.point_source, n);
+    let poses = predicted_sa3(&out, mcfg.point_source);
     let crop_k = host(out.intrinsics.clone());
     let extrinsics = host(out.extrinsics.clone());
     std::fs::create_dir_all(&args.out)

@@ -47,7 +47,7 @@ pub struct MetricsArgs {
     json: Option<PathBuf>,
 }
 
-fn print_table(report: &MapReport) {
+pub fn print_table(report: &MapReport) {
     let figures = report.figures();
     let mean_keys: Vec<&String> = figures
         .iter()

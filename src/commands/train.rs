@@ -67,7 +67,7 @@ pub fn finetune(args: FinetuneArgs, devices: &[Device]) -> Result<()> {
     )
 }
 
-fn format_of(name: &str) -> Option<Format> {
+pub fn format_of(name: &str) -> Option<Format> {
     Some(match name {
         "nocs-real" => Format::NocsReal,
         "nocs-camera" => Format::NocsCamera,

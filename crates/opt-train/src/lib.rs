@@ -18,5 +18,5 @@ pub use schedule::{ScheduleError, WarmupCosine};
 pub use trainer::{
     LoopState, RunData, TrainError, TrainSummary, epoch_order, evaluate, list_checkpoints,
     load_weights, model_config, model_input, objective, objective_with, optimizer_groups,
-    pose_accuracy, run_data, train, train_on_devices,
+    pose_accuracy, predicted_poses, predicted_sa3, run_data, train, train_on_devices,
 };

@@ -163,6 +163,11 @@ pub struct RunData {
 }
 
 impl RunData {
+    /// The held-out samples (validation splits and synthetic validation scenes), if any.
+    pub fn validation(&self) -> Option<&Arc<MultiViewDataset>> {
+        self.val.as_ref()
+    }
+
     /// Training samples per epoch.
     pub fn train_samples(&self) -> usize {
         self.weights.len()
@@ -469,36 +474,31 @@ pub fn objective_with(
     objective
 }
 
-/// The metric pose of every view of a batch as the model predicts it, `[B·S]` (R, t).
-pub fn predicted_poses(
-    out: &OptPoseOutput,
-    point_source: PointSource,
-) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+/// Per-frame absolute poses `[B·S]` (sample-major) with per-axis sizes: the pose head's
+/// per-frame metric poses with sensor-depth points; with point-map points the frame-0 pose
+/// carried to every frame by the predicted cameras, in metres where a metric scale is
+/// predicted (normalised units otherwise).
+pub fn predicted_sa3(out: &OptPoseOutput, point_source: PointSource) -> Vec<opt_geometry::Sa3> {
+    let host = |t: Tensor<3>| -> Vec<f64> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 tensor")
+            .into_iter()
+            .map(f64::from)
+            .collect()
+    };
     match point_source {
         PointSource::SensorDepth => {
             let [b, s, _, _] = out.pose.rotation.dims();
-            let r = out
-                .pose
-                .rotation
-                .clone()
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .expect("rotation");
-            let t = out
-                .pose
-                .translation
-                .clone()
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec::<f32>()
-                .expect("translation");
+            let r = host(out.pose.rotation.clone().flatten::<3>(2, 3));
+            let t = host(out.pose.translation.clone());
+            let z = host(out.pose.size.clone());
             (0..b * s)
-                .map(|i| {
-                    (
-                        Matrix3::from_fn(|a, c| r[i * 9 + a * 3 + c] as f64),
-                        Vector3::new(t[i * 3] as f64, t[i * 3 + 1] as f64, t[i * 3 + 2] as f64),
-                    )
+                .map(|i| opt_geometry::Sa3 {
+                    rotation: Matrix3::from_fn(|a, c| r[i * 9 + a * 3 + c]),
+                    translation: Vector3::new(t[i * 3], t[i * 3 + 1], t[i * 3 + 2]),
+                    size: Vector3::new(z[i * 3], z[i * 3 + 1], z[i * 3 + 2]),
                 })
                 .collect()
         }
@@ -507,10 +507,20 @@ pub fn predicted_poses(
             out.absolute_poses(scale.as_deref())
                 .into_iter()
                 .flatten()
-                .map(|p| (p.rotation, p.translation))
                 .collect()
         }
     }
+}
+
+/// Per-frame (rotation, translation) of [`predicted_sa3`].
+pub fn predicted_poses(
+    out: &OptPoseOutput,
+    point_source: PointSource,
+) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+    predicted_sa3(out, point_source)
+        .into_iter()
+        .map(|p| (p.rotation, p.translation))
+        .collect()
 }
 
 /// Pose errors of every view against the batch's ground truth.

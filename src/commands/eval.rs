@@ -1,0 +1,213 @@
+//! `opt eval`: run a checkpoint on the held-out data of a configuration and report the standard
+//! tables (NOCS or HouseCat6D mAP, legacy and corrected IoU).
+
+use std::collections::HashSet;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result, bail};
+use burn::data::dataloader::batcher::Batcher;
+use burn::tensor::Device;
+use clap::Args;
+use nalgebra::{Matrix3, Matrix4, Vector3};
+use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
+use opt_eval::nocs::{ImageResult, IouVariant, Protocol, evaluate};
+use opt_geometry::SymmetryCodes;
+use opt_model::opt_pose::ForwardMode;
+use opt_train::{TrainConfig, TrainError, load_weights, model_config, model_input, predicted_sa3};
+
+use crate::commands::data::open_source;
+use crate::commands::export::{checkpoint_config, checkpoint_dir};
+use crate::commands::metrics::{IouChoice, print_table};
+use crate::commands::train::format_of;
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Configuration whose validation data is evaluated (`val_split` of each source, synthetic
+    /// validation scenes).
+    #[arg(long)]
+    config: PathBuf,
+    /// Checkpoint folder or run folder (its last checkpoint).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Override a configuration key (`--set data.views=1` for single-view evaluation).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+    /// Evaluate at most this many samples (default: all).
+    #[arg(long)]
+    samples: Option<usize>,
+    /// Protocol: `nocs` or `housecat6d` (default: from the category names).
+    #[arg(long)]
+    protocol: Option<String>,
+    /// Which 3-D IoU.
+    #[arg(long, value_enum, default_value_t = IouChoice::Both)]
+    iou: IouChoice,
+    /// Write every figure as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+/// NOCS-convention sRT (`[s·R | t]`, s = ‖size‖) and NOCS-unit box of a metric pose.
+fn nocs_srt(
+    rotation: &Matrix3<f64>,
+    translation: &Vector3<f64>,
+    size: &Vector3<f64>,
+) -> (Matrix4<f64>, Vector3<f64>) {
+    let s = size.norm().max(1e-12);
+    let mut m = Matrix4::identity();
+    m.fixed_view_mut::<3, 3>(0, 0).copy_from(&(rotation * s));
+    m[(0, 3)] = translation.x;
+    m[(1, 3)] = translation.y;
+    m[(2, 3)] = translation.z;
+    (m, size / s)
+}
+
+pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
+    let mut overrides = args.overrides.clone();
+    overrides.push(format!(
+        "data.eval_samples={}",
+        args.samples.unwrap_or(usize::MAX >> 1)
+    ));
+    let config = TrainConfig::from_file(&args.config, &overrides)?;
+    let opener = |src: &opt_train::config::SourceSection, split: &str| {
+        let format = format_of(&src.format)
+            .ok_or_else(|| TrainError::Setup(format!("unknown format '{}'", src.format)))?;
+        open_source(format, &src.root, split, src.object_meta.as_deref())
+            .map_err(|e| TrainError::Setup(format!("{e:#}")))
+    };
+    let data = opt_train::run_data(&config, &opener).context("cannot prepare the data")?;
+    let Some(val) = data.validation() else {
+        bail!(
+            "{}: no held-out data (give a source a val_split, or [data.synthetic] val_scenes)",
+            args.config.display()
+        );
+    };
+    let dir = checkpoint_dir(&args.checkpoint)?;
+    // The model as it was trained; the data as the configuration (and --set) says.
+    let mcfg = model_config(&checkpoint_config(&dir)?)?;
+    let mut model = mcfg.init(device);
+    load_weights(&mut model, &dir)?;
+
+    // One result per source frame; each (frame, instance) is scored once.
+    let mut images: Vec<(PathBuf, ImageResult)> = Vec::new();
+    let mut seen: HashSet<(PathBuf, String)> = HashSet::new();
+    let mut protocol = args.protocol.clone();
+    let mut skipped = 0usize;
+    let mut add = |items: Vec<MultiViewItem>, protocol: &mut Option<String>| -> Result<()> {
+        if items.is_empty() {
+            return Ok(());
+        }
+        let batch = OptPoseBatcher.batch(items.clone(), device);
+        let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
+        let poses = predicted_sa3(&out, mcfg.point_source);
+        let views = config.data.views;
+        for (b, item) in items.iter().enumerate() {
+            for (v, crop) in item.views.iter().enumerate() {
+                let file = item.files[v].clone();
+                if !seen.insert((file.clone(), item.instance_key.clone())) {
+                    continue;
+                }
+                let name = protocol.get_or_insert_with(|| {
+                    if opt_data::NOCS.by_name(&item.category).is_some() {
+                        "nocs".into()
+                    } else {
+                        "housecat6d".into()
+                    }
+                });
+                let table = if name == "housecat6d" {
+                    opt_data::HOUSECAT6D
+                } else {
+                    opt_data::NOCS
+                };
+                let Some(category) = table.by_name(&item.category) else {
+                    skipped += 1;
+                    continue;
+                };
+                let object = &crop.object;
+                let (gt_rt, gt_size) =
+                    nocs_srt(&object.rotation, &object.translation, &object.size);
+                let pose = &poses[b * views + v];
+                let (pred_rt, pred_size) = nocs_srt(&pose.rotation, &pose.translation, &pose.size);
+                let index = match images.iter().position(|(f, _)| *f == file) {
+                    Some(i) => i,
+                    None => {
+                        images.push((
+                            file.clone(),
+                            ImageResult {
+                                image_path: file.display().to_string(),
+                                ..ImageResult::default()
+                            },
+                        ));
+                        images.len() - 1
+                    }
+                };
+                let r = &mut images[index].1;
+                // A mug is annotated symmetric exactly when its handle is hidden.
+                let handle_visible = object.symmetry != SymmetryCodes::CONTINUOUS_Y
+                    || category.symmetry != opt_data::Symmetry::ContinuousYUnlessHandleVisible;
+                r.gt_class_ids.push(category.id);
+                r.gt_rts.push(gt_rt);
+                r.gt_scales.push(gt_size);
+                r.gt_handle_visibility.push(handle_visible);
+                // Ground-truth masks and classes: one prediction per object, score 1.
+                r.pred_class_ids.push(category.id);
+                r.pred_scores.push(1.0);
+                r.pred_rts.push(pred_rt);
+                r.pred_scales.push(pred_size);
+            }
+        }
+        Ok(())
+    };
+    let mut items = Vec::new();
+    for i in 0..val.len() {
+        items.push(
+            val.get(i, 0)
+                .with_context(|| format!("validation sample {i}"))?,
+        );
+        if items.len() == config.run.batch_size {
+            add(std::mem::take(&mut items), &mut protocol)?;
+        }
+    }
+    add(items, &mut protocol)?;
+    let protocol = match protocol.as_deref() {
+        Some("housecat6d") => Protocol::housecat6d(),
+        Some("nocs") | None => Protocol::nocs(),
+        Some(other) => bail!("--protocol {other}: expected nocs or housecat6d"),
+    };
+    let results: Vec<ImageResult> = images.into_iter().map(|(_, r)| r).collect();
+    println!(
+        "{} samples of {} view(s), {} frames, {} objects{}",
+        val.len(),
+        config.data.views,
+        results.len(),
+        results.iter().map(|r| r.gt_class_ids.len()).sum::<usize>(),
+        if skipped > 0 {
+            format!(" ({skipped} of classes outside the protocol skipped)")
+        } else {
+            String::new()
+        }
+    );
+    let variants = match args.iou {
+        IouChoice::Legacy => vec![IouVariant::Legacy],
+        IouChoice::Corrected => vec![IouVariant::Corrected],
+        IouChoice::Both => vec![IouVariant::Legacy, IouVariant::Corrected],
+    };
+    let mut json = serde_json::Map::new();
+    json.insert("protocol".into(), protocol.name.into());
+    json.insert("views".into(), config.data.views.into());
+    for variant in variants {
+        let report = evaluate(&results, &protocol, variant);
+        println!();
+        print_table(&report);
+        let figures: serde_json::Map<String, serde_json::Value> = report
+            .figures()
+            .into_iter()
+            .map(|(k, v)| (k, serde_json::json!(v.is_finite().then_some(v))))
+            .collect();
+        json.insert(variant.name().into(), figures.into());
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
