@@ -576,8 +576,30 @@ fn metrics_reads_nocs_result_pickles() {
         !out.status.success() && err.contains("bad.pkl") && !err.contains("panicked"),
         "{err}"
     );
-    let out = opt(&["metrics", "--protocol", "omni6dpose", "--results", results]);
+    let out = opt(&["metrics", "--protocol", "bop", "--results", results]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented yet"));
+    let omni = "crates/opt-eval/tests/data/omni6dpose_results.json";
+    let json = dir.path().join("omni.json");
+    let out = opt(&[
+        "metrics",
+        "--protocol",
+        "omni6dpose",
+        "--results",
+        omni,
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let figures: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(
+        figures["vus_10deg5cm"].as_f64().is_some() && figures["pairs"] == 60,
+        "{figures}"
+    );
 }
 
 /// `opt infer` with a sensor-depth checkpoint on a scene `opt synth` wrote: JSON and overlays.

@@ -15,7 +15,7 @@ pub enum ProtocolName {
     Housecat6d,
     /// REAL275 scale-agnostic metrics (LaPose).
     Real275ScaleAgnostic,
-    /// Omni6DPose AUC/VUS (cutoop).
+    /// Omni6DPose accuracies, AUC and VUS (cutoop; matched pairs as JSON).
     Omni6dpose,
     /// Relative pose (BOP VSD/MSSD/MSPD, ADD(S)).
     Bop,
@@ -85,12 +85,62 @@ pub fn print_table(report: &MapReport) {
     println!();
 }
 
+fn run_omni6dpose(args: &MetricsArgs) -> Result<()> {
+    let pairs = opt_eval::results::read_omni6dpose_results(&args.results)
+        .with_context(|| format!("reading results from {}", args.results.display()))?;
+    let report = opt_eval::omni6dpose::evaluate(&pairs);
+    let figures = report.figures();
+    let keys: Vec<String> = figures
+        .iter()
+        .map(|(k, _)| k.clone())
+        .filter(|k| !k.contains('/'))
+        .collect();
+    println!(
+        "omni6dpose ({} matched pairs; %, means in ° and cm)",
+        report.pairs
+    );
+    let value = |key: &str| {
+        figures
+            .iter()
+            .find(|(k, _)| k == key)
+            .map_or(f64::NAN, |(_, v)| *v)
+    };
+    for k in &keys {
+        print!("{k:>13}");
+    }
+    println!("  class");
+    for class in report.classes.keys() {
+        for k in &keys {
+            print!("{:>13.2}", value(&format!("{class}/{k}")));
+        }
+        println!("  {class}");
+    }
+    for k in &keys {
+        print!("{:>13.2}", value(k));
+    }
+    println!("  mean");
+    if let Some(path) = &args.json {
+        let mut json = serde_json::Map::new();
+        json.insert("protocol".into(), "omni6dpose".into());
+        json.insert("pairs".into(), report.pairs.into());
+        for (k, v) in figures {
+            json.insert(k, serde_json::json!(v.is_finite().then_some(v)));
+        }
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 pub fn run(args: MetricsArgs) -> Result<()> {
+    if args.protocol == ProtocolName::Omni6dpose {
+        return run_omni6dpose(&args);
+    }
     let protocol = match args.protocol {
         ProtocolName::Nocs => Protocol::nocs(),
         ProtocolName::Housecat6d => Protocol::housecat6d(),
         other => bail!(
-            "protocol {other:?} is not implemented yet (EVAL.md); available: nocs, housecat6d"
+            "protocol {other:?} is not implemented yet (EVAL.md); available: nocs, housecat6d, omni6dpose"
         ),
     };
     let results = read_nocs_results(&args.results)

@@ -4,11 +4,13 @@
 //! Present so far: [`average_precision`] (the VOC all-point AP of the NOCS evaluation),
 //! [`pose_error`] (NOCS rotation/translation errors and degree–centimetre accuracies, used by
 //! training validation), [`nocs`] (the NOCS / REAL275 / CAMERA25 mAP protocol and its HouseCat6D
-//! variant, legacy and corrected IoU) and [`results`] (NOCS result pickles). The other
+//! variant, legacy and corrected IoU), [`omni6dpose`] (cutoop's calibrated rotation, exact
+//! oriented-box IoU, AUC/VUS) and [`results`] (NOCS result pickles). The other
 //! protocols are added by the evaluation issue.
 
 pub mod average_precision;
 pub mod nocs;
+pub mod omni6dpose;
 pub mod pose_error;
 pub mod results;
 

@@ -202,3 +202,129 @@ pub fn read_nocs_results(path: &Path) -> Result<Vec<ImageResult>, ResultsError> 
     }
     files.iter().map(|f| read_nocs_result(f)).collect()
 }
+
+/// cutoop's standard symmetry names as per-axis codes (0 none, 1 any, 2 quarter, 3 half).
+pub fn symmetry_codes_of_name(name: &str) -> Option<[i64; 3]> {
+    Some(match name {
+        "any" => [1, 1, 1],
+        "cube" => [2, 2, 2],
+        "box" => [3, 3, 3],
+        "none" => [0, 0, 0],
+        "x-flip" => [3, 0, 0],
+        "y-flip" => [0, 3, 0],
+        "z-flip" => [0, 0, 3],
+        "x-square-tube" => [2, 3, 3],
+        "y-square-tube" => [3, 2, 3],
+        "z-square-tube" => [3, 3, 2],
+        "x-square-pyramid" => [2, 0, 0],
+        "y-square-pyramid" => [0, 2, 0],
+        "z-square-pyramid" => [0, 0, 2],
+        "x-cylinder" => [1, 3, 3],
+        "y-cylinder" => [3, 1, 3],
+        "z-cylinder" => [3, 3, 1],
+        "x-cone" => [1, 0, 0],
+        "y-cone" => [0, 1, 0],
+        "z-cone" => [0, 0, 1],
+        _ => return None,
+    })
+}
+
+/// Reads matched Omni6DPose pairs from a JSON file, or every `*.json` in a folder:
+/// `{"objects": [{"class": "mug", "symmetry": "y-cone" | [x, y, z],
+///   "gt": {"rotation": [[…]×3], "translation": [x, y, z], "size": [w, h, l]},
+///   "pred": {…}}]}` (metres; rotation object → camera).
+pub fn read_omni6dpose_results(
+    path: &Path,
+) -> Result<Vec<crate::omni6dpose::MatchedPair>, ResultsError> {
+    let files: Vec<PathBuf> = if path.is_dir() {
+        let mut f: Vec<PathBuf> = std::fs::read_dir(path)
+            .map_err(|e| ResultsError::Read {
+                path: path.to_path_buf(),
+                message: e.to_string(),
+            })?
+            .flatten()
+            .map(|e| e.path())
+            .filter(|p| p.extension().and_then(|e| e.to_str()) == Some("json"))
+            .collect();
+        f.sort();
+        f
+    } else {
+        vec![path.to_path_buf()]
+    };
+    let mut pairs = Vec::new();
+    for file in files {
+        let text = std::fs::read_to_string(&file).map_err(|e| ResultsError::Read {
+            path: file.clone(),
+            message: e.to_string(),
+        })?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| ResultsError::Read {
+                path: file.clone(),
+                message: format!("not JSON: {e}"),
+            })?;
+        let objects = value["objects"]
+            .as_array()
+            .ok_or_else(|| ResultsError::Field {
+                path: file.clone(),
+                field: "objects".into(),
+                message: "missing or not a list".into(),
+            })?;
+        for (i, o) in objects.iter().enumerate() {
+            let field = |name: &str, message: String| ResultsError::Field {
+                path: file.clone(),
+                field: format!("objects[{i}].{name}"),
+                message,
+            };
+            let numbers =
+                |v: &serde_json::Value, name: &str, n: usize| -> Result<Vec<f64>, ResultsError> {
+                    let flat: Vec<f64> = match v {
+                        serde_json::Value::Array(rows) if rows.iter().all(|r| r.is_array()) => rows
+                            .iter()
+                            .flat_map(|r| r.as_array().into_iter().flatten())
+                            .filter_map(serde_json::Value::as_f64)
+                            .collect(),
+                        serde_json::Value::Array(xs) => {
+                            xs.iter().filter_map(serde_json::Value::as_f64).collect()
+                        }
+                        _ => Vec::new(),
+                    };
+                    if flat.len() != n || flat.iter().any(|x| !x.is_finite()) {
+                        return Err(field(name, format!("expected {n} finite numbers")));
+                    }
+                    Ok(flat)
+                };
+            let pose = |key: &str| -> Result<_, ResultsError> {
+                let p = &o[key];
+                let r = numbers(&p["rotation"], &format!("{key}.rotation"), 9)?;
+                let t = numbers(&p["translation"], &format!("{key}.translation"), 3)?;
+                let s = numbers(&p["size"], &format!("{key}.size"), 3)?;
+                Ok((
+                    nalgebra::Matrix3::from_row_slice(&r),
+                    Vector3::new(t[0], t[1], t[2]),
+                    Vector3::new(s[0], s[1], s[2]),
+                ))
+            };
+            let codes = match &o["symmetry"] {
+                serde_json::Value::String(name) => symmetry_codes_of_name(name)
+                    .ok_or_else(|| field("symmetry", format!("unknown symmetry '{name}'")))?,
+                v => {
+                    let c = numbers(v, "symmetry", 3)?;
+                    [c[0] as i64, c[1] as i64, c[2] as i64]
+                }
+            };
+            let symmetry = opt_geometry::SymmetryCodes::from_codes(codes)
+                .map_err(|e| field("symmetry", e.to_string()))?;
+            pairs.push(crate::omni6dpose::MatchedPair {
+                class: o["class"]
+                    .as_str()
+                    .map(str::to_string)
+                    .or_else(|| o["class"].as_i64().map(|c| c.to_string()))
+                    .ok_or_else(|| field("class", "missing".into()))?,
+                symmetry,
+                gt: pose("gt")?,
+                pred: pose("pred")?,
+            });
+        }
+    }
+    Ok(pairs)
+}
