@@ -576,6 +576,18 @@ fn metrics_reads_nocs_result_pickles() {
         !out.status.success() && err.contains("bad.pkl") && !err.contains("panicked"),
         "{err}"
     );
+    let out = opt(&[
+        "metrics",
+        "--protocol",
+        "real275-scale-agnostic",
+        "--results",
+        results,
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && stdout.contains("niou75") && stdout.contains("10deg0.5d"),
+        "{stdout}"
+    );
     let out = opt(&["metrics", "--protocol", "bop", "--results", results]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented yet"));
     let omni = "crates/opt-eval/tests/data/omni6dpose_results.json";

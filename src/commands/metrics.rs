@@ -139,12 +139,18 @@ pub fn run(args: MetricsArgs) -> Result<()> {
     let protocol = match args.protocol {
         ProtocolName::Nocs => Protocol::nocs(),
         ProtocolName::Housecat6d => Protocol::housecat6d(),
+        ProtocolName::Real275ScaleAgnostic => Protocol::real275_scale_agnostic(),
         other => bail!(
-            "protocol {other:?} is not implemented yet (EVAL.md); available: nocs, housecat6d, omni6dpose"
+            "protocol {other:?} is not implemented yet (EVAL.md); available: nocs, housecat6d, real275-scale-agnostic, omni6dpose"
         ),
     };
     let results = read_nocs_results(&args.results)
         .with_context(|| format!("reading results from {}", args.results.display()))?;
+    let results = if args.protocol == ProtocolName::Real275ScaleAgnostic {
+        opt_eval::nocs::normalise_scale(&results)
+    } else {
+        results
+    };
     let variants = match args.iou {
         IouChoice::Legacy => vec![IouVariant::Legacy],
         IouChoice::Corrected => vec![IouVariant::Corrected],

@@ -66,16 +66,34 @@ pub struct Protocol {
     pub pose_thresholds: Vec<(f64, f64)>,
     /// IoU whose matches pose matching is restricted to (NOCS: 0.1).
     pub iou_pose_threshold: f64,
+    /// Report keys of the IoU thresholds (`iou25`, …).
+    pub iou_keys: Vec<String>,
+    /// Report keys of the pose thresholds (`5deg2cm`, …).
+    pub pose_keys: Vec<String>,
+}
+
+fn iou_keys(prefix: &str, t: &[f64]) -> Vec<String> {
+    t.iter()
+        .map(|t| format!("{prefix}{}", (t * 100.0).round() as i64))
+        .collect()
+}
+
+fn pose_keys(t: &[(f64, f64)]) -> Vec<String> {
+    t.iter().map(|(d, c)| format!("{d}deg{c}cm")).collect()
 }
 
 impl Protocol {
     /// NOCS CAMERA25 / REAL275: IoU25/50/75, 5°2cm, 5°5cm, 10°2cm, 10°5cm.
     pub fn nocs() -> Self {
+        let iou = vec![0.25, 0.5, 0.75];
+        let pose = vec![(5.0, 2.0), (5.0, 5.0), (10.0, 2.0), (10.0, 5.0)];
         Self {
             name: "nocs",
             categories: opt_data::categories::NOCS,
-            iou_thresholds: vec![0.25, 0.5, 0.75],
-            pose_thresholds: vec![(5.0, 2.0), (5.0, 5.0), (10.0, 2.0), (10.0, 5.0)],
+            iou_keys: iou_keys("iou", &iou),
+            pose_keys: pose_keys(&pose),
+            iou_thresholds: iou,
+            pose_thresholds: pose,
             iou_pose_threshold: 0.1,
         }
     }
@@ -88,14 +106,73 @@ impl Protocol {
                 pose.push((d, c));
             }
         }
+        let iou = vec![0.10, 0.25, 0.50, 0.75];
         Self {
             name: "housecat6d",
             categories: opt_data::categories::HOUSECAT6D,
-            iou_thresholds: vec![0.10, 0.25, 0.50, 0.75],
+            iou_keys: iou_keys("iou", &iou),
+            pose_keys: pose_keys(&pose),
+            iou_thresholds: iou,
             pose_thresholds: pose,
             iou_pose_threshold: 0.1,
         }
     }
+
+    /// REAL275 scale-agnostic (LaPose, EVAL.md): on [`normalise_scale`]d results, NIoU75 and
+    /// 5°0.2d, 5°0.5d, 10°0.2d, 10°0.5d, 0.2d, 5°, 10° — shifts in units of the object
+    /// diagonal (20 ≙ 0.2·d), one-sided thresholds as 360° or an unbounded shift.
+    pub fn real275_scale_agnostic() -> Self {
+        let pose = vec![
+            (5.0, 20.0),
+            (5.0, 50.0),
+            (10.0, 20.0),
+            (10.0, 50.0),
+            (360.0, 20.0),
+            (5.0, f64::INFINITY),
+            (10.0, f64::INFINITY),
+        ];
+        let names = [
+            "5deg0.2d",
+            "5deg0.5d",
+            "10deg0.2d",
+            "10deg0.5d",
+            "0.2d",
+            "5deg",
+            "10deg",
+        ];
+        Self {
+            name: "real275-scale-agnostic",
+            categories: opt_data::categories::NOCS,
+            iou_thresholds: vec![0.75],
+            iou_keys: vec!["niou75".into()],
+            pose_thresholds: pose,
+            pose_keys: names.iter().map(|s| s.to_string()).collect(),
+            iou_pose_threshold: 0.1,
+        }
+    }
+}
+
+/// The scale-agnostic form of results (LaPose, EVAL.md): each sRT divided by its own
+/// s = ∛det(sR) (so R and t/s remain), and every box size scaled to a unit diagonal.
+pub fn normalise_scale(results: &[ImageResult]) -> Vec<ImageResult> {
+    let rt = |m: &Matrix4<f64>| {
+        let sr: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into();
+        let s = sr.determinant().cbrt();
+        let mut out = m / s;
+        out[(3, 3)] = 1.0;
+        out
+    };
+    let unit = |v: &Vector3<f64>| v / v.norm();
+    results
+        .iter()
+        .map(|r| ImageResult {
+            gt_rts: r.gt_rts.iter().map(rt).collect(),
+            gt_scales: r.gt_scales.iter().map(unit).collect(),
+            pred_rts: r.pred_rts.iter().map(rt).collect(),
+            pred_scales: r.pred_scales.iter().map(unit).collect(),
+            ..r.clone()
+        })
+        .collect()
 }
 
 /// The 8 corners `±size/2` in the reference's order (`get_3d_bbox`).
@@ -249,6 +326,10 @@ pub struct MapReport {
     pub iou_thresholds: Vec<f64>,
     /// Pose thresholds.
     pub pose_thresholds: Vec<(f64, f64)>,
+    /// Report keys of the IoU thresholds.
+    pub iou_keys: Vec<String>,
+    /// Report keys of the pose thresholds.
+    pub pose_keys: Vec<String>,
     /// AP per class (rows, id order) and IoU threshold; NaN for a class without GT.
     pub iou_ap: Vec<Vec<f64>>,
     /// AP per class and pose threshold.
@@ -272,16 +353,7 @@ impl MapReport {
     /// Every figure under a stable key (`iou25`, `5deg2cm`, …; per class as `<class>/<key>`),
     /// in percent.
     pub fn figures(&self) -> Vec<(String, f64)> {
-        let iou_keys: Vec<String> = self
-            .iou_thresholds
-            .iter()
-            .map(|t| format!("iou{}", (t * 100.0).round() as i64))
-            .collect();
-        let pose_keys: Vec<String> = self
-            .pose_thresholds
-            .iter()
-            .map(|(d, c)| format!("{}deg{}cm", d, c))
-            .collect();
+        let (iou_keys, pose_keys) = (&self.iou_keys, &self.pose_keys);
         let mut out = Vec::new();
         for (t, k) in iou_keys.iter().enumerate() {
             out.push((k.clone(), 100.0 * self.mean_iou_ap(t)));
@@ -480,6 +552,8 @@ pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVarian
         classes: categories.categories.iter().map(|c| c.name).collect(),
         iou_thresholds: protocol.iou_thresholds.clone(),
         pose_thresholds: protocol.pose_thresholds.clone(),
+        iou_keys: protocol.iou_keys.clone(),
+        pose_keys: protocol.pose_keys.clone(),
         iou_ap: acc
             .iter()
             .map(|a| {
@@ -679,6 +753,52 @@ mod tests {
         assert!((report.pose_ap[0][0] - 1.0).abs() < 1e-9);
         // Classes with neither GT nor predictions score 0, as in the reference's mean.
         assert_eq!(report.iou_ap[2][1], 0.0);
+    }
+
+    #[test]
+    fn scale_agnostic_metrics_ignore_a_global_scale() {
+        // An RGB-only prediction right up to scale: sR and t both doubled.
+        let mut r = perfect_image();
+        for m in &mut r.pred_rts {
+            *m = {
+                let mut d = *m * 2.0;
+                d[(3, 3)] = 1.0;
+                d
+            };
+        }
+        let plain = evaluate(
+            std::slice::from_ref(&r),
+            &Protocol::nocs(),
+            IouVariant::Corrected,
+        );
+        assert!(plain.mean_iou_ap(2) < 1e-9, "metric IoU75 fails");
+        let p = Protocol::real275_scale_agnostic();
+        let report = evaluate(&normalise_scale(&[r.clone()]), &p, IouVariant::Corrected);
+        let figures: std::collections::HashMap<String, f64> =
+            report.figures().into_iter().collect();
+        for k in [
+            "niou75",
+            "5deg0.2d",
+            "5deg0.5d",
+            "10deg0.2d",
+            "10deg0.5d",
+            "0.2d",
+            "5deg",
+            "10deg",
+        ] {
+            assert!((figures[k] - 100.0).abs() < 1e-9, "{k} = {}", figures[k]);
+        }
+        // Shift the camera's normalised centre by 0.3·d: fails 0.2d, passes 0.5d and 5°.
+        let mut shifted = r;
+        let k = 2; // camera
+        let s = (shifted.pred_rts[k].fixed_view::<3, 3>(0, 0).determinant()).cbrt();
+        shifted.pred_rts[k][(2, 3)] += 0.3 * s;
+        let report = evaluate(&normalise_scale(&[shifted]), &p, IouVariant::Corrected);
+        let figures: std::collections::HashMap<String, f64> =
+            report.figures().into_iter().collect();
+        assert!(figures["camera/0.2d"].abs() < 1e-9);
+        assert!((figures["camera/5deg0.5d"] - 100.0).abs() < 1e-9);
+        assert!((figures["camera/5deg"] - 100.0).abs() < 1e-9);
     }
 
     #[test]
