@@ -589,7 +589,11 @@ fn metrics_reads_nocs_result_pickles() {
         "{stdout}"
     );
     let out = opt(&["metrics", "--protocol", "bop", "--results", results]);
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented yet"));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("nocs_results") && !err.contains("panicked"),
+        "{err}"
+    );
     let omni = "crates/opt-eval/tests/data/omni6dpose_results.json";
     let json = dir.path().join("omni.json");
     let out = opt(&[
@@ -777,4 +781,86 @@ fn infer_with_a_point_map_checkpoint_uses_the_predicted_camera() {
     let t: Vec<f64> =
         serde_json::from_value(result["frames"][1]["pose"]["translation"].clone()).unwrap();
     assert!(t.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn metrics_scores_relative_pose_pairs_with_bop_metrics() {
+    use nalgebra::{Matrix3, Vector3};
+    let dir = tempfile::tempdir().unwrap();
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    // A 100 mm cube, continuous symmetry about z.
+    std::fs::write(
+        models.join("models_info.json"),
+        r#"{"1": {"diameter": 173.2, "min_x": -50, "min_y": -50, "min_z": -50, "size_x": 100, "size_y": 100, "size_z": 100,
+              "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}}"#,
+    )
+    .unwrap();
+    let mut ply = String::from(
+        "ply\nformat ascii 1.0\nelement vertex 8\nproperty float x\nproperty float y\nproperty float z\nelement face 12\nproperty list uchar int vertex_indices\nend_header\n",
+    );
+    for i in 0..8 {
+        let c = |b: usize| if i >> b & 1 == 1 { 50 } else { -50 };
+        ply += &format!("{} {} {}\n", c(0), c(1), c(2));
+    }
+    for q in [
+        [0, 1, 3, 2],
+        [4, 6, 7, 5],
+        [0, 4, 5, 1],
+        [2, 3, 7, 6],
+        [0, 2, 6, 4],
+        [1, 5, 7, 3],
+    ] {
+        ply += &format!(
+            "3 {} {} {}\n3 {} {} {}\n",
+            q[0], q[1], q[2], q[0], q[2], q[3]
+        );
+    }
+    std::fs::write(models.join("obj_000001.ply"), ply).unwrap();
+    // The query depth: the cube rendered at its GT pose.
+    let k = opt_geometry::Intrinsics::new(600.0, 600.0, 80.0, 60.0).unwrap();
+    let gt = (Matrix3::identity(), Vector3::new(0.0, 0.0, 800.0));
+    let mesh = opt_data::formats::read_ply(&models.join("obj_000001.ply")).unwrap();
+    let depth = opt_eval::bop::render_depth(&mesh.vertices, &mesh.faces, &gt, &k, 160, 120);
+    let png = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(
+        160,
+        120,
+        depth.iter().map(|d| d.round() as u16).collect(),
+    )
+    .unwrap();
+    png.save(dir.path().join("depth.png")).unwrap();
+    let pose =
+        |t: [f64; 3]| serde_json::json!({"rotation": [[1,0,0],[0,1,0],[0,0,1]], "translation": t});
+    let pairs = serde_json::json!({"models": "models", "pairs": [
+        {"obj_id": 1, "est": pose([0.0, 0.0, 800.0]), "gt": pose([0.0, 0.0, 800.0]),
+         "intrinsics": [600, 600, 80, 60], "image_size": [160, 120], "depth": "depth.png"},
+        {"obj_id": 1, "est": pose([300.0, 0.0, 800.0]), "gt": pose([0.0, 0.0, 800.0]),
+         "intrinsics": [600, 600, 80, 60], "image_size": [160, 120], "depth": "depth.png"}
+    ]});
+    let file = dir.path().join("pairs.json");
+    std::fs::write(&file, pairs.to_string()).unwrap();
+    let json = dir.path().join("bop.json");
+    let out = opt(&[
+        "metrics",
+        "--protocol",
+        "bop",
+        "--results",
+        file.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let figures: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    // One exact pair (all recalls 1) and one 30 cm off (all 0).
+    for key in ["ar", "vsd", "mssd", "mspd", "add_s_0.1d"] {
+        assert!(
+            (figures[key].as_f64().unwrap() - 50.0).abs() < 1e-9,
+            "{key}: {figures}"
+        );
+    }
 }

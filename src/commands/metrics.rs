@@ -17,7 +17,7 @@ pub enum ProtocolName {
     Real275ScaleAgnostic,
     /// Omni6DPose accuracies, AUC and VUS (cutoop; matched pairs as JSON).
     Omni6dpose,
-    /// Relative pose (BOP VSD/MSSD/MSPD, ADD(S)).
+    /// Relative pose (BOP VSD/MSSD/MSPD/AR, ADD(S)-0.1d; pairs as JSON).
     Bop,
 }
 
@@ -132,17 +132,92 @@ fn run_omni6dpose(args: &MetricsArgs) -> Result<()> {
     Ok(())
 }
 
+fn run_bop(args: &MetricsArgs) -> Result<()> {
+    let (pairs, models) = opt_eval::results::read_bop_pairs(&args.results)
+        .with_context(|| format!("reading pairs from {}", args.results.display()))?;
+    let scores: Vec<(u32, opt_eval::bop::PairRecalls)> = pairs
+        .iter()
+        .map(|p| (p.obj_id, opt_eval::bop::score_pair(p, &models[&p.obj_id])))
+        .collect();
+    let summary = |sel: &[&opt_eval::bop::PairRecalls]| -> Vec<(String, Option<f64>)> {
+        let mean = |f: &dyn Fn(&opt_eval::bop::PairRecalls) -> Option<f64>| {
+            let v: Option<Vec<f64>> = sel.iter().map(|r| f(r)).collect();
+            v.filter(|v| !v.is_empty())
+                .map(|v| 100.0 * v.iter().sum::<f64>() / v.len() as f64)
+        };
+        vec![
+            ("ar".into(), mean(&|r| r.ar())),
+            ("vsd".into(), mean(&|r| r.vsd)),
+            ("mssd".into(), mean(&|r| Some(r.mssd))),
+            ("mspd".into(), mean(&|r| Some(r.mspd))),
+            (
+                "add_s_0.1d".into(),
+                mean(&|r| Some(f64::from(u8::from(r.add_s)))),
+            ),
+        ]
+    };
+    let show = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
+    println!("relative pose (BOP metrics, %), {} pairs", pairs.len());
+    println!(
+        "{:<8}{:>8}{:>8}{:>8}{:>8}{:>12}",
+        "object", "AR", "VSD", "MSSD", "MSPD", "ADD(S)-0.1d"
+    );
+    let mut json = serde_json::Map::new();
+    json.insert("protocol".into(), "bop".into());
+    json.insert("pairs".into(), pairs.len().into());
+    for obj in models.keys() {
+        let sel: Vec<&opt_eval::bop::PairRecalls> = scores
+            .iter()
+            .filter(|(o, _)| o == obj)
+            .map(|(_, r)| r)
+            .collect();
+        let s = summary(&sel);
+        println!(
+            "{:<8}{:>8}{:>8}{:>8}{:>8}{:>12}",
+            obj,
+            show(s[0].1),
+            show(s[1].1),
+            show(s[2].1),
+            show(s[3].1),
+            show(s[4].1)
+        );
+        for (k, v) in s {
+            json.insert(format!("obj_{obj}/{k}"), serde_json::json!(v));
+        }
+    }
+    let all: Vec<&opt_eval::bop::PairRecalls> = scores.iter().map(|(_, r)| r).collect();
+    let s = summary(&all);
+    println!(
+        "{:<8}{:>8}{:>8}{:>8}{:>8}{:>12}",
+        "mean",
+        show(s[0].1),
+        show(s[1].1),
+        show(s[2].1),
+        show(s[3].1),
+        show(s[4].1)
+    );
+    for (k, v) in s {
+        json.insert(k, serde_json::json!(v));
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 pub fn run(args: MetricsArgs) -> Result<()> {
     if args.protocol == ProtocolName::Omni6dpose {
         return run_omni6dpose(&args);
+    }
+    if args.protocol == ProtocolName::Bop {
+        return run_bop(&args);
     }
     let protocol = match args.protocol {
         ProtocolName::Nocs => Protocol::nocs(),
         ProtocolName::Housecat6d => Protocol::housecat6d(),
         ProtocolName::Real275ScaleAgnostic => Protocol::real275_scale_agnostic(),
-        other => bail!(
-            "protocol {other:?} is not implemented yet (EVAL.md); available: nocs, housecat6d, real275-scale-agnostic, omni6dpose"
-        ),
+        other => bail!("protocol {other:?} is not available"),
     };
     let results = read_nocs_results(&args.results)
         .with_context(|| format!("reading results from {}", args.results.display()))?;

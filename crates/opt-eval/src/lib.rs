@@ -9,6 +9,7 @@
 //! protocols are added by the evaluation issue.
 
 pub mod average_precision;
+pub mod bop;
 pub mod nocs;
 pub mod omni6dpose;
 pub mod pose_error;

@@ -328,3 +328,124 @@ pub fn read_omni6dpose_results(
     }
     Ok(pairs)
 }
+
+/// Reads relative-pose pairs from JSON, with the models they name:
+/// `{"models": "DIR" (models_info.json + obj_XXXXXX.ply, mm), "pairs": [{"obj_id": 1,
+///   "est": {"rotation": [[…]×3], "translation": [mm]}, "gt": {…},
+///   "intrinsics": [fx, fy, cx, cy], "image_size": [w, h],
+///   "depth": "query_depth.png" (optional, for VSD), "depth_scale": 1.0 (mm per unit)}]}`;
+/// relative paths are relative to the JSON file.
+pub fn read_bop_pairs(
+    path: &Path,
+) -> Result<
+    (
+        Vec<crate::bop::RelativePair>,
+        std::collections::BTreeMap<u32, crate::bop::ObjectModel>,
+    ),
+    ResultsError,
+> {
+    let read_err = |p: &Path, message: String| ResultsError::Read {
+        path: p.to_path_buf(),
+        message,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| read_err(path, e.to_string()))?;
+    let value: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| read_err(path, format!("not JSON: {e}")))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let field = |name: String, message: &str| ResultsError::Field {
+        path: path.to_path_buf(),
+        field: name,
+        message: message.to_string(),
+    };
+    let models_dir = base.join(
+        value["models"]
+            .as_str()
+            .ok_or_else(|| field("models".into(), "missing (the BOP models folder)"))?,
+    );
+    let infos = opt_data::formats::read_models_info(&models_dir.join("models_info.json"))
+        .map_err(|e| read_err(&models_dir, e.to_string()))?;
+    let numbers = |v: &serde_json::Value| -> Option<Vec<f64>> {
+        let flat: Vec<f64> = match v {
+            serde_json::Value::Array(rows) if rows.iter().all(|r| r.is_array()) => rows
+                .iter()
+                .flat_map(|r| r.as_array().into_iter().flatten())
+                .filter_map(serde_json::Value::as_f64)
+                .collect(),
+            serde_json::Value::Array(xs) => {
+                xs.iter().filter_map(serde_json::Value::as_f64).collect()
+            }
+            _ => return None,
+        };
+        flat.iter().all(|x| x.is_finite()).then_some(flat)
+    };
+    let mut models = std::collections::BTreeMap::new();
+    let mut pairs = Vec::new();
+    let list = value["pairs"]
+        .as_array()
+        .ok_or_else(|| field("pairs".into(), "missing or not a list"))?;
+    for (i, p) in list.iter().enumerate() {
+        let at = |name: &str| format!("pairs[{i}].{name}");
+        let obj_id = p["obj_id"]
+            .as_u64()
+            .ok_or_else(|| field(at("obj_id"), "missing"))? as u32;
+        let info = infos
+            .get(&obj_id)
+            .ok_or_else(|| field(at("obj_id"), "not in models_info.json"))?;
+        if let std::collections::btree_map::Entry::Vacant(slot) = models.entry(obj_id) {
+            let ply = models_dir.join(format!("obj_{obj_id:06}.ply"));
+            let mesh =
+                opt_data::formats::read_ply(&ply).map_err(|e| read_err(&ply, e.to_string()))?;
+            slot.insert(crate::bop::ObjectModel {
+                vertices: mesh.vertices,
+                faces: mesh.faces,
+                info: info.clone(),
+            });
+        }
+        let pose = |key: &str| -> Result<crate::bop::Pose, ResultsError> {
+            let r = numbers(&p[key]["rotation"])
+                .filter(|v| v.len() == 9)
+                .ok_or_else(|| field(at(&format!("{key}.rotation")), "expected 3×3 numbers"))?;
+            let t = numbers(&p[key]["translation"])
+                .filter(|v| v.len() == 3)
+                .ok_or_else(|| field(at(&format!("{key}.translation")), "expected 3 numbers"))?;
+            Ok((
+                nalgebra::Matrix3::from_row_slice(&r),
+                Vector3::new(t[0], t[1], t[2]),
+            ))
+        };
+        let k = numbers(&p["intrinsics"])
+            .filter(|v| v.len() == 4)
+            .ok_or_else(|| field(at("intrinsics"), "expected [fx, fy, cx, cy]"))?;
+        let intrinsics = opt_geometry::Intrinsics::new(k[0], k[1], k[2], k[3])
+            .map_err(|e| field(at("intrinsics"), &e.to_string()))?;
+        let size = numbers(&p["image_size"])
+            .filter(|v| v.len() == 2 && v.iter().all(|x| *x >= 1.0))
+            .ok_or_else(|| field(at("image_size"), "expected [width, height]"))?;
+        let image_size = (size[0] as usize, size[1] as usize);
+        let depth = match p["depth"].as_str() {
+            Some(file) => {
+                let file = base.join(file);
+                let (w, h, d) = opt_data::formats::read_gray16(&file)
+                    .map_err(|e| read_err(&file, e.to_string()))?;
+                if (w, h) != image_size {
+                    return Err(read_err(
+                        &file,
+                        format!("{w}×{h}, but image_size is {image_size:?}"),
+                    ));
+                }
+                let scale = p["depth_scale"].as_f64().unwrap_or(1.0);
+                Some(d.iter().map(|&v| v as f64 * scale).collect())
+            }
+            None => None,
+        };
+        pairs.push(crate::bop::RelativePair {
+            obj_id,
+            est: pose("est")?,
+            gt: pose("gt")?,
+            intrinsics,
+            image_size,
+            depth,
+        });
+    }
+    Ok((pairs, models))
+}
