@@ -17,7 +17,7 @@ use opt_train::{TrainConfig, TrainError, load_weights, model_config, model_input
 
 use crate::commands::data::open_source;
 use crate::commands::export::{checkpoint_config, checkpoint_dir};
-use crate::commands::metrics::{IouChoice, print_table};
+use crate::commands::metrics::{IouChoice, print_omni, print_table};
 use crate::commands::train::format_of;
 
 #[derive(Args, Debug)]
@@ -35,7 +35,7 @@ pub struct EvalArgs {
     /// Evaluate at most this many samples (default: all).
     #[arg(long)]
     samples: Option<usize>,
-    /// Protocol: `nocs` or `housecat6d` (default: from the category names).
+    /// Protocol: `nocs`, `housecat6d` or `omni6dpose` (default: from the category names).
     #[arg(long)]
     protocol: Option<String>,
     /// Which 3-D IoU.
@@ -91,6 +91,7 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
     let mut images: Vec<(PathBuf, ImageResult)> = Vec::new();
     let mut seen: HashSet<(PathBuf, String)> = HashSet::new();
     let mut protocol = args.protocol.clone();
+    let mut omni_pairs: Vec<opt_eval::omni6dpose::MatchedPair> = Vec::new();
     let mut skipped = 0usize;
     let mut add = |items: Vec<MultiViewItem>, protocol: &mut Option<String>| -> Result<()> {
         if items.is_empty() {
@@ -109,10 +110,23 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
                 let name = protocol.get_or_insert_with(|| {
                     if opt_data::NOCS.by_name(&item.category).is_some() {
                         "nocs".into()
-                    } else {
+                    } else if opt_data::HOUSECAT6D.by_name(&item.category).is_some() {
                         "housecat6d".into()
+                    } else {
+                        "omni6dpose".into()
                     }
                 });
+                if name == "omni6dpose" {
+                    let object = &crop.object;
+                    let pose = &poses[b * views + v];
+                    omni_pairs.push(opt_eval::omni6dpose::MatchedPair {
+                        class: item.category.clone(),
+                        symmetry: object.symmetry,
+                        gt: (object.rotation, object.translation, object.size),
+                        pred: (pose.rotation, pose.translation, pose.size),
+                    });
+                    continue;
+                }
                 let table = if name == "housecat6d" {
                     opt_data::HOUSECAT6D
                 } else {
@@ -168,10 +182,15 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         }
     }
     add(items, &mut protocol)?;
+    if protocol.as_deref() == Some("omni6dpose") {
+        println!("{} samples of {} view(s)", val.len(), config.data.views);
+        let report = opt_eval::omni6dpose::evaluate(&omni_pairs);
+        return print_omni(&report, args.json.as_deref());
+    }
     let protocol = match protocol.as_deref() {
         Some("housecat6d") => Protocol::housecat6d(),
         Some("nocs") | None => Protocol::nocs(),
-        Some(other) => bail!("--protocol {other}: expected nocs or housecat6d"),
+        Some(other) => bail!("--protocol {other}: expected nocs, housecat6d or omni6dpose"),
     };
     let results: Vec<ImageResult> = images.into_iter().map(|(_, r)| r).collect();
     println!(

@@ -89,6 +89,14 @@ fn run_omni6dpose(args: &MetricsArgs) -> Result<()> {
     let pairs = opt_eval::results::read_omni6dpose_results(&args.results)
         .with_context(|| format!("reading results from {}", args.results.display()))?;
     let report = opt_eval::omni6dpose::evaluate(&pairs);
+    print_omni(&report, args.json.as_deref())
+}
+
+/// Prints the Omni6DPose table (and writes its JSON).
+pub fn print_omni(
+    report: &opt_eval::omni6dpose::OmniReport,
+    json_path: Option<&std::path::Path>,
+) -> Result<()> {
     let figures = report.figures();
     let keys: Vec<String> = figures
         .iter()
@@ -119,7 +127,7 @@ fn run_omni6dpose(args: &MetricsArgs) -> Result<()> {
         print!("{:>13.2}", value(k));
     }
     println!("  mean");
-    if let Some(path) = &args.json {
+    if let Some(path) = json_path {
         let mut json = serde_json::Map::new();
         json.insert("protocol".into(), "omni6dpose".into());
         json.insert("pairs".into(), report.pairs.into());
