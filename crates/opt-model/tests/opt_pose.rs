@@ -161,10 +161,25 @@ fn multi_view_pools_one_pose_and_single_view_does_not() {
 #[test]
 fn gradients_reach_every_trainable_parameter_and_no_frozen_one() {
     let device = Device::flex().autodiff();
-    let mut model: OptPose = OptPoseConfig::tiny().init(&device);
+    // Known intrinsics, as training always passes them: the predicted field of view goes
+    // through VGGT's ReLU, so a random initialisation can predict 0, an infinite focal length
+    // and NaN gradients through every projection (the reference behaves the same).
+    let input = || {
+        let mut input = batch(1, 2, &device, true);
+        let k = Tensor::<2>::from_data(
+            burn::tensor::TensorData::new(
+                vec![50f32, 0.0, 28.0, 0.0, 50.0, 28.0, 0.0, 0.0, 1.0],
+                [3, 3],
+            ),
+            &device,
+        );
+        input.intrinsics = Some(k.reshape([1, 1, 3, 3]).expand([1, 2, 3, 3]));
+        input
+    };
     // The zero-initialised output layers themselves are trained from step 0.
     {
-        let out = model.forward(batch(1, 2, &device, true), ForwardMode::Train { seed: 3 });
+        let model: OptPose = OptPoseConfig::tiny().init(&device);
+        let out = model.forward(input(), ForwardMode::Train { seed: 3 });
         let grads = everything(&out).backward();
         for (name, w) in [
             ("film_kpt.l_2", model.pose_head.film_kpt.l_2.weight.val()),
@@ -188,45 +203,57 @@ fn gradients_reach_every_trainable_parameter_and_no_frozen_one() {
     }
     // The FiLM projections and the rotation output start at zero weight (identity / identity
     // rotation, as the reference), which blocks the gradient of the layers before them at step
-    // 0; give them random weights so that every path carries a gradient.
+    // 0; give them random weights so that every path carries a gradient. A ReLU layer of the
+    // tiny model can be dead for one random initialisation and batch: a parameter must get a
+    // gradient under at least one of three initialisations (a wiring fault fails all three).
     let randomise = |l: &Linear| {
         let [i, o] = l.weight.dims();
         LinearConfig::new(i, o).init(&device)
     };
-    model.pose_head.film_kpt.l_2 = randomise(&model.pose_head.film_kpt.l_2);
-    model.pose_head.film_global.l_2 = randomise(&model.pose_head.film_global.l_2);
-    model.pose_head.rotation_estimator.l_4 = randomise(&model.pose_head.rotation_estimator.l_4);
-    let model = model
-        .freeze(&["aggregator", "depth_head"])
-        .expect("known modules");
-    assert!(model.clone().freeze(&["nope"]).is_err());
-    let out = model.forward(batch(1, 2, &device, true), ForwardMode::Train { seed: 3 });
-    let loss = everything(&out);
-    assert!(loss.clone().into_scalar::<f32>().is_finite());
-    let grads = loss.backward();
-    let mut survey = GradSurvey {
-        grads: &grads,
-        path: Vec::new(),
-        seen: Vec::new(),
-    };
-    model.visit(&mut survey);
+    let mut reached = std::collections::BTreeSet::new();
     let mut missing = Vec::new();
-    for (path, trainable, nonzero) in &survey.seen {
-        let frozen = path.starts_with("aggregator") || path.starts_with("depth_head");
-        if frozen {
-            assert!(
-                !trainable && !nonzero,
-                "frozen parameter {path} is trainable or got a gradient"
-            );
-        } else if *trainable && !nonzero {
-            missing.push(path.clone());
+    for attempt in 0..3 {
+        let mut model: OptPose = OptPoseConfig::tiny().init(&device);
+        model.pose_head.film_kpt.l_2 = randomise(&model.pose_head.film_kpt.l_2);
+        model.pose_head.film_global.l_2 = randomise(&model.pose_head.film_global.l_2);
+        model.pose_head.rotation_estimator.l_4 = randomise(&model.pose_head.rotation_estimator.l_4);
+        let model = model
+            .freeze(&["aggregator", "depth_head"])
+            .expect("known modules");
+        assert!(model.clone().freeze(&["nope"]).is_err());
+        let out = model.forward(input(), ForwardMode::Train { seed: 3 + attempt });
+        let loss = everything(&out);
+        assert!(loss.clone().into_scalar::<f32>().is_finite());
+        let grads = loss.backward();
+        let mut survey = GradSurvey {
+            grads: &grads,
+            path: Vec::new(),
+            seen: Vec::new(),
+        };
+        model.visit(&mut survey);
+        assert!(survey.seen.len() > 100);
+        missing.clear();
+        for (path, trainable, nonzero) in &survey.seen {
+            let frozen = path.starts_with("aggregator") || path.starts_with("depth_head");
+            if frozen {
+                assert!(
+                    !trainable && !nonzero,
+                    "frozen parameter {path} is trainable or got a gradient"
+                );
+            } else if *nonzero {
+                reached.insert(path.clone());
+            } else if *trainable && !reached.contains(path) {
+                missing.push(path.clone());
+            }
+        }
+        if missing.is_empty() {
+            break;
         }
     }
     assert!(
         missing.is_empty(),
         "trainable parameters without gradient: {missing:?}"
     );
-    assert!(survey.seen.len() > 100);
 }
 
 #[test]
