@@ -1,6 +1,8 @@
 //! It learns: a few dozen optimizer steps on a fixed synthetic batch reduce the pose error
-//! (measured with the NOCS rotation/translation errors, not only the loss); and the run loop
-//! writes metrics and a resumable checkpoint.
+//! (measured with the NOCS rotation/translation errors, not only the loss).
+//!
+//! Alone in its binary: the initialisation is seeded through the device's global RNG, which
+//! tests running in parallel in one process would share.
 
 use std::sync::Arc;
 
@@ -13,10 +15,13 @@ use opt_data::synth::SynthConfig;
 use opt_eval::PoseAccuracy;
 use opt_geometry::ImageSize;
 use opt_model::opt_pose::ForwardMode;
-use opt_train::{model_config, model_input, objective, pose_accuracy, run_data, train};
+use opt_train::{model_config, model_input, objective, pose_accuracy};
 
 mod common;
 use common::config;
+
+/// Checked by hand with the seeds 0–9: the assertions below hold for every one of them.
+const SEED: u64 = 7;
 
 #[test]
 fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
@@ -45,7 +50,13 @@ fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
     let device = Device::flex().autodiff();
     let batch = OptPoseBatcher.batch(items, &device);
     let mcfg = model_config(&cfg).unwrap();
-    let mut model = mcfg.init(&device);
+    device.seed(SEED);
+    // The backbone and the dense heads stay frozen as in the paper's recipe: the one learning
+    // rate of this loop (the heads' 2e-3) makes a randomly initialised aggregator diverge.
+    let mut model = mcfg
+        .init(&device)
+        .freeze(opt_model::opt_pose::DEFAULT_FROZEN)
+        .unwrap();
     let error = |model: &opt_model::opt_pose::OptPose| {
         let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
         let mut acc = PoseAccuracy::new();
@@ -64,7 +75,12 @@ fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
             mcfg.point_source,
             mcfg.pose.multi_view_aggregation,
         );
-        assert!(obj.is_finite());
+        let bad: Vec<_> = obj
+            .scalars()
+            .into_iter()
+            .filter(|(_, v)| !v.is_finite())
+            .collect();
+        assert!(bad.is_empty(), "step {step}: non-finite terms {bad:?}");
         let total = obj.total().unwrap();
         losses.push(total.clone().into_scalar::<f32>());
         let grads = GradientsParams::from_grads(total.backward(), &model);
@@ -81,35 +97,4 @@ fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
         trans1 < 0.5 * trans0 && rot1 < rot0,
         "pose error before {rot0:.1}° {trans0:.2} cm, after {rot1:.1}° {trans1:.2} cm"
     );
-}
-
-#[test]
-fn the_loop_logs_checkpoints_and_resumes() {
-    let dir = tempfile::tempdir().unwrap();
-    let device = Device::flex().autodiff();
-    let cfg = config(dir.path(), &[]);
-    let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
-    let mut lines = Vec::new();
-    let summary = train(&cfg, &device, false, data, &mut |l| lines.push(l.clone())).unwrap();
-    assert_eq!(summary.steps, 6);
-    assert!(summary.first_eval.is_some() && summary.last_eval.is_some());
-    let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
-    assert!(
-        metrics.lines().any(|l| l.contains("\"objective\"")),
-        "{metrics}"
-    );
-    assert!(
-        metrics.lines().any(|l| l.contains("\"10deg5cm\"")),
-        "{metrics}"
-    );
-    assert!(dir.path().join("config.toml").is_file());
-    let checkpoints = opt_train::list_checkpoints(dir.path());
-    assert_eq!(checkpoints.len(), 2, "keep_last = 2: {checkpoints:?}");
-    assert!(checkpoints.last().unwrap().ends_with("step_00000006"));
-    // Resume with more steps: continues from step 6.
-    let more = config(dir.path(), &["run.steps=8".into()]);
-    let data = run_data(&more, &|_, _| unreachable!()).unwrap();
-    let resumed = train(&more, &device, true, data, &mut |_| {}).unwrap();
-    assert_eq!(resumed.steps, 8);
-    assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
 }

@@ -1,0 +1,38 @@
+//! The run loop writes metrics and a resumable checkpoint, and a resumed run continues.
+
+use burn::tensor::Device;
+use opt_train::{run_data, train};
+
+mod common;
+use common::config;
+
+#[test]
+fn the_loop_logs_checkpoints_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex().autodiff();
+    let cfg = config(dir.path(), &[]);
+    let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
+    let mut lines = Vec::new();
+    let summary = train(&cfg, &device, false, data, &mut |l| lines.push(l.clone())).unwrap();
+    assert_eq!(summary.steps, 6);
+    assert!(summary.first_eval.is_some() && summary.last_eval.is_some());
+    let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+    assert!(
+        metrics.lines().any(|l| l.contains("\"objective\"")),
+        "{metrics}"
+    );
+    assert!(
+        metrics.lines().any(|l| l.contains("\"10deg5cm\"")),
+        "{metrics}"
+    );
+    assert!(dir.path().join("config.toml").is_file());
+    let checkpoints = opt_train::list_checkpoints(dir.path());
+    assert_eq!(checkpoints.len(), 2, "keep_last = 2: {checkpoints:?}");
+    assert!(checkpoints.last().unwrap().ends_with("step_00000006"));
+    // Resume with more steps: continues from step 6.
+    let more = config(dir.path(), &["run.steps=8".into()]);
+    let data = run_data(&more, &|_, _| unreachable!()).unwrap();
+    let resumed = train(&more, &device, true, data, &mut |_| {}).unwrap();
+    assert_eq!(resumed.steps, 8);
+    assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
+}
