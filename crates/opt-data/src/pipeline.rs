@@ -43,6 +43,22 @@ pub trait FrameSource: Send + Sync {
             .map(|o| (o.instance_key.clone(), o.instance_id))
             .collect())
     }
+    /// `(scene id, frame id)` of frame `i` as the dataset names them (BOP `000001`/`50`, NOCS
+    /// `scene_1`/`0000`): what pair lists refer to (defaults to loading the frame).
+    fn frame_key(&self, i: usize) -> Result<(String, String), DataError> {
+        let f = self.load(i)?;
+        Ok((f.scene, f.frame))
+    }
+    /// The 3-D model (mm) of instance `key` seen in frame `i`, when the dataset ships one
+    /// (BOP models, synthetic meshes); `None` otherwise.
+    fn object_model(
+        &self,
+        i: usize,
+        key: &str,
+    ) -> Result<Option<crate::formats::ObjectModel>, DataError> {
+        let _ = (i, key);
+        Ok(None)
+    }
 }
 
 impl FrameSource for NocsDataset {
@@ -57,6 +73,10 @@ impl FrameSource for NocsDataset {
     }
     fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
         NocsDataset::load(self, &self.frames()[i])
+    }
+    fn frame_key(&self, i: usize) -> Result<(String, String), DataError> {
+        let f = &self.frames()[i];
+        Ok((f.scene.clone(), f.frame.clone()))
     }
     fn instances(&self, i: usize) -> Result<Vec<(String, u32)>, DataError> {
         self.meta_instances(&self.frames()[i])
@@ -125,6 +145,21 @@ impl FrameSource for BopScenes {
     fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
         let (s, im) = self.locate(i);
         self.0[s].load(im)
+    }
+    fn frame_key(&self, i: usize) -> Result<(String, String), DataError> {
+        let (s, im) = self.locate(i);
+        Ok((self.0[s].scene_id(), im.to_string()))
+    }
+    fn object_model(
+        &self,
+        i: usize,
+        key: &str,
+    ) -> Result<Option<crate::formats::ObjectModel>, DataError> {
+        let (s, _) = self.locate(i);
+        match key.strip_prefix("obj_").and_then(|id| id.parse().ok()) {
+            Some(id) => self.0[s].object_model(id).map(Some),
+            None => Ok(None),
+        }
     }
 }
 
@@ -694,6 +729,34 @@ impl FrameSource for SyntheticSource {
             .map(|o| (o.model_name.clone(), o.instance_id as u32))
             .collect())
     }
+    fn frame_key(&self, i: usize) -> Result<(String, String), DataError> {
+        let (scene, view) = (i / self.config.views, i % self.config.views);
+        Ok((format!("scene_{scene}"), format!("{view:04}")))
+    }
+    /// The procedural mesh, metric (mm) in the object frame of the annotations; continuous
+    /// symmetry about y for the rotationally symmetric families (a mug's handle breaks it).
+    fn object_model(
+        &self,
+        i: usize,
+        key: &str,
+    ) -> Result<Option<crate::formats::ObjectModel>, DataError> {
+        let sample = self.sample(i / self.config.views);
+        let Some(model) = sample.models.iter().find(|m| m.name == key) else {
+            return Ok(None);
+        };
+        let mm = model.scale * 1000.0;
+        let vertices: Vec<_> = model.mesh.positions.iter().map(|p| p * mm).collect();
+        let mut info = crate::formats::ModelInfo::of_vertices(&vertices);
+        if model.family.symmetry() == crate::categories::Symmetry::ContinuousY {
+            info.symmetries_continuous
+                .push((nalgebra::Vector3::y(), nalgebra::Vector3::zeros()));
+        }
+        Ok(Some(crate::formats::ObjectModel {
+            vertices,
+            faces: model.mesh.triangles.clone(),
+            info,
+        }))
+    }
 }
 
 /// Several sources as one (frame indices concatenated; scenes prefixed by the source index so
@@ -744,5 +807,17 @@ impl FrameSource for ConcatSource {
     fn instances(&self, i: usize) -> Result<Vec<(String, u32)>, DataError> {
         let (s, j) = self.locate(i);
         self.sources[s].instances(j)
+    }
+    fn frame_key(&self, i: usize) -> Result<(String, String), DataError> {
+        let (s, j) = self.locate(i);
+        self.sources[s].frame_key(j)
+    }
+    fn object_model(
+        &self,
+        i: usize,
+        key: &str,
+    ) -> Result<Option<crate::formats::ObjectModel>, DataError> {
+        let (s, j) = self.locate(i);
+        self.sources[s].object_model(j, key)
     }
 }

@@ -3,6 +3,7 @@
 //! VSD with their recall grids and AR, and ADD(-S)-0.1d. Units as BOP: millimetres and pixels.
 
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
+pub use opt_data::formats::ObjectModel;
 use opt_data::formats::ModelInfo;
 use opt_geometry::Intrinsics;
 
@@ -112,14 +113,34 @@ pub fn adi(est: &Pose, gt: &Pose, points: &[Vector3<f64>]) -> f64 {
         / points.len() as f64
 }
 
+/// Oryon's ADD(-S)-0.1d test: ADD-S for a model with any symmetry, ADD otherwise, at most
+/// 0.1 × the largest extent of the model. Oryon's ADD-S measures from each estimate-posed
+/// point to the nearest GT-posed one (the reverse of [`adi`]).
+pub fn add_s_within(est: &Pose, gt: &Pose, model: &ObjectModel) -> bool {
+    let info = &model.info;
+    let symmetric = !info.symmetries_discrete.is_empty() || !info.symmetries_continuous.is_empty();
+    let e = if symmetric {
+        let g = transform(&model.vertices, &gt.0, &gt.1);
+        let tree = KdTree::new(&g);
+        transform(&model.vertices, &est.0, &est.1)
+            .iter()
+            .map(|p| tree.nearest(p))
+            .sum::<f64>()
+            / model.vertices.len().max(1) as f64
+    } else {
+        add(est, gt, &model.vertices)
+    };
+    e <= 0.1 * info.size.max()
+}
+
 /// A static 3-D k-d tree for nearest-neighbour distances.
-struct KdTree<'a> {
+pub(crate) struct KdTree<'a> {
     points: &'a [Vector3<f64>],
     order: Vec<usize>,
 }
 
 impl<'a> KdTree<'a> {
-    fn new(points: &'a [Vector3<f64>]) -> Self {
+    pub(crate) fn new(points: &'a [Vector3<f64>]) -> Self {
         let mut order: Vec<usize> = (0..points.len()).collect();
         fn build(points: &[Vector3<f64>], idx: &mut [usize], depth: usize) {
             if idx.len() <= 1 {
@@ -136,7 +157,7 @@ impl<'a> KdTree<'a> {
         Self { points, order }
     }
 
-    fn nearest(&self, q: &Vector3<f64>) -> f64 {
+    pub(crate) fn nearest(&self, q: &Vector3<f64>) -> f64 {
         fn search(t: &KdTree, idx: &[usize], depth: usize, q: &Vector3<f64>, best: &mut f64) {
             if idx.is_empty() {
                 return;
@@ -353,20 +374,16 @@ pub struct RelativePair {
     pub depth: Option<Vec<f64>>,
 }
 
-/// A model with what the metrics need.
-#[derive(Debug, Clone)]
-pub struct ObjectModel {
-    /// Vertices (mm).
-    pub vertices: Vec<Vector3<f64>>,
-    /// Triangles (for VSD rendering).
-    pub faces: Vec<[u32; 3]>,
-    /// BOP model info (diameter, extents, symmetries).
-    pub info: ModelInfo,
-}
+/// bop_toolkit's default discretisation step of continuous symmetries.
+pub const BOP_SYM_STEP: f64 = 0.01;
 
-/// Scores of one pair.
-pub fn score_pair(pair: &RelativePair, model: &ObjectModel) -> PairRecalls {
-    let syms = symmetry_transformations(&model.info, 0.01);
+/// The step Oryon's evaluation uses (`get_obj_data`: `max_sym_disc_step=0.05`).
+pub const ORYON_SYM_STEP: f64 = 0.05;
+
+/// Scores of one pair, continuous symmetries discretised with `max_sym_disc_step`
+/// ([`BOP_SYM_STEP`] or [`ORYON_SYM_STEP`]).
+pub fn score_pair(pair: &RelativePair, model: &ObjectModel, max_sym_disc_step: f64) -> PairRecalls {
+    let syms = symmetry_transformations(&model.info, max_sym_disc_step);
     let mssd_mm = mssd(&pair.est, &pair.gt, &model.vertices, &syms);
     let mspd_px = mspd(
         &pair.est,
@@ -391,18 +408,11 @@ pub fn score_pair(pair: &RelativePair, model: &ObjectModel) -> PairRecalls {
         );
         vsd_recall(&errors)
     });
-    // Oryon: ADD-S for objects with symmetries, ADD otherwise; d = the largest axis extent.
-    let symmetric = syms.len() > 1;
-    let e = if symmetric {
-        adi(&pair.est, &pair.gt, &model.vertices)
-    } else {
-        add(&pair.est, &pair.gt, &model.vertices)
-    };
     PairRecalls {
         mssd: mssd_r,
         mspd: mspd_r,
         vsd: vsd_r,
-        add_s: e <= 0.1 * model.info.size.max(),
+        add_s: add_s_within(&pair.est, &pair.gt, model),
     }
 }
 

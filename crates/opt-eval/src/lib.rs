@@ -5,14 +5,15 @@
 //! [`pose_error`] (NOCS rotation/translation errors and degree–centimetre accuracies, used by
 //! training validation), [`nocs`] (the NOCS / REAL275 / CAMERA25 mAP protocol and its HouseCat6D
 //! variant, legacy and corrected IoU), [`omni6dpose`] (cutoop's calibrated rotation, exact
-//! oriented-box IoU, AUC/VUS) and [`results`] (NOCS result pickles). The other
-//! protocols are added by the evaluation issue.
+//! oriented-box IoU, AUC/VUS), [`bop`] (MSSD, MSPD, VSD, AR, ADD(-S)), [`relative`] (Oryon's
+//! anchor/query pair protocol) and [`results`] (result files of other methods).
 
 pub mod average_precision;
 pub mod bop;
 pub mod nocs;
 pub mod omni6dpose;
 pub mod pose_error;
+pub mod relative;
 pub mod results;
 
 pub use average_precision::{ApError, voc_average_precision};

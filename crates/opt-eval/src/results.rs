@@ -395,7 +395,7 @@ pub fn read_bop_pairs(
             let ply = models_dir.join(format!("obj_{obj_id:06}.ply"));
             let mesh =
                 opt_data::formats::read_ply(&ply).map_err(|e| read_err(&ply, e.to_string()))?;
-            slot.insert(crate::bop::ObjectModel {
+            slot.insert(opt_data::formats::ObjectModel {
                 vertices: mesh.vertices,
                 faces: mesh.faces,
                 info: info.clone(),

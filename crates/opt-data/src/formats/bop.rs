@@ -65,6 +65,48 @@ impl ModelInfo {
     }
 }
 
+impl ModelInfo {
+    /// The entry BOP would write for a model without symmetries: the largest distance between
+    /// two vertices and the tight box (the mesh's unit). Quadratic in the vertex count.
+    pub fn of_vertices(vertices: &[Vector3<f64>]) -> Self {
+        let mut min = Vector3::repeat(f64::INFINITY);
+        let mut max = Vector3::repeat(f64::NEG_INFINITY);
+        for v in vertices {
+            min = min.inf(v);
+            max = max.sup(v);
+        }
+        let mut diameter: f64 = 0.0;
+        for (i, a) in vertices.iter().enumerate() {
+            for b in &vertices[i + 1..] {
+                diameter = diameter.max((a - b).norm_squared());
+            }
+        }
+        if vertices.is_empty() {
+            min = Vector3::zeros();
+            max = Vector3::zeros();
+        }
+        Self {
+            diameter: diameter.sqrt(),
+            min,
+            size: max - min,
+            symmetries_discrete: Vec::new(),
+            symmetries_continuous: Vec::new(),
+        }
+    }
+}
+
+/// A 3-D object model for the pose-error metrics: vertices and triangles in millimetres, with
+/// its `models_info.json` entry.
+#[derive(Debug, Clone)]
+pub struct ObjectModel {
+    /// Vertices in the object frame (mm).
+    pub vertices: Vec<Vector3<f64>>,
+    /// Triangles as vertex indices.
+    pub faces: Vec<[u32; 3]>,
+    /// Diameter, box and symmetries (mm).
+    pub info: ModelInfo,
+}
+
 fn principal_axis(v: &Vector3<f64>) -> Option<usize> {
     let n = v.norm();
     (0..3).find(|&a| n > 0.0 && (v[a].abs() / n - 1.0).abs() < 1e-6)
@@ -149,6 +191,7 @@ pub fn read_models_info(path: &Path) -> Result<BTreeMap<u32, ModelInfo>, DataErr
 #[derive(Debug, Clone)]
 pub struct BopScene {
     dir: PathBuf,
+    models_dir: PathBuf,
     models: BTreeMap<u32, ModelInfo>,
     gt: Value,
     camera: Value,
@@ -181,6 +224,7 @@ impl BopScene {
         frames.sort_unstable();
         Ok(Self {
             dir: scene_dir.to_path_buf(),
+            models_dir: models_dir.to_path_buf(),
             models,
             gt,
             camera,
@@ -197,6 +241,28 @@ impl BopScene {
     /// The models' info.
     pub fn models(&self) -> &BTreeMap<u32, ModelInfo> {
         &self.models
+    }
+
+    /// The scene's id: its folder name (`000001`).
+    pub fn scene_id(&self) -> String {
+        self.dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    }
+
+    /// Object `obj_id`'s model: `models/obj_XXXXXX.ply` with its `models_info.json` entry.
+    pub fn object_model(&self, obj_id: u32) -> Result<ObjectModel, DataError> {
+        let info_path = self.models_dir.join("models_info.json");
+        let info = self.models.get(&obj_id).cloned().ok_or_else(|| {
+            inconsistent(&info_path, format!("object {obj_id} is not in models_info.json"))
+        })?;
+        let mesh = super::read_ply(&self.models_dir.join(format!("obj_{obj_id:06}.ply")))?;
+        Ok(ObjectModel {
+            vertices: mesh.vertices,
+            faces: mesh.faces,
+            info,
+        })
     }
 
     /// Loads image `im`; object `k` of `scene_gt` has instance id `k + 1` in the record (0 stays

@@ -9,7 +9,7 @@ pub mod nocs;
 pub mod omni6dpose;
 pub mod ply;
 
-pub use bop::{BopScene, ModelInfo, read_models_info};
+pub use bop::{BopScene, ModelInfo, ObjectModel, read_models_info};
 pub use error::DataError;
 pub use housecat6d::{HouseCat6dDataset, HouseCatFrameId};
 pub use image_io::{read_gray16, read_mask8, read_rgb8};
