@@ -436,6 +436,7 @@ fn train_resumes_finetunes_and_exports() {
     for key in ["iou25", "5deg2cm", "10deg5cm"] {
         assert!(figures["corrected"].get(key).is_some(), "{key}: {figures}");
     }
+    relative_eval_on_synthetic_and_bop(&ckpt, dir.path());
 
     let device = burn::tensor::Device::flex();
     let config = opt_train::TrainConfig::from_file(&ckpt.join("config.toml"), &[]).unwrap();
@@ -619,6 +620,130 @@ fn metrics_reads_nocs_result_pickles() {
 }
 
 /// `opt infer` with a sensor-depth checkpoint on a scene `opt synth` wrote: JSON and overlays.
+/// `opt eval --relative`: drawn pairs, the oracle (every figure 100 when data, models and units
+/// agree), pair lists written and read back, on the synthetic scenes and the BOP fixture.
+fn relative_eval_on_synthetic_and_bop(ckpt: &std::path::Path, dir: &std::path::Path) {
+    let relative = |config: &str, extra: &[String], sets: &[String]| {
+        let json = dir.join("relative.json");
+        let mut e = vec![
+            "eval".to_string(),
+            "--config".into(),
+            config.to_string(),
+            "--checkpoint".into(),
+            ckpt.display().to_string(),
+            "--relative".into(),
+            "--json".into(),
+            json.display().to_string(),
+        ];
+        e.extend(extra.iter().cloned());
+        e.extend(sets.iter().cloned());
+        let out = run_opt(&e);
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(stdout.contains("mean (over pairs)"), "{stdout}");
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+        v
+    };
+    let sets = tiny_run(&dir.join("unused"), 1);
+    let pairs = dir.join("pairs.txt");
+    let oracle = relative(
+        "configs/quickstart.toml",
+        &[
+            "--oracle".into(),
+            "--write-pairs".into(),
+            pairs.display().to_string(),
+        ],
+        &sets,
+    );
+    assert_eq!(oracle["protocol"], "relative");
+    let n = oracle["pairs"].as_f64().unwrap();
+    assert!(n >= 2.0, "{oracle}");
+    for key in ["ar", "vsd", "mssd", "mspd", "add_s_0.1d", "recall_5deg10cm"] {
+        assert_eq!(oracle[key].as_f64(), Some(100.0), "{key}: {oracle}");
+    }
+    let list = std::fs::read_to_string(&pairs).unwrap();
+    assert_eq!(list.lines().count() as f64, n, "{list}");
+    assert!(list.starts_with("val, "), "{list}");
+    let model = relative(
+        "configs/quickstart.toml",
+        &["--pairs".into(), pairs.display().to_string()],
+        &sets,
+    );
+    assert_eq!(model["pairs"].as_f64(), Some(n));
+    let ar = model["ar"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&ar), "{model}");
+
+    // The BOP fixture (Toyota-Light format): frames 0 and 10 of scene 1, two objects.
+    let bop = opt_fixtures::folder("datasets").join("bop/tyol");
+    let config = dir.join("bop.toml");
+    let quickstart = std::fs::read_to_string("configs/quickstart.toml").unwrap();
+    std::fs::write(
+        &config,
+        format!(
+            "{quickstart}\n[[data.sources]]\nformat = \"bop\"\nroot = {:?}\nsplit = \"test\"\n\
+             val_split = \"test\"\nweight = 0.0\n",
+            bop.display().to_string()
+        ),
+    )
+    .unwrap();
+    let mut bop_sets = sets.clone();
+    bop_sets.extend(["--set".into(), "data.synthetic.val_scenes=0".into()]);
+    let config = config.display().to_string();
+    let oracle = relative(
+        &config,
+        &[
+            "--oracle".into(),
+            "--write-pairs".into(),
+            pairs.display().to_string(),
+        ],
+        &bop_sets,
+    );
+    assert_eq!(oracle["pairs"].as_f64(), Some(2.0), "{oracle}");
+    assert_eq!(oracle["obj_000001/vsd"].as_f64(), Some(100.0), "{oracle}");
+    assert_eq!(oracle["ar"].as_f64(), Some(100.0), "{oracle}");
+    let mut list: Vec<String> = std::fs::read_to_string(&pairs)
+        .unwrap()
+        .lines()
+        .map(String::from)
+        .collect();
+    list.sort();
+    assert_eq!(list, ["test, 1 0, 1 10, 1", "test, 1 0, 1 10, 2"]);
+    // Oryon's admission test: 10 000 GT correspondences are more than the objects show.
+    let mut e = vec![
+        "eval".to_string(),
+        "--config".into(),
+        config.clone(),
+        "--checkpoint".into(),
+        ckpt.display().to_string(),
+        "--relative".into(),
+        "--min-correspondences".into(),
+        "10000".into(),
+    ];
+    e.extend(bop_sets.iter().cloned());
+    let refs: Vec<&str> = e.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("no anchor/query pair"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // A pair list naming a frame the dataset does not have.
+    std::fs::write(&pairs, "test, 1 0, 1 20, 1\n").unwrap();
+    let mut e = e[..6].to_vec();
+    e.extend(["--pairs".into(), pairs.display().to_string()]);
+    e.extend(bop_sets.iter().cloned());
+    let refs: Vec<&str> = e.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("pairs.txt") && stderr.contains("test, 1 0, 1 20, 1"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
 fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
     let data = dir.join("synth");
     let data_s = data.display().to_string();

@@ -1,5 +1,6 @@
 //! `opt eval`: run a checkpoint on the held-out data of a configuration and report the standard
-//! tables (NOCS or HouseCat6D mAP, legacy and corrected IoU).
+//! tables (NOCS or HouseCat6D mAP, legacy and corrected IoU; Omni6DPose; with `--relative` the
+//! relative-pose protocol of `eval_relative`).
 
 use std::collections::HashSet;
 use std::path::PathBuf;
@@ -44,6 +45,35 @@ pub struct EvalArgs {
     /// Write every figure as JSON.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Relative pose between an anchor and a query view of each object (Oryon's protocol: BOP
+    /// AR/VSD/MSSD/MSPD, ADD(S)-0.1d, pose recalls) instead of the absolute-pose tables.
+    #[arg(long)]
+    relative: bool,
+    /// Relative pose: an Oryon pair list (`split, scene image, scene image, object` per line)
+    /// instead of drawing the pairs.
+    #[arg(long, requires = "relative")]
+    pairs: Option<PathBuf>,
+    /// Relative pose: at most this many drawn pairs per held-out source.
+    #[arg(long, default_value_t = 500, requires = "relative")]
+    max_pairs: usize,
+    /// Relative pose: `across-scenes` (NOCS default) or `same-scene` (BOP and others).
+    #[arg(long, requires = "relative")]
+    pair_rule: Option<String>,
+    /// Relative pose, same-scene rule: the query's image id is at least this much above the
+    /// anchor's (BOP default 10, others 1).
+    #[arg(long, requires = "relative")]
+    min_gap: Option<u64>,
+    /// Relative pose: drawn pairs need this many GT correspondences within 2 mm (Oryon: 100;
+    /// default 0 for synthetic scenes, whose low resolution leaves few).
+    #[arg(long, requires = "relative")]
+    min_correspondences: Option<usize>,
+    /// Relative pose: write the pairs used as an Oryon pair list.
+    #[arg(long, requires = "relative")]
+    write_pairs: Option<PathBuf>,
+    /// Relative pose: score the ground-truth relative pose instead of the model's — a check of
+    /// the data, the object models and their units (every figure should be close to 100).
+    #[arg(long, requires = "relative")]
+    oracle: bool,
 }
 
 /// NOCS-convention sRT (`[s·R | t]`, s = ‖size‖) and NOCS-unit box of a metric pose.
@@ -74,6 +104,31 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         open_source(format, &src.root, split, src.object_meta.as_deref())
             .map_err(|e| TrainError::Setup(format!("{e:#}")))
     };
+    if args.relative {
+        let sources = opt_train::validation_sources(&config, &opener)
+            .context("cannot open the held-out data")?;
+        if sources.is_empty() {
+            bail!(
+                "{}: no held-out data (give a source a val_split, or [data.synthetic] val_scenes)",
+                args.config.display()
+            );
+        }
+        let dir = checkpoint_dir(&args.checkpoint)?;
+        let mcfg = model_config(&checkpoint_config(&dir)?)?;
+        let mut model = mcfg.init(device);
+        load_weights(&mut model, &dir)?;
+        let opts = crate::commands::eval_relative::RelativeOptions {
+            pairs: args.pairs.clone(),
+            max_pairs: args.max_pairs,
+            pair_rule: args.pair_rule.clone(),
+            min_gap: args.min_gap,
+            min_correspondences: args.min_correspondences,
+            write_pairs: args.write_pairs.clone(),
+            json: args.json.clone(),
+            oracle: args.oracle,
+        };
+        return crate::commands::eval_relative::run(&config, sources, &model, &opts, device);
+    }
     let data = opt_train::run_data(&config, &opener).context("cannot prepare the data")?;
     let Some(val) = data.validation() else {
         bail!(

@@ -145,7 +145,12 @@ fn run_bop(args: &MetricsArgs) -> Result<()> {
         .with_context(|| format!("reading pairs from {}", args.results.display()))?;
     let scores: Vec<(u32, opt_eval::bop::PairRecalls)> = pairs
         .iter()
-        .map(|p| (p.obj_id, opt_eval::bop::score_pair(p, &models[&p.obj_id], opt_eval::bop::ORYON_SYM_STEP)))
+        .map(|p| {
+            (
+                p.obj_id,
+                opt_eval::bop::score_pair(p, &models[&p.obj_id], opt_eval::bop::ORYON_SYM_STEP),
+            )
+        })
         .collect();
     let summary = |sel: &[&opt_eval::bop::PairRecalls]| -> Vec<(String, Option<f64>)> {
         let mean = |f: &dyn Fn(&opt_eval::bop::PairRecalls) -> Option<f64>| {

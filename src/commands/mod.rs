@@ -3,6 +3,7 @@
 pub mod bench;
 pub mod data;
 pub mod eval;
+pub mod eval_relative;
 pub mod export;
 pub mod geometry;
 pub mod infer;

@@ -3,8 +3,8 @@
 //! VSD with their recall grids and AR, and ADD(-S)-0.1d. Units as BOP: millimetres and pixels.
 
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
-pub use opt_data::formats::ObjectModel;
 use opt_data::formats::ModelInfo;
+pub use opt_data::formats::ObjectModel;
 use opt_geometry::Intrinsics;
 
 /// A symmetry transformation of a model: `x ↦ R x + t` (mm).

@@ -143,7 +143,12 @@ pub fn read_pair_list(path: &Path) -> Result<Vec<PairSpec>, RelativeError> {
                     .map_err(|_| err(format!("class id '{class}' is not an integer")))?,
                 name: name.to_string(),
             },
-            _ => return Err(err(format!("object '{}' is not 'id' or 'class name'", fields[3]))),
+            _ => {
+                return Err(err(format!(
+                    "object '{}' is not 'id' or 'class name'",
+                    fields[3]
+                )));
+            }
         };
         pairs.push(PairSpec {
             split: fields[0].to_string(),
@@ -275,7 +280,10 @@ pub const POSE_RECALL_THRESHOLDS: [(f64, f64); 3] = [(5.0, 10.0), (10.0, 20.0), 
 
 /// Oryon's `compute_RT_distances` of two poses (translations in metres): the angle of
 /// `R₁R₂ᵀ` (°, argument clipped to ±(1 − 1e-12)) and the translation distance (cm).
-pub fn rt_distances(a: &(Matrix3<f64>, Vector3<f64>), b: &(Matrix3<f64>, Vector3<f64>)) -> (f64, f64) {
+pub fn rt_distances(
+    a: &(Matrix3<f64>, Vector3<f64>),
+    b: &(Matrix3<f64>, Vector3<f64>),
+) -> (f64, f64) {
     let r = a.0 * b.0.transpose();
     let arg = ((r.trace() - 1.0) / 2.0).clamp(-1.0 + 1e-12, 1.0 - 1e-12);
     let theta = arg.acos().to_degrees();
@@ -443,7 +451,10 @@ mod tests {
         let path = dir.path().join("pairs.txt");
         std::fs::write(&path, "test, 1 50, 1 62, 8\ntest, 1 50, 1\n").unwrap();
         let e = read_pair_list(&path).unwrap_err().to_string();
-        assert!(e.contains("pairs.txt:2") && e.contains("3 comma-separated"), "{e}");
+        assert!(
+            e.contains("pairs.txt:2") && e.contains("3 comma-separated"),
+            "{e}"
+        );
         std::fs::write(&path, "test, 1 50, 1 62, eight\n").unwrap();
         let e = read_pair_list(&path).unwrap_err().to_string();
         assert!(e.contains("pairs.txt:1") && e.contains("'eight'"), "{e}");
@@ -491,7 +502,10 @@ mod tests {
         let query: Vec<Vector3<f64>> = anchor.iter().map(|p| rel.0 * p + rel.1).collect();
         assert_eq!(gt_correspondences(&anchor, &query, &rel, 0.002), 200);
         // Only half the query surface is seen: half the anchor points correspond.
-        assert_eq!(gt_correspondences(&anchor, &query[..100], &rel, 0.0005), 100);
+        assert_eq!(
+            gt_correspondences(&anchor, &query[..100], &rel, 0.0005),
+            100
+        );
         let wrong = (rel.0, rel.1 + Vector3::new(0.0, 0.01, 0.0));
         assert_eq!(gt_correspondences(&anchor, &query, &wrong, 0.002), 0);
     }
@@ -501,7 +515,10 @@ mod tests {
         assert_eq!(round_to_f16(1.0), 1.0);
         // 1 + 2⁻¹¹ is a tie between 1 and 1 + 2⁻¹⁰: to even (1).
         assert_eq!(round_to_f16(1.0 + 2f64.powi(-11)), 1.0);
-        assert_eq!(round_to_f16(1.0 + 3.0 * 2f64.powi(-11)), 1.0 + 2.0 * 2f64.powi(-10));
+        assert_eq!(
+            round_to_f16(1.0 + 3.0 * 2f64.powi(-11)),
+            1.0 + 2.0 * 2f64.powi(-10)
+        );
         assert_eq!(round_to_f16(0.1), 0.0999755859375);
         assert_eq!(round_to_f16(-734.3), -734.5);
         assert_eq!(round_to_f16(65519.0), 65504.0);

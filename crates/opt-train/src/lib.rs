@@ -19,4 +19,5 @@ pub use trainer::{
     LoopState, RunData, TrainError, TrainSummary, epoch_order, evaluate, list_checkpoints,
     load_weights, model_config, model_input, objective, objective_with, optimizer_groups,
     pose_accuracy, predicted_poses, predicted_sa3, run_data, train, train_on_devices,
+    validation_sources,
 };

@@ -189,31 +189,52 @@ fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn F
 pub type SourceOpener =
     dyn Fn(&crate::config::SourceSection, &str) -> Result<Arc<dyn FrameSource>, TrainError>;
 
+/// A frame source with the name of its split.
+pub type NamedSource = (Arc<dyn FrameSource>, String);
+
+/// The held-out sources of a configuration, each with its split's name: the synthetic
+/// validation scenes (`val`) and every source's `val_split`.
+pub fn validation_sources(
+    config: &TrainConfig,
+    open_source: &SourceOpener,
+) -> Result<Vec<NamedSource>, TrainError> {
+    let mut out = Vec::new();
+    if let Some(s) = &config.data.synthetic
+        && s.val_scenes > 0
+    {
+        out.push((
+            synthetic(config, s.val_scenes, config.run.seed + 1_000_000)
+                .expect("synthetic section"),
+            "val".to_string(),
+        ));
+    }
+    for src in &config.data.sources {
+        if let Some(v) = &src.val_split {
+            out.push((open_source(src, v)?, v.clone()));
+        }
+    }
+    Ok(out)
+}
+
 /// Builds the datasets of a configuration (`open_source` opens a dataset on disk).
 pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunData, TrainError> {
     let mut sources: Vec<(Arc<dyn FrameSource>, f64)> = Vec::new();
-    let mut val_sources: Vec<Arc<dyn FrameSource>> = Vec::new();
     if let Some(s) = &config.data.synthetic {
         sources.push((
             synthetic(config, s.train_scenes, config.run.seed).expect("synthetic section"),
             1.0,
         ));
-        if s.val_scenes > 0 {
-            val_sources.push(
-                synthetic(config, s.val_scenes, config.run.seed + 1_000_000)
-                    .expect("synthetic section"),
-            );
-        }
     }
     for src in &config.data.sources {
         // Weight 0: a validation-only source.
         if src.weight > 0.0 {
             sources.push((open_source(src, &src.split)?, src.weight));
         }
-        if let Some(v) = &src.val_split {
-            val_sources.push(open_source(src, v)?);
-        }
     }
+    let val_sources: Vec<Arc<dyn FrameSource>> = validation_sources(config, open_source)?
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect();
     let crop = CropConfig {
         size: config.data.image_size,
         ..CropConfig::default()

@@ -255,7 +255,10 @@ impl BopScene {
     pub fn object_model(&self, obj_id: u32) -> Result<ObjectModel, DataError> {
         let info_path = self.models_dir.join("models_info.json");
         let info = self.models.get(&obj_id).cloned().ok_or_else(|| {
-            inconsistent(&info_path, format!("object {obj_id} is not in models_info.json"))
+            inconsistent(
+                &info_path,
+                format!("object {obj_id} is not in models_info.json"),
+            )
         })?;
         let mesh = super::read_ply(&self.models_dir.join(format!("obj_{obj_id:06}.ply")))?;
         Ok(ObjectModel {

@@ -1,0 +1,384 @@
+//! `opt eval --relative`: the relative pose of an object between an anchor and a query view,
+//! with Oryon's pair protocol (EVAL.md): pairs from a list or drawn by the dataset's rule, the
+//! model's two-step Umeyama relative pose, the query estimate `pred_rel · gt_anchor`, and the
+//! BOP metrics (AR, VSD, MSSD, MSPD), ADD(S)-0.1d and pose recalls per object and over pairs.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::{Context, Result, bail};
+use burn::data::dataloader::batcher::Batcher;
+use burn::tensor::Device;
+use nalgebra::{Matrix3, Vector3};
+use opt_data::crop::CropConfig;
+use opt_data::formats::ObjectModel;
+use opt_data::pipeline::{FrameSource, MultiViewDataset, OptPoseBatcher, ViewGroup};
+use opt_eval::relative::{
+    Appearance, ObjectRef, PairInput, PairRule, PairScore, PairSpec, candidate_pairs,
+    format_pair_list, gt_correspondences, read_pair_list, score, summarise,
+};
+use opt_model::opt_pose::{ForwardMode, OptPose};
+use opt_train::{TrainConfig, model_input};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+
+/// What `opt eval --relative` was asked.
+pub struct RelativeOptions {
+    pub pairs: Option<PathBuf>,
+    pub max_pairs: usize,
+    pub pair_rule: Option<String>,
+    pub min_gap: Option<u64>,
+    pub min_correspondences: Option<usize>,
+    pub write_pairs: Option<PathBuf>,
+    pub json: Option<PathBuf>,
+    /// Score the GT relative pose instead of the model's (checks data, models and units).
+    pub oracle: bool,
+}
+
+/// Oryon's admission threshold for GT correspondences (m).
+const CORRESPONDENCE_DISTANCE: f64 = 0.002;
+
+fn rule_for(source: &dyn FrameSource, opts: &RelativeOptions) -> Result<PairRule> {
+    let name = source.name();
+    Ok(match opts.pair_rule.as_deref() {
+        Some("across-scenes") => PairRule::AcrossScenes,
+        Some("same-scene") => PairRule::SameScene {
+            min_gap: opts.min_gap.unwrap_or(10),
+        },
+        Some(other) => bail!("--pair-rule {other}: expected across-scenes or same-scene"),
+        // NOCS real_test: across scenes; Toyota-Light (BOP): same scene, ids ≥ 10 apart;
+        // the synthetic scenes hold one short sequence each: any later view.
+        None if name == "nocs" => PairRule::AcrossScenes,
+        None if name == "bop" => PairRule::SameScene {
+            min_gap: opts.min_gap.unwrap_or(10),
+        },
+        None => PairRule::SameScene {
+            min_gap: opts.min_gap.unwrap_or(1),
+        },
+    })
+}
+
+/// The object's camera-frame points (m) in a frame: mask pixels with depth.
+fn object_points(frame: &opt_data::record::FrameRecord, instance: u32) -> Vec<Vector3<f64>> {
+    let Some(depth) = &frame.depth else {
+        return Vec::new();
+    };
+    let k = &frame.intrinsics;
+    (0..frame.instances.len())
+        .filter(|&i| frame.instances[i] == instance && depth[i] > 0.0)
+        .map(|i| {
+            let (u, v) = ((i % frame.width) as f64, (i / frame.width) as f64);
+            k.unproject(u, v, depth[i] as f64)
+        })
+        .collect()
+}
+
+type Rigid = (Matrix3<f64>, Vector3<f64>);
+
+fn pose_of(frame: &opt_data::record::FrameRecord, key: &str) -> Option<(Rigid, u32)> {
+    frame
+        .objects
+        .iter()
+        .find(|o| o.instance_key == key)
+        .map(|o| ((o.rotation, o.translation), o.instance_id))
+}
+
+/// GT relative pose anchor camera → query camera of the object: `T_q · T_a⁻¹`.
+fn gt_relative(a: &Rigid, q: &Rigid) -> Rigid {
+    let r = q.0 * a.0.transpose();
+    (r, q.1 - r * a.1)
+}
+
+struct SourcePairs {
+    source: Arc<dyn FrameSource>,
+    split: String,
+    pairs: Vec<(usize, usize, String, PairSpec)>,
+}
+
+fn spec_of(
+    source: &dyn FrameSource,
+    split: &str,
+    a: &Appearance,
+    q: &Appearance,
+) -> Result<PairSpec> {
+    let object = match a.key.strip_prefix("obj_").and_then(|id| id.parse().ok()) {
+        Some(id) if source.name() == "bop" => ObjectRef::Id(id),
+        _ => {
+            let frame = source.load(a.frame)?;
+            let class_id = frame
+                .objects
+                .iter()
+                .find(|o| o.instance_key == a.key)
+                .map_or(0, |o| o.class_id);
+            ObjectRef::Named {
+                class_id,
+                name: a.key.clone(),
+            }
+        }
+    };
+    Ok(PairSpec {
+        split: split.to_string(),
+        anchor: opt_eval::relative::FrameRef {
+            scene: a.scene.clone(),
+            image: a.image.clone(),
+        },
+        query: opt_eval::relative::FrameRef {
+            scene: q.scene.clone(),
+            image: q.image.clone(),
+        },
+        object,
+    })
+}
+
+fn appearances(source: &dyn FrameSource) -> Result<Vec<Appearance>> {
+    let mut out = Vec::new();
+    for i in 0..source.len() {
+        let (scene, image) = source.frame_key(i)?;
+        for (key, _) in source.instances(i)? {
+            out.push(Appearance {
+                frame: i,
+                scene: scene.clone(),
+                image: image.clone(),
+                key,
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn select_pairs(
+    sources: Vec<(Arc<dyn FrameSource>, String)>,
+    opts: &RelativeOptions,
+    seed: u64,
+) -> Result<Vec<SourcePairs>> {
+    let listed = opts.pairs.as_ref().map(|p| read_pair_list(p)).transpose()?;
+    let mut out = Vec::new();
+    for (source, split) in sources {
+        let apps = appearances(source.as_ref())
+            .with_context(|| format!("listing the frames of {}", source.name()))?;
+        let mut pairs = Vec::new();
+        if let Some(list) = &listed {
+            for spec in list
+                .iter()
+                .filter(|s| opt_eval::relative::same_id(&s.split, &split))
+            {
+                let key = spec.object.instance_key();
+                let find = |f: &opt_eval::relative::FrameRef| {
+                    apps.iter()
+                        .find(|a| a.key == key && f.names(&a.scene, &a.image))
+                        .map(|a| a.frame)
+                };
+                match (find(&spec.anchor), find(&spec.query)) {
+                    (Some(a), Some(q)) => pairs.push((a, q, key, spec.clone())),
+                    _ => bail!(
+                        "{}: pair '{}' names a frame or object that {} ({split}) does not have",
+                        opts.pairs.as_ref().unwrap().display(),
+                        format_pair_list(std::slice::from_ref(spec)).trim_end(),
+                        source.name()
+                    ),
+                }
+            }
+        } else {
+            let rule = rule_for(source.as_ref(), opts)?;
+            let min_corr = opts
+                .min_correspondences
+                .unwrap_or(if source.name() == "synthetic" { 0 } else { 100 });
+            let mut candidates = candidate_pairs(&apps, rule);
+            candidates.shuffle(&mut rand_chacha::ChaCha8Rng::seed_from_u64(seed));
+            for (i, j) in candidates {
+                if pairs.len() >= opts.max_pairs {
+                    break;
+                }
+                let (a, q) = (&apps[i], &apps[j]);
+                if min_corr > 0 {
+                    let fa = source.load(a.frame)?;
+                    let fq = source.load(q.frame)?;
+                    let (Some((pa, ia)), Some((pq, iq))) =
+                        (pose_of(&fa, &a.key), pose_of(&fq, &q.key))
+                    else {
+                        continue;
+                    };
+                    let n = gt_correspondences(
+                        &object_points(&fa, ia),
+                        &object_points(&fq, iq),
+                        &gt_relative(&pa, &pq),
+                        CORRESPONDENCE_DISTANCE,
+                    );
+                    if n < min_corr {
+                        continue;
+                    }
+                }
+                let spec = spec_of(source.as_ref(), &split, a, q)?;
+                pairs.push((a.frame, q.frame, a.key.clone(), spec));
+            }
+        }
+        out.push(SourcePairs {
+            source,
+            split,
+            pairs,
+        });
+    }
+    Ok(out)
+}
+
+/// Runs the relative-pose evaluation of `model` on the held-out sources.
+pub fn run(
+    config: &TrainConfig,
+    sources: Vec<(Arc<dyn FrameSource>, String)>,
+    model: &OptPose,
+    opts: &RelativeOptions,
+    device: &Device,
+) -> Result<()> {
+    let selected = select_pairs(sources, opts, config.run.seed)?;
+    let total: usize = selected.iter().map(|s| s.pairs.len()).sum();
+    if total == 0 {
+        bail!(
+            "no anchor/query pair: the held-out data has no instance seen twice under the pair rule \
+             (or none with {} GT correspondences; see --pair-rule, --min-gap, --min-correspondences)",
+            opts.min_correspondences.unwrap_or(100)
+        );
+    }
+    if let Some(path) = &opts.write_pairs {
+        let specs: Vec<PairSpec> = selected
+            .iter()
+            .flat_map(|s| s.pairs.iter().map(|p| p.3.clone()))
+            .collect();
+        std::fs::write(path, format_pair_list(&specs))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    let crop = CropConfig {
+        size: config.data.image_size,
+        ..CropConfig::default()
+    };
+    let mut scores: Vec<PairScore> = Vec::new();
+    for sp in &selected {
+        let groups: Vec<ViewGroup> = sp
+            .pairs
+            .iter()
+            .map(|(a, q, key, _)| ViewGroup {
+                frames: vec![*a, *q],
+                instance_key: key.clone(),
+            })
+            .collect();
+        let set = MultiViewDataset::new(
+            sp.source.clone(),
+            groups,
+            crop.clone(),
+            config.data.points,
+            None,
+            config.run.seed + 7,
+        );
+        let mut models: BTreeMap<String, ObjectModel> = BTreeMap::new();
+        let batch_size = config.run.batch_size.max(1);
+        for start in (0..set.len()).step_by(batch_size) {
+            let end = (start + batch_size).min(set.len());
+            let items = (start..end)
+                .map(|i| {
+                    set.get(i, 0)
+                        .with_context(|| format!("pair {i} of {} ({})", sp.source.name(), sp.split))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let batch = OptPoseBatcher.batch(items.clone(), device);
+            let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
+            let relative = out.relative_poses();
+            for (b, item) in items.iter().enumerate() {
+                let (_, q, key, _) = &sp.pairs[start + b];
+                if !models.contains_key(key) {
+                    let m = sp.source.object_model(*q, key)?.with_context(|| {
+                        format!(
+                            "{} has no 3-D model of '{key}': relative-pose metrics need the \
+                             object models (a BOP models folder, or the synthetic scenes)",
+                            sp.source.name()
+                        )
+                    })?;
+                    models.insert(key.clone(), m);
+                }
+                let query = sp.source.load(*q)?;
+                let ga = &item.views[0].object;
+                let gq = &item.views[1].object;
+                let predicted = if opts.oracle {
+                    Some(gt_relative(
+                        &(ga.rotation, ga.translation),
+                        &(gq.rotation, gq.translation),
+                    ))
+                } else {
+                    relative[b][0]
+                        .as_ref()
+                        .ok()
+                        .map(|r| (r.relative.rotation, r.relative.translation))
+                };
+                scores.push(score(&PairInput {
+                    key: key.clone(),
+                    predicted_relative: predicted,
+                    gt_anchor: (ga.rotation, ga.translation),
+                    gt_query: (gq.rotation, gq.translation),
+                    intrinsics: query.intrinsics,
+                    image_size: (query.width, query.height),
+                    depth: query
+                        .depth
+                        .as_ref()
+                        .map(|d| d.iter().map(|&z| z as f64 * 1000.0).collect()),
+                    model: &models[key],
+                }));
+            }
+        }
+    }
+    report(&scores, opts.json.as_deref())
+}
+
+fn report(scores: &[PairScore], json_path: Option<&Path>) -> Result<()> {
+    let show = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
+    let columns = [
+        ("ar", "AR"),
+        ("vsd", "VSD"),
+        ("mssd", "MSSD"),
+        ("mspd", "MSPD"),
+        ("add_s_0.1d", "ADD(S)-0.1d"),
+        ("recall_5deg10cm", "5°10cm"),
+        ("rotation_error_deg", "rot °"),
+        ("translation_error_cm", "trans cm"),
+        ("pairs", "pairs"),
+    ];
+    println!("relative pose (Oryon protocol; recalls in %)");
+    let mut header = format!("{:<28}", "object");
+    for (_, title) in columns {
+        header += &format!("{title:>12}");
+    }
+    println!("{header}");
+    let mut json = serde_json::Map::new();
+    json.insert("protocol".into(), "relative".into());
+    let keys: std::collections::BTreeSet<&str> = scores.iter().map(|s| s.key.as_str()).collect();
+    let mut line = |name: &str, sel: Vec<&PairScore>, prefix: &str| {
+        let figures = summarise(&sel);
+        let mut row = format!("{name:<28}");
+        for (k, _) in columns {
+            let v = figures.iter().find(|(n, _)| n == k).and_then(|(_, v)| *v);
+            row += &format!(
+                "{:>12}",
+                if k == "pairs" {
+                    v.map_or("-".into(), |x| format!("{x:.0}"))
+                } else {
+                    show(v)
+                }
+            );
+        }
+        println!("{row}");
+        for (k, v) in figures {
+            json.insert(format!("{prefix}{k}"), serde_json::json!(v));
+        }
+    };
+    for key in &keys {
+        line(
+            key,
+            scores.iter().filter(|s| s.key == *key).collect(),
+            &format!("{key}/"),
+        );
+    }
+    line("mean (over pairs)", scores.iter().collect(), "");
+    if let Some(path) = json_path {
+        std::fs::write(path, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
