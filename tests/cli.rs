@@ -837,16 +837,6 @@ fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
 #[test]
 fn infer_with_a_point_map_checkpoint_uses_the_predicted_camera() {
     let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let mut args = ["train", "--config", "configs/quickstart.toml"]
-        .map(String::from)
-        .to_vec();
-    args.extend(tiny_run(&run, 1));
-    args.extend([
-        "--set".to_string(),
-        "model.point_source=\"point_map\"".into(),
-    ]);
-    run_opt(&args);
     let data = dir.path().join("synth");
     run_opt(
         &[
@@ -868,44 +858,65 @@ fn infer_with_a_point_map_checkpoint_uses_the_predicted_camera() {
             .to_string()
     };
     let mask = |f: usize| scene.join(format!("{f:04}_mask.png")).display().to_string();
-    let out = dir.path().join("infer");
-    let args = [
-        "infer".to_string(),
-        "--checkpoint".into(),
-        run.display().to_string(),
-        "--images".into(),
-        file(0),
-        file(1),
-        "--mask".into(),
-        mask(0),
-        mask(1),
-        "--out".into(),
-        out.display().to_string(),
-    ];
-    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-    let run = opt(&refs);
-    if !run.status.success() {
-        // A camera head trained for one step may predict a zero field of view: that must be
-        // a clear error, not a panic or an infinite camera.
+    // One training step from a seeded initialisation: seed 4's camera head predicts a usable
+    // field of view, seed 0's a zero one (its ReLU), which must be a clear error naming the
+    // image and the way out, not a panic or an infinite camera.
+    for (seed, usable) in [(4, true), (0, false)] {
+        let run = dir.path().join(format!("run{seed}"));
+        let mut args = ["train", "--config", "configs/quickstart.toml"]
+            .map(String::from)
+            .to_vec();
+        args.extend(tiny_run(&run, 1));
+        args.extend([
+            "--set".to_string(),
+            "model.point_source=\"point_map\"".into(),
+            "--set".into(),
+            format!("run.seed={seed}"),
+        ]);
+        run_opt(&args);
+        let out = dir.path().join(format!("infer{seed}"));
+        let args = [
+            "infer".to_string(),
+            "--checkpoint".into(),
+            run.display().to_string(),
+            "--images".into(),
+            file(0),
+            file(1),
+            "--mask".into(),
+            mask(0),
+            mask(1),
+            "--out".into(),
+            out.display().to_string(),
+        ];
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        let run = opt(&refs);
         let stderr = String::from_utf8_lossy(&run.stderr);
-        assert!(
-            stderr.contains("--intrinsics") && !stderr.contains("panicked"),
-            "{stderr}"
+        assert!(!stderr.contains("panicked"), "{stderr}");
+        if !usable {
+            assert!(!run.status.success());
+            assert!(
+                stderr.contains("--intrinsics") && stderr.contains("0000_color.png"),
+                "{stderr}"
+            );
+            continue;
+        }
+        assert!(run.status.success(), "{stderr}");
+        let result: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap())
+                .unwrap();
+        let k = &result["frames"][0]["camera"]["intrinsics"];
+        assert_eq!(k["source"], "predicted");
+        let fx = k["fx"].as_f64().unwrap();
+        assert!(fx.is_finite() && fx > 0.0, "{k}");
+        assert_eq!(
+            result["frames"][0]["camera"]["predicted_intrinsics"]["fx"].as_f64(),
+            Some(fx)
         );
-        return;
+        assert!(out.join("overlay_0.png").is_file() && out.join("overlay_1.png").is_file());
+        let t: Vec<f64> =
+            serde_json::from_value(result["frames"][1]["pose"]["translation"].clone()).unwrap();
+        assert!(t.iter().all(|v| v.is_finite()));
     }
-    let result: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("result.json")).unwrap()).unwrap();
-    let k = &result["frames"][0]["camera"]["intrinsics"];
-    assert_eq!(k["source"], "predicted");
-    assert!(
-        k["fx"].as_f64().unwrap().is_finite() && k["fx"].as_f64().unwrap() > 0.0,
-        "{k}"
-    );
-    assert!(out.join("overlay_1.png").is_file());
-    let t: Vec<f64> =
-        serde_json::from_value(result["frames"][1]["pose"]["translation"].clone()).unwrap();
-    assert!(t.iter().all(|v| v.is_finite()));
 }
 
 #[test]
