@@ -999,4 +999,30 @@ fn metrics_scores_relative_pose_pairs_with_bop_metrics() {
             "{key}: {figures}"
         );
     }
+    // The same model as OBJ (NOCS ships OBJ models): the same figures.
+    let mut obj = String::new();
+    for v in &mesh.vertices {
+        obj += &format!("v {} {} {}\n", v.x, v.y, v.z);
+    }
+    for f in &mesh.faces {
+        obj += &format!("f {} {} {}\n", f[0] + 1, f[1] + 1, f[2] + 1);
+    }
+    std::fs::remove_file(models.join("obj_000001.ply")).unwrap();
+    std::fs::write(models.join("obj_000001.obj"), obj).unwrap();
+    let again = dir.path().join("bop_obj.json");
+    run_opt(
+        &[
+            "metrics",
+            "--protocol",
+            "bop",
+            "--results",
+            file.to_str().unwrap(),
+            "--json",
+            again.to_str().unwrap(),
+        ]
+        .map(String::from),
+    );
+    let from_obj: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&again).unwrap()).unwrap();
+    assert_eq!(from_obj, figures);
 }

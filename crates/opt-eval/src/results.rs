@@ -330,7 +330,7 @@ pub fn read_omni6dpose_results(
 }
 
 /// Reads relative-pose pairs from JSON, with the models they name:
-/// `{"models": "DIR" (models_info.json + obj_XXXXXX.ply, mm), "pairs": [{"obj_id": 1,
+/// `{"models": "DIR" (models_info.json + obj_XXXXXX.ply or .obj, mm), "pairs": [{"obj_id": 1,
 ///   "est": {"rotation": [[…]×3], "translation": [mm]}, "gt": {…},
 ///   "intrinsics": [fx, fy, cx, cy], "image_size": [w, h],
 ///   "depth": "query_depth.png" (optional, for VSD), "depth_scale": 1.0 (mm per unit)}]}`;
@@ -392,9 +392,9 @@ pub fn read_bop_pairs(
             .get(&obj_id)
             .ok_or_else(|| field(at("obj_id"), "not in models_info.json"))?;
         if let std::collections::btree_map::Entry::Vacant(slot) = models.entry(obj_id) {
-            let ply = models_dir.join(format!("obj_{obj_id:06}.ply"));
+            let file = opt_data::formats::model_file(&models_dir, &format!("obj_{obj_id:06}"));
             let mesh =
-                opt_data::formats::read_ply(&ply).map_err(|e| read_err(&ply, e.to_string()))?;
+                opt_data::formats::read_mesh(&file).map_err(|e| read_err(&file, e.to_string()))?;
             slot.insert(opt_data::formats::ObjectModel {
                 vertices: mesh.vertices,
                 faces: mesh.faces,

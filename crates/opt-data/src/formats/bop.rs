@@ -251,7 +251,8 @@ impl BopScene {
             .unwrap_or_default()
     }
 
-    /// Object `obj_id`'s model: `models/obj_XXXXXX.ply` with its `models_info.json` entry.
+    /// Object `obj_id`'s model: `models/obj_XXXXXX.ply` (or `.obj`) with its `models_info.json`
+    /// entry.
     pub fn object_model(&self, obj_id: u32) -> Result<ObjectModel, DataError> {
         let info_path = self.models_dir.join("models_info.json");
         let info = self.models.get(&obj_id).cloned().ok_or_else(|| {
@@ -260,7 +261,10 @@ impl BopScene {
                 format!("object {obj_id} is not in models_info.json"),
             )
         })?;
-        let mesh = super::read_ply(&self.models_dir.join(format!("obj_{obj_id:06}.ply")))?;
+        let mesh = super::read_mesh(&super::model_file(
+            &self.models_dir,
+            &format!("obj_{obj_id:06}"),
+        ))?;
         Ok(ObjectModel {
             vertices: mesh.vertices,
             faces: mesh.faces,

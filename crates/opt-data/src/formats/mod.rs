@@ -6,6 +6,7 @@ mod error;
 pub mod housecat6d;
 pub mod image_io;
 pub mod nocs;
+pub mod obj;
 pub mod omni6dpose;
 pub mod ply;
 
@@ -14,5 +15,6 @@ pub use error::DataError;
 pub use housecat6d::{HouseCat6dDataset, HouseCatFrameId};
 pub use image_io::{read_gray16, read_mask8, read_rgb8};
 pub use nocs::{NocsDataset, NocsFrameId, NocsSource};
+pub use obj::{model_file, read_mesh, read_obj};
 pub use omni6dpose::{Omni6dPoseDataset, OmniSubset, bbox_of};
 pub use ply::{Mesh, read_ply};
