@@ -975,23 +975,22 @@ fn metrics_scores_relative_pose_pairs_with_bop_metrics() {
     ]});
     let file = dir.path().join("pairs.json");
     std::fs::write(&file, pairs.to_string()).unwrap();
-    let json = dir.path().join("bop.json");
-    let out = opt(&[
-        "metrics",
-        "--protocol",
-        "bop",
-        "--results",
-        file.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let figures: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let metrics = |out: &std::path::Path| -> serde_json::Value {
+        run_opt(
+            &[
+                "metrics",
+                "--protocol",
+                "bop",
+                "--results",
+                file.to_str().unwrap(),
+                "--json",
+                out.to_str().unwrap(),
+            ]
+            .map(String::from),
+        );
+        serde_json::from_str(&std::fs::read_to_string(out).unwrap()).unwrap()
+    };
+    let figures = metrics(&dir.path().join("bop.json"));
     // One exact pair (all recalls 1) and one 30 cm off (all 0).
     for key in ["ar", "vsd", "mssd", "mspd", "add_s_0.1d"] {
         assert!(
@@ -1009,20 +1008,6 @@ fn metrics_scores_relative_pose_pairs_with_bop_metrics() {
     }
     std::fs::remove_file(models.join("obj_000001.ply")).unwrap();
     std::fs::write(models.join("obj_000001.obj"), obj).unwrap();
-    let again = dir.path().join("bop_obj.json");
-    run_opt(
-        &[
-            "metrics",
-            "--protocol",
-            "bop",
-            "--results",
-            file.to_str().unwrap(),
-            "--json",
-            again.to_str().unwrap(),
-        ]
-        .map(String::from),
-    );
-    let from_obj: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&again).unwrap()).unwrap();
+    let from_obj = metrics(&dir.path().join("bop_obj.json"));
     assert_eq!(from_obj, figures);
 }

@@ -91,6 +91,29 @@ fn nocs_srt(
     (m, size / s)
 }
 
+fn no_held_out_data(config: &std::path::Path) -> anyhow::Error {
+    anyhow::anyhow!(
+        "{}: no held-out data (give a source a val_split, or [data.synthetic] val_scenes)",
+        config.display()
+    )
+}
+
+/// The model as it was trained (its checkpoint's own configuration); the data follow the
+/// evaluation's configuration (and `--set`).
+fn trained_model(
+    checkpoint: &std::path::Path,
+    device: &Device,
+) -> Result<(
+    opt_model::opt_pose::OptPoseConfig,
+    opt_model::opt_pose::OptPose,
+)> {
+    let dir = checkpoint_dir(checkpoint)?;
+    let mcfg = model_config(&checkpoint_config(&dir)?)?;
+    let mut model = mcfg.init(device);
+    load_weights(&mut model, &dir)?;
+    Ok((mcfg, model))
+}
+
 pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
     let mut overrides = args.overrides.clone();
     overrides.push(format!(
@@ -108,15 +131,9 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         let sources = opt_train::validation_sources(&config, &opener)
             .context("cannot open the held-out data")?;
         if sources.is_empty() {
-            bail!(
-                "{}: no held-out data (give a source a val_split, or [data.synthetic] val_scenes)",
-                args.config.display()
-            );
+            return Err(no_held_out_data(&args.config));
         }
-        let dir = checkpoint_dir(&args.checkpoint)?;
-        let mcfg = model_config(&checkpoint_config(&dir)?)?;
-        let mut model = mcfg.init(device);
-        load_weights(&mut model, &dir)?;
+        let (_, model) = trained_model(&args.checkpoint, device)?;
         let opts = crate::commands::eval_relative::RelativeOptions {
             pairs: args.pairs.clone(),
             max_pairs: args.max_pairs,
@@ -131,16 +148,9 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
     }
     let data = opt_train::run_data(&config, &opener).context("cannot prepare the data")?;
     let Some(val) = data.validation() else {
-        bail!(
-            "{}: no held-out data (give a source a val_split, or [data.synthetic] val_scenes)",
-            args.config.display()
-        );
+        return Err(no_held_out_data(&args.config));
     };
-    let dir = checkpoint_dir(&args.checkpoint)?;
-    // The model as it was trained; the data as the configuration (and --set) says.
-    let mcfg = model_config(&checkpoint_config(&dir)?)?;
-    let mut model = mcfg.init(device);
-    load_weights(&mut model, &dir)?;
+    let (mcfg, model) = trained_model(&args.checkpoint, device)?;
 
     // One result per source frame; each (frame, instance) is scored once.
     let mut images: Vec<(PathBuf, ImageResult)> = Vec::new();
