@@ -189,6 +189,7 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
                         symmetry: object.symmetry,
                         gt: (object.rotation, object.translation, object.size),
                         pred: (pose.rotation, pose.translation, pose.size),
+                        score: None,
                     });
                     continue;
                 }

@@ -86,9 +86,11 @@ pub fn print_table(report: &MapReport) {
 }
 
 fn run_omni6dpose(args: &MetricsArgs) -> Result<()> {
-    let pairs = opt_eval::results::read_omni6dpose_results(&args.results)
+    let results = opt_eval::results::read_omni6dpose_results(&args.results)
         .with_context(|| format!("reading results from {}", args.results.display()))?;
-    let report = opt_eval::omni6dpose::evaluate(&pairs);
+    let report =
+        opt_eval::omni6dpose::evaluate_detections(&results.pairs, results.gt_n_objects.as_ref())
+            .with_context(|| format!("{}", args.results.display()))?;
     print_omni(&report, args.json.as_deref())
 }
 

@@ -4,6 +4,8 @@
 //! (continuous symmetries stepped in 100 splits, "any" solved exactly), then per class:
 //! mean IoU / degrees / centimetres, accuracies with strict comparisons, AUCs over 1-D grids and
 //! VUS over 2-D grids (midpoint rule, NumPy `arange` point counts), and their class means.
+//! With detection scores and per-class GT counts (cutoop `detect_scores`, `gt_n_objects`) also
+//! the average precisions of IoU and pose (`compute_average_precision`, non-strict thresholds).
 
 use std::collections::BTreeMap;
 
@@ -21,6 +23,50 @@ pub struct MatchedPair {
     pub gt: (Matrix3<f64>, Vector3<f64>, Vector3<f64>),
     /// Predicted rotation, translation and size.
     pub pred: (Matrix3<f64>, Vector3<f64>, Vector3<f64>),
+    /// Detection confidence (cutoop `detect_scores`), for the AP figures.
+    pub score: Option<f64>,
+}
+
+/// Why the detection figures cannot be computed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum OmniError {
+    /// GT counts were given but a pair has no detection score.
+    #[error("pair {0} has no detection score (needed with gt_n_objects)")]
+    MissingScore(usize),
+    /// A class of the pairs has no (or a zero) GT count.
+    #[error("class '{0}' has pairs but no positive count in gt_n_objects")]
+    MissingCount(String),
+}
+
+/// cutoop's `compute_average_precision`: pairs sorted by score (high first; equal scores with
+/// true positives first, the documented tie rule), precision `p_i = TP_i / i` and recall
+/// `r_i = TP_i / N_gt` (float32, as cutoop), padded `(r, p) = (0, 0) … (1, 0)`, and
+/// `AP = Σ (r_i − r_{i−1}) p_i` over the steps where the recall changes. No suffix maximum:
+/// cutoop has it commented out. NaN without pairs.
+pub fn average_precision(indicator: &[bool], scores: &[f64], n_gt: usize) -> f64 {
+    if indicator.is_empty() {
+        return f64::NAN;
+    }
+    let mut order: Vec<usize> = (0..indicator.len()).collect();
+    order.sort_by(|&a, &b| {
+        scores[b]
+            .total_cmp(&scores[a])
+            .then(indicator[b].cmp(&indicator[a]))
+    });
+    let mut precisions = vec![0.0];
+    let mut recalls = vec![0.0f32];
+    let mut tp = 0usize;
+    for (i, &k) in order.iter().enumerate() {
+        tp += usize::from(indicator[k]);
+        precisions.push(tp as f64 / (i + 1) as f64);
+        recalls.push(tp as f32 / n_gt as f32);
+    }
+    precisions.push(0.0);
+    recalls.push(1.0);
+    (1..recalls.len())
+        .filter(|&i| recalls[i - 1] != recalls[i])
+        .map(|i| f64::from(recalls[i] - recalls[i - 1]) * precisions[i])
+        .sum()
 }
 
 /// cutoop's symmetry name of a label (`any`, `cube`, `box`, `none`, `x-flip`, `y-cone`, …).
@@ -384,6 +430,10 @@ pub struct ClassFigures {
     pub sht_auc: f64,
     /// VUS per pose range.
     pub pose_vus: Vec<f64>,
+    /// AP at IoU ≥ 0.25, 0.5, 0.75 (with detection scores).
+    pub iou_ap: Option<Vec<f64>>,
+    /// AP at deg ≤ d and cm ≤ c (with detection scores).
+    pub pose_ap: Option<Vec<f64>>,
 }
 
 /// Per-class figures (by class label, sorted) and their class means.
@@ -419,6 +469,16 @@ impl OmniReport {
             for ((d, c), a) in POSE_THRESHOLDS.iter().zip(&f.pose_vus) {
                 v.push((format!("vus_{d}deg{c}cm"), 100.0 * a));
             }
+            if let Some(ap) = &f.iou_ap {
+                for (t, a) in IOU_THRESHOLDS.iter().zip(ap) {
+                    v.push((format!("ap_iou{}", (t * 100.0).round()), 100.0 * a));
+                }
+            }
+            if let Some(ap) = &f.pose_ap {
+                for ((d, c), a) in POSE_THRESHOLDS.iter().zip(ap) {
+                    v.push((format!("ap_{d}deg{c}cm"), 100.0 * a));
+                }
+            }
             v
         };
         let mut out = keys(&self.mean);
@@ -437,7 +497,7 @@ fn mean(v: &[f64]) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
 
-fn class_figures(c: &[(f64, f64, f64)]) -> ClassFigures {
+fn class_figures(c: &[(f64, f64, f64)], detections: Option<(&[f64], usize)>) -> ClassFigures {
     let frac = |f: &dyn Fn(&(f64, f64, f64)) -> bool| {
         c.iter().filter(|x| f(x)).count() as f64 / c.len() as f64
     };
@@ -460,28 +520,67 @@ fn class_figures(c: &[(f64, f64, f64)]) -> ClassFigures {
             .iter()
             .map(|&(xr, yr)| vus(|d, s| frac(&|x| x.1 < d && x.2 < s), xr, yr))
             .collect(),
+        iou_ap: detections.map(|(scores, n_gt)| {
+            IOU_THRESHOLDS
+                .iter()
+                .map(|&t| {
+                    let ind: Vec<bool> = c.iter().map(|x| x.0 >= t).collect();
+                    average_precision(&ind, scores, n_gt)
+                })
+                .collect()
+        }),
+        pose_ap: detections.map(|(scores, n_gt)| {
+            POSE_THRESHOLDS
+                .iter()
+                .map(|&(d, s)| {
+                    let ind: Vec<bool> = c.iter().map(|x| x.1 <= d && x.2 <= s).collect();
+                    average_precision(&ind, scores, n_gt)
+                })
+                .collect()
+        }),
     }
 }
 
-/// Runs the protocol on matched pairs.
+/// Runs the protocol on matched pairs (no AP figures).
 pub fn evaluate(pairs: &[MatchedPair]) -> OmniReport {
-    let mut by_class: BTreeMap<String, Vec<(f64, f64, f64)>> = BTreeMap::new();
-    for p in pairs {
-        by_class
-            .entry(p.class.clone())
-            .or_default()
-            .push(criteria(p));
+    evaluate_detections(pairs, None).expect("without GT counts nothing can be missing")
+}
+
+/// Runs the protocol on matched pairs; with the per-class GT counts of the detection setting
+/// (cutoop `gt_n_objects`; every pair then needs its `score`) also the AP figures.
+pub fn evaluate_detections(
+    pairs: &[MatchedPair],
+    gt_n_objects: Option<&BTreeMap<String, usize>>,
+) -> Result<OmniReport, OmniError> {
+    if gt_n_objects.is_some()
+        && let Some(i) = pairs.iter().position(|p| p.score.is_none())
+    {
+        return Err(OmniError::MissingScore(i));
     }
-    let classes: BTreeMap<String, ClassFigures> = by_class
-        .iter()
-        .map(|(k, v)| (k.clone(), class_figures(v)))
-        .collect();
+    let mut by_class: BTreeMap<String, (Vec<(f64, f64, f64)>, Vec<f64>)> = BTreeMap::new();
+    for p in pairs {
+        let entry = by_class.entry(p.class.clone()).or_default();
+        entry.0.push(criteria(p));
+        entry.1.push(p.score.unwrap_or(0.0));
+    }
+    let mut classes: BTreeMap<String, ClassFigures> = BTreeMap::new();
+    for (k, (c, scores)) in &by_class {
+        let detections = match gt_n_objects {
+            Some(counts) => match counts.get(k) {
+                Some(&n) if n > 0 => Some((scores.as_slice(), n)),
+                _ => return Err(OmniError::MissingCount(k.clone())),
+            },
+            None => None,
+        };
+        classes.insert(k.clone(), class_figures(c, detections));
+    }
     let all: Vec<&ClassFigures> = classes.values().collect();
     let col =
         |f: &dyn Fn(&ClassFigures) -> f64| mean(&all.iter().map(|c| f(c)).collect::<Vec<_>>());
     let cols = |n: usize, f: &dyn Fn(&ClassFigures, usize) -> f64| {
         (0..n).map(|i| col(&|c| f(c, i))).collect::<Vec<_>>()
     };
+    let with_ap = gt_n_objects.is_some();
     let mean_figures = ClassFigures {
         iou_mean: col(&|c| c.iou_mean),
         iou_acc: cols(3, &|c, i| c.iou_acc[i]),
@@ -492,17 +591,30 @@ pub fn evaluate(pairs: &[MatchedPair]) -> OmniReport {
         deg_auc: col(&|c| c.deg_auc),
         sht_auc: col(&|c| c.sht_auc),
         pose_vus: cols(4, &|c, i| c.pose_vus[i]),
+        iou_ap: with_ap.then(|| cols(3, &|c, i| c.iou_ap.as_ref().expect("AP")[i])),
+        pose_ap: with_ap.then(|| cols(4, &|c, i| c.pose_ap.as_ref().expect("AP")[i])),
     };
-    OmniReport {
+    Ok(OmniReport {
         classes,
         mean: mean_figures,
         pairs: pairs.len(),
-    }
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn average_precision_is_cutoops() {
+        // cutoop's doctest: equal scores, true positives first, N_gt = M.
+        let ind = [true, false, true, false, true, false, false];
+        assert_eq!(average_precision(&ind, &[1.0; 7], 7), 0.4285714328289032);
+        // Ordered by score: TP, FP, TP with 4 GT objects → 1·¼ + ⅔·¼, no suffix maximum.
+        let ap = average_precision(&[true, true, false], &[0.9, 0.1, 0.5], 4);
+        assert!((ap - (0.25 + 0.25 * 2.0 / 3.0)).abs() < 1e-7, "{ap}");
+        assert!(average_precision(&[], &[], 3).is_nan());
+    }
 
     fn codes(c: [i64; 3]) -> SymmetryCodes {
         SymmetryCodes::from_codes(c).unwrap()

@@ -2,6 +2,7 @@
 //! keys, one per image, as NOCS, SPD, DualPoseNet, AG-Pose and HouseCat6D's evaluation write
 //! them).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix4, Vector3};
@@ -229,13 +230,22 @@ pub fn symmetry_codes_of_name(name: &str) -> Option<[i64; 3]> {
     })
 }
 
+/// Matched Omni6DPose pairs and, in the detection setting, the GT objects per class.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OmniResults {
+    /// The matched pairs, files in name order.
+    pub pairs: Vec<crate::omni6dpose::MatchedPair>,
+    /// Per-class GT counts summed over the files (cutoop `gt_n_objects`), when given.
+    pub gt_n_objects: Option<BTreeMap<String, usize>>,
+}
+
 /// Reads matched Omni6DPose pairs from a JSON file, or every `*.json` in a folder:
 /// `{"objects": [{"class": "mug", "symmetry": "y-cone" | [x, y, z],
 ///   "gt": {"rotation": [[…]×3], "translation": [x, y, z], "size": [w, h, l]},
-///   "pred": {…}}]}` (metres; rotation object → camera).
-pub fn read_omni6dpose_results(
-    path: &Path,
-) -> Result<Vec<crate::omni6dpose::MatchedPair>, ResultsError> {
+///   "pred": {…}, "score": 0.9 (optional)}], "gt_n_objects": {"mug": 3, …} (optional)}`
+/// (metres; rotation object → camera). With `gt_n_objects` (detections: every object has a
+/// `score`) the AP figures are computed too.
+pub fn read_omni6dpose_results(path: &Path) -> Result<OmniResults, ResultsError> {
     let files: Vec<PathBuf> = if path.is_dir() {
         let mut f: Vec<PathBuf> = std::fs::read_dir(path)
             .map_err(|e| ResultsError::Read {
@@ -252,6 +262,7 @@ pub fn read_omni6dpose_results(
         vec![path.to_path_buf()]
     };
     let mut pairs = Vec::new();
+    let mut counts: Option<BTreeMap<String, usize>> = None;
     for file in files {
         let text = std::fs::read_to_string(&file).map_err(|e| ResultsError::Read {
             path: file.clone(),
@@ -262,6 +273,22 @@ pub fn read_omni6dpose_results(
                 path: file.clone(),
                 message: format!("not JSON: {e}"),
             })?;
+        if let Some(n) = value.get("gt_n_objects") {
+            let map = n.as_object().ok_or_else(|| ResultsError::Field {
+                path: file.clone(),
+                field: "gt_n_objects".into(),
+                message: "not an object of class → count".into(),
+            })?;
+            let total = counts.get_or_insert_with(BTreeMap::new);
+            for (class, c) in map {
+                let c = c.as_u64().ok_or_else(|| ResultsError::Field {
+                    path: file.clone(),
+                    field: format!("gt_n_objects.{class}"),
+                    message: "not a non-negative integer".into(),
+                })?;
+                *total.entry(class.clone()).or_default() += c as usize;
+            }
+        }
         let objects = value["objects"]
             .as_array()
             .ok_or_else(|| ResultsError::Field {
@@ -323,10 +350,21 @@ pub fn read_omni6dpose_results(
                 symmetry,
                 gt: pose("gt")?,
                 pred: pose("pred")?,
+                score: match o.get("score") {
+                    None | Some(serde_json::Value::Null) => None,
+                    Some(v) => Some(
+                        v.as_f64()
+                            .filter(|x| x.is_finite())
+                            .ok_or_else(|| field("score", "not a finite number".into()))?,
+                    ),
+                },
             });
         }
     }
-    Ok(pairs)
+    Ok(OmniResults {
+        pairs,
+        gt_n_objects: counts,
+    })
 }
 
 /// Reads relative-pose pairs from JSON, with the models they name:

@@ -9,7 +9,9 @@ use opt_eval::results::read_omni6dpose_results;
 #[test]
 fn matched_pairs_match_cutoop() {
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
-    let pairs = read_omni6dpose_results(&data.join("omni6dpose_results.json")).unwrap();
+    let pairs = read_omni6dpose_results(&data.join("omni6dpose_results.json"))
+        .unwrap()
+        .pairs;
     let expected: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(data.join("omni6dpose_expected.json")).unwrap(),
     )
@@ -47,4 +49,36 @@ fn matched_pairs_match_cutoop() {
         assert!((got - w).abs() < 1e-6, "{k}: {got} vs {w}");
     }
     assert_eq!(ours.len(), figures.len());
+}
+
+#[test]
+fn detection_average_precisions_match_cutoop() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    let results = read_omni6dpose_results(&data.join("omni6dpose_detections.json")).unwrap();
+    let counts = results.gt_n_objects.as_ref().expect("gt_n_objects");
+    assert!(results.pairs.iter().all(|p| p.score.is_some()));
+    let report = opt_eval::omni6dpose::evaluate_detections(&results.pairs, Some(counts)).unwrap();
+    let ours: std::collections::HashMap<String, f64> = report.figures().into_iter().collect();
+    let expected: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(data.join("omni6dpose_detections_expected.json")).unwrap(),
+    )
+    .unwrap();
+    let figures = expected["figures"].as_object().unwrap();
+    assert_eq!(figures.len(), 7 * 6, "7 APs for the mean and 5 classes");
+    for (k, v) in figures {
+        let w = v.as_f64().unwrap();
+        let got = ours[k];
+        assert!((got - w).abs() < 1e-6, "{k}: {got} vs {w}");
+    }
+    // Without the GT counts the same pairs give no AP; with counts, a pair without a score is
+    // an error naming it.
+    let plain = evaluate(&results.pairs).figures();
+    assert!(plain.iter().all(|(k, _)| !k.contains("ap_")));
+    let mut unscored = results.pairs.clone();
+    unscored[3].score = None;
+    let e = opt_eval::omni6dpose::evaluate_detections(&unscored, Some(counts)).unwrap_err();
+    assert_eq!(
+        e.to_string(),
+        "pair 3 has no detection score (needed with gt_n_objects)"
+    );
 }
