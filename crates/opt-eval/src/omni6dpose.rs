@@ -399,8 +399,11 @@ pub const POSE_VUS_RANGES: [(Grid, Grid); 4] = [
     ((0.0, 10.0, 0.1), (0.0, 5.0, 0.05)),
 ];
 
+/// (IoU, degrees, cm) of one pair.
+pub type Criteria = (f64, f64, f64);
+
 /// The per-pair criteria after calibration: (IoU, degrees, cm).
-pub fn criteria(pair: &MatchedPair) -> (f64, f64, f64) {
+pub fn criteria(pair: &MatchedPair) -> Criteria {
     let (rg, tg, sg) = &pair.gt;
     let (rp, tp, sp) = &pair.pred;
     let calibrated = calibrate_rotation(rg, rp, &pair.symmetry, 100);
@@ -557,7 +560,7 @@ pub fn evaluate_detections(
     {
         return Err(OmniError::MissingScore(i));
     }
-    let mut by_class: BTreeMap<String, (Vec<(f64, f64, f64)>, Vec<f64>)> = BTreeMap::new();
+    let mut by_class: BTreeMap<String, (Vec<Criteria>, Vec<f64>)> = BTreeMap::new();
     for p in pairs {
         let entry = by_class.entry(p.class.clone()).or_default();
         entry.0.push(criteria(p));
