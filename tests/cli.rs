@@ -436,6 +436,17 @@ fn train_resumes_finetunes_and_exports() {
     for key in ["iou25", "5deg2cm", "10deg5cm"] {
         assert!(figures["corrected"].get(key).is_some(), "{key}: {figures}");
     }
+    // Single- and four-view evaluation of the same checkpoint.
+    for views in [1, 4] {
+        let mut e1 = e.clone();
+        e1.extend(["--set".to_string(), format!("data.views={views}")]);
+        let out = run_opt(&e1);
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            stdout.contains(&format!("of {views} view(s)")) && stdout.contains("mean"),
+            "{stdout}"
+        );
+    }
     relative_eval_on_synthetic_and_bop(&ckpt, dir.path());
 
     let device = burn::tensor::Device::flex();
