@@ -816,6 +816,18 @@ fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
         assert!(out.join(format!("points_{i}.ply")).is_file());
     }
     assert_eq!(result["relative_poses"].as_array().unwrap().len(), 1);
+    // With depth, the paper's two-step relative pose: a rotation matrix, metres.
+    let rel = &result["relative_poses"][0];
+    assert!(
+        rel["method"].as_str().unwrap().starts_with("two-step"),
+        "{rel}"
+    );
+    let r: Vec<Vec<f64>> = serde_json::from_value(rel["rotation"].clone()).unwrap();
+    let r = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
+    assert!(
+        (r * r.transpose() - nalgebra::Matrix3::identity()).norm() < 1e-6,
+        "{r}"
+    );
     assert_eq!(result["units"], "metres");
     // A sensor-depth checkpoint refuses, with the reason, to run without intrinsics or depth.
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();

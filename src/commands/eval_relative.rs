@@ -281,7 +281,12 @@ pub fn run(
                 .collect::<Result<Vec<_>>>()?;
             let batch = OptPoseBatcher.batch(items.clone(), device);
             let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
-            let relative = out.relative_poses();
+            let relative = out.relative_poses_rgbd(
+                batch.depth.clone(),
+                batch.intrinsics.clone(),
+                batch.masks.clone(),
+                &opt_geometry::RelativeRansac::default(),
+            );
             for (b, item) in items.iter().enumerate() {
                 let (_, q, key, _) = &sp.pairs[start + b];
                 if !models.contains_key(key) {

@@ -398,13 +398,27 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
         }
         frames.push(frame);
     }
-    // Relative pose of the object between frame 0 and frame s (rigid part of T_s · T_0⁻¹).
+    // Relative pose of the object between frame 0 and frame s: with depth the paper's two-step
+    // weighted Umeyama (point map → sensor depth, RANSAC as the reference evaluates it), else
+    // the rigid part of T_s · T_0⁻¹ of the absolute poses.
+    let two_step = (!args.depth.is_empty()).then(|| {
+        out.relative_poses_rgbd(
+            batch.depth.clone(),
+            batch.intrinsics.clone(),
+            batch.masks.clone(),
+            &opt_geometry::RelativeRansac::default(),
+        )
+    });
     let relative: Vec<serde_json::Value> = (1..n)
         .map(|s| {
+            if let Some(Ok(r)) = two_step.as_ref().map(|p| &p[0][s - 1]) {
+                return json!({"from": 0, "to": s, "method": "two-step umeyama (point map, sensor depth)",
+                    "rotation": mat3_json(&r.relative.rotation), "translation": vec3_json(&r.relative.translation)});
+            }
             let (a, b) = (&poses[0], &poses[s]);
             let rotation = b.rotation * a.rotation.transpose();
             let translation = b.translation - rotation * a.translation;
-            json!({"from": 0, "to": s, "rotation": mat3_json(&rotation), "translation": vec3_json(&translation)})
+            json!({"from": 0, "to": s, "method": "absolute poses", "rotation": mat3_json(&rotation), "translation": vec3_json(&translation)})
         })
         .collect();
     let result = json!({

@@ -21,7 +21,10 @@ pub use camera::{
     normals_from_point_map,
 };
 pub use error::{GeometryError, Result};
-pub use relative::{RelativePose, ViewCorrespondences, two_step_relative_pose};
+pub use relative::{
+    RelativePose, RelativeRansac, ViewCorrespondences, reference_ransac_umeyama,
+    two_step_relative_pose, two_step_relative_pose_ransac,
+};
 pub use rotation::{geodesic_angle, rotation_from_6d};
 pub use symmetry::{AxisSymmetry, SymmetryCodes};
 pub use transform::{Sa3, Se3, Sim3};

@@ -26,7 +26,10 @@ use nalgebra::{Matrix3, Vector3};
 use opt_geometry::batched::{
     cameras_from_pose_encoding, depth_to_camera_points, normals_from_camera_points,
 };
-use opt_geometry::{ImageSize, RelativePose, Sa3, ViewCorrespondences, two_step_relative_pose};
+use opt_geometry::{
+    ImageSize, RelativePose, RelativeRansac, Sa3, ViewCorrespondences, two_step_relative_pose,
+    two_step_relative_pose_ransac,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -1287,6 +1290,79 @@ impl OptPoseOutput {
             .max()
             .into_scalar::<f32>();
         d == 0.0 && dt == 0.0
+    }
+
+    /// The relative SE(3) pose of the object from frame 0 to every other frame as the reference
+    /// evaluates RGB-D pairs (`test_rel_pose_*.py`): over every object pixel with sensor depth,
+    /// the point map → the back-projected **sensor** depth of frame 0 as Sim(3), then the
+    /// calibrated point map of frame s → frame s's sensor depth points as SE(3), both with the
+    /// reference's RANSAC ([`RelativeRansac`]) and the point-map confidence as weights. Metric
+    /// (the sensor's metres). `sensor_depth` and `masks` `[B, S, H, W]`, `intrinsics`
+    /// `[B, S, 3, 3]` of the crops. `[B][S − 1]`; an error names the degenerate frame.
+    pub fn relative_poses_rgbd(
+        &self,
+        sensor_depth: Tensor<4>,
+        intrinsics: Tensor<4>,
+        masks: Tensor<4>,
+        ransac: &RelativeRansac,
+    ) -> Vec<Vec<Result<RelativePose, opt_geometry::GeometryError>>> {
+        let [b, s, h, w, _] = self.world_points.dims();
+        let to_vec = |d: burn::tensor::TensorData| {
+            d.convert::<f32>().try_into_vec::<f32>().expect("f32 data")
+        };
+        let pm = to_vec(self.world_points.clone().into_data());
+        let conf = to_vec(self.world_points_conf.clone().into_data());
+        let depth = to_vec(sensor_depth.into_data());
+        let mask = to_vec(masks.into_data());
+        let k = to_vec(intrinsics.into_data());
+        let hw = h * w;
+        let view = |i: usize, f: usize| {
+            let base = (i * s + f) * hw;
+            let kk = &k[(i * s + f) * 9..(i * s + f) * 9 + 9];
+            let (fx, cx, fy, cy) = (kk[0] as f64, kk[2] as f64, kk[4] as f64, kk[5] as f64);
+            let mut points = Vec::new();
+            let mut cam = Vec::new();
+            let mut weights = Vec::new();
+            for p in 0..hw {
+                let z = depth[base + p] as f64;
+                if mask[base + p] <= 0.5 || z <= 0.0 {
+                    continue;
+                }
+                let (u, v) = ((p % w) as f64, (p / w) as f64);
+                cam.push(Vector3::new((u - cx) * z / fx, (v - cy) * z / fy, z));
+                let o = (base + p) * 3;
+                points.push(Vector3::new(
+                    pm[o] as f64,
+                    pm[o + 1] as f64,
+                    pm[o + 2] as f64,
+                ));
+                weights.push(conf[base + p] as f64);
+            }
+            (points, cam, weights)
+        };
+        (0..b)
+            .map(|i| {
+                let (pm0, d0, w0) = view(i, 0);
+                (1..s)
+                    .map(|f| {
+                        let (pmq, dq, wq) = view(i, f);
+                        two_step_relative_pose_ransac(
+                            ViewCorrespondences {
+                                point_map: &pm0,
+                                depth_points: &d0,
+                                weights: Some(&w0),
+                            },
+                            ViewCorrespondences {
+                                point_map: &pmq,
+                                depth_points: &dq,
+                                weights: Some(&wq),
+                            },
+                            ransac,
+                        )
+                    })
+                    .collect()
+            })
+            .collect()
     }
 
     /// The relative SE(3) pose of the object from frame 0 to every other frame by the paper's
