@@ -252,6 +252,8 @@ pub fn run(
         ..CropConfig::default()
     };
     let mut scores: Vec<PairScore> = Vec::new();
+    // How far the object turns between anchor and query: the error of guessing "no motion".
+    let mut gt_motion_deg: Vec<f64> = Vec::new();
     for sp in &selected {
         let groups: Vec<ViewGroup> = sp
             .pairs
@@ -313,6 +315,13 @@ pub fn run(
                         .ok()
                         .map(|r| (r.relative.rotation, r.relative.translation))
                 };
+                let motion = gt_relative(
+                    &(ga.rotation, ga.translation),
+                    &(gq.rotation, gq.translation),
+                );
+                gt_motion_deg.push(
+                    opt_geometry::geodesic_angle(&motion.0, &Matrix3::identity()).to_degrees(),
+                );
                 scores.push(score(&PairInput {
                     key: key.clone(),
                     predicted_relative: predicted,
@@ -329,10 +338,14 @@ pub fn run(
             }
         }
     }
-    report(&scores, opts.json.as_deref())
+    let motion = gt_motion_deg.iter().sum::<f64>() / gt_motion_deg.len().max(1) as f64;
+    println!(
+        "mean GT relative rotation of the pairs: {motion:.1}° (the error of predicting no motion)"
+    );
+    report(&scores, motion, opts.json.as_deref())
 }
 
-fn report(scores: &[PairScore], json_path: Option<&Path>) -> Result<()> {
+fn report(scores: &[PairScore], gt_motion_deg: f64, json_path: Option<&Path>) -> Result<()> {
     let show = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
     let columns = [
         ("ar", "AR"),
@@ -353,6 +366,7 @@ fn report(scores: &[PairScore], json_path: Option<&Path>) -> Result<()> {
     println!("{header}");
     let mut json = serde_json::Map::new();
     json.insert("protocol".into(), "relative".into());
+    json.insert("gt_relative_rotation_deg".into(), gt_motion_deg.into());
     let keys: std::collections::BTreeSet<&str> = scores.iter().map(|s| s.key.as_str()).collect();
     let mut line = |name: &str, sel: Vec<&PairScore>, prefix: &str| {
         let figures = summarise(&sel);
