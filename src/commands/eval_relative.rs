@@ -338,6 +338,14 @@ pub fn run(
             }
         }
     }
+    let failed = scores.iter().filter(|s| s.recalls.is_none()).count();
+    if failed > 0 {
+        println!(
+            "{failed} of {} pairs have no relative pose (too few object pixels with depth, or a \
+             degenerate fit): they count 0 everywhere, as Oryon's failures",
+            scores.len()
+        );
+    }
     let motion = gt_motion_deg.iter().sum::<f64>() / gt_motion_deg.len().max(1) as f64;
     println!(
         "mean GT relative rotation of the pairs: {motion:.1}° (the error of predicting no motion)"
