@@ -684,6 +684,59 @@ fn relative_eval_on_synthetic_and_bop(ckpt: &std::path::Path, dir: &std::path::P
     let ar = model["ar"].as_f64().unwrap();
     assert!((0.0..=100.0).contains(&ar), "{model}");
 
+    // Scenes on disk in the NOCS layout: the models are the `obj_models/<split>/<name>.obj`
+    // meshes (NOCS coordinates) times each object's NOCS scale.
+    let nocs = dir.join("nocs_layout");
+    run_opt(
+        &[
+            "synth",
+            "--out",
+            nocs.to_str().unwrap(),
+            "--scenes",
+            "1",
+            "--views",
+            "2",
+            "--width",
+            "320",
+            "--height",
+            "240",
+        ]
+        .map(String::from),
+    );
+    assert!(
+        std::fs::read_dir(nocs.join("obj_models/train"))
+            .unwrap()
+            .any(|e| e.unwrap().path().extension().is_some_and(|x| x == "obj"))
+    );
+    let quickstart = std::fs::read_to_string("configs/quickstart.toml").unwrap();
+    let config = dir.join("nocs_layout.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "{quickstart}\n[[data.sources]]\nformat = \"synthetic\"\nroot = {:?}\n\
+             split = \"train\"\nval_split = \"train\"\nweight = 0.0\n",
+            nocs.display().to_string()
+        ),
+    )
+    .unwrap();
+    let mut nocs_sets = sets.clone();
+    nocs_sets.extend(["--set".into(), "data.synthetic.val_scenes=0".into()]);
+    let oracle = relative(
+        config.to_str().unwrap(),
+        &[
+            "--oracle".into(),
+            "--pair-rule".into(),
+            "same-scene".into(),
+            "--min-gap".into(),
+            "1".into(),
+        ],
+        &nocs_sets,
+    );
+    assert!(oracle["pairs"].as_f64().unwrap() >= 1.0, "{oracle}");
+    for key in ["ar", "vsd", "mssd", "mspd", "add_s_0.1d"] {
+        assert_eq!(oracle[key].as_f64(), Some(100.0), "{key}: {oracle}");
+    }
+
     // The BOP fixture (Toyota-Light format): frames 0 and 10 of scene 1, two objects.
     let bop = opt_fixtures::folder("datasets").join("bop/tyol");
     let config = dir.join("bop.toml");

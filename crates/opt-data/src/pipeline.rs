@@ -78,6 +78,38 @@ impl FrameSource for NocsDataset {
         let f = &self.frames()[i];
         Ok((f.scene.clone(), f.frame.clone()))
     }
+    /// The model's NOCS-space mesh (`obj_models`) times the object's NOCS scale, in mm;
+    /// continuous symmetry about y for the classes symmetric about it (not the mug: the model
+    /// has its handle).
+    fn object_model(
+        &self,
+        i: usize,
+        key: &str,
+    ) -> Result<Option<crate::formats::ObjectModel>, DataError> {
+        let Some(path) = self.model_mesh_path(key) else {
+            return Ok(None);
+        };
+        let frame = FrameSource::load(self, i)?;
+        let Some(object) = frame.objects.iter().find(|o| o.instance_key == key) else {
+            return Ok(None);
+        };
+        let mesh = crate::formats::read_obj(&path)?;
+        let mm = object.nocs_scale * 1000.0;
+        let vertices: Vec<_> = mesh.vertices.iter().map(|p| p * mm).collect();
+        let mut info = crate::formats::ModelInfo::of_vertices(&vertices);
+        if crate::categories::NOCS
+            .by_name(&object.class_name)
+            .is_some_and(|c| c.symmetry == crate::categories::Symmetry::ContinuousY)
+        {
+            info.symmetries_continuous
+                .push((nalgebra::Vector3::y(), nalgebra::Vector3::zeros()));
+        }
+        Ok(Some(crate::formats::ObjectModel {
+            vertices,
+            faces: mesh.faces,
+            info,
+        }))
+    }
     fn instances(&self, i: usize) -> Result<Vec<(String, u32)>, DataError> {
         self.meta_instances(&self.frames()[i])
     }

@@ -404,6 +404,17 @@ impl NocsDataset {
             .collect()
     }
 
+    /// The mesh file of a model in NOCS coordinates, when the dataset ships it: REAL and
+    /// synthetic `obj_models/<split>/<model>.obj`, CAMERA `obj_models/<split>/<synset>/<model_id>/
+    /// model.obj` (ShapeNet; the model name is `synset/model_id`).
+    pub fn model_mesh_path(&self, model: &str) -> Option<PathBuf> {
+        let path = match self.source {
+            NocsSource::Camera => self.models_dir.join(model).join("model.obj"),
+            _ => self.models_dir.join(format!("{model}.obj")),
+        };
+        path.is_file().then_some(path)
+    }
+
     /// Metric extents of a model from `obj_models` (REAL/synthetic: metric `.txt`; CAMERA:
     /// `bbox.txt` of the unit-diagonal box, returned as unit extents).
     pub fn model_extent(&self, model: &str) -> Result<Vector3<f64>, DataError> {

@@ -9,6 +9,8 @@
 //!                        <f:04>_meta.txt    "inst_id class_id model_name" (class 0 = distractor)
 //!                        <f:04>_gt.json     exact ground truth (schema in docs/datasets.md)
 //! ROOT/obj_models/<split>/<model_name>.txt  metric extents (m) of each model, one line
+//! ROOT/obj_models/<split>/<model_name>.obj  the mesh in NOCS coordinates (unit diagonal), as
+//!                                           NOCS ships its `*_norm.obj` models
 //! ```
 
 use std::fs::File;
@@ -145,6 +147,14 @@ pub fn write_nocs_scene(
         let extent = model.extent * model.scale;
         let path = models_dir.join(format!("{}.txt", model.name));
         write_text(&path, &format!("{} {} {}\n", extent.x, extent.y, extent.z))?;
+        let mut obj = String::new();
+        for p in &model.mesh.positions {
+            obj += &format!("v {} {} {}\n", p.x, p.y, p.z);
+        }
+        for t in &model.mesh.triangles {
+            obj += &format!("f {} {} {}\n", t[0] + 1, t[1] + 1, t[2] + 1);
+        }
+        write_text(&models_dir.join(format!("{}.obj", model.name)), &obj)?;
     }
     for (f, frame) in sample.views.iter().enumerate() {
         let (w, h) = (frame.size.width, frame.size.height);
