@@ -52,6 +52,43 @@ fn umeyama_benchmark_recovers_its_transforms() {
 }
 
 #[test]
+fn metrics_benchmark_runs_every_protocol() {
+    let out = opt(&[
+        "bench",
+        "metrics",
+        "--images",
+        "6",
+        "--pairs",
+        "10",
+        "--bop-pairs",
+        "2",
+        "--ransac-points",
+        "300",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    for line in [
+        "NOCS mAP: 6 images",
+        "Omni6DPose: 10 pairs",
+        "BOP (VSD",
+        "relative pose",
+    ] {
+        assert!(stdout.contains(line), "{line}: {stdout}");
+    }
+    let err: f64 = stdout
+        .split("rotation error ")
+        .nth(1)
+        .and_then(|s| s.trim_end().strip_suffix('°'))
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("no rotation error in: {stdout}"));
+    assert!(err < 0.5, "{stdout}");
+}
+
+#[test]
 fn block_benchmark_runs_a_tiny_step() {
     let out = opt(&[
         "bench", "block", "--dim", "32", "--heads", "4", "--tokens", "16", "--steps", "1",
