@@ -843,6 +843,17 @@ fn relative_eval_on_synthetic_and_bop(ckpt: &std::path::Path, dir: &std::path::P
         "{stderr}"
     );
     assert!(!stderr.contains("panicked"), "{stderr}");
+    // With two held-out sources (BOP test, synthetic val) a list's split picks the source; a
+    // split neither has is an error, not silently no pairs.
+    std::fs::write(&pairs, "train, 1 0, 1 10, 1\n").unwrap();
+    let mut e = e[..6].to_vec();
+    e.extend(["--pairs".into(), pairs.display().to_string()]);
+    e.extend(sets.iter().cloned());
+    let refs: Vec<&str> = e.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("name a split none"), "{stderr}");
 }
 
 fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {

@@ -153,6 +153,8 @@ fn select_pairs(
     seed: u64,
 ) -> Result<Vec<SourcePairs>> {
     let listed = opts.pairs.as_ref().map(|p| read_pair_list(p)).transpose()?;
+    let single_source = sources.len() == 1;
+    let mut assigned = 0usize;
     let mut out = Vec::new();
     for (source, split) in sources {
         let apps = appearances(source.as_ref())
@@ -161,8 +163,9 @@ fn select_pairs(
         if let Some(list) = &listed {
             for spec in list
                 .iter()
-                .filter(|s| opt_eval::relative::same_id(&s.split, &split))
+                .filter(|s| single_source || split_matches(&s.split, &split))
             {
+                assigned += 1;
                 let key = spec.object.instance_key();
                 let find = |f: &opt_eval::relative::FrameRef| {
                     apps.iter()
@@ -219,7 +222,25 @@ fn select_pairs(
             pairs,
         });
     }
+    if let (Some(list), Some(path)) = (&listed, &opts.pairs)
+        && assigned < list.len()
+    {
+        let splits: Vec<&str> = out.iter().map(|s| s.split.as_str()).collect();
+        bail!(
+            "{}: {} listed pairs name a split none of the held-out sources has (they have {splits:?})",
+            path.display(),
+            list.len() - assigned
+        );
+    }
     Ok(out)
+}
+
+/// Whether a pair list's split names a source's split: equal, or one is the other with a
+/// dataset prefix (Oryon's NOCS lists say `real_test` for REAL's `test`).
+fn split_matches(listed: &str, source: &str) -> bool {
+    listed == source
+        || listed.ends_with(&format!("_{source}"))
+        || source.ends_with(&format!("_{listed}"))
 }
 
 /// Runs the relative-pose evaluation of `model` on the held-out sources.
@@ -408,4 +429,18 @@ fn report(scores: &[PairScore], gt_motion_deg: f64, json_path: Option<&Path>) ->
             .with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn oryon_split_names_match_the_dataset_splits() {
+        assert!(split_matches("test", "test"));
+        assert!(split_matches("real_test", "test"));
+        assert!(split_matches("test", "real_test"));
+        assert!(!split_matches("real_test", "val"));
+        assert!(!split_matches("val", "test"));
+    }
 }
