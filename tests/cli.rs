@@ -809,6 +809,59 @@ fn relative_eval_on_synthetic_and_bop(ckpt: &std::path::Path, dir: &std::path::P
         .collect();
     list.sort();
     assert_eq!(list, ["test, 1 0, 1 10, 1", "test, 1 0, 1 10, 2"]);
+    // Another method's predictions in Oryon's format, scored on the same pairs without a
+    // checkpoint: the exact GT relative poses score 100, a missing pair is an error.
+    let gt: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(bop.join("test/000001/scene_gt.json")).unwrap(),
+    )
+    .unwrap();
+    let pose = |im: &str, k: usize| {
+        let o = &gt[im][k];
+        let r: Vec<f64> = serde_json::from_value(o["cam_R_m2c"].clone()).unwrap();
+        let t: Vec<f64> = serde_json::from_value(o["cam_t_m2c"].clone()).unwrap();
+        (
+            nalgebra::Matrix3::from_row_slice(&r),
+            nalgebra::Vector3::new(t[0], t[1], t[2]) / 1000.0,
+        )
+    };
+    let mut lines = String::new();
+    for k in 0..2 {
+        let (ra, ta) = pose("0", k);
+        let (rq, tq) = pose("10", k);
+        let r = rq * ra.transpose();
+        let t = tq - r * ta;
+        let obj = gt["0"][k]["obj_id"].as_u64().unwrap();
+        let m: Vec<String> = (0..3)
+            .flat_map(|i| [r[(i, 0)], r[(i, 1)], r[(i, 2)], t[i]])
+            .map(|v| format!("{v}"))
+            .collect();
+        lines += &format!("1 0 {obj}, 1 10 {obj}, {}\n", m.join(" "));
+    }
+    let preds = dir.join("oryon_preds.txt");
+    std::fs::write(&preds, &lines).unwrap();
+    let predicted = relative(
+        &config,
+        &["--predictions".into(), preds.display().to_string()],
+        &bop_sets,
+    );
+    assert_eq!(predicted["pairs"].as_f64(), Some(2.0), "{predicted}");
+    assert_eq!(predicted["ar"].as_f64(), Some(100.0), "{predicted}");
+    std::fs::write(&preds, lines.lines().next().unwrap()).unwrap();
+    let mut e = vec![
+        "eval".to_string(),
+        "--config".into(),
+        config.clone(),
+        "--relative".into(),
+        "--predictions".into(),
+        preds.display().to_string(),
+    ];
+    e.extend(bop_sets.iter().cloned());
+    let refs: Vec<&str> = e.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(stderr.contains("no prediction for the pair"), "{stderr}");
+
     // Oryon's admission test: 10 000 GT correspondences are more than the objects show.
     let mut e = vec![
         "eval".to_string(),

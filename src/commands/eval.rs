@@ -27,9 +27,9 @@ pub struct EvalArgs {
     /// validation scenes).
     #[arg(long)]
     config: PathBuf,
-    /// Checkpoint folder or run folder (its last checkpoint).
-    #[arg(long)]
-    checkpoint: PathBuf,
+    /// Checkpoint folder or run folder (its last checkpoint); not needed with `--predictions`.
+    #[arg(long, required_unless_present = "predictions")]
+    checkpoint: Option<PathBuf>,
     /// Override a configuration key (`--set data.views=1` for single-view evaluation).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -74,6 +74,11 @@ pub struct EvalArgs {
     /// the data, the object models and their units (every figure should be close to 100).
     #[arg(long, requires = "relative")]
     oracle: bool,
+    /// Relative pose: score another method's predictions instead of a checkpoint — an Oryon
+    /// prediction file (`scene_a image_a object, scene_q image_q object, 3×4 pose` per line,
+    /// metres), on the same pairs and data.
+    #[arg(long, requires = "relative")]
+    predictions: Option<PathBuf>,
 }
 
 /// NOCS-convention sRT (`[s·R | t]`, s = ‖size‖) and NOCS-unit box of a metric pose.
@@ -133,7 +138,11 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         if sources.is_empty() {
             return Err(no_held_out_data(&args.config));
         }
-        let (_, model) = trained_model(&args.checkpoint, device)?;
+        let model = match (&args.predictions, &args.checkpoint) {
+            (Some(_), _) => None,
+            (None, Some(ckpt)) => Some(trained_model(ckpt, device)?.1),
+            (None, None) => bail!("give --checkpoint (or --predictions with --relative)"),
+        };
         let opts = crate::commands::eval_relative::RelativeOptions {
             pairs: args.pairs.clone(),
             max_pairs: args.max_pairs,
@@ -143,14 +152,24 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
             write_pairs: args.write_pairs.clone(),
             json: args.json.clone(),
             oracle: args.oracle,
+            predictions: args.predictions.clone(),
         };
-        return crate::commands::eval_relative::run(&config, sources, &model, &opts, device);
+        return crate::commands::eval_relative::run(
+            &config,
+            sources,
+            model.as_ref(),
+            &opts,
+            device,
+        );
     }
     let data = opt_train::run_data(&config, &opener).context("cannot prepare the data")?;
     let Some(val) = data.validation() else {
         return Err(no_held_out_data(&args.config));
     };
-    let (mcfg, model) = trained_model(&args.checkpoint, device)?;
+    let Some(checkpoint) = &args.checkpoint else {
+        bail!("give --checkpoint (--predictions is for --relative)");
+    };
+    let (mcfg, model) = trained_model(checkpoint, device)?;
 
     // One result per source frame; each (frame, instance) is scored once.
     let mut images: Vec<(PathBuf, ImageResult)> = Vec::new();

@@ -34,6 +34,8 @@ pub struct RelativeOptions {
     pub json: Option<PathBuf>,
     /// Score the GT relative pose instead of the model's (checks data, models and units).
     pub oracle: bool,
+    /// Score another method's predicted relative poses (an Oryon prediction file).
+    pub predictions: Option<PathBuf>,
 }
 
 /// Oryon's admission threshold for GT correspondences (m).
@@ -243,14 +245,20 @@ fn split_matches(listed: &str, source: &str) -> bool {
         || source.ends_with(&format!("_{listed}"))
 }
 
-/// Runs the relative-pose evaluation of `model` on the held-out sources.
+/// Runs the relative-pose evaluation on the held-out sources: of `model`, or (without one) of
+/// the predictions file of the options.
 pub fn run(
     config: &TrainConfig,
     sources: Vec<(Arc<dyn FrameSource>, String)>,
-    model: &OptPose,
+    model: Option<&OptPose>,
     opts: &RelativeOptions,
     device: &Device,
 ) -> Result<()> {
+    let predictions = opts
+        .predictions
+        .as_ref()
+        .map(|p| opt_eval::relative::read_oryon_predictions(p))
+        .transpose()?;
     let selected = select_pairs(sources, opts, config.run.seed)?;
     let total: usize = selected.iter().map(|s| s.pairs.len()).sum();
     if total == 0 {
@@ -302,16 +310,21 @@ pub fn run(
                         .with_context(|| format!("pair {i} of {} ({})", sp.source.name(), sp.split))
                 })
                 .collect::<Result<Vec<_>>>()?;
-            let batch = OptPoseBatcher.batch(items.clone(), device);
-            let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
-            let relative = out.relative_poses_rgbd(
-                batch.depth.clone(),
-                batch.intrinsics.clone(),
-                batch.masks.clone(),
-                &opt_geometry::RelativeRansac::default(),
-            );
+            let relative = match model {
+                Some(model) if !opts.oracle => {
+                    let batch = OptPoseBatcher.batch(items.clone(), device);
+                    let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
+                    Some(out.relative_poses_rgbd(
+                        batch.depth.clone(),
+                        batch.intrinsics.clone(),
+                        batch.masks.clone(),
+                        &opt_geometry::RelativeRansac::default(),
+                    ))
+                }
+                _ => None,
+            };
             for (b, item) in items.iter().enumerate() {
-                let (_, q, key, _) = &sp.pairs[start + b];
+                let (a, q, key, spec) = &sp.pairs[start + b];
                 if !models.contains_key(key) {
                     let m = sp.source.object_model(*q, key)?.with_context(|| {
                         format!(
@@ -330,8 +343,20 @@ pub fn run(
                         &(ga.rotation, ga.translation),
                         &(gq.rotation, gq.translation),
                     ))
+                } else if let Some(preds) = &predictions {
+                    let (sa, ia) = sp.source.frame_key(*a)?;
+                    let (sq, iq) = sp.source.frame_key(*q)?;
+                    let k = opt_eval::relative::PairKey::new((&sa, &ia), (&sq, &iq), key);
+                    let Some(p) = preds.get(&k) else {
+                        bail!(
+                            "{}: no prediction for the pair '{}'",
+                            opts.predictions.as_ref().expect("predictions").display(),
+                            format_pair_list(std::slice::from_ref(spec)).trim_end()
+                        );
+                    };
+                    Some(*p)
                 } else {
-                    relative[b][0]
+                    relative.as_ref().expect("the model ran")[b][0]
                         .as_ref()
                         .ok()
                         .map(|r| (r.relative.rotation, r.relative.translation))

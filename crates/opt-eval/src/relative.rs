@@ -184,6 +184,95 @@ pub fn format_pair_list(pairs: &[PairSpec]) -> String {
         .collect()
 }
 
+/// The key of a predicted pair: anchor scene/image, query scene/image, object — ids as
+/// integers where they are numbers (so `000001` = `1`), the object as its instance key.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct PairKey {
+    pub anchor: (String, String),
+    pub query: (String, String),
+    pub object: String,
+}
+
+impl PairKey {
+    fn id(s: &str) -> String {
+        trailing_number(s).map_or(s.to_string(), |n| n.to_string())
+    }
+
+    /// The key of a pair named by the dataset's ids and the instance key.
+    pub fn new(anchor: (&str, &str), query: (&str, &str), instance_key: &str) -> Self {
+        Self {
+            anchor: (Self::id(anchor.0), Self::id(anchor.1)),
+            query: (Self::id(query.0), Self::id(query.1)),
+            object: instance_key.to_string(),
+        }
+    }
+}
+
+/// Reads an Oryon prediction file (`compute_metrics.py`'s `dict_from_preds`): one pair per
+/// line, `scene_a image_a object, scene_q image_q object, r11 r12 r13 t1 r21 … t3` (the
+/// predicted relative pose anchor → query camera as a row-major 3×4, metres), optionally
+/// followed by `, iou_a, iou_q` (ignored). The object is a BOP id or a model name. Errors name
+/// the file and line.
+pub fn read_oryon_predictions(
+    path: &Path,
+) -> Result<std::collections::BTreeMap<PairKey, (Matrix3<f64>, Vector3<f64>)>, RelativeError> {
+    let text = std::fs::read_to_string(path).map_err(|e| RelativeError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let mut out = std::collections::BTreeMap::new();
+    for (n, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let err = |message: String| RelativeError::Parse {
+            path: path.to_path_buf(),
+            line: n + 1,
+            message,
+        };
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if fields.len() != 3 && fields.len() != 5 {
+            return Err(err(format!(
+                "expected 'anchor, query, pose' (and optionally ', iou_a, iou_q'), got {} fields",
+                fields.len()
+            )));
+        }
+        let id = |f: &str, what: &str| -> Result<(String, String, String), RelativeError> {
+            match f.split_whitespace().collect::<Vec<_>>().as_slice() {
+                [scene, image, object] => {
+                    Ok((scene.to_string(), image.to_string(), object.to_string()))
+                }
+                _ => Err(err(format!("{what} '{f}' is not 'scene image object'"))),
+            }
+        };
+        let (sa, ia, object) = id(fields[0], "anchor")?;
+        let (sq, iq, _) = id(fields[1], "query")?;
+        let numbers: Vec<f64> = fields[2]
+            .split_whitespace()
+            .map(|v| {
+                v.parse::<f64>()
+                    .ok()
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| err(format!("pose entry '{v}' is not a finite number")))
+            })
+            .collect::<Result<_, _>>()?;
+        if numbers.len() != 12 {
+            return Err(err(format!(
+                "a 3×4 pose has 12 numbers, got {}",
+                numbers.len()
+            )));
+        }
+        let r = Matrix3::from_fn(|i, j| numbers[i * 4 + j]);
+        let t = Vector3::new(numbers[3], numbers[7], numbers[11]);
+        let key = match object.parse::<u32>() {
+            Ok(id) => ObjectRef::Id(id).instance_key(),
+            Err(_) => object,
+        };
+        out.insert(PairKey::new((&sa, &ia), (&sq, &iq), &key), (r, t));
+    }
+    Ok(out)
+}
+
 /// How anchor and query are drawn for one instance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PairRule {
@@ -443,6 +532,28 @@ mod tests {
         assert!(!pairs[1].query.names("000001", "000063"));
         std::fs::write(&path, format_pair_list(&pairs)).unwrap();
         assert_eq!(read_pair_list(&path).unwrap(), pairs);
+    }
+
+    #[test]
+    fn oryon_prediction_files_are_read_with_and_without_ious() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("preds.txt");
+        std::fs::write(
+            &path,
+            "1 0 8, 1 12 8, 1 0 0 0.01 0 1 0 0.02 0 0 1 0.03\n\
+             2 5 mug_brown, 3 7 mug_brown, 0 -1 0 0 1 0 0 0 0 0 1 0.5, 0.8, 0.7\n",
+        )
+        .unwrap();
+        let preds = read_oryon_predictions(&path).unwrap();
+        let (r, t) =
+            &preds[&PairKey::new(("000001", "000000"), ("000001", "000012"), "obj_000008")];
+        assert_eq!(*r, Matrix3::identity());
+        assert_eq!(*t, Vector3::new(0.01, 0.02, 0.03));
+        let (r, _) = &preds[&PairKey::new(("scene_2", "0005"), ("scene_3", "0007"), "mug_brown")];
+        assert_eq!(r[(0, 1)], -1.0);
+        std::fs::write(&path, "1 0 8, 1 12 8, 1 0 0\n").unwrap();
+        let e = read_oryon_predictions(&path).unwrap_err().to_string();
+        assert!(e.contains("preds.txt:1") && e.contains("12 numbers"), "{e}");
     }
 
     #[test]
