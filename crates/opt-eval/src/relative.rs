@@ -208,14 +208,15 @@ impl PairKey {
     }
 }
 
+/// Predicted relative poses (rotation, translation in metres) by pair.
+pub type Predictions = std::collections::BTreeMap<PairKey, (Matrix3<f64>, Vector3<f64>)>;
+
 /// Reads an Oryon prediction file (`compute_metrics.py`'s `dict_from_preds`): one pair per
 /// line, `scene_a image_a object, scene_q image_q object, r11 r12 r13 t1 r21 … t3` (the
 /// predicted relative pose anchor → query camera as a row-major 3×4, metres), optionally
 /// followed by `, iou_a, iou_q` (ignored). The object is a BOP id or a model name. Errors name
 /// the file and line.
-pub fn read_oryon_predictions(
-    path: &Path,
-) -> Result<std::collections::BTreeMap<PairKey, (Matrix3<f64>, Vector3<f64>)>, RelativeError> {
+pub fn read_oryon_predictions(path: &Path) -> Result<Predictions, RelativeError> {
     let text = std::fs::read_to_string(path).map_err(|e| RelativeError::Io {
         path: path.to_path_buf(),
         message: e.to_string(),
