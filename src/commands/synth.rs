@@ -64,12 +64,9 @@ pub fn families(names: &[String]) -> Result<Vec<Family>> {
     names
         .iter()
         .map(|n| {
-            Family::CATEGORIES
-                .into_iter()
-                .find(|f| f.name() == n.trim())
-                .with_context(|| {
-                    format!("unknown family '{n}' (known: bottle, bowl, camera, can, laptop, mug)")
-                })
+            Family::from_name(n.trim()).with_context(|| {
+                format!("unknown family '{n}' (known: bottle, bowl, camera, can, laptop, mug)")
+            })
         })
         .collect()
 }

@@ -125,6 +125,9 @@ pub struct SyntheticSection {
     /// Distractor objects per scene.
     #[serde(default)]
     pub distractors: usize,
+    /// Object families to draw from (NOCS class names); all six when empty.
+    #[serde(default)]
+    pub families: Vec<String>,
 }
 
 fn default_width() -> usize {
@@ -519,6 +522,17 @@ impl TrainConfig {
                 "must be false with point_source = 'sensor_depth' (per-frame points)",
             );
         }
+        if let Some(synthetic) = &self.data.synthetic
+            && let Some(f) = synthetic
+                .families
+                .iter()
+                .find(|f| opt_data::synth::Family::from_name(f).is_none())
+        {
+            return bad(
+                "data.synthetic.families",
+                &format!("unknown family '{f}' (known: bottle, bowl, camera, can, laptop, mug)"),
+            );
+        }
         if self.data.synthetic.is_none() && self.data.sources.is_empty() {
             return bad(
                 "data",
@@ -653,6 +667,24 @@ val_scenes = 2
             .unwrap_err()
             .to_string();
         assert!(e.contains("run.epochs"), "steps and epochs together: {e}");
+        let e = TrainConfig::from_toml_str(
+            MINIMAL,
+            "cfg.toml",
+            &["data.synthetic.families=[\"mug\", \"teapot\"]".into()],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("data.synthetic.families") && e.contains("'teapot'"),
+            "{e}"
+        );
+        let c = TrainConfig::from_toml_str(
+            MINIMAL,
+            "cfg.toml",
+            &["data.synthetic.families=[\"mug\", \"laptop\"]".into()],
+        )
+        .unwrap();
+        assert_eq!(c.data.synthetic.unwrap().families, ["mug", "laptop"]);
     }
 
     #[test]

@@ -176,12 +176,20 @@ impl RunData {
 
 fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn FrameSource>> {
     let s = config.data.synthetic.as_ref()?;
-    let synth = SynthConfig {
+    let mut synth = SynthConfig {
         size: ImageSize::new(s.height, s.width),
         views: config.data.views,
         distractors: s.distractors,
         ..SynthConfig::default()
     };
+    if !s.families.is_empty() {
+        // Validated with the configuration.
+        synth.families = s
+            .families
+            .iter()
+            .filter_map(|f| opt_data::synth::Family::from_name(f))
+            .collect();
+    }
     Some(Arc::new(SyntheticSource::new(synth, scenes, seed)))
 }
 

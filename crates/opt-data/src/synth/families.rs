@@ -62,6 +62,11 @@ impl Family {
             .map_or(Symmetry::None, |c| c.symmetry)
     }
 
+    /// The family of a NOCS class name (`bottle`, `bowl`, `camera`, `can`, `laptop`, `mug`).
+    pub fn from_name(name: &str) -> Option<Family> {
+        Family::CATEGORIES.into_iter().find(|f| f.name() == name)
+    }
+
     /// The family of a NOCS class id.
     pub fn from_category_id(id: u32) -> Option<Family> {
         Self::CATEGORIES
