@@ -66,6 +66,10 @@ pub struct Protocol {
     pub pose_thresholds: Vec<(f64, f64)>,
     /// IoU whose matches pose matching is restricted to (NOCS: 0.1).
     pub iou_pose_threshold: f64,
+    /// Whether the pose matching keeps every GT of the class (LaPose's CASS-derived code filters
+    /// only the predictions to the IoU matches) instead of only the IoU-matched GTs (NOCS), so
+    /// unmatched GTs count in the recall.
+    pub pose_over_all_gts: bool,
     /// Report keys of the IoU thresholds (`iou25`, …).
     pub iou_keys: Vec<String>,
     /// Report keys of the pose thresholds (`5deg2cm`, …).
@@ -95,6 +99,7 @@ impl Protocol {
             iou_thresholds: iou,
             pose_thresholds: pose,
             iou_pose_threshold: 0.1,
+            pose_over_all_gts: false,
         }
     }
 
@@ -115,12 +120,15 @@ impl Protocol {
             iou_thresholds: iou,
             pose_thresholds: pose,
             iou_pose_threshold: 0.1,
+            pose_over_all_gts: false,
         }
     }
 
-    /// REAL275 scale-agnostic (LaPose, EVAL.md): on [`normalise_scale`]d results, NIoU75 and
-    /// 5°0.2d, 5°0.5d, 10°0.2d, 10°0.5d, 0.2d, 5°, 10° — shifts in units of the object
-    /// diagonal (20 ≙ 0.2·d), one-sided thresholds as 360° or an unbounded shift.
+    /// REAL275 scale-agnostic (LaPose `evaluate.py` with its CASS-derived `eval_utils_cass.py`,
+    /// EVAL.md): on [`normalise_scale`]d results, NIoU25/50/75 and 5°0.2d, 5°0.5d, 10°0.2d,
+    /// 10°0.5d, 0.2d, 0.5d, 5°, 10° — shifts in units of the object diagonal (20 ≙ 0.2·d),
+    /// one-sided thresholds as 360° or an unbounded shift (LaPose appends 360° and 100000); the
+    /// pose recall counts every GT of the class (`pose_over_all_gts`).
     pub fn real275_scale_agnostic() -> Self {
         let pose = vec![
             (5.0, 20.0),
@@ -128,6 +136,7 @@ impl Protocol {
             (10.0, 20.0),
             (10.0, 50.0),
             (360.0, 20.0),
+            (360.0, 50.0),
             (5.0, f64::INFINITY),
             (10.0, f64::INFINITY),
         ];
@@ -137,23 +146,27 @@ impl Protocol {
             "10deg0.2d",
             "10deg0.5d",
             "0.2d",
+            "0.5d",
             "5deg",
             "10deg",
         ];
         Self {
             name: "real275-scale-agnostic",
             categories: opt_data::categories::NOCS,
-            iou_thresholds: vec![0.75],
-            iou_keys: vec!["niou75".into()],
+            iou_thresholds: vec![0.25, 0.5, 0.75],
+            iou_keys: vec!["niou25".into(), "niou50".into(), "niou75".into()],
             pose_thresholds: pose,
             pose_keys: names.iter().map(|s| s.to_string()).collect(),
             iou_pose_threshold: 0.1,
+            pose_over_all_gts: true,
         }
     }
 }
 
-/// The scale-agnostic form of results (LaPose, EVAL.md): each sRT divided by its own
-/// s = ∛det(sR) (so R and t/s remain), and every box size scaled to a unit diagonal.
+/// The scale-agnostic form of results (LaPose `evaluate.py`, EVAL.md): each whole sRT divided by
+/// its own s = ∛det(sR) (so R and t/s remain), and the predicted box sizes L2-normalised (LaPose's
+/// inference does it); the GT sizes stay as given — NOCS's are unit-diagonal already, and
+/// LaPose's evaluation does not touch them.
 pub fn normalise_scale(results: &[ImageResult]) -> Vec<ImageResult> {
     let rt = |m: &Matrix4<f64>| {
         let sr: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into();
@@ -167,7 +180,6 @@ pub fn normalise_scale(results: &[ImageResult]) -> Vec<ImageResult> {
         .iter()
         .map(|r| ImageResult {
             gt_rts: r.gt_rts.iter().map(rt).collect(),
-            gt_scales: r.gt_scales.iter().map(unit).collect(),
             pred_rts: r.pred_rts.iter().map(rt).collect(),
             pred_scales: r.pred_scales.iter().map(unit).collect(),
             ..r.clone()
@@ -485,7 +497,9 @@ pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVarian
                 .filter(|&p| iou_pred_match[pose_iou_index][p].is_some())
                 .collect();
             let kept_gts: Vec<usize> = (0..gts.len())
-                .filter(|&g| iou_gt_match[pose_iou_index][g].is_some())
+                .filter(|&g| {
+                    protocol.pose_over_all_gts || iou_gt_match[pose_iou_index][g].is_some()
+                })
                 .collect();
             let errors: Vec<Vec<(f64, f64)>> = kept_preds
                 .iter()

@@ -1,5 +1,6 @@
-//! The NOCS mAP protocol against the NOCS reference code's outputs on result pickles
-//! (tests/data/README.md): every figure, per class and mean, legacy and corrected IoU.
+//! The NOCS mAP protocol against the NOCS reference code's outputs on result pickles, and the
+//! REAL275 scale-agnostic protocol against LaPose's (tests/data/README.md): every figure, per
+//! class and mean, legacy and corrected IoU.
 
 use std::path::Path;
 
@@ -7,18 +8,27 @@ use opt_eval::nocs::{IouVariant, Protocol, evaluate};
 use opt_eval::results::read_nocs_results;
 
 fn check(results: &Path, expected: &Path) {
+    check_protocol(results, expected, &Protocol::nocs(), false);
+}
+
+/// Every figure of `expected` (the reference's outputs) equals ours, and there are as many.
+fn check_protocol(results: &Path, expected: &Path, protocol: &Protocol, scale_agnostic: bool) {
     let results = read_nocs_results(results).unwrap();
+    let results = if scale_agnostic {
+        opt_eval::nocs::normalise_scale(&results)
+    } else {
+        results
+    };
     let expected: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(expected).unwrap()).unwrap();
     for (variant, key) in [
         (IouVariant::Legacy, "legacy"),
         (IouVariant::Corrected, "corrected"),
     ] {
-        let ours: std::collections::HashMap<String, f64> =
-            evaluate(&results, &Protocol::nocs(), variant)
-                .figures()
-                .into_iter()
-                .collect();
+        let ours: std::collections::HashMap<String, f64> = evaluate(&results, protocol, variant)
+            .figures()
+            .into_iter()
+            .collect();
         let want = expected[key].as_object().unwrap();
         assert_eq!(ours.len(), want.len(), "{key}: figure count");
         for (k, v) in want {
@@ -47,4 +57,15 @@ fn the_fixture_result_pickle_matches_the_reference_figures() {
         opt_fixtures::folder("pickle").join("nocs_results_real_test_scene_1_0000_proto2.pkl");
     let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
     check(&file, &data.join("nocs_fixture_expected.json"));
+}
+
+#[test]
+fn scale_agnostic_figures_match_lapose() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    check_protocol(
+        &data.join("nocs_results"),
+        &data.join("lapose_scale_agnostic_expected.json"),
+        &Protocol::real275_scale_agnostic(),
+        true,
+    );
 }
