@@ -1,5 +1,6 @@
 //! The NOCS mAP protocol against the NOCS reference code's outputs on result pickles, and the
-//! REAL275 scale-agnostic protocol against LaPose's (tests/data/README.md): every figure, per
+//! REAL275 scale-agnostic protocol against LaPose's, and HouseCat6D against AG-Pose's
+//! (tests/data/README.md): every figure, per
 //! class and mean, legacy and corrected IoU.
 
 use std::path::Path;
@@ -9,6 +10,17 @@ use opt_eval::results::read_nocs_results;
 
 fn check(results: &Path, expected: &Path) {
     check_protocol(results, expected, &Protocol::nocs(), false);
+}
+
+#[test]
+fn housecat6d_figures_match_ag_pose() {
+    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data");
+    check_protocol(
+        &data.join("housecat6d_results"),
+        &data.join("housecat6d_results_expected.json"),
+        &Protocol::housecat6d(),
+        false,
+    );
 }
 
 /// Every figure of `expected` (the reference's outputs) equals ours, and there are as many.
