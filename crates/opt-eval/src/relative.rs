@@ -88,6 +88,21 @@ fn trailing_number(s: &str) -> Option<u64> {
     digits.parse().ok()
 }
 
+/// The comma-separated, trimmed fields of every non-blank line of a text file, with its
+/// 1-based line number.
+fn comma_lines(path: &Path) -> Result<Vec<(usize, Vec<String>)>, RelativeError> {
+    let text = std::fs::read_to_string(path).map_err(|e| RelativeError::Io {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    Ok(text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(n, l)| (n + 1, l.split(',').map(|f| f.trim().to_string()).collect()))
+        .collect())
+}
+
 /// Ids equal as integers (their trailing digits) when both have some, else as strings.
 pub fn same_id(a: &str, b: &str) -> bool {
     match (trailing_number(a), trailing_number(b)) {
@@ -100,21 +115,14 @@ pub fn same_id(a: &str, b: &str) -> bool {
 /// `split, scene_a image_a, scene_q image_q, object` where the object is a BOP id or
 /// `class_id name`. Blank lines are skipped; anything else names the file and the line.
 pub fn read_pair_list(path: &Path) -> Result<Vec<PairSpec>, RelativeError> {
-    let text = std::fs::read_to_string(path).map_err(|e| RelativeError::Io {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
     let mut pairs = Vec::new();
-    for (n, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
+    for (n, fields) in comma_lines(path)? {
+        let fields: Vec<&str> = fields.iter().map(String::as_str).collect();
         let err = |message: String| RelativeError::Parse {
             path: path.to_path_buf(),
-            line: n + 1,
+            line: n,
             message,
         };
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         if fields.len() != 4 {
             return Err(err(format!(
                 "expected 'split, scene image, scene image, object', got {} comma-separated fields",
@@ -217,21 +225,14 @@ pub type Predictions = std::collections::BTreeMap<PairKey, (Matrix3<f64>, Vector
 /// followed by `, iou_a, iou_q` (ignored). The object is a BOP id or a model name. Errors name
 /// the file and line.
 pub fn read_oryon_predictions(path: &Path) -> Result<Predictions, RelativeError> {
-    let text = std::fs::read_to_string(path).map_err(|e| RelativeError::Io {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
     let mut out = std::collections::BTreeMap::new();
-    for (n, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
+    for (n, fields) in comma_lines(path)? {
+        let fields: Vec<&str> = fields.iter().map(String::as_str).collect();
         let err = |message: String| RelativeError::Parse {
             path: path.to_path_buf(),
-            line: n + 1,
+            line: n,
             message,
         };
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         if fields.len() != 3 && fields.len() != 5 {
             return Err(err(format!(
                 "expected 'anchor, query, pose' (and optionally ', iou_a, iou_q'), got {} fields",
