@@ -1109,25 +1109,17 @@ fn metrics_scores_relative_pose_pairs_with_bop_metrics() {
               "symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}}"#,
     )
     .unwrap();
-    let mut ply = String::from(
-        "ply\nformat ascii 1.0\nelement vertex 8\nproperty float x\nproperty float y\nproperty float z\nelement face 12\nproperty list uchar int vertex_indices\nend_header\n",
+    let cube = opt_data::synth::Mesh::cuboid(Vector3::repeat(100.0));
+    let mut ply = format!(
+        "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        cube.positions.len(),
+        cube.triangles.len()
     );
-    for i in 0..8 {
-        let c = |b: usize| if i >> b & 1 == 1 { 50 } else { -50 };
-        ply += &format!("{} {} {}\n", c(0), c(1), c(2));
+    for v in &cube.positions {
+        ply += &format!("{} {} {}\n", v.x, v.y, v.z);
     }
-    for q in [
-        [0, 1, 3, 2],
-        [4, 6, 7, 5],
-        [0, 4, 5, 1],
-        [2, 3, 7, 6],
-        [0, 2, 6, 4],
-        [1, 5, 7, 3],
-    ] {
-        ply += &format!(
-            "3 {} {} {}\n3 {} {} {}\n",
-            q[0], q[1], q[2], q[0], q[2], q[3]
-        );
+    for t in &cube.triangles {
+        ply += &format!("3 {} {} {}\n", t[0], t[1], t[2]);
     }
     std::fs::write(models.join("obj_000001.ply"), ply).unwrap();
     // The query depth: the cube rendered at its GT pose.

@@ -11,14 +11,14 @@ use burn::tensor::Device;
 use clap::Args;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
-use opt_eval::nocs::{ImageResult, IouVariant, Protocol, evaluate};
+use opt_eval::nocs::{ImageResult, Protocol};
 use opt_geometry::SymmetryCodes;
 use opt_model::opt_pose::ForwardMode;
 use opt_train::{TrainConfig, TrainError, load_weights, model_config, model_input, predicted_sa3};
 
 use crate::commands::data::open_source;
 use crate::commands::export::{checkpoint_config, checkpoint_dir};
-use crate::commands::metrics::{IouChoice, print_omni, print_table};
+use crate::commands::metrics::{IouChoice, print_omni, report_map};
 use crate::commands::train::format_of;
 
 #[derive(Args, Debug)]
@@ -290,28 +290,9 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
             String::new()
         }
     );
-    let variants = match args.iou {
-        IouChoice::Legacy => vec![IouVariant::Legacy],
-        IouChoice::Corrected => vec![IouVariant::Corrected],
-        IouChoice::Both => vec![IouVariant::Legacy, IouVariant::Corrected],
-    };
     let mut json = serde_json::Map::new();
     json.insert("protocol".into(), protocol.name.into());
     json.insert("views".into(), config.data.views.into());
-    for variant in variants {
-        let report = evaluate(&results, &protocol, variant);
-        println!();
-        print_table(&report);
-        let figures: serde_json::Map<String, serde_json::Value> = report
-            .figures()
-            .into_iter()
-            .map(|(k, v)| (k, serde_json::json!(v.is_finite().then_some(v))))
-            .collect();
-        json.insert(variant.name().into(), figures.into());
-    }
-    if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
+    println!();
+    report_map(&results, &protocol, args.iou, json, args.json.as_deref())
 }

@@ -4,7 +4,7 @@
 //! BOP metrics (AR, VSD, MSSD, MSPD), ADD(S)-0.1d and pose recalls per object and over pairs.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
@@ -16,7 +16,7 @@ use opt_data::formats::ObjectModel;
 use opt_data::pipeline::{FrameSource, MultiViewDataset, OptPoseBatcher, ViewGroup};
 use opt_eval::relative::{
     Appearance, ObjectRef, PairInput, PairRule, PairScore, PairSpec, candidate_pairs,
-    format_pair_list, gt_correspondences, read_pair_list, score, summarise,
+    format_pair_list, gt_correspondences, read_pair_list, score,
 };
 use opt_model::opt_pose::{ForwardMode, OptPose};
 use opt_train::{TrainConfig, model_input};
@@ -98,16 +98,26 @@ struct SourcePairs {
     pairs: Vec<(usize, usize, String, PairSpec)>,
 }
 
+/// The pair-list line of a drawn pair; `anchor` is the anchor frame when the caller has it
+/// loaded already (a NOCS-style line needs the object's class id).
 fn spec_of(
     source: &dyn FrameSource,
     split: &str,
     a: &Appearance,
     q: &Appearance,
+    anchor: Option<&opt_data::record::FrameRecord>,
 ) -> Result<PairSpec> {
     let object = match a.key.strip_prefix("obj_").and_then(|id| id.parse().ok()) {
         Some(id) if source.name() == "bop" => ObjectRef::Id(id),
         _ => {
-            let frame = source.load(a.frame)?;
+            let loaded;
+            let frame = match anchor {
+                Some(f) => f,
+                None => {
+                    loaded = source.load(a.frame)?;
+                    &loaded
+                }
+            };
             let class_id = frame
                 .objects
                 .iter()
@@ -196,6 +206,7 @@ fn select_pairs(
                     break;
                 }
                 let (a, q) = (&apps[i], &apps[j]);
+                let mut anchor = None;
                 if min_corr > 0 {
                     let fa = source.load(a.frame)?;
                     let fq = source.load(q.frame)?;
@@ -213,8 +224,9 @@ fn select_pairs(
                     if n < min_corr {
                         continue;
                     }
+                    anchor = Some(fa);
                 }
-                let spec = spec_of(source.as_ref(), &split, a, q)?;
+                let spec = spec_of(source.as_ref(), &split, a, q, anchor.as_ref())?;
                 pairs.push((a.frame, q.frame, a.key.clone(), spec));
             }
         }
@@ -396,64 +408,10 @@ pub fn run(
     println!(
         "mean GT relative rotation of the pairs: {motion:.1}° (the error of predicting no motion)"
     );
-    report(&scores, motion, opts.json.as_deref())
-}
-
-fn report(scores: &[PairScore], gt_motion_deg: f64, json_path: Option<&Path>) -> Result<()> {
-    let show = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
-    let columns = [
-        ("ar", "AR"),
-        ("vsd", "VSD"),
-        ("mssd", "MSSD"),
-        ("mspd", "MSPD"),
-        ("add_s_0.1d", "ADD(S)-0.1d"),
-        ("recall_5deg10cm", "5°10cm"),
-        ("rotation_error_deg", "rot °"),
-        ("translation_error_cm", "trans cm"),
-        ("pairs", "pairs"),
-    ];
-    println!("relative pose (Oryon protocol; recalls in %)");
-    let mut header = format!("{:<28}", "object");
-    for (_, title) in columns {
-        header += &format!("{title:>12}");
-    }
-    println!("{header}");
     let mut json = serde_json::Map::new();
     json.insert("protocol".into(), "relative".into());
-    json.insert("gt_relative_rotation_deg".into(), gt_motion_deg.into());
-    let keys: std::collections::BTreeSet<&str> = scores.iter().map(|s| s.key.as_str()).collect();
-    let mut line = |name: &str, sel: Vec<&PairScore>, prefix: &str| {
-        let figures = summarise(&sel);
-        let mut row = format!("{name:<28}");
-        for (k, _) in columns {
-            let v = figures.iter().find(|(n, _)| n == k).and_then(|(_, v)| *v);
-            row += &format!(
-                "{:>12}",
-                if k == "pairs" {
-                    v.map_or("-".into(), |x| format!("{x:.0}"))
-                } else {
-                    show(v)
-                }
-            );
-        }
-        println!("{row}");
-        for (k, v) in figures {
-            json.insert(format!("{prefix}{k}"), serde_json::json!(v));
-        }
-    };
-    for key in &keys {
-        line(
-            key,
-            scores.iter().filter(|s| s.key == *key).collect(),
-            &format!("{key}/"),
-        );
-    }
-    line("mean (over pairs)", scores.iter().collect(), "");
-    if let Some(path) = json_path {
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
+    json.insert("gt_relative_rotation_deg".into(), motion.into());
+    crate::commands::metrics::print_relative(&scores, json, opts.json.as_deref())
 }
 
 #[cfg(test)]

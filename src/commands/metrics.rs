@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use clap::{Args, ValueEnum};
 use opt_eval::nocs::{IouVariant, MapReport, Protocol, evaluate};
+use opt_eval::relative::{PairScore, rt_distances, summarise};
 use opt_eval::results::read_nocs_results;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -29,6 +30,111 @@ pub enum IouChoice {
     Corrected,
     /// Both, legacy first.
     Both,
+}
+
+impl IouChoice {
+    /// The variants to report, legacy first.
+    pub fn variants(self) -> Vec<IouVariant> {
+        match self {
+            IouChoice::Legacy => vec![IouVariant::Legacy],
+            IouChoice::Corrected => vec![IouVariant::Corrected],
+            IouChoice::Both => vec![IouVariant::Legacy, IouVariant::Corrected],
+        }
+    }
+}
+
+/// Prints the mAP tables of `results` for each IoU variant and writes every figure (`null` for
+/// NaN) under the variant's name into `json` — which already holds the caller's header keys —
+/// and then to `json_path`.
+pub fn report_map(
+    results: &[opt_eval::nocs::ImageResult],
+    protocol: &Protocol,
+    iou: IouChoice,
+    mut json: serde_json::Map<String, serde_json::Value>,
+    json_path: Option<&std::path::Path>,
+) -> Result<()> {
+    for (i, variant) in iou.variants().into_iter().enumerate() {
+        let report = evaluate(results, protocol, variant);
+        if i > 0 {
+            println!();
+        }
+        print_table(&report);
+        let figures: serde_json::Map<String, serde_json::Value> = report
+            .figures()
+            .into_iter()
+            .map(|(k, v)| (k, serde_json::json!(v.is_finite().then_some(v))))
+            .collect();
+        json.insert(variant.name().into(), figures.into());
+    }
+    write_json(&json, json_path)
+}
+
+fn write_json(
+    json: &serde_json::Map<String, serde_json::Value>,
+    path: Option<&std::path::Path>,
+) -> Result<()> {
+    if let Some(path) = path {
+        std::fs::write(path, serde_json::to_string_pretty(json)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// Prints the relative-pose table (one row per object, then the mean over pairs) of `scores`
+/// and writes every figure of [`summarise`] — per object as `<key>/<figure>` — into `json`,
+/// which already holds the caller's header keys, and then to `json_path`.
+pub fn print_relative(
+    scores: &[PairScore],
+    mut json: serde_json::Map<String, serde_json::Value>,
+    json_path: Option<&std::path::Path>,
+) -> Result<()> {
+    let show = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
+    let columns = [
+        ("ar", "AR"),
+        ("vsd", "VSD"),
+        ("mssd", "MSSD"),
+        ("mspd", "MSPD"),
+        ("add_s_0.1d", "ADD(S)-0.1d"),
+        ("recall_5deg10cm", "5°10cm"),
+        ("rotation_error_deg", "rot °"),
+        ("translation_error_cm", "trans cm"),
+        ("pairs", "pairs"),
+    ];
+    println!("relative pose (Oryon protocol; recalls in %)");
+    let mut header = format!("{:<28}", "object");
+    for (_, title) in columns {
+        header += &format!("{title:>12}");
+    }
+    println!("{header}");
+    let keys: std::collections::BTreeSet<&str> = scores.iter().map(|s| s.key.as_str()).collect();
+    let mut line = |name: &str, sel: Vec<&PairScore>, prefix: &str| {
+        let figures = summarise(&sel);
+        let mut row = format!("{name:<28}");
+        for (k, _) in columns {
+            let v = figures.iter().find(|(n, _)| n == k).and_then(|(_, v)| *v);
+            row += &format!(
+                "{:>12}",
+                if k == "pairs" {
+                    v.map_or("-".into(), |x| format!("{x:.0}"))
+                } else {
+                    show(v)
+                }
+            );
+        }
+        println!("{row}");
+        for (k, v) in figures {
+            json.insert(format!("{prefix}{k}"), serde_json::json!(v));
+        }
+    };
+    for key in &keys {
+        line(
+            key,
+            scores.iter().filter(|s| s.key == *key).collect(),
+            &format!("{key}/"),
+        );
+    }
+    line("mean (over pairs)", scores.iter().collect(), "");
+    write_json(&json, json_path)
 }
 
 #[derive(Args, Debug)]
@@ -145,80 +251,28 @@ pub fn print_omni(
 fn run_bop(args: &MetricsArgs) -> Result<()> {
     let (pairs, models) = opt_eval::results::read_bop_pairs(&args.results)
         .with_context(|| format!("reading pairs from {}", args.results.display()))?;
-    let scores: Vec<(u32, opt_eval::bop::PairRecalls)> = pairs
+    // The poses of the file as given (mm): no float16 cast here, unlike `opt eval --relative`.
+    let metres = |p: &opt_eval::bop::Pose| (p.0, p.1 / 1000.0);
+    let scores: Vec<PairScore> = pairs
         .iter()
         .map(|p| {
-            (
-                p.obj_id,
-                opt_eval::bop::score_pair(p, &models[&p.obj_id], opt_eval::bop::ORYON_SYM_STEP),
-            )
+            let (rotation_error_deg, translation_error_cm) =
+                rt_distances(&metres(&p.est), &metres(&p.gt));
+            PairScore {
+                key: opt_eval::relative::ObjectRef::Id(p.obj_id).instance_key(),
+                recalls: Some(opt_eval::bop::score_pair(
+                    p,
+                    &models[&p.obj_id],
+                    opt_eval::bop::ORYON_SYM_STEP,
+                )),
+                rotation_error_deg,
+                translation_error_cm,
+            }
         })
         .collect();
-    let summary = |sel: &[&opt_eval::bop::PairRecalls]| -> Vec<(String, Option<f64>)> {
-        let mean = |f: &dyn Fn(&opt_eval::bop::PairRecalls) -> Option<f64>| {
-            let v: Option<Vec<f64>> = sel.iter().map(|r| f(r)).collect();
-            v.filter(|v| !v.is_empty())
-                .map(|v| 100.0 * v.iter().sum::<f64>() / v.len() as f64)
-        };
-        vec![
-            ("ar".into(), mean(&|r| r.ar())),
-            ("vsd".into(), mean(&|r| r.vsd)),
-            ("mssd".into(), mean(&|r| Some(r.mssd))),
-            ("mspd".into(), mean(&|r| Some(r.mspd))),
-            (
-                "add_s_0.1d".into(),
-                mean(&|r| Some(f64::from(u8::from(r.add_s)))),
-            ),
-        ]
-    };
-    let show = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{x:.1}"));
-    println!("relative pose (BOP metrics, %), {} pairs", pairs.len());
-    println!(
-        "{:<8}{:>8}{:>8}{:>8}{:>8}{:>12}",
-        "object", "AR", "VSD", "MSSD", "MSPD", "ADD(S)-0.1d"
-    );
     let mut json = serde_json::Map::new();
     json.insert("protocol".into(), "bop".into());
-    json.insert("pairs".into(), pairs.len().into());
-    for obj in models.keys() {
-        let sel: Vec<&opt_eval::bop::PairRecalls> = scores
-            .iter()
-            .filter(|(o, _)| o == obj)
-            .map(|(_, r)| r)
-            .collect();
-        let s = summary(&sel);
-        println!(
-            "{:<8}{:>8}{:>8}{:>8}{:>8}{:>12}",
-            obj,
-            show(s[0].1),
-            show(s[1].1),
-            show(s[2].1),
-            show(s[3].1),
-            show(s[4].1)
-        );
-        for (k, v) in s {
-            json.insert(format!("obj_{obj}/{k}"), serde_json::json!(v));
-        }
-    }
-    let all: Vec<&opt_eval::bop::PairRecalls> = scores.iter().map(|(_, r)| r).collect();
-    let s = summary(&all);
-    println!(
-        "{:<8}{:>8}{:>8}{:>8}{:>8}{:>12}",
-        "mean",
-        show(s[0].1),
-        show(s[1].1),
-        show(s[2].1),
-        show(s[3].1),
-        show(s[4].1)
-    );
-    for (k, v) in s {
-        json.insert(k, serde_json::json!(v));
-    }
-    if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
+    print_relative(&scores, json, args.json.as_deref())
 }
 
 pub fn run(args: MetricsArgs) -> Result<()> {
@@ -241,30 +295,8 @@ pub fn run(args: MetricsArgs) -> Result<()> {
     } else {
         results
     };
-    let variants = match args.iou {
-        IouChoice::Legacy => vec![IouVariant::Legacy],
-        IouChoice::Corrected => vec![IouVariant::Corrected],
-        IouChoice::Both => vec![IouVariant::Legacy, IouVariant::Corrected],
-    };
     let mut json = serde_json::Map::new();
     json.insert("protocol".into(), protocol.name.into());
     json.insert("images".into(), results.len().into());
-    for (i, variant) in variants.iter().enumerate() {
-        let report = evaluate(&results, &protocol, *variant);
-        if i > 0 {
-            println!();
-        }
-        print_table(&report);
-        let figures: serde_json::Map<String, serde_json::Value> = report
-            .figures()
-            .into_iter()
-            .map(|(k, v)| (k, serde_json::json!(v.is_finite().then_some(v))))
-            .collect();
-        json.insert(variant.name().into(), figures.into());
-    }
-    if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
-    Ok(())
+    report_map(&results, &protocol, args.iou, json, args.json.as_deref())
 }

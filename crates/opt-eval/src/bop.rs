@@ -421,29 +421,8 @@ mod tests {
     use super::*;
 
     fn cube_mesh(side: f64) -> (Vec<Vector3<f64>>, Vec<[u32; 3]>) {
-        let h = side / 2.0;
-        let v: Vec<Vector3<f64>> = (0..8)
-            .map(|i| {
-                Vector3::new(
-                    if i & 1 == 1 { h } else { -h },
-                    if i & 2 == 2 { h } else { -h },
-                    if i & 4 == 4 { h } else { -h },
-                )
-            })
-            .collect();
-        let quads = [
-            [0, 1, 3, 2],
-            [4, 6, 7, 5],
-            [0, 4, 5, 1],
-            [2, 3, 7, 6],
-            [0, 2, 6, 4],
-            [1, 5, 7, 3],
-        ];
-        let f = quads
-            .iter()
-            .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-            .collect();
-        (v, f)
+        let m = opt_data::synth::Mesh::cuboid(Vector3::repeat(side));
+        (m.positions, m.triangles)
     }
 
     fn info(continuous: Vec<(Vector3<f64>, Vector3<f64>)>) -> ModelInfo {

@@ -646,19 +646,11 @@ mod tests {
     }
 
     fn cube() -> ObjectModel {
-        let v: Vec<Vector3<f64>> = (0..8)
-            .map(|i| {
-                Vector3::new(
-                    if i & 1 == 1 { 50.0 } else { -50.0 },
-                    if i & 2 == 2 { 50.0 } else { -50.0 },
-                    if i & 4 == 4 { 50.0 } else { -50.0 },
-                )
-            })
-            .collect();
-        let info = opt_data::formats::ModelInfo::of_vertices(&v);
+        let mesh = opt_data::synth::Mesh::cuboid(Vector3::repeat(100.0));
+        let info = opt_data::formats::ModelInfo::of_vertices(&mesh.positions);
         ObjectModel {
-            vertices: v,
-            faces: Vec::new(),
+            vertices: mesh.positions,
+            faces: mesh.triangles,
             info,
         }
     }

@@ -230,6 +230,23 @@ pub fn symmetry_codes_of_name(name: &str) -> Option<[i64; 3]> {
     })
 }
 
+/// The numbers of a JSON list or list of lists (a matrix, row-major), `None` unless every entry
+/// is a finite number.
+fn json_numbers(v: &serde_json::Value) -> Option<Vec<f64>> {
+    let entries: Vec<&serde_json::Value> = match v {
+        serde_json::Value::Array(rows) if rows.iter().all(|r| r.is_array()) => rows
+            .iter()
+            .flat_map(|r| r.as_array().into_iter().flatten())
+            .collect(),
+        serde_json::Value::Array(xs) => xs.iter().collect(),
+        _ => return None,
+    };
+    entries
+        .into_iter()
+        .map(|x| x.as_f64().filter(|x| x.is_finite()))
+        .collect()
+}
+
 /// Matched Omni6DPose pairs and, in the detection setting, the GT objects per class.
 #[derive(Debug, Clone, PartialEq)]
 pub struct OmniResults {
@@ -304,21 +321,9 @@ pub fn read_omni6dpose_results(path: &Path) -> Result<OmniResults, ResultsError>
             };
             let numbers =
                 |v: &serde_json::Value, name: &str, n: usize| -> Result<Vec<f64>, ResultsError> {
-                    let flat: Vec<f64> = match v {
-                        serde_json::Value::Array(rows) if rows.iter().all(|r| r.is_array()) => rows
-                            .iter()
-                            .flat_map(|r| r.as_array().into_iter().flatten())
-                            .filter_map(serde_json::Value::as_f64)
-                            .collect(),
-                        serde_json::Value::Array(xs) => {
-                            xs.iter().filter_map(serde_json::Value::as_f64).collect()
-                        }
-                        _ => Vec::new(),
-                    };
-                    if flat.len() != n || flat.iter().any(|x| !x.is_finite()) {
-                        return Err(field(name, format!("expected {n} finite numbers")));
-                    }
-                    Ok(flat)
+                    json_numbers(v)
+                        .filter(|flat| flat.len() == n)
+                        .ok_or_else(|| field(name, format!("expected {n} finite numbers")))
                 };
             let pose = |key: &str| -> Result<_, ResultsError> {
                 let p = &o[key];
@@ -402,20 +407,6 @@ pub fn read_bop_pairs(
     );
     let infos = opt_data::formats::read_models_info(&models_dir.join("models_info.json"))
         .map_err(|e| read_err(&models_dir, e.to_string()))?;
-    let numbers = |v: &serde_json::Value| -> Option<Vec<f64>> {
-        let flat: Vec<f64> = match v {
-            serde_json::Value::Array(rows) if rows.iter().all(|r| r.is_array()) => rows
-                .iter()
-                .flat_map(|r| r.as_array().into_iter().flatten())
-                .filter_map(serde_json::Value::as_f64)
-                .collect(),
-            serde_json::Value::Array(xs) => {
-                xs.iter().filter_map(serde_json::Value::as_f64).collect()
-            }
-            _ => return None,
-        };
-        flat.iter().all(|x| x.is_finite()).then_some(flat)
-    };
     let mut models = std::collections::BTreeMap::new();
     let mut pairs = Vec::new();
     let list = value["pairs"]
@@ -440,10 +431,10 @@ pub fn read_bop_pairs(
             });
         }
         let pose = |key: &str| -> Result<crate::bop::Pose, ResultsError> {
-            let r = numbers(&p[key]["rotation"])
+            let r = json_numbers(&p[key]["rotation"])
                 .filter(|v| v.len() == 9)
                 .ok_or_else(|| field(at(&format!("{key}.rotation")), "expected 3×3 numbers"))?;
-            let t = numbers(&p[key]["translation"])
+            let t = json_numbers(&p[key]["translation"])
                 .filter(|v| v.len() == 3)
                 .ok_or_else(|| field(at(&format!("{key}.translation")), "expected 3 numbers"))?;
             Ok((
@@ -451,12 +442,12 @@ pub fn read_bop_pairs(
                 Vector3::new(t[0], t[1], t[2]),
             ))
         };
-        let k = numbers(&p["intrinsics"])
+        let k = json_numbers(&p["intrinsics"])
             .filter(|v| v.len() == 4)
             .ok_or_else(|| field(at("intrinsics"), "expected [fx, fy, cx, cy]"))?;
         let intrinsics = opt_geometry::Intrinsics::new(k[0], k[1], k[2], k[3])
             .map_err(|e| field(at("intrinsics"), &e.to_string()))?;
-        let size = numbers(&p["image_size"])
+        let size = json_numbers(&p["image_size"])
             .filter(|v| v.len() == 2 && v.iter().all(|x| *x >= 1.0))
             .ok_or_else(|| field(at("image_size"), "expected [width, height]"))?;
         let image_size = (size[0] as usize, size[1] as usize);

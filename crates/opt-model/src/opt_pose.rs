@@ -1183,14 +1183,66 @@ fn rel_scale_metadata(
     Tensor::cat(vec![crop, ratio, pose_enc.narrow(2, 7, 2)], 2)
 }
 
-/// Host `f64` vectors of one `[.., K, 3]` slice.
-fn host_points(t: Tensor<2>) -> Vec<Vector3<f64>> {
+/// A tensor's values on the host, as `f64`.
+fn host_f64<const D: usize>(t: Tensor<D>) -> Vec<f64> {
     t.into_data()
         .convert::<f32>()
         .try_into_vec::<f32>()
-        .expect("points")
-        .chunks(3)
-        .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .expect("f32 tensor data")
+        .into_iter()
+        .map(f64::from)
+        .collect()
+}
+
+/// The two-step relative pose frame 0 → s of every sample from the point map `pm` and the
+/// camera-frame depth points `cam` (`[B, S, N, 3]`) of the same pixels, weighted by `conf`
+/// (`[B, S, N]`), on the pixels `keep` marks (`[B·S·N]`, all when `None`); each tensor is read
+/// to the host once.
+fn two_step_per_frame(
+    pm: Tensor<4>,
+    cam: Tensor<4>,
+    conf: Tensor<3>,
+    keep: Option<&[bool]>,
+    solve: impl Fn(
+        ViewCorrespondences<'_>,
+        ViewCorrespondences<'_>,
+    ) -> Result<RelativePose, opt_geometry::GeometryError>,
+) -> Vec<Vec<Result<RelativePose, opt_geometry::GeometryError>>> {
+    let [b, s, n, _] = pm.dims();
+    let (pm, cam, conf) = (host_f64(pm), host_f64(cam), host_f64(conf));
+    let view = |i: usize, f: usize| {
+        let base = (i * s + f) * n;
+        let point = |v: &[f64], p: usize| Vector3::new(v[p * 3], v[p * 3 + 1], v[p * 3 + 2]);
+        let pixels: Vec<usize> = (base..base + n)
+            .filter(|&p| keep.is_none_or(|k| k[p]))
+            .collect();
+        (
+            pixels.iter().map(|&p| point(&pm, p)).collect::<Vec<_>>(),
+            pixels.iter().map(|&p| point(&cam, p)).collect::<Vec<_>>(),
+            pixels.iter().map(|&p| conf[p]).collect::<Vec<_>>(),
+        )
+    };
+    (0..b)
+        .map(|i| {
+            let (pm0, d0, w0) = view(i, 0);
+            (1..s)
+                .map(|f| {
+                    let (pmq, dq, wq) = view(i, f);
+                    solve(
+                        ViewCorrespondences {
+                            point_map: &pm0,
+                            depth_points: &d0,
+                            weights: Some(&w0),
+                        },
+                        ViewCorrespondences {
+                            point_map: &pmq,
+                            depth_points: &dq,
+                            weights: Some(&wq),
+                        },
+                    )
+                })
+                .collect()
+        })
         .collect()
 }
 
@@ -1213,37 +1265,10 @@ impl OptPoseOutput {
     /// normalised units.
     pub fn absolute_poses(&self, scale: Option<&[f64]>) -> Vec<Vec<Sa3>> {
         let [b, s, _, _] = self.pose.rotation.dims();
-        let rot = self
-            .pose
-            .rotation
-            .clone()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("rotation");
-        let tr = self
-            .pose
-            .translation
-            .clone()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("t");
-        let sz = self
-            .pose
-            .size
-            .clone()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("size");
-        let ext = self
-            .extrinsics
-            .clone()
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("extrinsics");
+        let rot = host_f64(self.pose.rotation.clone());
+        let tr = host_f64(self.pose.translation.clone());
+        let sz = host_f64(self.pose.size.clone());
+        let ext = host_f64(self.extrinsics.clone());
         let mv = self.pose_frame_zero();
         (0..b)
             .map(|i| {
@@ -1251,12 +1276,12 @@ impl OptPoseOutput {
                 (0..s)
                     .map(|f| {
                         let src = if mv { i * s } else { i * s + f };
-                        let r0 = Matrix3::from_fn(|r, c| rot[src * 9 + r * 3 + c] as f64);
-                        let t0 = Vector3::from_fn(|r, _| tr[src * 3 + r] as f64);
-                        let size = Vector3::from_fn(|r, _| sz[src * 3 + r] as f64 * k);
+                        let r0 = Matrix3::from_fn(|r, c| rot[src * 9 + r * 3 + c]);
+                        let t0 = Vector3::from_fn(|r, _| tr[src * 3 + r]);
+                        let size = Vector3::from_fn(|r, _| sz[src * 3 + r] * k);
                         let e = &ext[(i * s + f) * 12..(i * s + f + 1) * 12];
-                        let er = Matrix3::from_fn(|r, c| e[r * 4 + c] as f64);
-                        let et = Vector3::new(e[3] as f64, e[7] as f64, e[11] as f64);
+                        let er = Matrix3::from_fn(|r, c| e[r * 4 + c]);
+                        let et = Vector3::new(e[3], e[7], e[11]);
                         let (rotation, translation) = if mv {
                             (er * r0, (er * t0 + et) * k)
                         } else {
@@ -1307,62 +1332,24 @@ impl OptPoseOutput {
         ransac: &RelativeRansac,
     ) -> Vec<Vec<Result<RelativePose, opt_geometry::GeometryError>>> {
         let [b, s, h, w, _] = self.world_points.dims();
-        let to_vec = |d: burn::tensor::TensorData| {
-            d.convert::<f32>().try_into_vec::<f32>().expect("f32 data")
-        };
-        let pm = to_vec(self.world_points.clone().into_data());
-        let conf = to_vec(self.world_points_conf.clone().into_data());
-        let depth = to_vec(sensor_depth.into_data());
-        let mask = to_vec(masks.into_data());
-        let k = to_vec(intrinsics.into_data());
-        let hw = h * w;
-        let view = |i: usize, f: usize| {
-            let base = (i * s + f) * hw;
-            let kk = &k[(i * s + f) * 9..(i * s + f) * 9 + 9];
-            let (fx, cx, fy, cy) = (kk[0] as f64, kk[2] as f64, kk[4] as f64, kk[5] as f64);
-            let mut points = Vec::new();
-            let mut cam = Vec::new();
-            let mut weights = Vec::new();
-            for p in 0..hw {
-                let z = depth[base + p] as f64;
-                if mask[base + p] <= 0.5 || z <= 0.0 {
-                    continue;
-                }
-                let (u, v) = ((p % w) as f64, (p / w) as f64);
-                cam.push(Vector3::new((u - cx) * z / fx, (v - cy) * z / fy, z));
-                let o = (base + p) * 3;
-                points.push(Vector3::new(
-                    pm[o] as f64,
-                    pm[o + 1] as f64,
-                    pm[o + 2] as f64,
-                ));
-                weights.push(conf[base + p] as f64);
-            }
-            (points, cam, weights)
-        };
-        (0..b)
-            .map(|i| {
-                let (pm0, d0, w0) = view(i, 0);
-                (1..s)
-                    .map(|f| {
-                        let (pmq, dq, wq) = view(i, f);
-                        two_step_relative_pose_ransac(
-                            ViewCorrespondences {
-                                point_map: &pm0,
-                                depth_points: &d0,
-                                weights: Some(&w0),
-                            },
-                            ViewCorrespondences {
-                                point_map: &pmq,
-                                depth_points: &dq,
-                                weights: Some(&wq),
-                            },
-                            ransac,
-                        )
-                    })
-                    .collect()
-            })
-            .collect()
+        let n = h * w;
+        let keep: Vec<bool> = host_f64(
+            sensor_depth
+                .clone()
+                .greater_elem(0.0)
+                .bool_and(masks.greater_elem(0.5))
+                .float(),
+        )
+        .into_iter()
+        .map(|v| v > 0.5)
+        .collect();
+        two_step_per_frame(
+            self.world_points.clone().reshape([b, s, n, 3]),
+            depth_to_camera_points(sensor_depth, intrinsics).reshape([b, s, n, 3]),
+            self.world_points_conf.clone().reshape([b, s, n]),
+            Some(&keep),
+            |a, q| two_step_relative_pose_ransac(a, q, ransac),
+        )
     }
 
     /// The relative SE(3) pose of the object from frame 0 to every other frame by the paper's
@@ -1370,52 +1357,17 @@ impl OptPoseOutput {
     /// query points → the query's depth as SE(3)), weighted by the point-map confidence, on the
     /// sampled pixels. `[B][S − 1]`; an error names the degenerate frame.
     pub fn relative_poses(&self) -> Vec<Vec<Result<RelativePose, opt_geometry::GeometryError>>> {
-        let [b, s, k, _] = self.points_pm.dims();
         let conf = gather_pixels(
             self.world_points_conf.clone().unsqueeze_dim::<5>(4),
             self.choose.clone(),
         );
-        (0..b)
-            .map(|i| {
-                let frame = |t: &Tensor<4>, f: usize| {
-                    t.clone().narrow(0, i, 1).narrow(1, f, 1).reshape([k, 3])
-                };
-                let weights = |f: usize| -> Vec<f64> {
-                    conf.clone()
-                        .narrow(0, i, 1)
-                        .narrow(1, f, 1)
-                        .reshape([k])
-                        .into_data()
-                        .convert::<f32>()
-                        .try_into_vec::<f32>()
-                        .expect("conf")
-                        .into_iter()
-                        .map(|v| v as f64)
-                        .collect()
-                };
-                let pm0 = host_points(frame(&self.points_pm, 0));
-                let d0 = host_points(frame(&self.points_cam, 0));
-                let w0 = weights(0);
-                (1..s)
-                    .map(|f| {
-                        let pmq = host_points(frame(&self.points_pm, f));
-                        let dq = host_points(frame(&self.points_cam, f));
-                        let wq = weights(f);
-                        two_step_relative_pose(
-                            ViewCorrespondences {
-                                point_map: &pm0,
-                                depth_points: &d0,
-                                weights: Some(&w0),
-                            },
-                            ViewCorrespondences {
-                                point_map: &pmq,
-                                depth_points: &dq,
-                                weights: Some(&wq),
-                            },
-                        )
-                    })
-                    .collect()
-            })
-            .collect()
+        let [b, s, k, _] = conf.dims();
+        two_step_per_frame(
+            self.points_pm.clone(),
+            self.points_cam.clone(),
+            conf.reshape([b, s, k]),
+            None,
+            two_step_relative_pose,
+        )
     }
 }

@@ -12,6 +12,32 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
 
+/// Every float parameter of `model` with its dotted module path (`pose_head.rot_mlp.0.weight`'s
+/// module part), in visiting order.
+pub(crate) fn param_paths<M: Module>(model: &M) -> Vec<(ParamId, String)> {
+    struct Paths {
+        path: Vec<String>,
+        out: Vec<(ParamId, String)>,
+    }
+    impl ModuleVisitor for Paths {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.out.push((param.id, self.path.join(".")));
+        }
+    }
+    let mut v = Paths {
+        path: Vec::new(),
+        out: Vec::new(),
+    };
+    model.visit(&mut v);
+    v.out
+}
+
 /// The clipping groups of a model, in the order they are applied: the configured patterns,
 /// then one group per top-level module holding the parameters no pattern matched.
 #[derive(Debug, Clone)]
@@ -34,59 +60,35 @@ impl ClipGroups {
             .iter()
             .map(|(p, _)| regex::Regex::new(p).map_err(|e| format!("optim.clip '{p}': {e}")))
             .collect::<Result<Vec<_>, _>>()?;
-        struct Assign<'a> {
-            path: Vec<String>,
-            regexes: &'a [regex::Regex],
-            groups: &'a mut ClipGroups,
-            default_max_norm: f64,
-        }
-        impl ModuleVisitor for Assign<'_> {
-            fn enter_module(&mut self, name: &str, _container: &str) {
-                self.path.push(name.to_string());
-            }
-            fn exit_module(&mut self, _name: &str, _container: &str) {
-                self.path.pop();
-            }
-            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-                let path = self.path.join(".");
-                let mut matched = false;
-                for (i, r) in self.regexes.iter().enumerate() {
-                    if r.is_match(&path) {
-                        self.groups.members[i].insert(param.id);
-                        matched = true;
-                    }
-                }
-                if matched {
-                    return;
-                }
-                let top = self.path.first().cloned().unwrap_or_default();
-                let fallback = self.regexes.len()
-                    + match self.groups.names[self.regexes.len()..]
-                        .iter()
-                        .position(|n| *n == top)
-                    {
-                        Some(i) => i,
-                        None => {
-                            self.groups.names.push(top);
-                            self.groups.max_norms.push(self.default_max_norm);
-                            self.groups.members.push(HashSet::new());
-                            self.groups.names.len() - 1 - self.regexes.len()
-                        }
-                    };
-                self.groups.members[fallback].insert(param.id);
-            }
-        }
         let mut groups = ClipGroups {
             names: modules.iter().map(|(p, _)| p.clone()).collect(),
             max_norms: modules.iter().map(|(_, m)| *m).collect(),
             members: vec![HashSet::new(); modules.len()],
         };
-        model.visit(&mut Assign {
-            path: Vec::new(),
-            regexes: &regexes,
-            groups: &mut groups,
-            default_max_norm,
-        });
+        for (id, path) in param_paths(model) {
+            let mut matched = false;
+            for (i, r) in regexes.iter().enumerate() {
+                if r.is_match(&path) {
+                    groups.members[i].insert(id);
+                    matched = true;
+                }
+            }
+            if matched {
+                continue;
+            }
+            let top = path.split('.').next().unwrap_or_default().to_string();
+            let fallback = regexes.len()
+                + match groups.names[regexes.len()..].iter().position(|n| *n == top) {
+                    Some(i) => i,
+                    None => {
+                        groups.names.push(top);
+                        groups.max_norms.push(default_max_norm);
+                        groups.members.push(HashSet::new());
+                        groups.names.len() - 1 - regexes.len()
+                    }
+                };
+            groups.members[fallback].insert(id);
+        }
         Ok(groups)
     }
 

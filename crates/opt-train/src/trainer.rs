@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use burn::data::dataloader::batcher::Batcher;
-use burn::module::{Module, ModuleVisitor, Param, ParamId};
+use burn::module::{Module, ParamId};
 use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::store::{BurnpackStore, ModuleSnapshot};
 use burn::tensor::{Device, Tensor};
@@ -106,40 +106,15 @@ pub fn optimizer_groups(
                 .map_err(|e| TrainError::Setup(format!("optim.head_patterns: {e:?}")))
         })
         .collect::<Result<_, _>>()?;
-    struct Collect<'a> {
-        path: Vec<String>,
-        heads: Vec<ParamId>,
-        rest: Vec<ParamId>,
-        groups: &'a [burn::module::ParamGroup],
-    }
-    impl ModuleVisitor for Collect<'_> {
-        fn enter_module(&mut self, name: &str, _container: &str) {
-            self.path.push(name.to_string());
-        }
-        fn exit_module(&mut self, _name: &str, _container: &str) {
-            self.path.pop();
-        }
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let path = self.path.join(".");
-            if self
-                .groups
-                .iter()
-                .any(|g| g.matches(&param.id, Some(&path)))
-            {
-                self.heads.push(param.id);
-            } else {
-                self.rest.push(param.id);
-            }
+    let (mut heads, mut rest) = (Vec::new(), Vec::new());
+    for (id, path) in crate::clipping::param_paths(model) {
+        if regexes.iter().any(|g| g.matches(&id, Some(&path))) {
+            heads.push(id);
+        } else {
+            rest.push(id);
         }
     }
-    let mut c = Collect {
-        path: Vec::new(),
-        heads: Vec::new(),
-        rest: Vec::new(),
-        groups: &regexes,
-    };
-    model.visit(&mut c);
-    Ok((c.heads, c.rest))
+    Ok((heads, rest))
 }
 
 /// The state a checkpoint restores besides the weights and optimizers.
@@ -349,7 +324,6 @@ pub fn objective_with(
 ) -> Objective {
     let w = &config.loss;
     let [b, s, _, h, wd] = batch.images.dims();
-    let device = batch.images.device();
     let mult = ObjectiveConfig::new()
         .with_camera(w.camera)
         .with_depth(w.depth)
@@ -499,7 +473,6 @@ pub fn objective_with(
             &mult,
         );
     }
-    let _ = device;
     objective
 }
 
