@@ -6,6 +6,9 @@ mod device;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 /// OPT-Pose (Object Pose Transformer) on Burn: train, evaluate and run category-level and
 /// relative object pose estimation.
 #[derive(Parser, Debug)]

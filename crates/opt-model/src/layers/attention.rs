@@ -1,8 +1,7 @@
+use super::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
+use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
 /// Configuration of an [`Attention`].
@@ -101,7 +100,7 @@ impl Attention {
     /// `[B, heads, N, head_dim]³ → [B, N, dim]`.
     pub fn attend(&self, q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<3> {
         let [b, h, n, hd] = q.dims();
-        let out = attention(q, k, v, None, None, AttentionModuleOptions::default());
+        let out = opt_kernels::attention(q, k, v);
         self.proj
             .forward(out.swap_dims(1, 2).reshape([b, n, h * hd]))
     }

@@ -1,6 +1,6 @@
+use super::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::{LayerNorm, LayerNormConfig};
 use burn::tensor::{Device, Tensor};
 
 use super::{Attention, AttentionConfig, LayerScale, LayerScaleConfig, Mlp, MlpConfig, Rope2d};

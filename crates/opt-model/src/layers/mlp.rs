@@ -1,6 +1,6 @@
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::{Gelu, Linear, LinearConfig};
+use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
 /// Configuration of an [`Mlp`].
@@ -24,7 +24,6 @@ pub struct Mlp {
     pub fc1: Linear,
     /// `hidden → out`.
     pub fc2: Linear,
-    act: Gelu,
 }
 
 impl MlpConfig {
@@ -37,7 +36,6 @@ impl MlpConfig {
             fc2: LinearConfig::new(self.hidden, self.out.unwrap_or(self.dim))
                 .with_bias(self.bias)
                 .init(device),
-            act: Gelu::new(),
         }
     }
 }
@@ -45,6 +43,6 @@ impl MlpConfig {
 impl Mlp {
     /// `[..., dim] → [..., out]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.fc2.forward(self.act.forward(self.fc1.forward(x)))
+        self.fc2.forward(opt_kernels::gelu(self.fc1.forward(x)))
     }
 }

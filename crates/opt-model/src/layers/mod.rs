@@ -3,6 +3,7 @@
 mod attention;
 mod block;
 mod interpolate;
+mod layer_norm;
 mod layer_scale;
 mod mlp;
 mod rope;
@@ -10,6 +11,7 @@ mod rope;
 pub use attention::{Attention, AttentionConfig};
 pub use block::{Block, BlockConfig};
 pub use interpolate::resize_bicubic_aa;
+pub use layer_norm::{LayerNorm, LayerNormConfig};
 pub use layer_scale::{LayerScale, LayerScaleConfig};
 pub use mlp::{Mlp, MlpConfig};
 pub use rope::{Rope2d, grid_positions};

@@ -2,9 +2,10 @@
 //! CrossFrameAttention`): sinusoidal frame encodings times a learned scale, then PyTorch
 //! `nn.TransformerEncoderLayer`s (post-LN, ReLU FFN of width 2D).
 
+use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::{Module, Param};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Bool, Device, Tensor, TensorData};
 

@@ -3,9 +3,10 @@
 //! themselves by self-attention and an FFN (pre-LN, no final norm), and each becomes a softmax
 //! heat map over the K points from cosine similarity at temperature 0.1.
 
+use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::{Module, Param};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Device, Distribution, Tensor};
 

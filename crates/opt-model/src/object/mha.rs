@@ -82,8 +82,13 @@ impl MultiheadAttention {
         let k = self.project(key, 1);
         let v = self.project(value, 2);
         let h = self.num_heads;
-        let mask = mask.map(|m| m.reshape([1, 1, lq, lk]).expand([b, h, lq, lk]));
-        let out = attention(q, k, v, mask, None, AttentionModuleOptions::default());
+        let out = match mask {
+            Some(m) => {
+                let m = m.reshape([1, 1, lq, lk]).expand([b, h, lq, lk]);
+                attention(q, k, v, Some(m), None, AttentionModuleOptions::default())
+            }
+            None => opt_kernels::attention(q, k, v),
+        };
         self.out_proj
             .forward(out.swap_dims(1, 2).reshape([b, lq, d]))
     }

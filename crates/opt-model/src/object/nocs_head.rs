@@ -3,10 +3,11 @@
 //! FiLM on `z_obj` → 1×1 convolutions with a second FiLM → per-axis softmax over 64 bins →
 //! expected NOCS coordinate in `[-0.5, 0.5]`. No category input.
 
+use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, Conv1dConfig};
-use burn::nn::{BatchNorm, BatchNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 

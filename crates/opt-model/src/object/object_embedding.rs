@@ -2,9 +2,10 @@
 //! learned token attends to the keypoint features; its projection is mixed with the plain mean
 //! by a learned gate and mapped to a unit-norm embedding `z_obj`.
 
+use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::{Module, Param};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Device, Distribution, Tensor};
 

@@ -2,11 +2,13 @@
 //! RelScaleHead`): from `z_obj`, global and mask-pooled visual descriptors and crop metadata, a
 //! per-frame `log ŝ` (anchor + delta) and a confidence.
 
+use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::Module;
-use burn::nn::{Dropout, DropoutConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{gelu, sigmoid};
+use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
+use burn::tensor::activation::sigmoid;
 use burn::tensor::{Device, Tensor};
+use opt_kernels::gelu;
 
 /// Configuration of a [`RelScaleHead`] (OPT: z 256, visual 256, metadata 7, hidden 256,
 /// dropout 0.1).

@@ -1,0 +1,463 @@
+//! Scaled dot-product attention with a memory-efficient backward (FlashAttention-2's
+//! recomputation) for the flex backend.
+//!
+//! Under autodiff Burn falls back to the composed attention: the whole `[B, H, N, N]` score
+//! tensor and its softmax are materialised, saved and differentiated op by op. Here the forward
+//! keeps, per head, only the output and the row log-sum-exps; the backward recomputes each block
+//! of scores from q and k. Heads run in parallel; inside a head, blocks of query rows bound the
+//! scratch memory to a few MiB whatever the sequence length.
+
+use burn::tensor::Tensor;
+use burn::tensor::module::attention as burn_attention;
+use burn::tensor::ops::AttentionModuleOptions;
+use burn_autodiff::Autodiff;
+use burn_autodiff::checkpoint::base::Checkpointer;
+use burn_autodiff::checkpoint::strategy::{
+    BalancedCheckpointing, CheckpointStrategy, NoCheckpointing,
+};
+use burn_autodiff::grads::Gradients;
+use burn_autodiff::ops::{Backward, Ops, OpsKind};
+use burn_backend::TensorMetadata;
+use burn_dispatch::{DispatchKindConversion, DispatchTensor};
+use burn_flex::{Flex, FlexTensor};
+use rayon::prelude::*;
+
+use crate::bridge::{self, Route};
+use crate::math;
+
+/// Scaled dot-product attention `softmax(q·kᵀ/√d)·v` per batch element and head.
+///
+/// Shapes: `q` `[B, H, Nq, d]`, `k` `[B, H, Nk, d]`, `v` `[B, H, Nk, dv]` → `[B, H, Nq, dv]`.
+/// No mask, no bias. On flex (float32) it runs this module's kernels, with their own backward
+/// under autodiff; elsewhere Burn's `attention`.
+pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    let route = bridge::common_route(&[bridge::route(&q), bridge::route(&k), bridge::route(&v)]);
+    match route {
+        Route::Flex => {
+            let (q, k, v) = (bridge::flex(q), bridge::flex(k), bridge::flex(v));
+            let (q, k, v) = (
+                bridge::contiguous(&q),
+                bridge::contiguous(&k),
+                bridge::contiguous(&v),
+            );
+            bridge::from_flex(forward(&q, &k, &v, false).0)
+        }
+        Route::FlexAutodiff => autodiff::<NoCheckpointing>(q, k, v),
+        Route::FlexAutodiffBalanced => autodiff::<BalancedCheckpointing>(q, k, v),
+        Route::Other => burn_attention(q, k, v, None, None, AttentionModuleOptions::default()),
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Dims {
+    heads: usize,
+    nq: usize,
+    nk: usize,
+    d: usize,
+    dv: usize,
+    scale: f32,
+}
+
+impl Dims {
+    fn of(q: &FlexTensor, k: &FlexTensor, v: &FlexTensor) -> Self {
+        let (qs, ks, vs) = (q.shape(), k.shape(), v.shape());
+        assert!(
+            qs.num_dims() == 4 && ks.num_dims() == 4 && vs.num_dims() == 4,
+            "attention takes [B, H, N, d] tensors"
+        );
+        assert!(
+            qs[0] == ks[0] && qs[1] == ks[1] && ks[0] == vs[0] && ks[1] == vs[1],
+            "attention: q {qs:?}, k {ks:?} and v {vs:?} disagree on batch or heads"
+        );
+        assert!(
+            qs[3] == ks[3] && ks[2] == vs[2],
+            "attention: q {qs:?}, k {ks:?}, v {vs:?} have mismatched sizes"
+        );
+        Dims {
+            heads: qs[0] * qs[1],
+            nq: qs[2],
+            nk: ks[2],
+            d: qs[3],
+            dv: vs[3],
+            scale: 1.0 / (qs[3] as f32).sqrt(),
+        }
+    }
+
+    /// Query rows per block: the scores of a block stay within ~1 MiB.
+    fn block(&self) -> usize {
+        (262_144 / self.nk.max(1)).clamp(16, self.nq.max(16))
+    }
+}
+
+/// `dst[m×n] (+)= alpha · lhs[m×k] · rhs[k×n]`, row/column strides in elements.
+#[allow(clippy::too_many_arguments)]
+fn gemm(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: &[f32],
+    (lhs_rs, lhs_cs): (usize, usize),
+    rhs: &[f32],
+    (rhs_rs, rhs_cs): (usize, usize),
+    alpha: f32,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    // Bounds that the raw-pointer call relies on.
+    assert!(dst.len() >= (m - 1) * dst_rs + n);
+    if k > 0 {
+        assert!(lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
+        assert!(rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs);
+    }
+    // SAFETY: the slices cover every element the strides address (checked above), `dst` is
+    // exclusively borrowed, and gemm reads `dst` only when `accumulate`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.as_ptr(),
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs.as_ptr(),
+            rhs_cs as isize,
+            rhs_rs as isize,
+            1.0,
+            alpha,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Output `[B, H, Nq, dv]` and, when asked, the row log-sum-exps `[B·H·Nq]` of the scaled scores.
+fn forward(
+    q: &FlexTensor,
+    k: &FlexTensor,
+    v: &FlexTensor,
+    keep_lse: bool,
+) -> (FlexTensor, Vec<f32>) {
+    let dims = Dims::of(q, k, v);
+    let (qs, ks, vs) = (bridge::values(q), bridge::values(k), bridge::values(v));
+    let Dims {
+        heads,
+        nq,
+        nk,
+        d,
+        dv,
+        scale,
+    } = dims;
+    let mut out = vec![0.0f32; heads * nq * dv];
+    let mut lse = vec![0.0f32; if keep_lse { heads * nq } else { 0 }];
+    let block = dims.block();
+    if heads * nq * dv > 0 {
+        let head_forward = |h: usize, o: &mut [f32], lse: Option<&mut [f32]>| {
+            let q = &qs[h * nq * d..][..nq * d];
+            let k = &ks[h * nk * d..][..nk * d];
+            let v = &vs[h * nk * dv..][..nk * dv];
+            let mut scores = vec![0.0f32; block.min(nq) * nk];
+            let mut lse = lse;
+            for r0 in (0..nq).step_by(block) {
+                let rows = block.min(nq - r0);
+                let s = &mut scores[..rows * nk];
+                gemm(
+                    rows,
+                    nk,
+                    d,
+                    s,
+                    nk,
+                    false,
+                    &q[r0 * d..],
+                    (d, 1),
+                    k,
+                    (1, d),
+                    scale,
+                );
+                for (i, row) in s.chunks_exact_mut(nk.max(1)).enumerate() {
+                    let max = math::row_max(row);
+                    let sum = math::softmax_row(row, max);
+                    if let Some(lse) = lse.as_deref_mut() {
+                        lse[r0 + i] = max + sum.ln();
+                    }
+                }
+                gemm(
+                    rows,
+                    dv,
+                    nk,
+                    &mut o[r0 * dv..],
+                    dv,
+                    false,
+                    s,
+                    (nk, 1),
+                    v,
+                    (dv, 1),
+                    1.0,
+                );
+            }
+        };
+        if keep_lse {
+            out.par_chunks_mut(nq * dv)
+                .zip(lse.par_chunks_mut(nq))
+                .enumerate()
+                .for_each(|(h, (o, l))| head_forward(h, o, Some(l)));
+        } else {
+            out.par_chunks_mut(nq * dv)
+                .enumerate()
+                .for_each(|(h, o)| head_forward(h, o, None));
+        }
+    }
+    let shape = [q.shape()[0], q.shape()[1], nq, dv];
+    (bridge::new_tensor(out, shape.into()), lse)
+}
+
+/// `(dq, dk, dv)` of the attention from the saved inputs, output and log-sum-exps.
+fn backward(state: &AttentionState, dout: &FlexTensor) -> (FlexTensor, FlexTensor, FlexTensor) {
+    let (q, k, v, o) = (&state.q, &state.k, &state.v, &state.out);
+    let dims = Dims::of(q, k, v);
+    let Dims {
+        heads,
+        nq,
+        nk,
+        d,
+        dv,
+        scale,
+    } = dims;
+    let dout = bridge::contiguous(dout);
+    let (qs, ks, vs, os, dos) = (
+        bridge::values(q),
+        bridge::values(k),
+        bridge::values(v),
+        bridge::values(o),
+        bridge::values(&dout),
+    );
+    let lse = &state.lse[..];
+    let mut dq = vec![0.0f32; heads * nq * d];
+    let mut dk = vec![0.0f32; heads * nk * d];
+    let mut dvv = vec![0.0f32; heads * nk * dv];
+    let block = dims.block();
+    if heads > 0 && nq > 0 && nk > 0 {
+        dq.par_chunks_mut(nq * d.max(1))
+            .zip(dk.par_chunks_mut(nk * d.max(1)))
+            .zip(dvv.par_chunks_mut(nk * dv.max(1)))
+            .enumerate()
+            .for_each(|(h, ((dq, dk), dvh))| {
+                let q = &qs[h * nq * d..][..nq * d];
+                let k = &ks[h * nk * d..][..nk * d];
+                let v = &vs[h * nk * dv..][..nk * dv];
+                let o = &os[h * nq * dv..][..nq * dv];
+                let dout = &dos[h * nq * dv..][..nq * dv];
+                let lse = &lse[h * nq..][..nq];
+                // D_i = Σ_j dO_ij·O_ij: the softmax backward's row term.
+                let delta: Vec<f32> = o
+                    .chunks_exact(dv.max(1))
+                    .zip(dout.chunks_exact(dv.max(1)))
+                    .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x * y).sum())
+                    .collect();
+                let rows_max = block.min(nq);
+                let mut p = vec![0.0f32; rows_max * nk];
+                let mut dp = vec![0.0f32; rows_max * nk];
+                for r0 in (0..nq).step_by(block) {
+                    let rows = block.min(nq - r0);
+                    let p = &mut p[..rows * nk];
+                    let dp = &mut dp[..rows * nk];
+                    let q_b = &q[r0 * d..];
+                    let do_b = &dout[r0 * dv..];
+                    // P = exp(scale·q·kᵀ − lse)
+                    gemm(rows, nk, d, p, nk, false, q_b, (d, 1), k, (1, d), scale);
+                    for (i, row) in p.chunks_exact_mut(nk).enumerate() {
+                        math::exp_minus(row, lse[r0 + i]);
+                    }
+                    // dV += Pᵀ·dO
+                    gemm(nk, dv, rows, dvh, dv, true, p, (1, nk), do_b, (dv, 1), 1.0);
+                    // dP = dO·Vᵀ
+                    if dv > 0 {
+                        gemm(rows, nk, dv, dp, nk, false, do_b, (dv, 1), v, (1, dv), 1.0);
+                    } else {
+                        dp.fill(0.0);
+                    }
+                    // dS = P ∘ (dP − D)
+                    for (i, (dpr, pr)) in
+                        dp.chunks_exact_mut(nk).zip(p.chunks_exact(nk)).enumerate()
+                    {
+                        let di = delta[r0 + i];
+                        for (x, &pv) in dpr.iter_mut().zip(pr) {
+                            *x = pv * (*x - di);
+                        }
+                    }
+                    if d > 0 {
+                        // dQ = scale·dS·K
+                        gemm(
+                            rows,
+                            d,
+                            nk,
+                            &mut dq[r0 * d..],
+                            d,
+                            false,
+                            dp,
+                            (nk, 1),
+                            k,
+                            (d, 1),
+                            scale,
+                        );
+                        // dK += scale·dSᵀ·Q
+                        gemm(nk, d, rows, dk, d, true, dp, (1, nk), q_b, (d, 1), scale);
+                    }
+                }
+            });
+    }
+    let [b, h] = [q.shape()[0], q.shape()[1]];
+    (
+        bridge::new_tensor(dq, [b, h, nq, d].into()),
+        bridge::new_tensor(dk, [b, h, nk, d].into()),
+        bridge::new_tensor(dvv, [b, h, nk, dv].into()),
+    )
+}
+
+#[derive(Debug)]
+struct AttentionBackward;
+
+#[derive(Clone, Debug)]
+struct AttentionState {
+    q: FlexTensor,
+    k: FlexTensor,
+    v: FlexTensor,
+    out: FlexTensor,
+    lse: std::sync::Arc<Vec<f32>>,
+}
+
+impl Backward<Flex, 3> for AttentionBackward {
+    type State = AttentionState;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let dout = grads.consume::<Flex>(&ops.node);
+        let (dq, dk, dv) = backward(&ops.state, &dout);
+        let [pq, pk, pv] = ops.parents;
+        for (parent, grad) in [(pq, dq), (pk, dk), (pv, dv)] {
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, grad);
+            }
+        }
+    }
+}
+
+fn autodiff<C>(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4>
+where
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    let prim = |t: Tensor<4>| {
+        t.try_into_primitive::<Autodiff<Flex, C>>()
+            .expect("the route was checked to be flex autodiff")
+            .into_parts()
+    };
+    let ((qp, qg), (kp, kg), (vp, vg)) = (prim(q), prim(k), prim(v));
+    let (q, k, v) = (
+        bridge::contiguous(&qp),
+        bridge::contiguous(&kp),
+        bridge::contiguous(&vp),
+    );
+    let out = match AttentionBackward
+        .prepare::<C>([qg, kg, vg])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => {
+            let (out, lse) = forward(&q, &k, &v, true);
+            prep.finish(
+                AttentionState {
+                    q,
+                    k,
+                    v,
+                    out: out.clone(),
+                    lse: std::sync::Arc::new(lse),
+                },
+                out,
+            )
+        }
+        OpsKind::UnTracked(prep) => prep.finish(forward(&q, &k, &v, false).0),
+    };
+    Tensor::from_primitive::<Autodiff<Flex, C>>(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::activation::softmax;
+    use burn::tensor::{Device, Distribution};
+
+    fn explicit(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+        let d = q.dims()[3] as f64;
+        softmax(q.matmul(k.swap_dims(2, 3)) / d.sqrt(), 3).matmul(v)
+    }
+
+    fn max_diff(a: Tensor<4>, b: Tensor<4>) -> f32 {
+        (a - b).abs().max().into_scalar::<f32>()
+    }
+
+    #[test]
+    fn forward_matches_the_explicit_softmax() {
+        let device = Device::flex();
+        // Nk large enough for several query blocks.
+        for (nq, nk) in [(5, 7), (300, 1100), (1, 1)] {
+            let q = Tensor::<4>::random([2, 3, nq, 8], Distribution::Normal(0.0, 1.0), &device);
+            let k = Tensor::<4>::random([2, 3, nk, 8], Distribution::Normal(0.0, 1.0), &device);
+            let v = Tensor::<4>::random([2, 3, nk, 5], Distribution::Normal(0.0, 1.0), &device);
+            let d = max_diff(
+                attention(q.clone(), k.clone(), v.clone()),
+                explicit(q, k, v),
+            );
+            assert!(d < 1e-5, "{nq}x{nk}: {d}");
+        }
+    }
+
+    #[test]
+    fn gradients_match_the_composed_attention() {
+        for (balanced, nq, nk) in [(false, 6, 9), (true, 4, 4), (false, 40, 1500)] {
+            let device = if balanced {
+                Device::flex().autodiff().gradient_checkpointing()
+            } else {
+                Device::flex().autodiff()
+            };
+            let host = Device::flex();
+            let q0 = Tensor::<4>::random([1, 2, nq, 16], Distribution::Normal(0.0, 1.0), &host);
+            let k0 = Tensor::<4>::random([1, 2, nk, 16], Distribution::Normal(0.0, 1.0), &host);
+            let v0 = Tensor::<4>::random([1, 2, nk, 16], Distribution::Normal(0.0, 1.0), &host);
+            let w0 = Tensor::<4>::random([1, 2, nq, 16], Distribution::Normal(0.0, 1.0), &host);
+            let run = |fused: bool| {
+                let lift =
+                    |t: &Tensor<4>| Tensor::<4>::from_data(t.to_data(), &device).require_grad();
+                let (q, k, v) = (lift(&q0), lift(&k0), lift(&v0));
+                let w = Tensor::<4>::from_data(w0.to_data(), &device);
+                // A strided v, as the model's q/k/v split gives.
+                let vt = v.clone().swap_dims(2, 3).swap_dims(2, 3);
+                let y = if fused {
+                    attention(q.clone(), k.clone(), vt)
+                } else {
+                    explicit(q.clone(), k.clone(), vt)
+                };
+                let grads = (y.clone() * w).sum().backward();
+                [
+                    y.inner(),
+                    q.grad(&grads).unwrap(),
+                    k.grad(&grads).unwrap(),
+                    v.grad(&grads).unwrap(),
+                ]
+            };
+            let (a, b) = (run(true), run(false));
+            for (i, (x, y)) in a.into_iter().zip(b).enumerate() {
+                let d = max_diff(x, y);
+                assert!(d < 2e-4, "{nq}x{nk} output/grad {i}: {d}");
+            }
+        }
+    }
+}

@@ -1,0 +1,93 @@
+//! Where a tensor lives, and the conversions between Burn's dispatch tensors and the flex
+//! primitives the kernels work on.
+
+use burn::tensor::Tensor;
+use burn_backend::{Bytes, DType, Shape};
+use burn_dispatch::{
+    BackendTensor, DispatchAutodiffContext, DispatchTensorKind, GradientCheckpointingStrategy,
+};
+use burn_flex::{Flex, FlexTensor, Layout};
+
+/// The execution path of a set of float tensors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Route {
+    /// All on flex without autodiff, float32.
+    Flex,
+    /// All on flex under autodiff with no gradient checkpointing, float32.
+    FlexAutodiff,
+    /// All on flex under autodiff with balanced checkpointing, float32.
+    FlexAutodiffBalanced,
+    /// Anything else (another backend, another dtype, a mix): use Burn's own ops.
+    Other,
+}
+
+fn route_of<const D: usize>(t: &Tensor<D>) -> Route {
+    if t.dtype() != burn::tensor::DType::F32 {
+        return Route::Other;
+    }
+    let dispatch = t.clone().into_dispatch();
+    match (dispatch.kind, dispatch.autodiff) {
+        (DispatchTensorKind::Flex(BackendTensor::Float(_)), DispatchAutodiffContext::Disabled) => {
+            Route::Flex
+        }
+        (DispatchTensorKind::Autodiff(inner), DispatchAutodiffContext::Enabled(strategy)) => {
+            match (*inner, strategy) {
+                (
+                    DispatchTensorKind::Flex(BackendTensor::Autodiff(_)),
+                    GradientCheckpointingStrategy::Disabled,
+                ) => Route::FlexAutodiff,
+                (
+                    DispatchTensorKind::Flex(BackendTensor::Autodiff(_)),
+                    GradientCheckpointingStrategy::Balanced,
+                ) => Route::FlexAutodiffBalanced,
+                _ => Route::Other,
+            }
+        }
+        _ => Route::Other,
+    }
+}
+
+/// The common route of tensors of any rank (given by their routes), or [`Route::Other`].
+pub(crate) fn common_route(routes: &[Route]) -> Route {
+    match routes.split_first() {
+        Some((&first, rest)) if rest.iter().all(|&r| r == first) => first,
+        _ => Route::Other,
+    }
+}
+
+/// Route of one tensor.
+pub(crate) fn route<const D: usize>(t: &Tensor<D>) -> Route {
+    route_of(t)
+}
+
+/// The flex primitive of a tensor already routed [`Route::Flex`].
+pub(crate) fn flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    t.try_into_primitive::<Flex>()
+        .expect("the route was checked to be flex")
+}
+
+/// A flex tensor back into a Burn tensor.
+pub(crate) fn from_flex<const D: usize>(t: FlexTensor) -> Tensor<D> {
+    Tensor::from_primitive::<Flex>(t)
+}
+
+/// The f32 elements of a flex tensor in row-major order, copied only when it is not contiguous.
+pub(crate) fn contiguous(t: &FlexTensor) -> FlexTensor {
+    t.to_contiguous()
+}
+
+/// Row-major f32 view of a contiguous tensor.
+pub(crate) fn values(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>()
+        .expect("a contiguous float32 flex tensor")
+}
+
+/// A new contiguous f32 flex tensor.
+pub(crate) fn new_tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
+    debug_assert_eq!(values.len(), shape.num_elements());
+    FlexTensor::new(
+        Bytes::from_elems(values),
+        Layout::contiguous(shape),
+        DType::F32,
+    )
+}
