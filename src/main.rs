@@ -9,6 +9,17 @@ use clap::{Parser, Subcommand};
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
+/// Keeps freed memory in the process instead of returning it to the OS after mimalloc's default
+/// 10 ms: a training step frees and reallocates the same large buffers, and returned pages come
+/// back zero-filled by the kernel on first touch (docs/benchmarks.md). The resident size stays at
+/// the high-water mark, as PyTorch's caching allocator does.
+fn keep_freed_memory() {
+    // mimalloc v2's `mi_option_purge_delay`; -1 = never purge.
+    const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+    // SAFETY: setting an option is thread-safe and takes effect at the next purge decision.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
+
 /// OPT-Pose (Object Pose Transformer) on Burn: train, evaluate and run category-level and
 /// relative object pose estimation.
 #[derive(Parser, Debug)]
@@ -54,6 +65,7 @@ enum Command {
 }
 
 fn main() -> Result<()> {
+    keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Devices => {

@@ -31,6 +31,25 @@ pub enum BenchCommand {
     /// The evaluation protocols on random inputs: NOCS mAP, Omni6DPose, BOP VSD/MSSD/MSPD and
     /// the reference-RANSAC relative pose.
     Metrics(MetricsBenchArgs),
+    /// Float32 matrix product `[m, k] · [k, n]` on the device (GFLOP/s; the context for every
+    /// other figure: the linears and attention are matrix products).
+    Matmul(MatmulArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct MatmulArgs {
+    /// Rows of the left operand.
+    #[arg(long, default_value_t = 2048)]
+    m: usize,
+    /// Inner dimension.
+    #[arg(long, default_value_t = 2048)]
+    k: usize,
+    /// Columns of the right operand.
+    #[arg(long, default_value_t = 2048)]
+    n: usize,
+    /// Timed products (after two warm-up products).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
 }
 
 #[derive(Args, Debug)]
@@ -163,6 +182,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
         BenchCommand::Model(args) => model(args, device),
         BenchCommand::Data(args) => data(args, device),
         BenchCommand::Metrics(args) => metrics(args),
+        BenchCommand::Matmul(args) => matmul(args, device),
     }
 }
 
@@ -220,6 +240,33 @@ fn block(args: BlockArgs, device: &Device) -> Result<()> {
         args.heads,
         args.batch,
         args.tokens,
+        t * 1e3,
+        flops / t / 1e9
+    );
+    Ok(())
+}
+
+fn matmul(args: MatmulArgs, device: &Device) -> Result<()> {
+    ensure!(args.reps > 0, "--reps must be at least 1");
+    let a = Tensor::<2>::random([args.m, args.k], Distribution::Normal(0.0, 1.0), device);
+    let b = Tensor::<2>::random([args.k, args.n], Distribution::Normal(0.0, 1.0), device);
+    let mut times = Vec::with_capacity(args.reps);
+    for rep in 0..args.reps + 2 {
+        let start = Instant::now();
+        let c = a.clone().matmul(b.clone());
+        // Reading one element waits for the product on asynchronous devices.
+        let _ = c.slice([0..1, 0..1]).into_scalar::<f32>();
+        if rep >= 2 {
+            times.push(start.elapsed().as_secs_f64());
+        }
+    }
+    let t = median(times);
+    let flops = 2.0 * (args.m * args.k * args.n) as f64;
+    println!(
+        "matmul {}x{}x{} fp32: device {device:?}: median {:.1} ms, {:.1} GFLOP/s",
+        args.m,
+        args.k,
+        args.n,
         t * 1e3,
         flops / t / 1e9
     );

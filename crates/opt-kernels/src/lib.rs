@@ -8,15 +8,22 @@
 //! - [`attention`]: scaled dot-product attention whose backward recomputes scores per block
 //!   (no `[B, H, N, N]` tensor is saved);
 //! - [`layer_norm`]: LayerNorm in one pass, saving only per-row statistics;
-//! - [`gelu`]: exact GELU with a vectorised erf.
+//! - [`gelu`]: exact GELU with a vectorised erf;
+//! - [`interpolate::bilinear`]: separable bilinear resizing, with its backward;
+//! - [`conv2d`]: NCHW im2col convolution for inference (Burn's under autodiff);
+//! - [`rope::rope_2d`]: VGGT's 2-D rotary embedding as one op.
 
 mod bridge;
 mod math;
 
 pub mod attention;
+pub mod conv;
 pub mod gelu;
+pub mod interpolate;
 pub mod layer_norm;
+pub mod rope;
 
 pub use attention::attention;
+pub use conv::conv2d;
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;

@@ -2,6 +2,7 @@
 
 mod attention;
 mod block;
+mod conv;
 mod interpolate;
 mod layer_norm;
 mod layer_scale;
@@ -10,6 +11,7 @@ mod rope;
 
 pub use attention::{Attention, AttentionConfig};
 pub use block::{Block, BlockConfig};
+pub use conv::conv2d;
 pub use interpolate::resize_bicubic_aa;
 pub use layer_norm::{LayerNorm, LayerNormConfig};
 pub use layer_scale::{LayerScale, LayerScaleConfig};

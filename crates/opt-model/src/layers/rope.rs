@@ -1,4 +1,7 @@
+use std::sync::Arc;
+
 use burn::tensor::{Device, Tensor, TensorData};
+use opt_kernels::rope::RopeTables;
 
 /// Patch positions of VGGT's aggregator: `(y, x)` of every patch of an `h × w` grid in
 /// row-major order, shifted by one, after `special` tokens at position `(0, 0)` (camera and
@@ -22,6 +25,8 @@ pub struct Rope2d {
     sin_y: Tensor<4>,
     cos_x: Tensor<4>,
     sin_x: Tensor<4>,
+    /// The same tables on the host, for the fused kernel (`opt_kernels::rope`).
+    host: RopeTables,
 }
 
 impl Rope2d {
@@ -54,13 +59,34 @@ impl Rope2d {
                     data.extend(inv_freq.iter().map(|w| f(p * w)));
                 }
             }
-            Tensor::<4>::from_data(TensorData::new(data, [1, 1, n, half]), device)
+            Arc::new(data)
+        };
+        Self::from_host(
+            RopeTables {
+                n,
+                half,
+                cos_y: table(0, f32::cos),
+                sin_y: table(0, f32::sin),
+                cos_x: table(1, f32::cos),
+                sin_x: table(1, f32::sin),
+            },
+            device,
+        )
+    }
+
+    fn from_host(host: RopeTables, device: &Device) -> Self {
+        let t = |v: &Arc<Vec<f32>>| {
+            Tensor::<4>::from_data(
+                TensorData::new(v.to_vec(), [1, 1, host.n, host.half]),
+                device,
+            )
         };
         Self {
-            cos_y: table(0, f32::cos),
-            sin_y: table(0, f32::sin),
-            cos_x: table(1, f32::cos),
-            sin_x: table(1, f32::sin),
+            cos_y: t(&host.cos_y),
+            sin_y: t(&host.sin_y),
+            cos_x: t(&host.cos_x),
+            sin_x: t(&host.sin_x),
+            host,
         }
     }
 
@@ -78,6 +104,11 @@ impl Rope2d {
 
     /// Rotates queries or keys `[B, heads, N, head_dim]` (N = the table's sequence length).
     pub fn apply(&self, x: Tensor<4>) -> Tensor<4> {
+        // One fused op on flex; the same arithmetic from Burn ops elsewhere.
+        let x = match opt_kernels::rope::rope_2d(x, &self.host) {
+            Ok(y) => return y,
+            Err(x) => x,
+        };
         let d = x.dims()[3];
         let vertical = Self::rotate_1d(x.clone().narrow(3, 0, d / 2), &self.cos_y, &self.sin_y);
         let horizontal = Self::rotate_1d(x.narrow(3, d / 2, d / 2), &self.cos_x, &self.sin_x);
@@ -88,11 +119,20 @@ impl Rope2d {
     /// whose tokens are concatenated frame after frame).
     pub fn repeat(&self, times: usize) -> Self {
         let r = |t: &Tensor<4>| t.clone().repeat_dim(2, times);
+        let h = |v: &Arc<Vec<f32>>| Arc::new(v.repeat(times));
         Self {
             cos_y: r(&self.cos_y),
             sin_y: r(&self.sin_y),
             cos_x: r(&self.cos_x),
             sin_x: r(&self.sin_x),
+            host: RopeTables {
+                n: self.host.n * times,
+                half: self.host.half,
+                cos_y: h(&self.host.cos_y),
+                sin_y: h(&self.host.sin_y),
+                cos_x: h(&self.host.cos_x),
+                sin_x: h(&self.host.sin_x),
+            },
         }
     }
 }

@@ -1,12 +1,12 @@
-use crate::layers::{LayerNorm, LayerNormConfig};
+use crate::layers::{LayerNorm, LayerNormConfig, conv2d};
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
 use burn::tensor::activation::relu;
-use burn::tensor::module::interpolate;
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
 
 /// What the DPT head's output channels mean (VGGT `activate_head`).
 #[derive(Config, Debug, Copy, PartialEq, Eq)]
@@ -69,7 +69,7 @@ impl ResidualConvUnit {
         // The reference's `nn.ReLU(inplace=True)` rectifies `x` itself before the skip
         // connection reads it, so the residual adds relu(x), not x.
         let x = relu(x);
-        self.conv2.forward(relu(self.conv1.forward(x.clone()))) + x
+        conv2d(&self.conv2, relu(conv2d(&self.conv1, x.clone()))) + x
     }
 }
 
@@ -107,17 +107,12 @@ impl FusionBlock {
         out = self.res_conf_unit2.forward(out);
         let [_, _, h, w] = out.dims();
         let size = size.unwrap_or([2 * h, 2 * w]);
-        self.out_conv.forward(bilinear_aligned(out, size))
+        conv2d(&self.out_conv, bilinear_aligned(out, size))
     }
 }
 
 fn bilinear_aligned(x: Tensor<4>, size: [usize; 2]) -> Tensor<4> {
-    interpolate(
-        x,
-        InterpolateOptions::new(InterpolateMode::Bilinear)
-            .with_align_corners(true)
-            .with_output_size(size),
-    )
+    opt_kernels::interpolate::bilinear(x, size, true)
 }
 
 /// The reference's `scratch` module.
@@ -281,10 +276,33 @@ fn uv_embedding(h: usize, w: usize, channels: usize, aspect: f64) -> Vec<f32> {
     out
 }
 
+/// [`uv_embedding`], computed once per grid size, channel count and aspect ratio: it is the
+/// same for every forward at a given image size, and its sines and cosines are not free.
+fn uv_embedding_cached(h: usize, w: usize, channels: usize, aspect: f64) -> Arc<Vec<f32>> {
+    type Key = (usize, usize, usize, u64);
+    static CACHE: OnceLock<Mutex<HashMap<Key, Arc<Vec<f32>>>>> = OnceLock::new();
+    let key = (h, w, channels, aspect.to_bits());
+    let cache = CACHE.get_or_init(Default::default);
+    if let Some(hit) = cache.lock().unwrap_or_else(|e| e.into_inner()).get(&key) {
+        return hit.clone();
+    }
+    let value = Arc::new(uv_embedding(h, w, channels, aspect));
+    let mut map = cache.lock().unwrap_or_else(|e| e.into_inner());
+    // A handful of image sizes per run; bound the map anyway.
+    if map.len() >= 64 {
+        map.clear();
+    }
+    map.insert(key, value.clone());
+    value
+}
+
 fn add_pos_embed(x: Tensor<4>, aspect: f64) -> Tensor<4> {
     let [_, c, h, w] = x.dims();
     let pe = Tensor::<4>::from_data(
-        TensorData::new(uv_embedding(h, w, c, aspect), [1, c, h, w]),
+        TensorData::new(
+            uv_embedding_cached(h, w, c, aspect).as_ref().clone(),
+            [1, c, h, w],
+        ),
         &x.device(),
     );
     x + pe
@@ -314,19 +332,19 @@ impl DptHead {
                     .reshape([b * s, ph * pw, c]),
             );
             let x = x.swap_dims(1, 2).reshape([b * s, c, ph, pw]);
-            let x = add_pos_embed(self.projects[i].forward(x), aspect);
+            let x = add_pos_embed(conv2d(&self.projects[i], x), aspect);
             features.push(match i {
                 0 => self.resize0.forward(x),
                 1 => self.resize1.forward(x),
                 2 => x,
-                _ => self.resize3.forward(x),
+                _ => conv2d(&self.resize3, x),
             });
         }
         let sc = &self.scratch;
-        let l1 = sc.layer1_rn.forward(features[0].clone());
-        let l2 = sc.layer2_rn.forward(features[1].clone());
-        let l3 = sc.layer3_rn.forward(features[2].clone());
-        let l4 = sc.layer4_rn.forward(features[3].clone());
+        let l1 = conv2d(&sc.layer1_rn, features[0].clone());
+        let l2 = conv2d(&sc.layer2_rn, features[1].clone());
+        let l3 = conv2d(&sc.layer3_rn, features[2].clone());
+        let l4 = conv2d(&sc.layer4_rn, features[3].clone());
         let size = |t: &Tensor<4>| {
             let d = t.dims();
             [d[2], d[3]]
@@ -339,7 +357,7 @@ impl DptHead {
             .refinenet2
             .forward(out, Some(l2.clone()), Some(size(&l1)));
         let out = sc.refinenet1.forward(out, Some(l1), None);
-        let out = sc.output_conv1.forward(out);
+        let out = conv2d(&sc.output_conv1, out);
         add_pos_embed(
             bilinear_aligned(out, [ph * self.patch_size, pw * self.patch_size]),
             aspect,
@@ -383,11 +401,8 @@ impl DptHead {
             panic!("forward() needs a prediction head; use features() for feature_only heads");
         };
         let [b, s, _, _] = layers[self.layer_idx[0]].dims();
-        let out = conv_b.forward(relu(conv_a.forward(self.fused(
-            layers,
-            image_hw,
-            patch_start_idx,
-        ))));
+        let fused = self.fused(layers, image_hw, patch_start_idx);
+        let out = conv2d(conv_b, relu(conv2d(conv_a, fused)));
         let [_, k, oh, ow] = out.dims();
         let fmap = out.permute([0, 2, 3, 1]); // [BS, H, W, k]
         let raw = fmap.clone().narrow(3, 0, k - 1);

@@ -1,0 +1,51 @@
+use burn::nn::conv::Conv2d;
+use burn::tensor::Tensor;
+
+/// A [`Conv2d`] applied through `opt_kernels::conv2d` (NCHW im2col kernel on flex at inference)
+/// when it has one group, unit dilation and symmetric padding; through Burn's `Conv2d::forward`
+/// otherwise. `[B, C_in, H, W] → [B, C_out, H_out, W_out]`, the same numbers either way.
+pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [_, _, h, w] = x.dims();
+    let ((top, bottom), (left, right)) =
+        conv.padding
+            .calculate_padding_2d_pairs(h, w, &conv.kernel_size, &conv.stride);
+    if conv.groups != 1 || conv.dilation != [1, 1] || top != bottom || left != right {
+        return conv.forward(x);
+    }
+    opt_kernels::conv2d(
+        x,
+        conv.weight.val(),
+        conv.bias.as_ref().map(|b| b.val()),
+        conv.stride,
+        [top, left],
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::PaddingConfig2d;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::tensor::{Device, Distribution};
+
+    #[test]
+    fn equals_burns_conv2d_forward() {
+        let device = Device::flex();
+        for (padding, stride) in [
+            (PaddingConfig2d::Explicit(1, 1, 1, 1), [1, 1]),
+            (PaddingConfig2d::Valid, [2, 2]),
+            (PaddingConfig2d::Explicit(0, 1, 1, 0), [1, 1]),
+        ] {
+            let conv = Conv2dConfig::new([3, 4], [3, 3])
+                .with_padding(padding)
+                .with_stride(stride)
+                .init(&device);
+            let x = Tensor::<4>::random([2, 3, 10, 9], Distribution::Normal(0.0, 1.0), &device);
+            let d = (conv2d(&conv, x.clone()) - conv.forward(x))
+                .abs()
+                .max()
+                .into_scalar::<f32>();
+            assert!(d < 1e-4, "{d}");
+        }
+    }
+}
