@@ -1,3 +1,4 @@
+use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 
@@ -5,26 +6,28 @@ use burn::tensor::Tensor;
 /// when it has one group, unit dilation and symmetric padding; through Burn's `Conv2d::forward`
 /// otherwise. `[B, C_in, H, W] → [B, C_out, H_out, W_out]`, the same numbers either way.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let [_, _, h, w] = x.dims();
-    let ((top, bottom), (left, right)) =
-        conv.padding
-            .calculate_padding_2d_pairs(h, w, &conv.kernel_size, &conv.stride);
-    if conv.groups != 1 || conv.dilation != [1, 1] || top != bottom || left != right {
-        return conv.forward(x);
+    let padding = match conv.padding {
+        PaddingConfig2d::Valid => Some([0, 0]),
+        PaddingConfig2d::Explicit(top, left, bottom, right) if top == bottom && left == right => {
+            Some([top, left])
+        }
+        _ => None,
+    };
+    match padding {
+        Some(padding) if conv.groups == 1 && conv.dilation == [1, 1] => opt_kernels::conv2d(
+            x,
+            conv.weight.val(),
+            conv.bias.as_ref().map(|b| b.val()),
+            conv.stride,
+            padding,
+        ),
+        _ => conv.forward(x),
     }
-    opt_kernels::conv2d(
-        x,
-        conv.weight.val(),
-        conv.bias.as_ref().map(|b| b.val()),
-        conv.stride,
-        [top, left],
-    )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::nn::PaddingConfig2d;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::{Device, Distribution};
 
