@@ -1,17 +1,26 @@
-//! 2-D convolution forward (inference) as im2col over tiles of output rows and one matrix
-//! product per tile, in NCHW throughout.
+//! 2-D convolution as im2col over tiles of output rows and one matrix product per tile, in NCHW
+//! throughout; under autodiff one graph node whose backward recomputes the im2col tiles
+//! (`dW += dY·colᵀ`, `dx = col2im(Wᵀ·dY)`).
 //!
 //! Burn's flex convolution goes through a 3-D NHWC im2col that copies element by element and
 //! transposes its input and output; the DPT heads run 3×3 convolutions on full-resolution maps.
 //! Here each im2col row is a shifted copy of an input row (a `memcpy` at stride 1), and the
-//! product writes straight into the NCHW output. Under autodiff Burn's own convolution (and its
-//! backward) runs.
+//! product writes straight into the NCHW output. Burn's backward (a transposed 3-D convolution
+//! for dx and a convolution over the batch for dW) was most of a quickstart training step.
 
 use burn::tensor::Tensor;
 use burn::tensor::module::conv2d as burn_conv2d;
 use burn::tensor::ops::ConvOptions;
+use burn_autodiff::Autodiff;
+use burn_autodiff::checkpoint::base::Checkpointer;
+use burn_autodiff::checkpoint::strategy::{
+    BalancedCheckpointing, CheckpointStrategy, NoCheckpointing,
+};
+use burn_autodiff::grads::Gradients;
+use burn_autodiff::ops::{Backward, Ops, OpsKind};
 use burn_backend::TensorMetadata;
-use burn_flex::FlexTensor;
+use burn_dispatch::{DispatchKindConversion, DispatchTensor};
+use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::bridge::{self, Route};
@@ -22,8 +31,8 @@ const TILE_ELEMS: usize = 1 << 20;
 /// `conv2d(x, weight, bias)` with `stride` and `padding` (dilation 1, one group).
 ///
 /// Shapes: `x` `[B, C_in, H, W]`, `weight` `[C_out, C_in, kh, kw]`, `bias` `[C_out]` →
-/// `[B, C_out, H_out, W_out]`. Flex without autodiff (float32) runs this module's kernel; every
-/// other case Burn's `conv2d`.
+/// `[B, C_out, H_out, W_out]`. On flex (float32, with or without autodiff) this module's kernels
+/// run; elsewhere Burn's `conv2d`.
 pub fn conv2d(
     x: Tensor<4>,
     weight: Tensor<4>,
@@ -42,11 +51,20 @@ pub fn conv2d(
         && stride[1] > 0
         && h + 2 * padding[0] >= kh
         && w + 2 * padding[1] >= kw;
-    if bridge::common_route(&routes) == Route::Flex && fits {
-        let x = bridge::contiguous(&bridge::flex(x));
-        let weight = bridge::contiguous(&bridge::flex(weight));
-        let bias = bias.map(|b| bridge::contiguous(&bridge::flex(b)));
-        return bridge::from_flex(forward(&x, &weight, bias.as_ref(), stride, padding));
+    match (bridge::common_route(&routes), fits) {
+        (Route::Flex, true) => {
+            let x = bridge::contiguous(&bridge::flex(x));
+            let weight = bridge::contiguous(&bridge::flex(weight));
+            let bias = bias.map(|b| bridge::contiguous(&bridge::flex(b)));
+            return bridge::from_flex(forward(&x, &weight, bias.as_ref(), stride, padding));
+        }
+        (Route::FlexAutodiff, true) => {
+            return autodiff::<NoCheckpointing>(x, weight, bias, stride, padding);
+        }
+        (Route::FlexAutodiffBalanced, true) => {
+            return autodiff::<BalancedCheckpointing>(x, weight, bias, stride, padding);
+        }
+        _ => {}
     }
     burn_conv2d(
         x,
@@ -70,61 +88,92 @@ impl SharedOut {
     }
 }
 
-fn forward(
-    x: &FlexTensor,
-    weight: &FlexTensor,
-    bias: Option<&FlexTensor>,
-    [sh, sw]: [usize; 2],
-    [ph, pw]: [usize; 2],
-) -> FlexTensor {
-    let (xs_shape, ws_shape) = (x.shape(), weight.shape());
-    let (b, c_in, h, w) = (xs_shape[0], xs_shape[1], xs_shape[2], xs_shape[3]);
-    let (c_out, kh, kw) = (ws_shape[0], ws_shape[2], ws_shape[3]);
-    let oh = (h + 2 * ph - kh) / sh + 1;
-    let ow = (w + 2 * pw - kw) / sw + 1;
-    let (xs, ws) = (bridge::values(x), bridge::values(weight));
-    let bias = bias.map(bridge::values);
-    let k = c_in * kh * kw;
-    let plane = oh * ow;
-    let mut out = vec![0.0f32; b * c_out * plane];
-    let rows_per_tile = (TILE_ELEMS / (k * ow).max(1)).clamp(1, oh.max(1));
-    let tiles = oh.div_ceil(rows_per_tile);
-    let shared = SharedOut(out.as_mut_ptr());
-    let out_len = out.len();
-    (0..b * tiles).into_par_iter().for_each(|task| {
-        let (bi, tile) = (task / tiles, task % tiles);
-        let r0 = tile * rows_per_tile;
-        let rows = rows_per_tile.min(oh - r0);
+/// Sizes of one convolution.
+#[derive(Clone, Copy, Debug)]
+struct Geometry {
+    b: usize,
+    c_in: usize,
+    h: usize,
+    w: usize,
+    c_out: usize,
+    kh: usize,
+    kw: usize,
+    sh: usize,
+    sw: usize,
+    ph: usize,
+    pw: usize,
+    oh: usize,
+    ow: usize,
+}
+
+impl Geometry {
+    fn of(x: &FlexTensor, weight: &FlexTensor, [sh, sw]: [usize; 2], [ph, pw]: [usize; 2]) -> Self {
+        let (xs, ws) = (x.shape(), weight.shape());
+        let (h, w, kh, kw) = (xs[2], xs[3], ws[2], ws[3]);
+        Geometry {
+            b: xs[0],
+            c_in: xs[1],
+            h,
+            w,
+            c_out: ws[0],
+            kh,
+            kw,
+            sh,
+            sw,
+            ph,
+            pw,
+            oh: (h + 2 * ph - kh) / sh + 1,
+            ow: (w + 2 * pw - kw) / sw + 1,
+        }
+    }
+
+    /// Rows of the im2col matrix.
+    fn k(&self) -> usize {
+        self.c_in * self.kh * self.kw
+    }
+
+    /// Output rows per im2col tile.
+    fn rows_per_tile(&self) -> usize {
+        (TILE_ELEMS / (self.k() * self.ow).max(1)).clamp(1, self.oh.max(1))
+    }
+
+    /// For kernel column `j`: the output columns `[lo, hi)` whose input column is inside the
+    /// image, at stride 1 (input column = output column + j − pw).
+    fn run(&self, j: usize) -> (usize, usize) {
+        let lo = self.pw.saturating_sub(j);
+        let hi = (self.w + self.pw).saturating_sub(j).min(self.ow);
+        (lo, hi.max(lo))
+    }
+
+    /// im2col of output rows `r0..r0 + rows` of one image `[c_in, h, w]` into `col` `[k, n]`
+    /// (n = rows·ow): row (c, i, j) holds input (c, r·sh + i − ph, x·sw + j − pw), zero outside.
+    fn im2col(&self, img: &[f32], r0: usize, rows: usize, col: &mut [f32]) {
+        let (h, w, ow) = (self.h, self.w, self.ow);
         let n = rows * ow;
-        // im2col of output rows r0..r0+rows: [k, n], row (c, i, j) = input (c, r·sh + i − ph,
-        // x·sw + j − pw), zero outside.
-        let mut col = vec![0.0f32; k * n];
-        let img = &xs[bi * c_in * h * w..][..c_in * h * w];
-        for c in 0..c_in {
+        col.fill(0.0);
+        for c in 0..self.c_in {
             let chan = &img[c * h * w..][..h * w];
-            for i in 0..kh {
-                for j in 0..kw {
-                    let dst = &mut col[((c * kh + i) * kw + j) * n..][..n];
+            for i in 0..self.kh {
+                for j in 0..self.kw {
+                    let dst = &mut col[((c * self.kh + i) * self.kw + j) * n..][..n];
                     for r in 0..rows {
-                        let iy = (r0 + r) * sh + i;
-                        if iy < ph || iy - ph >= h {
+                        let Some(iy) = ((r0 + r) * self.sh + i).checked_sub(self.ph) else {
+                            continue;
+                        };
+                        if iy >= h {
                             continue;
                         }
-                        let src = &chan[(iy - ph) * w..][..w];
+                        let src = &chan[iy * w..][..w];
                         let drow = &mut dst[r * ow..][..ow];
-                        if sw == 1 {
-                            // x + j − pw in [0, w): a contiguous run.
-                            let lo = pw.saturating_sub(j);
-                            let hi = (w + pw).saturating_sub(j).min(ow);
-                            if lo < hi {
-                                let s0 = lo + j - pw;
-                                drow[lo..hi].copy_from_slice(&src[s0..s0 + (hi - lo)]);
-                            }
+                        if self.sw == 1 {
+                            let (lo, hi) = self.run(j);
+                            let s0 = lo + j - self.pw;
+                            drow[lo..hi].copy_from_slice(&src[s0..s0 + (hi - lo)]);
                         } else {
                             for (xo, d) in drow.iter_mut().enumerate() {
-                                let ix = xo * sw + j;
-                                if ix >= pw && ix - pw < w {
-                                    *d = src[ix - pw];
+                                let ix = xo * self.sw + j;
+                                if ix >= self.pw && ix - self.pw < w {
+                                    *d = src[ix - self.pw];
                                 }
                             }
                         }
@@ -132,15 +181,99 @@ fn forward(
                 }
             }
         }
+    }
+
+    /// The adjoint of [`Self::im2col`]: adds `col` `[k, n]` into the image gradient `[c_in, h, w]`.
+    fn col2im(&self, col: &[f32], r0: usize, rows: usize, img: &mut [f32]) {
+        let (h, w, ow) = (self.h, self.w, self.ow);
+        let n = rows * ow;
+        for c in 0..self.c_in {
+            let chan = &mut img[c * h * w..][..h * w];
+            for i in 0..self.kh {
+                for j in 0..self.kw {
+                    let src = &col[((c * self.kh + i) * self.kw + j) * n..][..n];
+                    for r in 0..rows {
+                        let Some(iy) = ((r0 + r) * self.sh + i).checked_sub(self.ph) else {
+                            continue;
+                        };
+                        if iy >= h {
+                            continue;
+                        }
+                        let drow = &mut chan[iy * w..][..w];
+                        let srow = &src[r * ow..][..ow];
+                        if self.sw == 1 {
+                            let (lo, hi) = self.run(j);
+                            let d0 = lo + j - self.pw;
+                            for (d, &v) in drow[d0..d0 + (hi - lo)].iter_mut().zip(&srow[lo..hi]) {
+                                *d += v;
+                            }
+                        } else {
+                            for (xo, &v) in srow.iter().enumerate() {
+                                let ix = xo * self.sw + j;
+                                if ix >= self.pw && ix - self.pw < w {
+                                    drow[ix - self.pw] += v;
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Whether a loop over `tasks` independent pieces should run them in parallel (each with a
+/// single-threaded product) or one after the other with multi-threaded products.
+fn parallel_tasks(tasks: usize) -> bool {
+    tasks >= rayon::current_num_threads()
+}
+
+fn gemm_parallelism(outer_parallel: bool) -> gemm::Parallelism {
+    if outer_parallel {
+        gemm::Parallelism::None
+    } else {
+        gemm::Parallelism::Rayon(0)
+    }
+}
+
+fn forward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: Option<&FlexTensor>,
+    stride: [usize; 2],
+    padding: [usize; 2],
+) -> FlexTensor {
+    let g = Geometry::of(x, weight, stride, padding);
+    let (xs, ws) = (bridge::values(x), bridge::values(weight));
+    let bias = bias.map(bridge::values);
+    let (k, plane) = (g.k(), g.oh * g.ow);
+    let mut out = vec![0.0f32; g.b * g.c_out * plane];
+    let rows_per_tile = g.rows_per_tile();
+    let tiles = g.oh.div_ceil(rows_per_tile);
+    let shared = SharedOut(out.as_mut_ptr());
+    let out_len = out.len();
+    let outer = parallel_tasks(g.b * tiles);
+    let task = |task: usize| {
+        let (bi, tile) = (task / tiles, task % tiles);
+        let r0 = tile * rows_per_tile;
+        let rows = rows_per_tile.min(g.oh - r0);
+        let n = rows * g.ow;
+        let mut col = vec![0.0f32; k * n];
+        g.im2col(
+            &xs[bi * g.c_in * g.h * g.w..][..g.c_in * g.h * g.w],
+            r0,
+            rows,
+            &mut col,
+        );
         // out[bi, :, r0.., :] = W [c_out, k] · col [k, n], rows of the output plane-strided.
-        let dst_offset = bi * c_out * plane + r0 * ow;
-        assert!(c_out == 0 || dst_offset + (c_out - 1) * plane + n <= out_len);
+        let dst_offset = bi * g.c_out * plane + r0 * g.ow;
+        assert!(g.c_out == 0 || dst_offset + (g.c_out - 1) * plane + n <= out_len);
         // SAFETY: this task writes the elements bi·c_out·plane + co·plane + r0·ow + [0, n) for
         // co < c_out: in bounds (checked above) and disjoint from every other task's, since
         // tasks differ in batch element or in their output-row range.
         unsafe {
             gemm::gemm(
-                c_out,
+                g.c_out,
                 n,
                 k,
                 shared.at(dst_offset),
@@ -158,7 +291,7 @@ fn forward(
                 false,
                 false,
                 false,
-                gemm::Parallelism::None,
+                gemm_parallelism(outer),
             );
             if let Some(bias) = bias {
                 for (co, &bv) in bias.iter().enumerate() {
@@ -169,8 +302,207 @@ fn forward(
                 }
             }
         }
-    });
-    bridge::new_tensor(out, [b, c_out, oh, ow].into())
+    };
+    if outer {
+        (0..g.b * tiles).into_par_iter().for_each(task);
+    } else {
+        (0..g.b * tiles).for_each(task);
+    }
+    bridge::new_tensor(out, [g.b, g.c_out, g.oh, g.ow].into())
+}
+
+/// Gradients `(dx, dweight, dbias)` of the convolution from its input, weight and `dy`.
+fn backward(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    dy: &FlexTensor,
+    stride: [usize; 2],
+    padding: [usize; 2],
+) -> (FlexTensor, FlexTensor, FlexTensor) {
+    let g = Geometry::of(x, weight, stride, padding);
+    let dy = bridge::contiguous(dy);
+    let (xs, ws, dys) = (
+        bridge::values(x),
+        bridge::values(weight),
+        bridge::values(&dy),
+    );
+    let (k, plane, img) = (g.k(), g.oh * g.ow, g.c_in * g.h * g.w);
+    let rows_per_tile = g.rows_per_tile();
+    let mut dx = vec![0.0f32; g.b * img];
+    // One task per image: the col2im of its tiles overlap in input rows.
+    let outer = parallel_tasks(g.b);
+    let image = |bi: usize, dximg: &mut [f32]| -> Vec<f32> {
+        // [dweight (c_out·k), dbias (c_out)] of this image.
+        let mut acc = vec![0.0f32; g.c_out * k + g.c_out];
+        let (dw, db) = acc.split_at_mut(g.c_out * k);
+        let ximg = &xs[bi * img..][..img];
+        let dyimg = &dys[bi * g.c_out * plane..][..g.c_out * plane];
+        for (co, d) in db.iter_mut().enumerate() {
+            *d = dyimg[co * plane..][..plane].iter().sum();
+        }
+        let mut col = vec![0.0f32; k * rows_per_tile * g.ow];
+        let mut dcol = vec![0.0f32; k * rows_per_tile * g.ow];
+        for r0 in (0..g.oh).step_by(rows_per_tile) {
+            let rows = rows_per_tile.min(g.oh - r0);
+            let n = rows * g.ow;
+            let (col, dcol) = (&mut col[..k * n], &mut dcol[..k * n]);
+            let dy_t = &dyimg[r0 * g.ow..];
+            g.im2col(ximg, r0, rows, col);
+            // SAFETY (both calls): the slices cover every element addressed by the given sizes and
+            // strides (dy rows are plane-strided within this image's gradient).
+            unsafe {
+                // dW [c_out, k] += dY [c_out, n] · colᵀ [n, k]
+                gemm::gemm(
+                    g.c_out,
+                    k,
+                    n,
+                    dw.as_mut_ptr(),
+                    1,
+                    k as isize,
+                    true,
+                    dy_t.as_ptr(),
+                    1,
+                    plane as isize,
+                    col.as_ptr(),
+                    n as isize,
+                    1,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm_parallelism(outer),
+                );
+                // dcol [k, n] = Wᵀ [k, c_out] · dY [c_out, n]
+                gemm::gemm(
+                    k,
+                    n,
+                    g.c_out,
+                    dcol.as_mut_ptr(),
+                    1,
+                    n as isize,
+                    false,
+                    ws.as_ptr(),
+                    k as isize,
+                    1,
+                    dy_t.as_ptr(),
+                    1,
+                    plane as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm_parallelism(outer),
+                );
+            }
+            g.col2im(dcol, r0, rows, dximg);
+        }
+        acc
+    };
+    let partial: Vec<Vec<f32>> = if g.b == 0 || img == 0 {
+        Vec::new()
+    } else if outer {
+        dx.par_chunks_mut(img)
+            .enumerate()
+            .map(|(bi, d)| image(bi, d))
+            .collect()
+    } else {
+        dx.chunks_mut(img)
+            .enumerate()
+            .map(|(bi, d)| image(bi, d))
+            .collect()
+    };
+    let mut acc = vec![0.0f32; g.c_out * k + g.c_out];
+    for p in &partial {
+        for (a, v) in acc.iter_mut().zip(p) {
+            *a += v;
+        }
+    }
+    let db = acc.split_off(g.c_out * k);
+    (
+        bridge::new_tensor(dx, x.shape()),
+        bridge::new_tensor(acc, weight.shape()),
+        bridge::new_tensor(db, [g.c_out].into()),
+    )
+}
+
+#[derive(Debug)]
+struct Conv2dBackward;
+
+#[derive(Clone, Debug)]
+struct Conv2dState {
+    x: FlexTensor,
+    weight: FlexTensor,
+    stride: [usize; 2],
+    padding: [usize; 2],
+}
+
+impl Backward<Flex, 3> for Conv2dBackward {
+    type State = Conv2dState;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let dy = grads.consume::<Flex>(&ops.node);
+        let s = &ops.state;
+        let (dx, dw, db) = backward(&s.x, &s.weight, &dy, s.stride, s.padding);
+        let [px, pw, pb] = ops.parents;
+        for (parent, grad) in [(px, dx), (pw, dw), (pb, db)] {
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, grad);
+            }
+        }
+    }
+}
+
+fn autodiff<C>(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Option<Tensor<1>>,
+    stride: [usize; 2],
+    padding: [usize; 2],
+) -> Tensor<4>
+where
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    let c_out = weight.dims()[0];
+    // A missing bias is a constant zero: it takes no gradient.
+    let bias = bias.unwrap_or_else(|| Tensor::zeros([c_out], &weight.device()));
+    let (xp, xg) = x
+        .try_into_primitive::<Autodiff<Flex, C>>()
+        .expect("the route was checked to be flex autodiff")
+        .into_parts();
+    let (wp, wg) = weight
+        .try_into_primitive::<Autodiff<Flex, C>>()
+        .expect("the route was checked to be flex autodiff")
+        .into_parts();
+    let (bp, bg) = bias
+        .try_into_primitive::<Autodiff<Flex, C>>()
+        .expect("the route was checked to be flex autodiff")
+        .into_parts();
+    let (xc, wc, bc) = (
+        bridge::contiguous(&xp),
+        bridge::contiguous(&wp),
+        bridge::contiguous(&bp),
+    );
+    let y = forward(&xc, &wc, Some(&bc), stride, padding);
+    let out = match Conv2dBackward
+        .prepare::<C>([xg, wg, bg])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish(
+            Conv2dState {
+                x: xc,
+                weight: wc,
+                stride,
+                padding,
+            },
+            y,
+        ),
+        OpsKind::UnTracked(prep) => prep.finish(y),
+    };
+    Tensor::from_primitive::<Autodiff<Flex, C>>(out)
 }
 
 #[cfg(test)]
@@ -207,6 +539,74 @@ mod tests {
                 d < 1e-4,
                 "{c_in}->{c_out} {size:?} k{k:?} s{stride:?} p{pad:?}: {d}"
             );
+        }
+    }
+
+    #[test]
+    fn gradients_match_burns_conv2d() {
+        let host = Device::flex();
+        for (balanced, batch, c_in, c_out, size, k, stride, pad, bias) in [
+            (false, 2, 3, 5, [9, 11], [3, 3], [1, 1], [1, 1], true),
+            (true, 1, 4, 2, [8, 8], [3, 3], [2, 2], [1, 1], false),
+            (false, 3, 2, 3, [7, 5], [1, 1], [1, 1], [0, 0], true),
+            (false, 1, 3, 4, [6, 9], [4, 2], [2, 1], [0, 1], true),
+        ] {
+            let device = if balanced {
+                Device::flex().autodiff().gradient_checkpointing()
+            } else {
+                Device::flex().autodiff()
+            };
+            let x0 = Tensor::<4>::random(
+                [batch, c_in, size[0], size[1]],
+                Distribution::Normal(0.0, 1.0),
+                &host,
+            );
+            let w0 = Tensor::<4>::random(
+                [c_out, c_in, k[0], k[1]],
+                Distribution::Normal(0.0, 1.0),
+                &host,
+            );
+            let b0 = Tensor::<1>::random([c_out], Distribution::Normal(0.0, 1.0), &host);
+            let run = |fused: bool| {
+                let x = Tensor::<4>::from_data(x0.to_data(), &device).require_grad();
+                let w = Tensor::<4>::from_data(w0.to_data(), &device).require_grad();
+                let b = bias.then(|| Tensor::<1>::from_data(b0.to_data(), &device).require_grad());
+                let y = if fused {
+                    conv2d(x.clone(), w.clone(), b.clone(), stride, pad)
+                } else {
+                    burn_conv2d(
+                        x.clone(),
+                        w.clone(),
+                        b.clone(),
+                        ConvOptions::new(stride, pad, [1, 1], 1),
+                    )
+                };
+                // A fixed, position-dependent loss weight.
+                let n = y.dims().iter().product::<usize>();
+                let lw = Tensor::<1>::from_data(
+                    burn::tensor::TensorData::new(
+                        (0..n)
+                            .map(|i| ((i * 7 % 13) as f32) * 0.1 - 0.6)
+                            .collect::<Vec<_>>(),
+                        [n],
+                    ),
+                    &device,
+                )
+                .reshape(y.dims());
+                let grads = (y * lw).sum().backward();
+                (
+                    x.grad(&grads).unwrap(),
+                    w.grad(&grads).unwrap(),
+                    b.map(|b| b.grad(&grads).unwrap()),
+                )
+            };
+            let ((dx1, dw1, db1), (dx2, dw2, db2)) = (run(true), run(false));
+            let d = |a: Tensor<4>, b: Tensor<4>| (a - b).abs().max().into_scalar::<f32>();
+            assert!(d(dx1, dx2) < 1e-4, "dx");
+            assert!(d(dw1, dw2) < 1e-3, "dw");
+            if let (Some(a), Some(b)) = (db1, db2) {
+                assert!((a - b).abs().max().into_scalar::<f32>() < 1e-3, "db");
+            }
         }
     }
 }

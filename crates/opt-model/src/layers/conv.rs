@@ -2,7 +2,8 @@ use burn::nn::PaddingConfig2d;
 use burn::nn::conv::Conv2d;
 use burn::tensor::Tensor;
 
-/// A [`Conv2d`] applied through `opt_kernels::conv2d` (NCHW im2col kernel on flex at inference)
+/// A [`Conv2d`] applied through `opt_kernels::conv2d` (NCHW im2col kernels on flex, with their own
+/// backward under autodiff)
 /// when it has one group, unit dilation and symmetric padding; through Burn's `Conv2d::forward`
 /// otherwise. `[B, C_in, H, W] → [B, C_out, H_out, W_out]`, the same numbers either way.
 pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {

@@ -204,9 +204,9 @@ impl SharedMlp {
 
     /// `[B, C, H, W] → [B, C', H, W]`.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.layers
-            .iter()
-            .fold(x, |x, l| relu(l.bn.forward(l.conv.forward(x))))
+        self.layers.iter().fold(x, |x, l| {
+            relu(l.bn.forward(crate::layers::conv2d(&l.conv, x)))
+        })
     }
 }
 

@@ -114,7 +114,7 @@ impl DinoV2 {
     pub fn forward(&self, images: Tensor<4>) -> Tensor<3> {
         let [n, _, h, w] = images.dims();
         let (gh, gw) = (h / self.patch_size, w / self.patch_size);
-        let x = self.patch_embed.proj.forward(images); // [N, C, gh, gw]
+        let x = crate::layers::conv2d(&self.patch_embed.proj, images); // [N, C, gh, gw]
         let c = x.dims()[1];
         let x = x.reshape([n, c, gh * gw]).swap_dims(1, 2);
         let cls = self.cls_token.val().expand([n, 1, c]);
