@@ -78,8 +78,8 @@ fn forward_flex(
     let beta = beta.map(bridge::contiguous);
     let xs = bridge::values(&x);
     let g = bridge::values(&gamma);
-    let b = beta.as_ref().map(|b| bridge::values(b));
-    let rows = if d == 0 { 0 } else { xs.len() / d };
+    let b = beta.as_ref().map(bridge::values);
+    let rows = xs.len().checked_div(d).unwrap_or(0);
     let mut y = vec![0.0f32; xs.len()];
     let mut stats = vec![0.0f32; 2 * rows];
     let (means, rstds) = stats.split_at_mut(rows);

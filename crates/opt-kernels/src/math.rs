@@ -13,11 +13,11 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 const EXP_MIN: f32 = -87.0;
 const EXP_MAX: f32 = 88.0;
 
-/// `e^x`, relative error below 2e-7 on [−87, 88]; inputs outside are clamped (so −∞ → e^−87 ≈
-/// 1.6e−38, which no softmax can tell from 0).
+/// `e^x`, relative error below 3e-7 on [−87, 88]; inputs outside are clamped (so −∞ → e^−87 ≈
+/// 1.6e−38, which no softmax can tell from 0); NaN stays NaN.
 #[inline(always)]
 pub(crate) fn exp(x: f32) -> f32 {
-    let x = x.max(EXP_MIN).min(EXP_MAX);
+    let x = x.clamp(EXP_MIN, EXP_MAX);
     let k = x * LOG2E + ROUND_MAGIC;
     let n = k - ROUND_MAGIC;
     let r = x - n * LN2_HI - n * LN2_LO;
@@ -27,7 +27,7 @@ pub(crate) fn exp(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 0.5;
     let y = p * r * r + r + 1.0;
     // 2^n from the integer sitting in k's mantissa.
     let n_int = k.to_bits().wrapping_sub(ROUND_MAGIC.to_bits());
@@ -176,6 +176,7 @@ mod tests {
         }
         assert!(worst < 3e-7, "worst relative error {worst}");
         assert!(exp(f32::NEG_INFINITY) < 1e-37);
+        assert!(exp(f32::NAN).is_nan());
         assert_eq!(exp(0.0), 1.0);
     }
 

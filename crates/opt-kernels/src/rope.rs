@@ -41,21 +41,25 @@ pub struct RopeTables {
 /// Rotates queries or keys `x` `[B, heads, n, 2·half]`: within each half of the head `t`,
 /// `t·cos + rotate(t)·sin` with `rotate([t₁, t₂]) = [−t₂, t₁]` (the two quarters).
 ///
-/// Returns `Err(x)` untouched when `x` is not a float32 flex tensor (the caller then composes the
-/// rotation from Burn ops) or does not fit the tables.
-pub fn rope_2d(x: Tensor<4>, tables: &RopeTables) -> Result<Tensor<4>, Tensor<4>> {
+/// On flex (float32) one op with its own backward; otherwise, or when `x` does not fit the
+/// tables, `composed(x)`: the caller's rotation from Burn ops.
+pub fn rope_2d(
+    x: Tensor<4>,
+    tables: &RopeTables,
+    composed: impl FnOnce(Tensor<4>) -> Tensor<4>,
+) -> Tensor<4> {
     let [_, _, n, d] = x.dims();
     if n != tables.n || d != 2 * tables.half || !tables.half.is_multiple_of(2) {
-        return Err(x);
+        return composed(x);
     }
     match bridge::route(&x) {
         Route::Flex => {
             let x = bridge::contiguous(&bridge::flex(x));
-            Ok(bridge::from_flex(apply(&x, tables, false)))
+            bridge::from_flex(apply(&x, tables, false))
         }
-        Route::FlexAutodiff => Ok(autodiff::<NoCheckpointing>(x, tables)),
-        Route::FlexAutodiffBalanced => Ok(autodiff::<BalancedCheckpointing>(x, tables)),
-        Route::Other => Err(x),
+        Route::FlexAutodiff => autodiff::<NoCheckpointing>(x, tables),
+        Route::FlexAutodiffBalanced => autodiff::<BalancedCheckpointing>(x, tables),
+        Route::Other => composed(x),
     }
 }
 
@@ -185,7 +189,8 @@ mod tests {
         let t = tables(7, 8);
         let host = Device::flex();
         let x0 = Tensor::<4>::random([2, 3, 7, 16], Distribution::Normal(0.0, 1.0), &host);
-        let d = (rope_2d(x0.clone(), &t).unwrap() - composed(x0.clone(), &t))
+        let fallback = |_: Tensor<4>| -> Tensor<4> { panic!("flex takes the fused path") };
+        let d = (rope_2d(x0.clone(), &t, fallback) - composed(x0.clone(), &t))
             .abs()
             .max()
             .into_scalar::<f32>();
@@ -195,7 +200,7 @@ mod tests {
         let grad = |fused: bool| {
             let x = Tensor::<4>::from_data(x0.to_data(), &device).require_grad();
             let y = if fused {
-                rope_2d(x.clone(), &t).unwrap()
+                rope_2d(x.clone(), &t, fallback)
             } else {
                 composed(x.clone(), &t)
             };
@@ -204,8 +209,9 @@ mod tests {
         };
         let d = (grad(true) - grad(false)).abs().max().into_scalar::<f32>();
         assert!(d < 1e-5, "{d}");
-        // Sizes that do not fit the tables are handed back.
-        let other = Tensor::<4>::zeros([1, 1, 6, 16], &host);
-        assert!(rope_2d(other, &t).is_err());
+        // Sizes that do not fit the tables take the caller's composition.
+        let other = Tensor::<4>::ones([1, 1, 6, 16], &host);
+        let y = rope_2d(other, &t, |x| x * 2.0);
+        assert_eq!(y.sum().into_scalar::<f32>(), 192.0);
     }
 }

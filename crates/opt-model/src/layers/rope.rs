@@ -105,14 +105,12 @@ impl Rope2d {
     /// Rotates queries or keys `[B, heads, N, head_dim]` (N = the table's sequence length).
     pub fn apply(&self, x: Tensor<4>) -> Tensor<4> {
         // One fused op on flex; the same arithmetic from Burn ops elsewhere.
-        let x = match opt_kernels::rope::rope_2d(x, &self.host) {
-            Ok(y) => return y,
-            Err(x) => x,
-        };
-        let d = x.dims()[3];
-        let vertical = Self::rotate_1d(x.clone().narrow(3, 0, d / 2), &self.cos_y, &self.sin_y);
-        let horizontal = Self::rotate_1d(x.narrow(3, d / 2, d / 2), &self.cos_x, &self.sin_x);
-        Tensor::cat(vec![vertical, horizontal], 3)
+        opt_kernels::rope::rope_2d(x, &self.host, |x| {
+            let d = x.dims()[3];
+            let vertical = Self::rotate_1d(x.clone().narrow(3, 0, d / 2), &self.cos_y, &self.sin_y);
+            let horizontal = Self::rotate_1d(x.narrow(3, d / 2, d / 2), &self.cos_x, &self.sin_x);
+            Tensor::cat(vec![vertical, horizontal], 3)
+        })
     }
 
     /// The same tables repeated `times` along the sequence (global attention over S frames,
