@@ -48,14 +48,15 @@ pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
     }
 }
 
+/// Sizes of an attention: `heads` sequences (batch × heads) of `nq` queries and `nk` keys.
 #[derive(Clone, Copy, Debug)]
-struct Dims {
-    heads: usize,
-    nq: usize,
-    nk: usize,
-    d: usize,
-    dv: usize,
-    scale: f32,
+pub(crate) struct Dims {
+    pub(crate) heads: usize,
+    pub(crate) nq: usize,
+    pub(crate) nk: usize,
+    pub(crate) d: usize,
+    pub(crate) dv: usize,
+    pub(crate) scale: f32,
 }
 
 impl Dims {
@@ -140,6 +141,157 @@ fn gemm(
     }
 }
 
+/// One head's forward: `o` `[nq, dv]` (and the row log-sum-exps into `lse` when given) from
+/// contiguous `q` `[nq, d]`, `k` `[nk, d]`, `v` `[nk, dv]`.
+pub(crate) fn head_forward(
+    dims: &Dims,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &mut [f32],
+    mut lse: Option<&mut [f32]>,
+) {
+    let Dims {
+        nq,
+        nk,
+        d,
+        dv,
+        scale,
+        ..
+    } = *dims;
+    if nq == 0 || dv == 0 {
+        return;
+    }
+    let block = dims.block();
+    let mut scores = vec![0.0f32; block.min(nq) * nk];
+    for r0 in (0..nq).step_by(block) {
+        let rows = block.min(nq - r0);
+        let s = &mut scores[..rows * nk];
+        gemm(
+            rows,
+            nk,
+            d,
+            s,
+            nk,
+            false,
+            &q[r0 * d..],
+            (d, 1),
+            k,
+            (1, d),
+            scale,
+        );
+        for (i, row) in s.chunks_exact_mut(nk.max(1)).enumerate() {
+            let max = math::row_max(row);
+            let sum = math::softmax_row(row, max);
+            if let Some(lse) = lse.as_deref_mut() {
+                lse[r0 + i] = max + sum.ln();
+            }
+        }
+        gemm(
+            rows,
+            dv,
+            nk,
+            &mut o[r0 * dv..],
+            dv,
+            false,
+            s,
+            (nk, 1),
+            v,
+            (dv, 1),
+            1.0,
+        );
+    }
+}
+
+/// One head's backward: `dq` `[nq, d]`, `dk` `[nk, d]`, `dv` `[nk, dv]` (all overwritten) from
+/// the head's inputs, output `o`, its gradient `dout` and the saved log-sum-exps.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn head_backward(
+    dims: &Dims,
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    o: &[f32],
+    dout: &[f32],
+    lse: &[f32],
+    dq: &mut [f32],
+    dk: &mut [f32],
+    dvh: &mut [f32],
+) {
+    let Dims {
+        nq,
+        nk,
+        d,
+        dv,
+        scale,
+        ..
+    } = *dims;
+    dq.fill(0.0);
+    dk.fill(0.0);
+    dvh.fill(0.0);
+    if nq == 0 || nk == 0 {
+        return;
+    }
+    let block = dims.block();
+    // D_i = Σ_j dO_ij·O_ij: the softmax backward's row term.
+    let delta: Vec<f32> = if dv == 0 {
+        vec![0.0; nq]
+    } else {
+        o.chunks_exact(dv)
+            .zip(dout.chunks_exact(dv))
+            .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x * y).sum())
+            .collect()
+    };
+    let rows_max = block.min(nq);
+    let mut p = vec![0.0f32; rows_max * nk];
+    let mut dp = vec![0.0f32; rows_max * nk];
+    for r0 in (0..nq).step_by(block) {
+        let rows = block.min(nq - r0);
+        let p = &mut p[..rows * nk];
+        let dp = &mut dp[..rows * nk];
+        let q_b = &q[r0 * d..];
+        let do_b = &dout[r0 * dv..];
+        // P = exp(scale·q·kᵀ − lse)
+        gemm(rows, nk, d, p, nk, false, q_b, (d, 1), k, (1, d), scale);
+        for (i, row) in p.chunks_exact_mut(nk).enumerate() {
+            math::exp_minus(row, lse[r0 + i]);
+        }
+        // dV += Pᵀ·dO
+        gemm(nk, dv, rows, dvh, dv, true, p, (1, nk), do_b, (dv, 1), 1.0);
+        // dP = dO·Vᵀ
+        if dv > 0 {
+            gemm(rows, nk, dv, dp, nk, false, do_b, (dv, 1), v, (1, dv), 1.0);
+        } else {
+            dp.fill(0.0);
+        }
+        // dS = P ∘ (dP − D)
+        for (i, (dpr, pr)) in dp.chunks_exact_mut(nk).zip(p.chunks_exact(nk)).enumerate() {
+            let di = delta[r0 + i];
+            for (x, &pv) in dpr.iter_mut().zip(pr) {
+                *x = pv * (*x - di);
+            }
+        }
+        if d > 0 {
+            // dQ = scale·dS·K
+            gemm(
+                rows,
+                d,
+                nk,
+                &mut dq[r0 * d..],
+                d,
+                false,
+                dp,
+                (nk, 1),
+                k,
+                (d, 1),
+                scale,
+            );
+            // dK += scale·dSᵀ·Q
+            gemm(nk, d, rows, dk, d, true, dp, (1, nk), q_b, (d, 1), scale);
+        }
+    }
+}
+
 /// Output `[B, H, Nq, dv]` and, when asked, the row log-sum-exps `[B·H·Nq]` of the scaled scores.
 fn forward(
     q: &FlexTensor,
@@ -155,65 +307,30 @@ fn forward(
         nk,
         d,
         dv,
-        scale,
+        ..
     } = dims;
     let mut out = vec![0.0f32; heads * nq * dv];
     let mut lse = vec![0.0f32; if keep_lse { heads * nq } else { 0 }];
-    let block = dims.block();
     if heads * nq * dv > 0 {
-        let head_forward = |h: usize, o: &mut [f32], lse: Option<&mut [f32]>| {
-            let q = &qs[h * nq * d..][..nq * d];
-            let k = &ks[h * nk * d..][..nk * d];
-            let v = &vs[h * nk * dv..][..nk * dv];
-            let mut scores = vec![0.0f32; block.min(nq) * nk];
-            let mut lse = lse;
-            for r0 in (0..nq).step_by(block) {
-                let rows = block.min(nq - r0);
-                let s = &mut scores[..rows * nk];
-                gemm(
-                    rows,
-                    nk,
-                    d,
-                    s,
-                    nk,
-                    false,
-                    &q[r0 * d..],
-                    (d, 1),
-                    k,
-                    (1, d),
-                    scale,
-                );
-                for (i, row) in s.chunks_exact_mut(nk.max(1)).enumerate() {
-                    let max = math::row_max(row);
-                    let sum = math::softmax_row(row, max);
-                    if let Some(lse) = lse.as_deref_mut() {
-                        lse[r0 + i] = max + sum.ln();
-                    }
-                }
-                gemm(
-                    rows,
-                    dv,
-                    nk,
-                    &mut o[r0 * dv..],
-                    dv,
-                    false,
-                    s,
-                    (nk, 1),
-                    v,
-                    (dv, 1),
-                    1.0,
-                );
-            }
+        let run = |h: usize, o: &mut [f32], lse: Option<&mut [f32]>| {
+            head_forward(
+                &dims,
+                &qs[h * nq * d..][..nq * d],
+                &ks[h * nk * d..][..nk * d],
+                &vs[h * nk * dv..][..nk * dv],
+                o,
+                lse,
+            )
         };
         if keep_lse {
             out.par_chunks_mut(nq * dv)
                 .zip(lse.par_chunks_mut(nq))
                 .enumerate()
-                .for_each(|(h, (o, l))| head_forward(h, o, Some(l)));
+                .for_each(|(h, (o, l))| run(h, o, Some(l)));
         } else {
             out.par_chunks_mut(nq * dv)
                 .enumerate()
-                .for_each(|(h, o)| head_forward(h, o, None));
+                .for_each(|(h, o)| run(h, o, None));
         }
     }
     let shape = [q.shape()[0], q.shape()[1], nq, dv];
@@ -230,7 +347,7 @@ fn backward(state: &AttentionState, dout: &FlexTensor) -> (FlexTensor, FlexTenso
         nk,
         d,
         dv,
-        scale,
+        ..
     } = dims;
     let dout = bridge::contiguous(dout);
     let (qs, ks, vs, os, dos) = (
@@ -244,75 +361,24 @@ fn backward(state: &AttentionState, dout: &FlexTensor) -> (FlexTensor, FlexTenso
     let mut dq = vec![0.0f32; heads * nq * d];
     let mut dk = vec![0.0f32; heads * nk * d];
     let mut dvv = vec![0.0f32; heads * nk * dv];
-    let block = dims.block();
     if heads > 0 && nq > 0 && nk > 0 {
         dq.par_chunks_mut(nq * d.max(1))
             .zip(dk.par_chunks_mut(nk * d.max(1)))
             .zip(dvv.par_chunks_mut(nk * dv.max(1)))
             .enumerate()
             .for_each(|(h, ((dq, dk), dvh))| {
-                let q = &qs[h * nq * d..][..nq * d];
-                let k = &ks[h * nk * d..][..nk * d];
-                let v = &vs[h * nk * dv..][..nk * dv];
-                let o = &os[h * nq * dv..][..nq * dv];
-                let dout = &dos[h * nq * dv..][..nq * dv];
-                let lse = &lse[h * nq..][..nq];
-                // D_i = Σ_j dO_ij·O_ij: the softmax backward's row term.
-                let delta: Vec<f32> = o
-                    .chunks_exact(dv.max(1))
-                    .zip(dout.chunks_exact(dv.max(1)))
-                    .map(|(a, b)| a.iter().zip(b).map(|(x, y)| x * y).sum())
-                    .collect();
-                let rows_max = block.min(nq);
-                let mut p = vec![0.0f32; rows_max * nk];
-                let mut dp = vec![0.0f32; rows_max * nk];
-                for r0 in (0..nq).step_by(block) {
-                    let rows = block.min(nq - r0);
-                    let p = &mut p[..rows * nk];
-                    let dp = &mut dp[..rows * nk];
-                    let q_b = &q[r0 * d..];
-                    let do_b = &dout[r0 * dv..];
-                    // P = exp(scale·q·kᵀ − lse)
-                    gemm(rows, nk, d, p, nk, false, q_b, (d, 1), k, (1, d), scale);
-                    for (i, row) in p.chunks_exact_mut(nk).enumerate() {
-                        math::exp_minus(row, lse[r0 + i]);
-                    }
-                    // dV += Pᵀ·dO
-                    gemm(nk, dv, rows, dvh, dv, true, p, (1, nk), do_b, (dv, 1), 1.0);
-                    // dP = dO·Vᵀ
-                    if dv > 0 {
-                        gemm(rows, nk, dv, dp, nk, false, do_b, (dv, 1), v, (1, dv), 1.0);
-                    } else {
-                        dp.fill(0.0);
-                    }
-                    // dS = P ∘ (dP − D)
-                    for (i, (dpr, pr)) in
-                        dp.chunks_exact_mut(nk).zip(p.chunks_exact(nk)).enumerate()
-                    {
-                        let di = delta[r0 + i];
-                        for (x, &pv) in dpr.iter_mut().zip(pr) {
-                            *x = pv * (*x - di);
-                        }
-                    }
-                    if d > 0 {
-                        // dQ = scale·dS·K
-                        gemm(
-                            rows,
-                            d,
-                            nk,
-                            &mut dq[r0 * d..],
-                            d,
-                            false,
-                            dp,
-                            (nk, 1),
-                            k,
-                            (d, 1),
-                            scale,
-                        );
-                        // dK += scale·dSᵀ·Q
-                        gemm(nk, d, rows, dk, d, true, dp, (1, nk), q_b, (d, 1), scale);
-                    }
-                }
+                head_backward(
+                    &dims,
+                    &qs[h * nq * d..][..nq * d],
+                    &ks[h * nk * d..][..nk * d],
+                    &vs[h * nk * dv..][..nk * dv],
+                    &os[h * nq * dv..][..nq * dv],
+                    &dos[h * nq * dv..][..nq * dv],
+                    &lse[h * nq..][..nq],
+                    dq,
+                    dk,
+                    dvh,
+                )
             });
     }
     let [b, h] = [q.shape()[0], q.shape()[1]];

@@ -91,3 +91,53 @@ pub(crate) fn new_tensor(values: Vec<f32>, shape: Shape) -> FlexTensor {
         DType::F32,
     )
 }
+
+/// A buffer that parallel tasks fill at disjoint places, through a raw pointer.
+#[derive(Clone, Copy)]
+pub(crate) struct SharedOut {
+    ptr: *mut f32,
+    len: usize,
+}
+
+// SAFETY: every user writes index sets disjoint from the other tasks' (each call site says why),
+// within `len` (checked), while the buffer outlives the tasks (it is borrowed by `new`'s caller).
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// Shares `buf` for the duration of a parallel loop.
+    pub(crate) fn new(buf: &mut [f32]) -> Self {
+        SharedOut {
+            ptr: buf.as_mut_ptr(),
+            len: buf.len(),
+        }
+    }
+
+    /// Pointer to element `offset`; the caller keeps to `[offset, offset + n)` with
+    /// `offset + n <= len` and to elements no other task touches.
+    pub(crate) fn at(&self, offset: usize) -> *mut f32 {
+        assert!(
+            offset <= self.len,
+            "offset {offset} past a buffer of {}",
+            self.len
+        );
+        self.ptr.wrapping_add(offset)
+    }
+
+    /// Copies `values` to `[offset, offset + values.len())`, which no other task writes.
+    pub(crate) fn write(&self, offset: usize, values: &[f32]) {
+        assert!(
+            offset + values.len() <= self.len,
+            "write past the end of a shared buffer"
+        );
+        // SAFETY: in bounds (checked above); disjointness is the caller's contract.
+        unsafe {
+            std::ptr::copy_nonoverlapping(values.as_ptr(), self.ptr.add(offset), values.len())
+        };
+    }
+
+    /// Length of the shared buffer.
+    pub(crate) fn len(&self) -> usize {
+        self.len
+    }
+}

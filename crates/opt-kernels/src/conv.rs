@@ -23,7 +23,7 @@ use burn_dispatch::{DispatchKindConversion, DispatchTensor};
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::bridge::{self, Route};
+use crate::bridge::{self, Route, SharedOut};
 
 /// Elements of an im2col tile (4 MiB of f32).
 const TILE_ELEMS: usize = 1 << 20;
@@ -72,20 +72,6 @@ pub fn conv2d(
         bias,
         ConvOptions::new(stride, padding, [1, 1], 1),
     )
-}
-
-/// A raw pointer that rayon tasks writing disjoint elements may share.
-#[derive(Clone, Copy)]
-struct SharedOut(*mut f32);
-// SAFETY: the tasks that share it write disjoint index sets (see `forward`).
-unsafe impl Send for SharedOut {}
-unsafe impl Sync for SharedOut {}
-
-impl SharedOut {
-    // A method, so closures capture the whole `Sync` wrapper rather than its raw-pointer field.
-    fn at(&self, offset: usize) -> *mut f32 {
-        self.0.wrapping_add(offset)
-    }
 }
 
 /// Sizes of one convolution.
@@ -250,8 +236,8 @@ fn forward(
     let mut out = vec![0.0f32; g.b * g.c_out * plane];
     let rows_per_tile = g.rows_per_tile();
     let tiles = g.oh.div_ceil(rows_per_tile);
-    let shared = SharedOut(out.as_mut_ptr());
-    let out_len = out.len();
+    let shared = SharedOut::new(&mut out);
+    let out_len = shared.len();
     let outer = parallel_tasks(g.b * tiles);
     let task = |task: usize| {
         let (bi, tile) = (task / tiles, task % tiles);

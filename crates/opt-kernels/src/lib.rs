@@ -11,7 +11,9 @@
 //! - [`gelu`]: exact GELU with a vectorised erf;
 //! - [`interpolate::bilinear`]: separable bilinear resizing, with its backward;
 //! - [`conv2d`]: NCHW im2col convolution for inference (Burn's under autodiff);
-//! - [`rope::rope_2d`]: VGGT's 2-D rotary embedding as one op.
+//! - [`rope::rope_2d`]: VGGT's 2-D rotary embedding as one op;
+//! - [`self_attention::self_attention`]: a block's attention core from the fused `qkv` to the
+//!   merged heads (q/k norms and RoPE included), one op.
 
 mod bridge;
 mod math;
@@ -22,6 +24,7 @@ pub mod gelu;
 pub mod interpolate;
 pub mod layer_norm;
 pub mod rope;
+pub mod self_attention;
 
 pub use attention::attention;
 pub use conv::conv2d;

@@ -66,36 +66,40 @@ pub fn rope_2d(
 /// The rotation (`transpose = false`) or its transpose, the backward (`true`).
 fn apply(x: &FlexTensor, t: &RopeTables, transpose: bool) -> FlexTensor {
     let xs = bridge::values(x);
+    let len = t.n * 2 * t.half;
+    let mut out = vec![0.0f32; xs.len()];
+    // One task per (batch, head) sequence.
+    out.par_chunks_mut(len.max(1))
+        .zip(xs.par_chunks(len.max(1)))
+        .for_each(|(o, x)| rotate_sequence(x, o, t, transpose));
+    bridge::new_tensor(out, x.shape())
+}
+
+/// The rotation (or its transpose) of one head's sequence `x` `[n, 2·half]` into `out`.
+pub(crate) fn rotate_sequence(x: &[f32], out: &mut [f32], t: &RopeTables, transpose: bool) {
     let (n, half) = (t.n, t.half);
     let d = 2 * half;
     let q = half / 2;
-    let mut out = vec![0.0f32; xs.len()];
-    // One task per (batch, head) sequence.
-    out.par_chunks_mut(n * d)
-        .zip(xs.par_chunks(n * d))
-        .for_each(|(o, x)| {
-            for i in 0..n {
-                for (offset, cos, sin) in [(0, &t.cos_y, &t.sin_y), (half, &t.cos_x, &t.sin_x)] {
-                    let (c, s) = (&cos[i * half..][..half], &sin[i * half..][..half]);
-                    let src = &x[i * d + offset..][..half];
-                    let dst = &mut o[i * d + offset..][..half];
-                    let (t1, t2) = src.split_at(q);
-                    let (y1, y2) = dst.split_at_mut(q);
-                    if transpose {
-                        for k in 0..q {
-                            y1[k] = t1[k] * c[k] + t2[k] * s[q + k];
-                            y2[k] = t2[k] * c[q + k] - t1[k] * s[k];
-                        }
-                    } else {
-                        for k in 0..q {
-                            y1[k] = t1[k] * c[k] - t2[k] * s[k];
-                            y2[k] = t2[k] * c[q + k] + t1[k] * s[q + k];
-                        }
-                    }
+    for i in 0..n {
+        for (offset, cos, sin) in [(0, &t.cos_y, &t.sin_y), (half, &t.cos_x, &t.sin_x)] {
+            let (c, s) = (&cos[i * half..][..half], &sin[i * half..][..half]);
+            let src = &x[i * d + offset..][..half];
+            let dst = &mut out[i * d + offset..][..half];
+            let (t1, t2) = src.split_at(q);
+            let (y1, y2) = dst.split_at_mut(q);
+            if transpose {
+                for k in 0..q {
+                    y1[k] = t1[k] * c[k] + t2[k] * s[q + k];
+                    y2[k] = t2[k] * c[q + k] - t1[k] * s[k];
+                }
+            } else {
+                for k in 0..q {
+                    y1[k] = t1[k] * c[k] - t2[k] * s[k];
+                    y2[k] = t2[k] * c[q + k] + t1[k] * s[q + k];
                 }
             }
-        });
-    bridge::new_tensor(out, x.shape())
+        }
+    }
 }
 
 #[derive(Debug)]

@@ -3,6 +3,9 @@ use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
+use opt_kernels::self_attention::HeadNorm;
+
+use super::Rope2d;
 
 /// Configuration of an [`Attention`].
 #[derive(Config, Debug)]
@@ -78,13 +81,14 @@ impl Attention {
     /// Queries, keys and values `[B, heads, N, head_dim]` of tokens `[B, N, dim]`, after the
     /// q/k norms — the point where a positional rotation (VGGT's 2D RoPE) applies.
     pub fn qkv_heads(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let [b, n, dim] = x.dims();
-        let h = self.num_heads;
-        let qkv = self
-            .qkv
-            .forward(x)
-            .reshape([b, n, 3, h, dim / h])
-            .permute([2, 0, 3, 1, 4]);
+        self.split_heads(self.qkv.forward(x))
+    }
+
+    /// [`Self::qkv_heads`] of the `qkv` projection's output `[B, N, 3·dim]`.
+    fn split_heads(&self, qkv: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+        let [b, n, three_dim] = qkv.dims();
+        let (h, dim) = (self.num_heads, three_dim / 3);
+        let qkv = qkv.reshape([b, n, 3, h, dim / h]).permute([2, 0, 3, 1, 4]);
         let part = |i: usize| qkv.clone().narrow(0, i, 1).reshape([b, h, n, dim / h]);
         let (mut q, mut k, v) = (part(0), part(1), part(2));
         if let Some(norm) = &self.q_norm {
@@ -94,6 +98,42 @@ impl Attention {
             k = norm.forward(k);
         }
         (q, k, v)
+    }
+
+    /// The whole self-attention with queries and keys rotated by `rope` after their norms:
+    /// `[B, N, dim] → [B, N, dim]`. On flex the part from `qkv` to the merged heads is one fused
+    /// op (`opt_kernels::self_attention`); elsewhere the same computation from Burn ops.
+    pub fn forward_with_rope(&self, x: Tensor<3>, rope: Option<&Rope2d>) -> Tensor<3> {
+        let head_norm = |n: &Option<LayerNorm>| {
+            n.as_ref().map(|n| HeadNorm {
+                gamma: n.gamma.val(),
+                beta: n
+                    .beta
+                    .as_ref()
+                    .map(|b| b.val())
+                    .unwrap_or_else(|| n.gamma.val().zeros_like()),
+                epsilon: n.epsilon(),
+            })
+        };
+        let heads = opt_kernels::self_attention::self_attention(
+            self.qkv.forward(x),
+            self.num_heads,
+            head_norm(&self.q_norm),
+            head_norm(&self.k_norm),
+            rope.map(Rope2d::tables),
+            |qkv| {
+                let (mut q, mut k, v) = self.split_heads(qkv);
+                if let Some(rope) = rope {
+                    q = rope.apply(q);
+                    k = rope.apply(k);
+                }
+                let [b, h, n, hd] = q.dims();
+                opt_kernels::attention(q, k, v)
+                    .swap_dims(1, 2)
+                    .reshape([b, n, h * hd])
+            },
+        );
+        self.proj.forward(heads)
     }
 
     /// Scaled dot-product attention of prepared heads and the output projection:
@@ -112,8 +152,7 @@ impl Attention {
 
     /// Self-attention over tokens: `[B, N, dim] → [B, N, dim]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let (q, k, v) = self.qkv_heads(x);
-        self.attend(q, k, v)
+        self.forward_with_rope(x, None)
     }
 }
 

@@ -97,12 +97,9 @@ impl Block {
     /// The whole block, with queries and keys rotated by `rope` after their q/k norms (VGGT's
     /// frame and global blocks): `[B, N, dim] → [B, N, dim]`.
     pub fn forward_with_rope(&self, x: Tensor<3>, rope: Option<&Rope2d>) -> Tensor<3> {
-        let (mut q, mut k, v) = self.attn.qkv_heads(self.norm1.forward(x.clone()));
-        if let Some(rope) = rope {
-            q = rope.apply(q);
-            k = rope.apply(k);
-        }
-        let attn_out = self.attn.attend(q, k, v);
+        let attn_out = self
+            .attn
+            .forward_with_rope(self.norm1.forward(x.clone()), rope);
         self.feed_forward(self.add_attention(x, attn_out))
     }
 }

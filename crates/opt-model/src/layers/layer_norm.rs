@@ -39,6 +39,11 @@ impl LayerNormConfig {
 }
 
 impl LayerNorm {
+    /// The epsilon added to the variance.
+    pub fn epsilon(&self) -> f64 {
+        self.epsilon
+    }
+
     /// `[..., d_model] → [..., d_model]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
         opt_kernels::layer_norm(

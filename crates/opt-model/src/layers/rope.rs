@@ -113,6 +113,11 @@ impl Rope2d {
         })
     }
 
+    /// The host tables, as the fused kernels take them.
+    pub fn tables(&self) -> &RopeTables {
+        &self.host
+    }
+
     /// The same tables repeated `times` along the sequence (global attention over S frames,
     /// whose tokens are concatenated frame after frame).
     pub fn repeat(&self, times: usize) -> Self {
