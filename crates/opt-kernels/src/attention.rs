@@ -421,11 +421,7 @@ where
     C: CheckpointStrategy,
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
 {
-    let prim = |t: Tensor<4>| {
-        t.try_into_primitive::<Autodiff<Flex, C>>()
-            .expect("the route was checked to be flex autodiff")
-            .into_parts()
-    };
+    let prim = bridge::autodiff_parts::<C, 4>;
     let ((qp, qg), (kp, kg), (vp, vg)) = (prim(q), prim(k), prim(v));
     let (q, k, v) = (
         bridge::contiguous(&qp),

@@ -2,9 +2,13 @@
 //! primitives the kernels work on.
 
 use burn::tensor::Tensor;
+use burn_autodiff::Autodiff;
+use burn_autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn_autodiff::ops::NodeGuard;
 use burn_backend::{Bytes, DType, Shape};
 use burn_dispatch::{
-    BackendTensor, DispatchAutodiffContext, DispatchTensorKind, GradientCheckpointingStrategy,
+    BackendTensor, DispatchAutodiffContext, DispatchKindConversion, DispatchTensor,
+    DispatchTensorKind, GradientCheckpointingStrategy,
 };
 use burn_flex::{Flex, FlexTensor, Layout};
 
@@ -58,6 +62,18 @@ pub(crate) fn common_route(routes: &[Route]) -> Route {
 /// Route of one tensor.
 pub(crate) fn route<const D: usize>(t: &Tensor<D>) -> Route {
     route_of(t)
+}
+
+/// The flex primitive and the graph node of a tensor already routed to flex autodiff with the
+/// checkpointing strategy `C`.
+pub(crate) fn autodiff_parts<C, const D: usize>(t: Tensor<D>) -> (FlexTensor, NodeGuard)
+where
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    t.try_into_primitive::<Autodiff<Flex, C>>()
+        .expect("the route was checked to be flex autodiff")
+        .into_parts()
 }
 
 /// The flex primitive of a tensor already routed [`Route::Flex`].

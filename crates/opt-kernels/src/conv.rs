@@ -454,18 +454,9 @@ where
     let c_out = weight.dims()[0];
     // A missing bias is a constant zero: it takes no gradient.
     let bias = bias.unwrap_or_else(|| Tensor::zeros([c_out], &weight.device()));
-    let (xp, xg) = x
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .expect("the route was checked to be flex autodiff")
-        .into_parts();
-    let (wp, wg) = weight
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .expect("the route was checked to be flex autodiff")
-        .into_parts();
-    let (bp, bg) = bias
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .expect("the route was checked to be flex autodiff")
-        .into_parts();
+    let (xp, xg) = bridge::autodiff_parts::<C, _>(x);
+    let (wp, wg) = bridge::autodiff_parts::<C, _>(weight);
+    let (bp, bg) = bridge::autodiff_parts::<C, _>(bias);
     let (xc, wc, bc) = (
         bridge::contiguous(&xp),
         bridge::contiguous(&wp),

@@ -65,10 +65,7 @@ where
     C: CheckpointStrategy,
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
 {
-    let (xp, xg) = x
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .expect("the route was checked to be flex autodiff")
-        .into_parts();
+    let (xp, xg) = bridge::autodiff_parts::<C, _>(x);
     let xc = bridge::contiguous(&xp);
     let y = forward(&xc);
     let out = match GeluBackward.prepare::<C>([xg]).compute_bound().stateful() {

@@ -149,10 +149,7 @@ where
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
 {
     let [_, _, h, w] = x.dims();
-    let (xp, xg) = x
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .expect("the route was checked to be flex autodiff")
-        .into_parts();
+    let (xp, xg) = bridge::autodiff_parts::<C, _>(x);
     let y = forward(&bridge::contiguous(&xp), out_h, out_w, align_corners);
     let out = match BilinearBackward
         .prepare::<C>([xg])

@@ -269,17 +269,9 @@ where
     let d = gamma.dims()[0];
     // A missing beta is a constant zero: it takes no gradient.
     let beta = beta.unwrap_or_else(|| Tensor::zeros([d], &gamma.device()));
-    let prim = |t: Tensor<D>| {
-        t.try_into_primitive::<Autodiff<Flex, C>>()
-            .expect("the route was checked to be flex autodiff")
-    };
-    let prim1 = |t: Tensor<1>| {
-        t.try_into_primitive::<Autodiff<Flex, C>>()
-            .expect("the route was checked to be flex autodiff")
-    };
-    let (xp, xg) = prim(x).into_parts();
-    let (gp, gg) = prim1(gamma).into_parts();
-    let (bp, bg) = prim1(beta).into_parts();
+    let (xp, xg) = bridge::autodiff_parts::<C, D>(x);
+    let (gp, gg) = bridge::autodiff_parts::<C, 1>(gamma);
+    let (bp, bg) = bridge::autodiff_parts::<C, 1>(beta);
     let xc = bridge::contiguous(&xp);
     let gc = bridge::contiguous(&gp);
     let fwd = forward_flex(&xc, &gc, Some(&bp), eps);

@@ -122,10 +122,7 @@ where
     C: CheckpointStrategy,
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
 {
-    let (xp, xg) = x
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .expect("the route was checked to be flex autodiff")
-        .into_parts();
+    let (xp, xg) = bridge::autodiff_parts::<C, _>(x);
     let y = apply(&bridge::contiguous(&xp), tables, false);
     let out = match RopeBackward.prepare::<C>([xg]).compute_bound().stateful() {
         OpsKind::Tracked(prep) => prep.finish(tables.clone(), y),
@@ -134,12 +131,14 @@ where
     Tensor::from_primitive::<Autodiff<Flex, C>>(out)
 }
 
+/// Table and reference rotation shared by this crate's tests.
 #[cfg(test)]
-mod tests {
+pub(crate) mod test_support {
     use super::*;
-    use burn::tensor::{Device, Distribution, TensorData};
+    use burn::tensor::TensorData;
 
-    fn tables(n: usize, half: usize) -> RopeTables {
+    /// Arbitrary (not trigonometric) tables of `n` tokens and half-width `half`.
+    pub(crate) fn tables(n: usize, half: usize) -> RopeTables {
         let f = |seed: f32| {
             Arc::new(
                 (0..n * half)
@@ -158,7 +157,7 @@ mod tests {
     }
 
     /// The rotation composed from Burn ops, as the model writes it.
-    fn composed(x: Tensor<4>, t: &RopeTables) -> Tensor<4> {
+    pub(crate) fn composed(x: Tensor<4>, t: &RopeTables) -> Tensor<4> {
         let dev = x.device();
         let table = |v: &Arc<Vec<f32>>| {
             Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 1, t.n, t.half]), &dev)
@@ -187,6 +186,13 @@ mod tests {
             3,
         )
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::test_support::{composed, tables};
+    use super::*;
+    use burn::tensor::{Device, Distribution};
 
     #[test]
     fn equals_the_composed_rotation_and_its_gradient() {

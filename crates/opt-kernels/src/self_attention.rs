@@ -393,15 +393,8 @@ where
         None => (Tensor::ones([hd], &device), Tensor::zeros([hd], &device)),
     };
     let ((gq, bq), (gk, bk)) = (params(q_norm), params(k_norm));
-    let split = |t: Tensor<1>| {
-        t.try_into_primitive::<Autodiff<Flex, C>>()
-            .expect("the route was checked to be flex autodiff")
-            .into_parts()
-    };
-    let (xp, xg) = qkv
-        .try_into_primitive::<Autodiff<Flex, C>>()
-        .expect("the route was checked to be flex autodiff")
-        .into_parts();
+    let split = |t: Tensor<1>| bridge::autodiff_parts::<C, _>(t);
+    let (xp, xg) = bridge::autodiff_parts::<C, _>(qkv);
     let ((gqp, gqg), (bqp, bqg), (gkp, gkg), (bkp, bkg)) =
         (split(gq), split(bq), split(gk), split(bk));
     let c = bridge::contiguous;
@@ -436,25 +429,8 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::{Device, Distribution, TensorData};
-
-    fn tables(n: usize, half: usize) -> RopeTables {
-        let f = |seed: f32| {
-            Arc::new(
-                (0..n * half)
-                    .map(|i| ((i as f32) * 0.31 + seed).sin())
-                    .collect::<Vec<_>>(),
-            )
-        };
-        RopeTables {
-            n,
-            half,
-            cos_y: f(0.2),
-            sin_y: f(0.9),
-            cos_x: f(1.4),
-            sin_x: f(2.6),
-        }
-    }
+    use crate::rope::test_support::{composed as rope_composed, tables};
+    use burn::tensor::{Device, Distribution};
 
     /// The same computation from Burn ops and this crate's single-purpose kernels.
     fn composed(
@@ -482,37 +458,8 @@ mod tests {
         q = ln(q, qn);
         k = ln(k, kn);
         if let Some(t) = rope {
-            let dev = q.device();
-            let table = |v: &Arc<Vec<f32>>| {
-                Tensor::<4>::from_data(TensorData::new(v.to_vec(), [1, 1, t.n, t.half]), &dev)
-            };
-            let rot = |u: Tensor<4>, c: Tensor<4>, s: Tensor<4>| {
-                let h = u.dims()[3];
-                let r = Tensor::cat(
-                    vec![
-                        u.clone().narrow(3, h / 2, h / 2).neg(),
-                        u.clone().narrow(3, 0, h / 2),
-                    ],
-                    3,
-                );
-                u * c + r * s
-            };
-            let apply = |x: Tensor<4>| {
-                let d = x.dims()[3];
-                Tensor::cat(
-                    vec![
-                        rot(
-                            x.clone().narrow(3, 0, d / 2),
-                            table(&t.cos_y),
-                            table(&t.sin_y),
-                        ),
-                        rot(x.narrow(3, d / 2, d / 2), table(&t.cos_x), table(&t.sin_x)),
-                    ],
-                    3,
-                )
-            };
-            q = apply(q);
-            k = apply(k);
+            q = rope_composed(q, t);
+            k = rope_composed(k, t);
         }
         let scores = q.matmul(k.swap_dims(2, 3)) / (hd as f64).sqrt();
         burn::tensor::activation::softmax(scores, 3)
