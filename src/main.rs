@@ -9,16 +9,22 @@ use clap::{Parser, Subcommand};
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// Keeps freed memory in the process instead of returning it to the OS after mimalloc's default
-/// 10 ms: a training step frees and reallocates the same large buffers, and returned pages come
-/// back zero-filled by the kernel on first touch (docs/benchmarks.md). The resident size stays at
-/// the high-water mark, as PyTorch's caching allocator does.
+/// Keeps freed memory in the process for a while instead of returning it to the OS after
+/// mimalloc's default 10 ms: a training step frees and reallocates the same large buffers, and
+/// returned pages come back zero-filled by the kernel on first touch (docs/benchmarks.md).
+/// `MIMALLOC_PURGE_DELAY` (milliseconds, -1 = never) overrides it.
 fn keep_freed_memory() {
-    // mimalloc v2's `mi_option_purge_delay`; -1 = never purge.
+    // mimalloc v2's `mi_option_purge_delay`.
     const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
-    // SAFETY: setting an option is thread-safe and takes effect at the next purge decision.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        // SAFETY: setting an option is thread-safe and takes effect at the next purge decision.
+        unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, PURGE_DELAY_MS) };
+    }
 }
+
+/// Milliseconds freed memory stays resident before mimalloc returns it: long enough to cover a
+/// training step's reuse, short enough that a long forward (VGGT-1B) peaks below PyTorch.
+const PURGE_DELAY_MS: std::ffi::c_long = 1000;
 
 /// OPT-Pose (Object Pose Transformer) on Burn: train, evaluate and run category-level and
 /// relative object pose estimation.
