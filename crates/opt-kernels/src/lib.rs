@@ -8,6 +8,7 @@
 //! - [`attention`]: scaled dot-product attention whose backward recomputes scores per block
 //!   (no `[B, H, N, N]` tensor is saved);
 //! - [`layer_norm`]: LayerNorm in one pass, saving only per-row statistics;
+//! - [`linear`]: `x·W + b` with the bias as the product's start and a copy-free backward;
 //! - [`gelu`]: exact GELU with a vectorised erf;
 //! - [`interpolate::bilinear`]: separable bilinear resizing, with its backward;
 //! - [`conv2d`]: NCHW im2col convolution for inference (Burn's under autodiff);
@@ -23,6 +24,7 @@ pub mod conv;
 pub mod gelu;
 pub mod interpolate;
 pub mod layer_norm;
+pub mod linear;
 pub mod rope;
 pub mod self_attention;
 
@@ -30,3 +32,4 @@ pub use attention::attention;
 pub use conv::conv2d;
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
+pub use linear::linear;

@@ -5,7 +5,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 use opt_kernels::self_attention::HeadNorm;
 
-use super::Rope2d;
+use super::{Rope2d, linear};
 
 /// Configuration of an [`Attention`].
 #[derive(Config, Debug)]
@@ -81,7 +81,7 @@ impl Attention {
     /// Queries, keys and values `[B, heads, N, head_dim]` of tokens `[B, N, dim]`, after the
     /// q/k norms — the point where a positional rotation (VGGT's 2D RoPE) applies.
     pub fn qkv_heads(&self, x: Tensor<3>) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        self.split_heads(self.qkv.forward(x))
+        self.split_heads(linear(&self.qkv, x))
     }
 
     /// [`Self::qkv_heads`] of the `qkv` projection's output `[B, N, 3·dim]`.
@@ -116,7 +116,7 @@ impl Attention {
             })
         };
         let heads = opt_kernels::self_attention::self_attention(
-            self.qkv.forward(x),
+            linear(&self.qkv, x),
             self.num_heads,
             head_norm(&self.q_norm),
             head_norm(&self.k_norm),
@@ -133,7 +133,7 @@ impl Attention {
                     .reshape([b, n, h * hd])
             },
         );
-        self.proj.forward(heads)
+        linear(&self.proj, heads)
     }
 
     /// Scaled dot-product attention of prepared heads and the output projection:
@@ -141,8 +141,7 @@ impl Attention {
     pub fn attend(&self, q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<3> {
         let [b, h, n, hd] = q.dims();
         let out = opt_kernels::attention(q, k, v);
-        self.proj
-            .forward(out.swap_dims(1, 2).reshape([b, n, h * hd]))
+        linear(&self.proj, out.swap_dims(1, 2).reshape([b, n, h * hd]))
     }
 
     /// Number of heads.

@@ -3,6 +3,8 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::{Device, Tensor};
 
+use super::linear;
+
 /// Configuration of an [`Mlp`].
 #[derive(Config, Debug)]
 pub struct MlpConfig {
@@ -43,6 +45,6 @@ impl MlpConfig {
 impl Mlp {
     /// `[..., dim] → [..., out]`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.fc2.forward(opt_kernels::gelu(self.fc1.forward(x)))
+        linear(&self.fc2, opt_kernels::gelu(linear(&self.fc1, x)))
     }
 }

@@ -6,6 +6,7 @@ mod conv;
 mod interpolate;
 mod layer_norm;
 mod layer_scale;
+mod linear;
 mod mlp;
 mod rope;
 
@@ -15,5 +16,6 @@ pub use conv::conv2d;
 pub use interpolate::resize_bicubic_aa;
 pub use layer_norm::{LayerNorm, LayerNormConfig};
 pub use layer_scale::{LayerScale, LayerScaleConfig};
+pub use linear::linear;
 pub use mlp::{Mlp, MlpConfig};
 pub use rope::{Rope2d, grid_positions};
