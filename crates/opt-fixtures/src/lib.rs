@@ -1,10 +1,11 @@
 //! Test support for the parity tests: where the fixtures are, which cases a folder holds, and
 //! their tensors as plain vectors or Burn tensors.
 //!
-//! The fixture root is `$OPT_FIXTURES`, or `../shared/fixtures` beside the repository. Parity
-//! tests discover every case in a folder and take every size from the fixture files, so they
-//! run unchanged on other cases of the same layout (shared/fixtures/README.md). A missing
-//! fixture is a test failure with the path in the message, never a silent skip.
+//! The fixture root is `$OPT_FIXTURES`, or the repository's own `fixtures/` (so a fresh clone
+//! runs its tests with nothing beside it). Parity tests discover every case in a folder and take
+//! every size from the fixture files, so they run unchanged on other cases of the same layout
+//! (fixtures/README.md). A missing fixture is a test failure with the path in the message, never
+//! a silent skip.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -12,11 +13,11 @@ use std::path::{Path, PathBuf};
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use safetensors::{Dtype, SafeTensors};
 
-/// The fixture root: `$OPT_FIXTURES` or `<repository>/../shared/fixtures`.
+/// The fixture root: `$OPT_FIXTURES` or `<repository>/fixtures`.
 pub fn root() -> PathBuf {
     match std::env::var_os("OPT_FIXTURES") {
         Some(dir) => PathBuf::from(dir),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures"),
+        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures"),
     }
 }
 

@@ -26,7 +26,7 @@ pub enum ModelConfigError {
     Invalid { path: String, message: String },
 }
 
-/// The sizes of a VGGT model, exactly the fields of `shared/fixtures/vggt-tiny/config.toml`.
+/// The sizes of a VGGT model, exactly the fields of `fixtures/vggt-tiny/config.toml`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VggtConfig {
