@@ -357,6 +357,15 @@ fn train_resumes_finetunes_and_exports() {
     args.extend(tiny_run(&run, 2));
     let out = run_opt(&args);
     assert!(String::from_utf8_lossy(&out.stdout).contains("validation after"));
+    // stderr is a pipe here, not a terminal: plain progress lines instead of the bar.
+    let progress = String::from_utf8_lossy(&out.stderr);
+    for step in 1..=2 {
+        assert!(
+            progress.contains(&format!("step {step}/2  loss ")),
+            "no progress line for step {step}: {progress}"
+        );
+    }
+    assert!(progress.contains("eta "), "{progress}");
     assert!(run.join("config.toml").is_file());
     assert!(run.join("checkpoints/step_00000002/model.bpk").is_file());
     assert!(run.join("checkpoints/step_00000002/config.toml").is_file());

@@ -1,6 +1,8 @@
 //! `opt train`: train from a configuration file, or resume a run.
 
+use std::io::IsTerminal;
 use std::path::PathBuf;
+use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use burn::tensor::Device;
@@ -99,28 +101,57 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
     };
     let data = run_data(&config, &opener).context("cannot prepare the data")?;
     let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
-    let bar = ProgressBar::new(config.total_steps(data.train_samples()) as u64);
+    let total = config.total_steps(data.train_samples()) as u64;
+    // A cluster job, `nohup` or a pipe gets plain lines (as tqdm prints them) instead of the bar,
+    // which indicatif hides when stderr is not a terminal.
+    let plain = !std::io::stderr().is_terminal();
+    let bar = if plain {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
     bar.set_style(
         ProgressStyle::with_template(
             "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
         )
         .expect("template"),
     );
+    let started = Instant::now();
+    let mut first_step: Option<u64> = None;
+    let log_every = config.run.log_every.max(1) as u64;
     let mut on_log = |line: &serde_json::Value| {
+        let say = |text: String| {
+            if plain {
+                eprintln!("{text}");
+            } else {
+                bar.println(text);
+            }
+        };
         if let Some(step) = line["step"].as_u64() {
             bar.set_position(step);
         }
         if let Some(obj) = line["objective"].as_f64() {
-            bar.set_message(format!(
-                "loss {obj:.4}  lr {:.2e}",
-                line["lr_heads"].as_f64().unwrap_or(0.0)
-            ));
+            let lr = line["lr_heads"].as_f64().unwrap_or(0.0);
+            bar.set_message(format!("loss {obj:.4}  lr {lr:.2e}"));
+            if plain && let Some(step) = line["step"].as_u64() {
+                // The ETA from the steps this process ran (a resumed run starts mid-way): the
+                // first line comes `log_every` steps after the start.
+                let first = *first_step.get_or_insert(step.saturating_sub(log_every));
+                let elapsed = started.elapsed().as_secs_f64();
+                let per_step = elapsed / (step - first).max(1) as f64;
+                let eta = per_step * total.saturating_sub(step) as f64;
+                eprintln!(
+                    "step {step}/{total}  loss {obj:.4}  lr {lr:.2e}  elapsed {}  eta {}",
+                    clock(elapsed),
+                    clock(eta)
+                );
+            }
         }
         if let Some(eval) = line.get("eval") {
-            bar.println(format!("step {}: validation {eval}", line["step"]));
+            say(format!("step {}: validation {eval}", line["step"]));
         }
         if let Some(reason) = line.get("skipped") {
-            bar.println(format!("step {}: skipped ({reason})", line["step"]));
+            say(format!("step {}: skipped ({reason})", line["step"]));
         }
     };
     let summary = train_on_devices(&config, &devices, args.resume.is_some(), data, &mut on_log)
@@ -143,4 +174,10 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
         println!("checkpoint: {}", c.display());
     }
     Ok(())
+}
+
+/// `h:mm:ss` of a duration in seconds.
+fn clock(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
 }
