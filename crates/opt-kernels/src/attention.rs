@@ -23,7 +23,7 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::bridge::{self, Route};
-use crate::math;
+use crate::{math, matmul};
 
 /// Scaled dot-product attention `softmax(q·kᵀ/√d)·v` per batch element and head.
 ///
@@ -90,7 +90,7 @@ impl Dims {
     }
 }
 
-/// `dst[m×n] (+)= alpha · lhs[m×k] · rhs[k×n]`, row/column strides in elements.
+/// A product inside one head's task: heads already run in parallel.
 #[allow(clippy::too_many_arguments)]
 fn gemm(
     m: usize,
@@ -100,45 +100,25 @@ fn gemm(
     dst_rs: usize,
     accumulate: bool,
     lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
+    lhs_strides: (usize, usize),
     rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
+    rhs_strides: (usize, usize),
     alpha: f32,
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    // Bounds that the raw-pointer call relies on.
-    assert!(dst.len() >= (m - 1) * dst_rs + n);
-    if k > 0 {
-        assert!(lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
-        assert!(rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs);
-    }
-    // SAFETY: the slices cover every element the strides address (checked above), `dst` is
-    // exclusively borrowed, and gemm reads `dst` only when `accumulate`.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            dst_rs as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            1.0,
-            alpha,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
+    matmul::gemm(
+        m,
+        n,
+        k,
+        dst,
+        dst_rs,
+        accumulate,
+        lhs,
+        lhs_strides,
+        rhs,
+        rhs_strides,
+        alpha,
+        matmul::Parallelism::None,
+    );
 }
 
 /// One head's forward: `o` `[nq, dv]` (and the row log-sum-exps into `lse` when given) from

@@ -25,7 +25,8 @@ pub(crate) enum Route {
     Other,
 }
 
-fn route_of<const D: usize>(t: &Tensor<D>) -> Route {
+/// Route of one tensor.
+pub(crate) fn route<const D: usize>(t: &Tensor<D>) -> Route {
     if t.dtype() != burn::tensor::DType::F32 {
         return Route::Other;
     }
@@ -57,11 +58,6 @@ pub(crate) fn common_route(routes: &[Route]) -> Route {
         Some((&first, rest)) if rest.iter().all(|&r| r == first) => first,
         _ => Route::Other,
     }
-}
-
-/// Route of one tensor.
-pub(crate) fn route<const D: usize>(t: &Tensor<D>) -> Route {
-    route_of(t)
 }
 
 /// The flex primitive and the graph node of a tensor already routed to flex autodiff with the

@@ -24,6 +24,7 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::bridge::{self, Route, SharedOut};
+use crate::matmul;
 
 /// Elements of an im2col tile (4 MiB of f32).
 const TILE_ELEMS: usize = 1 << 20;
@@ -132,11 +133,11 @@ impl Geometry {
     }
 
     /// im2col of output rows `r0..r0 + rows` of one image `[c_in, h, w]` into `col` `[k, n]`
-    /// (n = rows·ow): row (c, i, j) holds input (c, r·sh + i − ph, x·sw + j − pw), zero outside.
+    /// (n = rows·ow): row (c, i, j) holds input (c, r·sh + i − ph, x·sw + j − pw). Only the
+    /// positions inside the image are written: `col` must come zero-filled (the padding).
     fn im2col(&self, img: &[f32], r0: usize, rows: usize, col: &mut [f32]) {
         let (h, w, ow) = (self.h, self.w, self.ow);
         let n = rows * ow;
-        col.fill(0.0);
         for c in 0..self.c_in {
             let chan = &img[c * h * w..][..h * w];
             for i in 0..self.kh {
@@ -214,11 +215,11 @@ fn parallel_tasks(tasks: usize) -> bool {
     tasks >= rayon::current_num_threads()
 }
 
-fn gemm_parallelism(outer_parallel: bool) -> gemm::Parallelism {
+fn gemm_parallelism(outer_parallel: bool) -> matmul::Parallelism {
     if outer_parallel {
-        gemm::Parallelism::None
+        matmul::Parallelism::None
     } else {
-        gemm::Parallelism::Rayon(0)
+        matmul::Parallelism::Rayon(0)
     }
 }
 
@@ -333,55 +334,40 @@ fn backward(
             let n = rows * g.ow;
             let (col, dcol) = (&mut col[..k * n], &mut dcol[..k * n]);
             let dy_t = &dyimg[r0 * g.ow..];
+            // The buffer is reused across tiles: clear the previous tile's values.
+            col.fill(0.0);
             g.im2col(ximg, r0, rows, col);
-            // SAFETY (both calls): the slices cover every element addressed by the given sizes and
-            // strides (dy rows are plane-strided within this image's gradient).
-            unsafe {
-                // dW [c_out, k] += dY [c_out, n] · colᵀ [n, k]
-                gemm::gemm(
-                    g.c_out,
-                    k,
-                    n,
-                    dw.as_mut_ptr(),
-                    1,
-                    k as isize,
-                    true,
-                    dy_t.as_ptr(),
-                    1,
-                    plane as isize,
-                    col.as_ptr(),
-                    n as isize,
-                    1,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm_parallelism(outer),
-                );
-                // dcol [k, n] = Wᵀ [k, c_out] · dY [c_out, n]
-                gemm::gemm(
-                    k,
-                    n,
-                    g.c_out,
-                    dcol.as_mut_ptr(),
-                    1,
-                    n as isize,
-                    false,
-                    ws.as_ptr(),
-                    k as isize,
-                    1,
-                    dy_t.as_ptr(),
-                    1,
-                    plane as isize,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    gemm_parallelism(outer),
-                );
-            }
+            let par = gemm_parallelism(outer);
+            // dW [c_out, k] += dY [c_out, n] · colᵀ [n, k] (dY rows are plane-strided)
+            matmul::gemm(
+                g.c_out,
+                k,
+                n,
+                dw,
+                k,
+                true,
+                dy_t,
+                (plane, 1),
+                col,
+                (1, n),
+                1.0,
+                par,
+            );
+            // dcol [k, n] = Wᵀ [k, c_out] · dY [c_out, n]
+            matmul::gemm(
+                k,
+                n,
+                g.c_out,
+                dcol,
+                n,
+                false,
+                ws,
+                (1, k),
+                dy_t,
+                (plane, 1),
+                1.0,
+                par,
+            );
             g.col2im(dcol, r0, rows, dximg);
         }
         acc

@@ -18,6 +18,7 @@
 
 mod bridge;
 mod math;
+mod matmul;
 
 pub mod attention;
 pub mod conv;

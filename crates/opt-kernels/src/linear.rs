@@ -19,6 +19,7 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::bridge::{self, Route};
+use crate::matmul;
 
 /// `x·weight + bias` over the last axis: `x` `[..., d_in]`, `weight` `[d_in, d_out]` (Burn's
 /// layout), `bias` `[d_out]` → `[..., d_out]`. On flex (float32) one op with its own backward;
@@ -48,17 +49,6 @@ pub fn linear<const D: usize>(
     }
 }
 
-/// Products at least this large (m·n·k) use both cores.
-const PARALLEL_MIN: usize = 1 << 21;
-
-fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
-    if m.saturating_mul(n).saturating_mul(k) >= PARALLEL_MIN {
-        gemm::Parallelism::Rayon(0)
-    } else {
-        gemm::Parallelism::None
-    }
-}
-
 /// `dst [m, n] (=|+=) lhs [m, k] · rhs [k, n]`, strides `(row, column)` in elements.
 #[allow(clippy::too_many_arguments)]
 fn product(
@@ -68,42 +58,25 @@ fn product(
     dst: &mut [f32],
     accumulate: bool,
     lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
+    lhs_strides: (usize, usize),
     rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
+    rhs_strides: (usize, usize),
 ) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    assert!(dst.len() >= m * n);
-    if k > 0 {
-        assert!(lhs.len() > (m - 1) * lhs_rs + (k - 1) * lhs_cs);
-        assert!(rhs.len() > (k - 1) * rhs_rs + (n - 1) * rhs_cs);
-    }
-    // SAFETY: every addressed element is inside its slice (checked above); `dst` is exclusive.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            parallelism(m, n, k),
-        );
-    }
+    let parallelism = matmul::parallelism_for(m, n, k);
+    matmul::gemm(
+        m,
+        n,
+        k,
+        dst,
+        n,
+        accumulate,
+        lhs,
+        lhs_strides,
+        rhs,
+        rhs_strides,
+        1.0,
+        parallelism,
+    );
 }
 
 fn forward(x: &FlexTensor, w: &FlexTensor, bias: Option<&FlexTensor>) -> FlexTensor {

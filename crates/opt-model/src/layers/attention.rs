@@ -136,14 +136,6 @@ impl Attention {
         linear(&self.proj, heads)
     }
 
-    /// Scaled dot-product attention of prepared heads and the output projection:
-    /// `[B, heads, N, head_dim]³ → [B, N, dim]`.
-    pub fn attend(&self, q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<3> {
-        let [b, h, n, hd] = q.dims();
-        let out = opt_kernels::attention(q, k, v);
-        linear(&self.proj, out.swap_dims(1, 2).reshape([b, n, h * hd]))
-    }
-
     /// Number of heads.
     pub fn num_heads(&self) -> usize {
         self.num_heads
