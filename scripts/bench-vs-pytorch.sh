@@ -6,7 +6,9 @@
 #   scripts/bench-vs-pytorch.sh [--rounds N] [--cases LIST] [--with-1b] [--threads N]
 #
 # LIST is a comma-separated subset of: block, block-small, block-1b, tiny, tiny-bwd, vits,
-# vits-bwd, 1b (the last also with --with-1b; it takes minutes per run).
+# vits-bwd, 1b (the last also with --with-1b; it takes minutes per run), matmul (2048³) and
+# matmul-mlp (1024×512×2048, the block's first MLP product) — the raw matrix product both
+# sides build on, for reading the block cases.
 #
 # A developer tool, never needed to train or test. It needs:
 # - pip (a virtual environment is made in $BENCH_VENV, default ~/.cache/opt-pose/bench-venv,
@@ -19,14 +21,14 @@ cd "$(dirname "$0")/.."
 
 rounds=2
 threads=$(nproc)
-cases="block,block-small,block-1b,tiny,tiny-bwd,vits,vits-bwd"
+cases="matmul,matmul-mlp,block,block-small,block-1b,tiny,tiny-bwd,vits,vits-bwd"
 while [ $# -gt 0 ]; do
   case "$1" in
     --rounds) rounds="$2"; shift 2 ;;
     --cases) cases="$2"; shift 2 ;;
     --with-1b) cases="$cases,1b"; shift ;;
     --threads) threads="$2"; shift 2 ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
     *) echo "unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -62,6 +64,8 @@ spec() {
     tiny-bwd) echo "bench vggt --model-config $tiny --size 518 --frames 2 --runs 3 --backward|vggt --model-config $tiny --size 518 --frames 2 --runs 3 --backward|backward" ;;
     vits) echo "bench vggt --model-config $vits --size 224 --frames 2 --runs 3|vggt --model-config $vits --size 224 --frames 2 --runs 3|forward" ;;
     vits-bwd) echo "bench vggt --model-config $vits --size 224 --frames 2 --runs 3 --backward|vggt --model-config $vits --size 224 --frames 2 --runs 3 --backward|backward" ;;
+    matmul) echo "bench matmul --reps 10|matmul --reps 10|product" ;;
+    matmul-mlp) echo "bench matmul --m 1024 --k 512 --n 2048 --reps 30|matmul --m 1024 --k 512 --n 2048 --reps 30|product" ;;
     1b) echo "bench vggt --size 518 --frames 2 --runs 1|vggt --size 518 --frames 2 --runs 1|forward" ;;
     *) echo "unknown case $1" >&2; exit 2 ;;
   esac
@@ -74,10 +78,13 @@ seconds() {
     step) line=$(grep -m1 'ms/step' <<<"$out") ;;
     forward) line=$(grep -m1 's/forward' <<<"$out") ;;
     backward) line=$(grep -m1 'forward+backward' <<<"$out") ;;
+    product) line=$(grep -m1 'matmul' <<<"$out") ;;
   esac
   [ -n "$line" ] || { echo "no '$kind' line in:" >&2; echo "$out" >&2; exit 1; }
   if [ "$kind" = step ]; then
     sed -E 's/.*median ([0-9.]+) ms\/step.*/\1/' <<<"$line" | awk '{ printf "%.4f", $1 / 1000 }'
+  elif [ "$kind" = product ]; then
+    sed -E 's/.*median ([0-9.]+) ms.*/\1/' <<<"$line" | awk '{ printf "%.4f", $1 / 1000 }'
   else
     sed -E 's/.*median ([0-9.]+) s\/(forward|step).*/\1/' <<<"$line"
   fi

@@ -212,9 +212,9 @@ def bench_vggt(a):
 
 # ---------------------------------------------------------------- matmul
 def bench_matmul(a):
-    n = a.n
-    x = torch.randn(n, n)
-    y = torch.randn(n, n)
+    m, k, n = a.m or a.n, a.k or a.n, a.n
+    x = torch.randn(m, k)
+    y = torch.randn(k, n)
     for _ in range(2):
         x @ y
     times = []
@@ -223,8 +223,9 @@ def bench_matmul(a):
         x @ y
         times.append(time.perf_counter() - t0)
     t = median(times)
-    print(f"torch matmul {n}^3 fp32, {torch.get_num_threads()} threads: median {t*1e3:.1f} ms, "
-          f"{2*n**3/t/1e9:.1f} GFLOP/s (best {2*n**3/min(times)/1e9:.1f})", flush=True)
+    flops = 2 * m * k * n
+    print(f"torch matmul {m}x{k}x{n} fp32, {torch.get_num_threads()} threads: median {t*1e3:.1f} ms, "
+          f"{flops/t/1e9:.1f} GFLOP/s (best {flops/min(times)/1e9:.1f})", flush=True)
 
 
 # ---------------------------------------------------------------- verify
@@ -267,6 +268,8 @@ def main():
     v.add_argument("--ckpt", choices=["on", "off"], default="off")
     m = sub.add_parser("matmul")
     m.add_argument("--n", type=int, default=2048)
+    m.add_argument("--m", type=int, default=None, help="rows of the left operand (default --n)")
+    m.add_argument("--k", type=int, default=None, help="inner dimension (default --n)")
     m.add_argument("--reps", type=int, default=5)
     sub.add_parser("verify-tiny")
     a = ap.parse_args()

@@ -38,7 +38,7 @@ pub struct InferArgs {
     #[arg(long, num_args = 1..)]
     depth: Vec<PathBuf>,
     /// Units of the depth PNGs per metre (1000: millimetres).
-    #[arg(long, default_value_t = 1000.0)]
+    #[arg(long, default_value_t = 1000.0, value_parser = positive_number)]
     depth_scale: f64,
     /// Object masks (8-bit PNG), one per view; without them the whole image is the object.
     #[arg(long, num_args = 1..)]
@@ -55,6 +55,14 @@ pub struct InferArgs {
     /// Also write each view's point map (object pixels, frame 0's camera frame) as PLY.
     #[arg(long)]
     ply: bool,
+}
+
+/// A finite number above zero (clap value parser).
+fn positive_number(text: &str) -> std::result::Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("expected a finite number above 0, got '{text}'")),
+    }
 }
 
 fn parse_intrinsics(text: &str) -> Result<[f64; 4]> {

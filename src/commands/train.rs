@@ -153,6 +153,12 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
         if let Some(reason) = line.get("skipped") {
             say(format!("step {}: skipped ({reason})", line["step"]));
         }
+        if let Some(error) = line["bad_sample"].as_str() {
+            say(format!("step {}: bad sample skipped: {error}", line["step"]));
+        }
+        if let Some(n) = line["skipped_samples"].as_u64() {
+            say(format!("{n} bad samples skipped in this run"));
+        }
     };
     let summary = train_on_devices(&config, &devices, args.resume.is_some(), data, &mut on_log)
         .with_context(|| format!("training run {}", config.run.output_dir.display()))?;

@@ -65,7 +65,7 @@ impl DType {
             Some(c @ ('<' | '>' | '|' | '=')) => (if c == '=' { '<' } else { c }, &spec[1..]),
             _ => ('<', spec),
         };
-        let kind = rest.chars().next().ok_or_else(bad)?;
+        let kind = rest.chars().next().filter(char::is_ascii).ok_or_else(bad)?;
         if kind == 'O' {
             return Ok(DType {
                 kind,
@@ -272,7 +272,7 @@ struct Reader<'a> {
 
 impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], PickleError> {
-        if self.pos + n > self.data.len() {
+        if n > self.data.len() - self.pos {
             return Err(PickleError::Truncated(self.data.len()));
         }
         let s = &self.data[self.pos..self.pos + n];
@@ -420,11 +420,10 @@ fn long_from_le(bytes: &[u8]) -> Result<i128, PickleError> {
 /// Decodes raw element bytes of `dtype` (count elements) into values, in storage order.
 fn decode_elements(dtype: &DType, raw: &[u8], count: usize) -> Result<ArrayData, PickleError> {
     let size = dtype.itemsize;
-    if raw.len() != size * count {
+    if count.checked_mul(size) != Some(raw.len()) {
         return Err(PickleError::Format(format!(
-            "array data has {} bytes, expected {} ({count} × {})",
+            "array data has {} bytes, expected {count} × {}",
             raw.len(),
-            size * count,
             dtype.descr()
         )));
     }
@@ -614,7 +613,10 @@ fn build_array(
     fortran: bool,
     data: &PickleValue,
 ) -> Result<NdArray, PickleError> {
-    let count: usize = shape.iter().product();
+    let count = shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or_else(|| PickleError::Format(format!("array shape {shape:?} is too large")))?;
     let values = if dtype.kind == 'O' {
         match data {
             PickleValue::List(items) if items.len() == count => ArrayData::Object(items.clone()),
@@ -635,9 +637,98 @@ fn build_array(
     })
 }
 
+/// Deepest nesting of containers a pickle may have (the datasets' pickles have 3–4 levels):
+/// deeper values would overflow the stack when they are copied, compared or dropped.
+pub const MAX_NESTING: usize = 100;
+
+/// How many times its own size a pickle may expand through `DUP` and memo `GET`s, which copy
+/// here (Python shares them): a small pickle doubling a list with `DUP`/`APPEND` would
+/// otherwise exhaust memory.
+const MAX_EXPANSION: usize = 16;
+
+/// Size units (values, and 8 bytes of strings or array data) of `v`, counted up to `cap`.
+fn weight(v: &PickleValue, cap: usize) -> usize {
+    let mut total = 0usize;
+    let mut todo = vec![v];
+    while let Some(v) = todo.pop() {
+        total += 1;
+        match v {
+            PickleValue::Str(s) => total += s.len() / 8,
+            PickleValue::Bytes(b) => total += b.len() / 8,
+            PickleValue::List(items) | PickleValue::Tuple(items) | PickleValue::Set(items) => {
+                todo.extend(items)
+            }
+            PickleValue::Dict(pairs) => todo.extend(pairs.iter().flat_map(|(k, v)| [k, v])),
+            PickleValue::Array(a) => match &a.data {
+                ArrayData::Object(items) => todo.extend(items),
+                data => total += data.len() * a.dtype.itemsize / 8,
+            },
+            _ => {}
+        }
+        if total > cap {
+            break;
+        }
+    }
+    total
+}
+
+/// Nesting depth of `v` (a scalar is 1), counted up to `cap + 1`.
+fn nesting(v: &PickleValue, cap: usize) -> usize {
+    let mut deepest = 0;
+    let mut todo = vec![(v, 1usize)];
+    while let Some((v, d)) = todo.pop() {
+        deepest = deepest.max(d);
+        if deepest > cap {
+            break;
+        }
+        match v {
+            PickleValue::List(items) | PickleValue::Tuple(items) | PickleValue::Set(items) => {
+                todo.extend(items.iter().map(|c| (c, d + 1)))
+            }
+            PickleValue::Dict(pairs) => {
+                todo.extend(pairs.iter().flat_map(|(k, v)| [(k, d + 1), (v, d + 1)]))
+            }
+            PickleValue::Array(NdArray {
+                data: ArrayData::Object(items),
+                ..
+            }) => todo.extend(items.iter().map(|c| (c, d + 1))),
+            _ => {}
+        }
+    }
+    deepest
+}
+
+/// Refuses a value about to go into a container when the container would nest deeper than
+/// [`MAX_NESTING`].
+fn check_nesting(v: &PickleValue) -> Result<(), PickleError> {
+    if nesting(v, MAX_NESTING) >= MAX_NESTING {
+        return Err(PickleError::Format(format!(
+            "containers nested deeper than {MAX_NESTING} levels"
+        )));
+    }
+    Ok(())
+}
+
 /// Decodes a pickle held in memory.
+///
+/// Bounded: containers nest at most [`MAX_NESTING`] levels, and copies made by `DUP` and
+/// memo `GET`s total at most 16× the pickle's size (at least 1 Mi values).
 pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
     let mut r = Reader { data, pos: 0 };
+    let budget = data.len().saturating_mul(MAX_EXPANSION).max(1 << 20);
+    let mut copied = 0usize;
+    let mut charge = |item: &Item| -> Result<(), PickleError> {
+        if let Item::Value(v) = item {
+            copied = copied.saturating_add(weight(v, budget));
+            if copied > budget {
+                return Err(PickleError::Format(format!(
+                    "repeated DUP/GET references expand the pickle past {budget} values \
+                     ({MAX_EXPANSION}× its size)"
+                )));
+            }
+        }
+        Ok(())
+    };
     let mut stack: Vec<Item> = Vec::new();
     let mut memo: HashMap<u32, Item> = HashMap::new();
     let pop = |stack: &mut Vec<Item>| {
@@ -699,9 +790,9 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             b'2' => {
                 let top = stack
                     .last()
-                    .cloned()
                     .ok_or_else(|| PickleError::Format("DUP on empty stack".into()))?;
-                stack.push(top);
+                charge(top)?;
+                stack.push(top.clone());
             }
             b'N' => stack.push(Item::Value(PickleValue::None)),
             0x88 => stack.push(Item::Value(PickleValue::Bool(true))),
@@ -799,10 +890,12 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             0x8f => stack.push(Item::Value(PickleValue::Set(Vec::new()))),
             b'l' => {
                 let items = pop_mark(&mut stack)?;
+                items.iter().try_for_each(check_nesting)?;
                 stack.push(Item::Value(PickleValue::List(items)));
             }
             b't' => {
                 let items = pop_mark(&mut stack)?;
+                items.iter().try_for_each(check_nesting)?;
                 stack.push(Item::Value(PickleValue::Tuple(items)));
             }
             0x85..=0x87 => {
@@ -812,14 +905,17 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
                     items.push(pop_value(&mut stack)?);
                 }
                 items.reverse();
+                items.iter().try_for_each(check_nesting)?;
                 stack.push(Item::Value(PickleValue::Tuple(items)));
             }
             0x91 => {
                 let items = pop_mark(&mut stack)?;
+                items.iter().try_for_each(check_nesting)?;
                 stack.push(Item::Value(PickleValue::Set(items)));
             }
             b'd' => {
                 let items = pop_mark(&mut stack)?;
+                items.iter().try_for_each(check_nesting)?;
                 if items.len() % 2 != 0 {
                     return Err(PickleError::Format("odd number of dict items".into()));
                 }
@@ -832,6 +928,7 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             }
             b'a' => {
                 let v = pop_value(&mut stack)?;
+                check_nesting(&v)?;
                 match stack.last_mut() {
                     Some(Item::Value(PickleValue::List(l))) => l.push(v),
                     _ => return Err(PickleError::Format("APPEND to a non-list".into())),
@@ -839,6 +936,7 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             }
             b'e' => {
                 let items = pop_mark(&mut stack)?;
+                items.iter().try_for_each(check_nesting)?;
                 match stack.last_mut() {
                     Some(Item::Value(PickleValue::List(l))) => l.extend(items),
                     _ => return Err(PickleError::Format("APPENDS to a non-list".into())),
@@ -846,6 +944,7 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             }
             0x90 => {
                 let items = pop_mark(&mut stack)?;
+                items.iter().try_for_each(check_nesting)?;
                 match stack.last_mut() {
                     Some(Item::Value(PickleValue::Set(s))) => s.extend(items),
                     _ => return Err(PickleError::Format("ADDITEMS to a non-set".into())),
@@ -854,6 +953,8 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             b's' => {
                 let v = pop_value(&mut stack)?;
                 let k = pop_value(&mut stack)?;
+                check_nesting(&k)?;
+                check_nesting(&v)?;
                 match stack.last_mut() {
                     Some(Item::Value(PickleValue::Dict(d))) => d.push((k, v)),
                     _ => return Err(PickleError::Format("SETITEM on a non-dict".into())),
@@ -861,6 +962,7 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             }
             b'u' => {
                 let items = pop_mark(&mut stack)?;
+                items.iter().try_for_each(check_nesting)?;
                 if items.len() % 2 != 0 {
                     return Err(PickleError::Format("odd number of SETITEMS values".into()));
                 }
@@ -881,33 +983,33 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
                     .map_err(|_| PickleError::Format("bad PUT index".into()))?;
                 let top = stack
                     .last()
-                    .cloned()
                     .ok_or_else(|| PickleError::Format("PUT on empty stack".into()))?;
-                memo.insert(key, top);
+                charge(top)?;
+                memo.insert(key, top.clone());
             }
             b'q' => {
                 let key = r.u8()? as u32;
                 let top = stack
                     .last()
-                    .cloned()
                     .ok_or_else(|| PickleError::Format("BINPUT on empty stack".into()))?;
-                memo.insert(key, top);
+                charge(top)?;
+                memo.insert(key, top.clone());
             }
             b'r' => {
                 let key = u32::from_le_bytes(r.le()?);
                 let top = stack
                     .last()
-                    .cloned()
                     .ok_or_else(|| PickleError::Format("LONG_BINPUT on empty stack".into()))?;
-                memo.insert(key, top);
+                charge(top)?;
+                memo.insert(key, top.clone());
             }
             0x94 => {
                 let key = memo.len() as u32;
                 let top = stack
                     .last()
-                    .cloned()
                     .ok_or_else(|| PickleError::Format("MEMOIZE on empty stack".into()))?;
-                memo.insert(key, top);
+                charge(top)?;
+                memo.insert(key, top.clone());
             }
             b'g' | b'h' | b'j' => {
                 let key: u32 = match op {
@@ -920,9 +1022,9 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
                 };
                 let item = memo
                     .get(&key)
-                    .cloned()
                     .ok_or_else(|| PickleError::Format(format!("memo key {key} missing")))?;
-                stack.push(item);
+                charge(item)?;
+                stack.push(item.clone());
             }
             b'c' => {
                 let module = r.line()?.to_string();
@@ -941,6 +1043,7 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             }
             b'R' => {
                 let args = pop_value(&mut stack)?;
+                check_nesting(&args)?;
                 let callable = match pop(&mut stack)? {
                     Item::Global(c) | Item::Value(PickleValue::Constructor(c)) => c,
                     other => return Err(PickleError::Format(format!("REDUCE on {other:?}"))),
@@ -962,6 +1065,7 @@ pub fn parse_pickle(data: &[u8]) -> Result<PickleValue, PickleError> {
             }
             b'b' => {
                 let state = pop_value(&mut stack)?;
+                check_nesting(&state)?;
                 let target = pop(&mut stack)?;
                 stack.push(build(target, state)?);
             }

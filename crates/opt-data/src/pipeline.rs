@@ -442,7 +442,20 @@ impl Prefetcher {
                         if pos >= order.len() {
                             break;
                         }
-                        let item = dataset.get(order[pos], epoch);
+                        let sample = order[pos];
+                        // A panic while loading one sample becomes that sample's error, so the
+                        // bad-data policy sees it instead of the epoch silently ending early.
+                        let item = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                            dataset.get(sample, epoch)
+                        }))
+                        .unwrap_or_else(|panic| {
+                            let message = panic
+                                .downcast_ref::<&str>()
+                                .map(|s| s.to_string())
+                                .or_else(|| panic.downcast_ref::<String>().cloned())
+                                .unwrap_or_else(|| "unknown panic".into());
+                            Err(DataError::Panic { sample, message })
+                        });
                         if sender.send((pos, item)).is_err() {
                             break;
                         }
@@ -465,6 +478,12 @@ impl Prefetcher {
     /// What was loaded and skipped so far.
     pub fn report(&self) -> &LoadReport {
         &self.report
+    }
+
+    /// Entries of the order consumed so far, delivered or skipped: where a loader restarted on
+    /// `order[consumed..]` goes on.
+    pub fn consumed(&self) -> usize {
+        self.next
     }
 }
 
@@ -497,7 +516,14 @@ impl Iterator for Prefetcher {
                 Ok((pos, item)) => {
                     self.pending.insert(pos, item);
                 }
-                Err(_) => return None,
+                // Every worker is gone with samples still owed: never end the epoch quietly.
+                Err(_) => {
+                    self.next = self.total;
+                    return Some(Err(DataError::Panic {
+                        sample: self.next,
+                        message: "the loader threads stopped before the end of the epoch".into(),
+                    }));
+                }
             }
         }
     }

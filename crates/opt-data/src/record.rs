@@ -35,6 +35,41 @@ pub struct ObjectRecord {
     pub bbox: Option<[u32; 4]>,
 }
 
+/// Largest distance from the camera (m) an annotated object may have: anything farther is a
+/// corrupted annotation, not a scene.
+pub const MAX_OBJECT_DISTANCE_M: f64 = 1.0e3;
+
+impl ObjectRecord {
+    /// Checks that the pose and the size are usable numbers: a finite proper rotation (within
+    /// [`opt_geometry::ROTATION_TOLERANCE`]), a finite translation within [`MAX_OBJECT_DISTANCE_M`], finite
+    /// positive sizes and NOCS scale. Returns what is wrong.
+    pub fn check(&self) -> Result<(), String> {
+        if let Some(defect) = opt_geometry::rotation_defect(&self.rotation) {
+            return Err(format!("rotation: {defect}"));
+        }
+        let t = &self.translation;
+        if t.iter().any(|v| !v.is_finite()) || t.norm() > MAX_OBJECT_DISTANCE_M {
+            return Err(format!(
+                "translation [{}, {}, {}] is not finite or farther than {MAX_OBJECT_DISTANCE_M} m",
+                t.x, t.y, t.z
+            ));
+        }
+        if self.size.iter().any(|v| !v.is_finite() || *v <= 0.0) {
+            return Err(format!(
+                "size [{}, {}, {}] must be finite and positive",
+                self.size.x, self.size.y, self.size.z
+            ));
+        }
+        if !self.nocs_scale.is_finite() || self.nocs_scale <= 0.0 {
+            return Err(format!(
+                "NOCS scale {} must be finite and positive",
+                self.nocs_scale
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One frame of any dataset.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameRecord {

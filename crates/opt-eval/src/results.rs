@@ -330,8 +330,18 @@ pub fn read_omni6dpose_results(path: &Path) -> Result<OmniResults, ResultsError>
                 let r = numbers(&p["rotation"], &format!("{key}.rotation"), 9)?;
                 let t = numbers(&p["translation"], &format!("{key}.translation"), 3)?;
                 let s = numbers(&p["size"], &format!("{key}.size"), 3)?;
+                let rotation = nalgebra::Matrix3::from_row_slice(&r);
+                if let Some(defect) = opt_geometry::rotation_defect(&rotation) {
+                    return Err(field(&format!("{key}.rotation"), defect));
+                }
+                if s.iter().any(|v| *v < 0.0) || (key == "gt" && s.iter().any(|v| *v <= 0.0)) {
+                    return Err(field(
+                        &format!("{key}.size"),
+                        format!("{s:?}: sizes must be positive"),
+                    ));
+                }
                 Ok((
-                    nalgebra::Matrix3::from_row_slice(&r),
+                    rotation,
                     Vector3::new(t[0], t[1], t[2]),
                     Vector3::new(s[0], s[1], s[2]),
                 ))
@@ -416,7 +426,8 @@ pub fn read_bop_pairs(
         let at = |name: &str| format!("pairs[{i}].{name}");
         let obj_id = p["obj_id"]
             .as_u64()
-            .ok_or_else(|| field(at("obj_id"), "missing"))? as u32;
+            .and_then(|v| u32::try_from(v).ok())
+            .ok_or_else(|| field(at("obj_id"), "missing or not an id in 0..2³²"))?;
         let info = infos
             .get(&obj_id)
             .ok_or_else(|| field(at("obj_id"), "not in models_info.json"))?;
@@ -424,6 +435,9 @@ pub fn read_bop_pairs(
             let file = opt_data::formats::model_file(&models_dir, &format!("obj_{obj_id:06}"));
             let mesh =
                 opt_data::formats::read_mesh(&file).map_err(|e| read_err(&file, e.to_string()))?;
+            if mesh.vertices.is_empty() {
+                return Err(read_err(&file, "the object model has no vertices".into()));
+            }
             slot.insert(opt_data::formats::ObjectModel {
                 vertices: mesh.vertices,
                 faces: mesh.faces,
@@ -437,8 +451,12 @@ pub fn read_bop_pairs(
             let t = json_numbers(&p[key]["translation"])
                 .filter(|v| v.len() == 3)
                 .ok_or_else(|| field(at(&format!("{key}.translation")), "expected 3 numbers"))?;
+            let rotation = nalgebra::Matrix3::from_row_slice(&r);
+            if let Some(defect) = opt_geometry::rotation_defect(&rotation) {
+                return Err(field(at(&format!("{key}.rotation")), &defect));
+            }
             Ok((
-                nalgebra::Matrix3::from_row_slice(&r),
+                rotation,
                 Vector3::new(t[0], t[1], t[2]),
             ))
         };
@@ -462,7 +480,12 @@ pub fn read_bop_pairs(
                         format!("{w}×{h}, but image_size is {image_size:?}"),
                     ));
                 }
-                let scale = p["depth_scale"].as_f64().unwrap_or(1.0);
+                let scale = match &p["depth_scale"] {
+                    serde_json::Value::Null => 1.0,
+                    v => v.as_f64().filter(|s| s.is_finite() && *s > 0.0).ok_or_else(|| {
+                        field(at("depth_scale"), "expected a finite positive number")
+                    })?,
+                };
                 Some(d.iter().map(|&v| v as f64 * scale).collect())
             }
             None => None,

@@ -25,7 +25,7 @@ pub use relative::{
     RelativePose, RelativeRansac, ViewCorrespondences, reference_ransac_umeyama,
     two_step_relative_pose, two_step_relative_pose_ransac,
 };
-pub use rotation::{geodesic_angle, rotation_from_6d};
+pub use rotation::{ROTATION_TOLERANCE, geodesic_angle, rotation_defect, rotation_from_6d};
 pub use symmetry::{AxisSymmetry, SymmetryCodes};
 pub use transform::{Sa3, Se3, Sim3};
 pub use umeyama::{

@@ -16,6 +16,23 @@ use crate::error::{GeometryError, Result};
 /// Smallest vector norm the 6D and quaternion conversions accept.
 const MIN_NORM: f64 = 1e-8;
 
+/// How far `RᵀR` may be from the identity (largest entry) for a rotation read from a file:
+/// loose enough for rotations stored in single precision or with few decimals, tight enough
+/// to refuse a zero, scaled, reflected or garbage matrix.
+pub const ROTATION_TOLERANCE: f64 = 0.05;
+
+/// What keeps `r` from being a proper rotation within [`ROTATION_TOLERANCE`] (a non-finite
+/// entry, `RᵀR ≠ I`, `det R ≤ 0`), or `None` for a rotation.
+pub fn rotation_defect(r: &Matrix3<f64>) -> Option<String> {
+    if r.iter().any(|v| !v.is_finite()) {
+        return Some("a non-finite entry".into());
+    }
+    let off = (r.transpose() * r - Matrix3::identity()).abs().max();
+    let det = r.determinant();
+    (off > ROTATION_TOLERANCE || det <= 0.0)
+        .then(|| format!("not a rotation matrix (|RᵀR − I| = {off:.3}, det = {det:.3})"))
+}
+
 /// Rotation from the 6D representation `[a(3), b(3)]` (DESIGN.md §3).
 ///
 /// Fails when `b` is (nearly) zero or `a` is (nearly) parallel to `b`, where the

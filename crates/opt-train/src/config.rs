@@ -533,6 +533,22 @@ impl TrainConfig {
                 &format!("unknown family '{f}' (known: bottle, bowl, camera, can, laptop, mug)"),
             );
         }
+        if let Some(synthetic) = &self.data.synthetic {
+            for (key, v) in [
+                ("data.synthetic.width", synthetic.width),
+                ("data.synthetic.height", synthetic.height),
+            ] {
+                if v < MIN_SYNTHETIC_SIDE {
+                    return bad(
+                        key,
+                        &format!("must be at least {MIN_SYNTHETIC_SIDE} pixels, got {v}"),
+                    );
+                }
+            }
+            if synthetic.train_scenes == 0 {
+                return bad("data.synthetic.train_scenes", "must be at least 1");
+            }
+        }
         if self.data.synthetic.is_none() && self.data.sources.is_empty() {
             return bad(
                 "data",
@@ -576,6 +592,25 @@ impl TrainConfig {
                 return bad(key, "must be non-negative");
             }
         }
+        // Every float key: finite; loss weights and optimizer values not negative (a negative
+        // weight would silently turn its term into a reward), temperatures positive.
+        let mut floats = Vec::new();
+        float_leaves(
+            "",
+            &toml::Value::try_from(self).expect("the configuration serialises"),
+            &mut floats,
+        );
+        for (key, v) in floats {
+            if !v.is_finite() {
+                return bad(&key, &format!("must be a finite number, got {v}"));
+            }
+            if key.ends_with("temperature") && v <= 0.0 {
+                return bad(&key, "must be above 0");
+            }
+            if (key.starts_with("loss.") || key.starts_with("optim.")) && v < 0.0 {
+                return bad(&key, "must not be negative");
+            }
+        }
         for p in &self.optim.head_patterns {
             if regex_ok(p).is_err() {
                 return bad(
@@ -585,6 +620,32 @@ impl TrainConfig {
             }
         }
         Ok(())
+    }
+}
+
+/// Smallest side of a generated synthetic view: below it no object is visible.
+pub const MIN_SYNTHETIC_SIDE: usize = 16;
+
+/// The float values of a configuration tree with their dotted keys (`optim.clip[0].max_norm`).
+fn float_leaves(prefix: &str, v: &toml::Value, out: &mut Vec<(String, f64)>) {
+    match v {
+        toml::Value::Float(x) => out.push((prefix.to_string(), *x)),
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                float_leaves(&key, v, out);
+            }
+        }
+        toml::Value::Array(items) => {
+            for (i, v) in items.iter().enumerate() {
+                float_leaves(&format!("{prefix}[{i}]"), v, out);
+            }
+        }
+        _ => {}
     }
 }
 

@@ -790,6 +790,17 @@ pub fn train_on_devices(
         let p = last.join("state.json");
         let text = std::fs::read_to_string(&p).map_err(|e| io_err(&p, e))?;
         state = serde_json::from_str(&text).map_err(|e| io_err(&p, e))?;
+        let epoch_len = epoch_order(&data.weights, config.run.seed, state.epoch).len();
+        if state.position > epoch_len {
+            return Err(io_err(
+                &p,
+                format!(
+                    "position {} is past the end of epoch {} ({epoch_len} samples): not a \
+                     checkpoint of this run's data",
+                    state.position, state.epoch
+                ),
+            ));
+        }
     }
     let steps = config.total_steps(data.train_samples());
     let sched = |peak: f64| {
@@ -850,6 +861,11 @@ pub fn train_on_devices(
     let started = Instant::now();
     let start_step = state.step;
     let mut order = epoch_order(&data.weights, config.run.seed, state.epoch);
+    // Where the current loader's order starts in the epoch's (a resumed loader starts
+    // mid-epoch), the samples it delivered, and the bad samples seen over the whole run.
+    let mut loader_start = state.position;
+    let mut epoch_samples = 0usize;
+    let (mut skipped_seen, mut skipped_total, mut first_skipped) = (0usize, 0usize, None);
     let mut loader = Prefetcher::new(
         data.train.clone(),
         order[state.position..].to_vec(),
@@ -861,14 +877,35 @@ pub fn train_on_devices(
     while state.step < steps {
         let mut items = Vec::with_capacity(config.run.batch_size);
         while items.len() < config.run.batch_size {
-            match loader.next() {
+            let next = loader.next();
+            let skipped = &loader.report().skipped;
+            for e in &skipped[skipped_seen..] {
+                first_skipped.get_or_insert_with(|| e.clone());
+                log(serde_json::json!({"step": state.step, "bad_sample": e}))?;
+            }
+            skipped_total += skipped.len() - skipped_seen;
+            skipped_seen = skipped.len();
+            match next {
                 Some(item) => {
-                    state.position += 1;
                     items.push(item?);
+                    // Counts skipped samples too, so a resumed loader restarts after them.
+                    state.position = loader_start + loader.consumed();
+                    epoch_samples += 1;
                 }
                 None => {
+                    if epoch_samples == 0 && loader_start == 0 {
+                        return Err(TrainError::Setup(format!(
+                            "epoch {} yielded no training sample: all {} were bad ({} \
+                             skipped; first: {})",
+                            state.epoch,
+                            order.len(),
+                            skipped.len(),
+                            skipped.first().map_or("none", String::as_str)
+                        )));
+                    }
                     state.epoch += 1;
                     state.position = 0;
+                    (loader_start, epoch_samples, skipped_seen) = (0, 0, 0);
                     order = epoch_order(&data.weights, config.run.seed, state.epoch);
                     loader = Prefetcher::new(
                         data.train.clone(),
@@ -972,11 +1009,8 @@ pub fn train_on_devices(
     }
     let last_eval = eval(&model, state.step, &mut log)?;
     crate::plots::write_plots(&run_dir).map_err(|e| io_err(&run_dir.join("plots"), e))?;
-    let report = loader.report().clone();
-    if !report.skipped.is_empty() {
-        log(
-            serde_json::json!({"skipped_samples": report.skipped.len(), "first": report.skipped.first()}),
-        )?;
+    if skipped_total > 0 {
+        log(serde_json::json!({"skipped_samples": skipped_total, "first": first_skipped}))?;
     }
     Ok(TrainSummary {
         steps: state.step,

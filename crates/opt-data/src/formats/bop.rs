@@ -11,7 +11,7 @@ use nalgebra::{Matrix3, Matrix4, Vector3};
 use opt_geometry::{AxisSymmetry, Intrinsics, SymmetryCodes};
 use serde_json::Value;
 
-use super::error::{DataError, inconsistent, io, parse};
+use super::error::{DataError, check_objects, inconsistent, io, parse};
 use super::image_io::{read_gray16, read_mask8, read_rgb8};
 use crate::record::{FrameRecord, ObjectRecord};
 
@@ -315,8 +315,10 @@ impl BopScene {
         for (g, e) in entries.iter().enumerate() {
             let obj_id = e["obj_id"]
                 .as_u64()
-                .ok_or_else(|| inconsistent(&gt_path, format!("image {im} GT {g}: no obj_id")))?
-                as u32;
+                .and_then(|v| u32::try_from(v).ok())
+                .ok_or_else(|| {
+                    inconsistent(&gt_path, format!("image {im} GT {g}: no obj_id in 0..2³²"))
+                })?;
             let r = numbers(&e["cam_R_m2c"], 9, &gt_path, "cam_R_m2c")?;
             let t = numbers(&e["cam_t_m2c"], 3, &gt_path, "cam_t_m2c")?;
             let info = self.models.get(&obj_id).ok_or_else(|| {
@@ -346,7 +348,8 @@ impl BopScene {
             let bbox = self.gt_info.as_ref().and_then(|info| {
                 let b = info[&key].get(g)?["bbox_visib"].as_array()?;
                 let v: Vec<i64> = b.iter().filter_map(|x| x.as_i64()).collect();
-                (v.len() == 4 && v[2] >= 0 && v[3] >= 0).then(|| {
+                let in_range = v.iter().all(|x| (0..i64::from(u32::MAX) / 2).contains(x));
+                (v.len() == 4 && in_range).then(|| {
                     [
                         v[1] as u32,
                         v[0] as u32,
@@ -369,6 +372,7 @@ impl BopScene {
                 bbox,
             });
         }
+        check_objects(&gt_path, &objects)?;
         Ok(FrameRecord {
             dataset: "bop".into(),
             scene: self

@@ -28,6 +28,9 @@ pub enum DataError {
     /// Files that disagree with each other or with the format.
     #[error("{path}: {message}")]
     Inconsistent { path: PathBuf, message: String },
+    /// Loading a sample panicked (a bug, reported as that sample's error).
+    #[error("loading sample {sample} panicked: {message}")]
+    Panic { sample: usize, message: String },
 }
 
 impl DataError {
@@ -39,6 +42,7 @@ impl DataError {
             | DataError::Parse { path, .. }
             | DataError::Inconsistent { path, .. } => path.clone(),
             DataError::Pickle(e) => PathBuf::from(&e.path),
+            DataError::Panic { .. } => PathBuf::new(),
         }
     }
 }
@@ -62,5 +66,45 @@ pub(crate) fn parse(path: &Path, line: usize, message: impl Into<String>) -> Dat
         path: path.to_path_buf(),
         line,
         message: message.into(),
+    }
+}
+
+/// Every object of a frame's annotation file passes [`crate::record::ObjectRecord::check`];
+/// the error names the file and the instance.
+pub(crate) fn check_objects(
+    path: &Path,
+    objects: &[crate::record::ObjectRecord],
+) -> Result<(), DataError> {
+    for o in objects {
+        o.check().map_err(|m| {
+            inconsistent(
+                path,
+                format!("object {} ({}): {m}", o.instance_id, o.class_name),
+            )
+        })?;
+    }
+    Ok(())
+}
+
+/// An integer id read from a file as `u32`, or an error naming the file and the field.
+pub(crate) fn id_u32(path: &Path, what: &str, v: i64) -> Result<u32, DataError> {
+    u32::try_from(v).map_err(|_| {
+        inconsistent(
+            path,
+            format!("'{what}' value {v} is not an id in 0..2³²"),
+        )
+    })
+}
+
+/// [`id_u32`] of a number stored as a float (a pickled float array of ids or pixel
+/// coordinates): it must be a whole number in range.
+pub(crate) fn id_u32_of_float(path: &Path, what: &str, v: f64) -> Result<u32, DataError> {
+    if v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(&v) {
+        Ok(v as u32)
+    } else {
+        Err(inconsistent(
+            path,
+            format!("'{what}' value {v} is not an id in 0..2³²"),
+        ))
     }
 }

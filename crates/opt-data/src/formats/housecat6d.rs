@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Vector3};
 use opt_geometry::Intrinsics;
 
-use super::error::{DataError, inconsistent, io, parse};
+use super::error::{DataError, check_objects, id_u32, id_u32_of_float, inconsistent, io, parse};
 use super::image_io::{read_gray16, read_mask8, read_rgb8};
 use crate::categories::HOUSECAT6D;
 use crate::pickle::{ArrayData, PickleValue, read_pickle};
@@ -105,6 +105,7 @@ impl HouseCat6dDataset {
         let meta = read_meta(&dir.join("meta.txt"))?;
         let label = dir.join("labels").join(format!("{}_label.pkl", id.frame));
         let objects = read_label(&label, &meta)?;
+        check_objects(&label, &objects)?;
         Ok(FrameRecord {
             dataset: "housecat6d".into(),
             scene: id.scene.clone(),
@@ -226,8 +227,8 @@ fn read_label(path: &Path, meta: &[(u32, u32, String)]) -> Result<Vec<ObjectReco
     let bboxes = numbers(field(&dict, "bboxes", path)?, path, "bboxes", 4 * n)?;
     (0..n)
         .map(|i| {
-            let id = inst[i] as u32;
-            let class_id = class_ids[i] as u32;
+            let id = id_u32_of_float(path, "instance_ids", inst[i])?;
+            let class_id = id_u32(path, "class_ids", class_ids[i])?;
             let category = HOUSECAT6D.by_id(class_id).ok_or_else(|| {
                 inconsistent(path, format!("unknown HouseCat6D class {class_id}"))
             })?;
@@ -250,7 +251,12 @@ fn read_label(path: &Path, meta: &[(u32, u32, String)]) -> Result<Vec<ObjectReco
                 size,
                 nocs_scale: size.norm(),
                 symmetry: category.symmetry.codes(true),
-                bbox: Some([b[0] as u32, b[1] as u32, b[2] as u32, b[3] as u32]),
+                bbox: Some([
+                    id_u32_of_float(path, "bboxes", b[0])?,
+                    id_u32_of_float(path, "bboxes", b[1])?,
+                    id_u32_of_float(path, "bboxes", b[2])?,
+                    id_u32_of_float(path, "bboxes", b[3])?,
+                ]),
             })
         })
         .collect()

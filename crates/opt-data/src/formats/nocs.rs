@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Vector3};
 use opt_geometry::Intrinsics;
 
-use super::error::{DataError, inconsistent, io, parse};
+use super::error::{DataError, check_objects, id_u32, inconsistent, io, parse};
 use super::image_io::{read_mask8, read_rgb8};
 use crate::categories::NOCS;
 use crate::pickle::{ArrayData, PickleValue, read_pickle};
@@ -325,11 +325,15 @@ impl NocsDataset {
         };
         let label = base.join(format!("{}_label.pkl", id.frame));
         if label.is_file() {
-            return Ok((Self::objects_from_label(&label, meta)?, default_k));
+            let objects = Self::objects_from_label(&label, meta)?;
+            check_objects(&label, &objects)?;
+            return Ok((objects, default_k));
         }
         let gt_json = base.join(format!("{}_gt.json", id.frame));
         if gt_json.is_file() {
-            return from_gt_json(&gt_json, meta);
+            let (objects, k) = from_gt_json(&gt_json, meta)?;
+            check_objects(&gt_json, &objects)?;
+            return Ok((objects, k));
         }
         let prefix = match self.source {
             NocsSource::Real => format!("real_{}", self.split),
@@ -339,7 +343,9 @@ impl NocsDataset {
             .gts_dir
             .join(format!("results_{prefix}_{}_{}.pkl", id.scene, id.frame));
         if gts.is_file() {
-            return Ok((objects_from_results(&gts, meta)?, default_k));
+            let objects = objects_from_results(&gts, meta)?;
+            check_objects(&gts, &objects)?;
+            return Ok((objects, default_k));
         }
         Err(io(
             &label,
@@ -365,18 +371,18 @@ impl NocsDataset {
         let scales = floats(field("scales")?, path, "scales", n)?;
         let size = floats(field("size")?, path, "size", n * 3)?;
         let bboxes = dict_get(&dict, "bboxes")
-            .map(|b| ints(b, path, "bboxes"))
+            .map(|b| ints_exactly(b, path, "bboxes", n * 4))
             .transpose()?;
         let handles = dict_get(&dict, "handle_visibility")
-            .map(|h| ints(h, path, "handle_visibility"))
+            .map(|h| ints_exactly(h, path, "handle_visibility", n))
             .transpose()?;
         (0..n)
             .map(|i| {
                 let inst = instance_ids
                     .get(i)
                     .copied()
-                    .ok_or_else(|| inconsistent(path, "fewer instance_ids than class_ids"))?
-                    as u32;
+                    .ok_or_else(|| inconsistent(path, "fewer instance_ids than class_ids"))?;
+                let inst = id_u32(path, "instance_ids", inst)?;
                 let unit = Vector3::new(size[i * 3], size[i * 3 + 1], size[i * 3 + 2]);
                 let model = meta
                     .iter()
@@ -385,7 +391,7 @@ impl NocsDataset {
                     .unwrap_or_default();
                 Ok(object(
                     inst,
-                    class_ids[i] as u32,
+                    id_u32(path, "class_ids", class_ids[i])?,
                     model,
                     Matrix3::from_row_slice(&rotations[i * 9..i * 9 + 9]),
                     Vector3::new(
@@ -395,10 +401,8 @@ impl NocsDataset {
                     ),
                     unit * scales[i],
                     scales[i],
-                    handles
-                        .as_ref()
-                        .is_none_or(|h| h.get(i).is_none_or(|v| *v != 0)),
-                    bboxes.as_ref().map(|b| bbox(&b[i * 4..i * 4 + 4])),
+                    handles.as_ref().is_none_or(|h| h[i] != 0),
+                    bboxes.as_ref().map(|b| bbox_in(path, &b[i * 4..i * 4 + 4])).transpose()?,
                 ))
             })
             .collect()
@@ -529,8 +533,27 @@ fn object(
     }
 }
 
-fn bbox(v: &[i64]) -> [u32; 4] {
-    [v[0] as u32, v[1] as u32, v[2] as u32, v[3] as u32]
+/// A `[y1, x1, y2, x2]` box of non-negative pixel coordinates.
+fn bbox_in(path: &Path, v: &[i64]) -> Result<[u32; 4], DataError> {
+    let c = |i: usize| id_u32(path, "bboxes", v[i]);
+    Ok([c(0)?, c(1)?, c(2)?, c(3)?])
+}
+
+/// [`ints`] of exactly `expected` values.
+fn ints_exactly(
+    v: &PickleValue,
+    path: &Path,
+    what: &str,
+    expected: usize,
+) -> Result<Vec<i64>, DataError> {
+    let values = ints(v, path, what)?;
+    if values.len() != expected {
+        return Err(inconsistent(
+            path,
+            format!("'{what}' has {} values, expected {expected}", values.len()),
+        ));
+    }
+    Ok(values)
 }
 
 fn dict_get<'a>(v: &'a PickleValue, key: &str) -> Option<&'a PickleValue> {
@@ -601,7 +624,7 @@ fn objects_from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectReco
     let scales = floats(field("gt_scales")?, path, "gt_scales", n * 3)?;
     let bboxes = ints(field("gt_bboxes")?, path, "gt_bboxes")?;
     let handles = dict_get(&dict, "gt_handle_visibility")
-        .map(|h| ints(h, path, "gt_handle_visibility"))
+        .map(|h| ints_exactly(h, path, "gt_handle_visibility", n))
         .transpose()?;
     let annotated: Vec<&MetaLine> = meta.iter().filter(|m| m.class_id != 0).collect();
     if annotated.len() != n {
@@ -613,23 +636,28 @@ fn objects_from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectReco
             ),
         ));
     }
-    Ok((0..n)
+    (0..n)
         .map(|i| {
             let (r, t, s) = split_srt(&rts[i * 16..i * 16 + 16]);
             let unit = Vector3::new(scales[i * 3], scales[i * 3 + 1], scales[i * 3 + 2]);
-            object(
+            Ok(object(
                 annotated[i].instance_id,
-                class_ids[i] as u32,
+                id_u32(path, "gt_class_ids", class_ids[i])?,
                 annotated[i].model.clone(),
                 r,
                 t,
                 unit * s,
                 s,
                 handles.as_ref().is_none_or(|h| h[i] != 0),
-                bboxes.get(i * 4..i * 4 + 4).map(bbox),
-            )
+                // The reference's results pickles keep fewer boxes than objects in some
+                // frames; a missing box is no box.
+                bboxes
+                    .get(i * 4..i * 4 + 4)
+                    .map(|b| bbox_in(path, b))
+                    .transpose()?,
+            ))
         })
-        .collect())
+        .collect()
 }
 
 fn from_gt_json(
@@ -669,15 +697,15 @@ fn from_gt_json(
     {
         let class_id = o["class_id"]
             .as_u64()
-            .ok_or_else(|| inconsistent(path, "object without class_id"))?
-            as u32;
+            .and_then(|v| u32::try_from(v).ok())
+            .ok_or_else(|| inconsistent(path, "object without a class_id in 0..2³²"))?;
         if class_id == 0 {
             continue;
         }
         let inst = o["instance_id"]
             .as_u64()
-            .ok_or_else(|| inconsistent(path, "object without instance_id"))?
-            as u32;
+            .and_then(|v| u32::try_from(v).ok())
+            .ok_or_else(|| inconsistent(path, "object without an instance_id in 0..2³²"))?;
         let rows = o["rotation"]
             .as_array()
             .filter(|r| r.len() == 3)
@@ -689,10 +717,20 @@ fn from_gt_json(
                 r[(i, j)] = row[j];
             }
         }
-        let bbox = o["bbox_y1x1y2x2"].as_array().map(|b| {
-            let g = |i: usize| b.get(i).and_then(|x| x.as_u64()).unwrap_or(0) as u32;
-            [g(0), g(1), g(2), g(3)]
-        });
+        let bbox = o["bbox_y1x1y2x2"]
+            .as_array()
+            .map(|b| {
+                let g = |i: usize| {
+                    b.get(i)
+                        .and_then(|x| x.as_u64())
+                        .and_then(|v| u32::try_from(v).ok())
+                        .ok_or_else(|| {
+                            inconsistent(path, "'bbox_y1x1y2x2' is not 4 pixel coordinates")
+                        })
+                };
+                Ok::<_, DataError>([g(0)?, g(1)?, g(2)?, g(3)?])
+            })
+            .transpose()?;
         let model = o["model_name"]
             .as_str()
             .map(str::to_string)

@@ -17,9 +17,10 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use opt_geometry::{AxisSymmetry, Intrinsics, SymmetryCodes};
 use serde_json::Value;
 
-use super::error::{DataError, inconsistent, io, parse};
+use super::error::{DataError, check_objects, id_u32, inconsistent, io, parse};
 use super::image_io::read_rgb8;
 use crate::record::{FrameRecord, ObjectRecord};
+use opt_geometry::ROTATION_TOLERANCE;
 
 /// Object metadata of one instance (`Meta/*obj_meta.json` `instance_dict` entry).
 #[derive(Debug, Clone, PartialEq)]
@@ -303,6 +304,13 @@ impl Omni6dPoseDataset {
             let q = arr(&o["quaternion_wxyz"], 4, "quaternion_wxyz")?;
             let t = arr(&o["translation"], 3, "translation")?;
             let scale = arr(&o["meta"]["scale"], 3, "scale")?;
+            let q_norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if !(q_norm.is_finite() && (q_norm - 1.0).abs() <= ROTATION_TOLERANCE) {
+                return Err(inconsistent(
+                    meta_path,
+                    format!("{key}: 'quaternion_wxyz' {q:?} is not a unit quaternion"),
+                ));
+            }
             let rotation: Matrix3<f64> =
                 UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
                     .to_rotation_matrix()
@@ -316,7 +324,8 @@ impl Omni6dPoseDataset {
                 instance_id: id,
                 class_id: o["meta"]["class_label"]
                     .as_u64()
-                    .map(|v| v as u32)
+                    .map(|v| id_u32(meta_path, "class_label", v as i64))
+                    .transpose()?
                     .unwrap_or(info.class_label),
                 class_name: o["meta"]["class_name"]
                     .as_str()
@@ -332,6 +341,7 @@ impl Omni6dPoseDataset {
             });
         }
         objects.sort_by_key(|o| o.instance_id);
+        check_objects(meta_path, &objects)?;
         Ok(FrameRecord {
             dataset: match self.subset {
                 OmniSubset::Rope => "omni6dpose_rope",

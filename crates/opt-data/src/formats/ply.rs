@@ -145,6 +145,47 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
         }
     }
     let format = format.ok_or_else(|| parse(path, 2, "no 'format' line"))?;
+    // Each element needs at least one value per property (a list at least its count): a
+    // header whose counts the body cannot hold is refused before anything is allocated.
+    let body_len = bytes.len() - body_start;
+    let mut least = 0usize;
+    for e in &elements {
+        if e.count > 0 && e.properties.is_empty() {
+            return Err(parse(
+                path,
+                1,
+                format!("element '{}' has {} items but no properties", e.name, e.count),
+            ));
+        }
+        let per_item: usize = e
+            .properties
+            .iter()
+            .map(|p| match (format, p) {
+                (Format::Ascii, _) => 2, // a digit and a separator
+                (_, Property::Scalar(_, t)) => t.size(),
+                (_, Property::List(_, n, _)) => n.size(),
+            })
+            .sum();
+        least = least.saturating_add(e.count.saturating_mul(per_item));
+    }
+    if least > body_len + 1 {
+        return Err(parse(
+            path,
+            1,
+            format!("the header announces at least {least} bytes of data, the file has {body_len}"),
+        ));
+    }
+    if let Some(v) = elements.iter().find(|e| e.name == "vertex") {
+        for axis in ["x", "y", "z"] {
+            if !v
+                .properties
+                .iter()
+                .any(|p| matches!(p, Property::Scalar(n, _) if n == axis))
+            {
+                return Err(parse(path, 1, format!("vertex element has no '{axis}' property")));
+            }
+        }
+    }
     let mut reader = Body {
         bytes: &bytes[body_start..],
         pos: 0,
@@ -186,12 +227,19 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                     Property::List(name, n, t) => {
                         let count = reader.scalar(*n).ok_or_else(|| {
                             parse(path, 1, format!("{} data ends early", element.name))
+                        })?;
+                        let count = whole(count).ok_or_else(|| {
+                            parse(path, 1, format!("{} list count {count} is not a count", element.name))
                         })? as usize;
-                        let mut idx = Vec::with_capacity(count);
+                        // No preallocation from the file's word: the values must be there.
+                        let mut idx = Vec::with_capacity(count.min(16));
                         for _ in 0..count {
-                            idx.push(reader.scalar(*t).ok_or_else(|| {
+                            let v = reader.scalar(*t).ok_or_else(|| {
                                 parse(path, 1, format!("{} data ends early", element.name))
-                            })? as u32);
+                            })?;
+                            idx.push(whole(v).ok_or_else(|| {
+                                parse(path, 1, format!("{} index {v} is not an index", element.name))
+                            })?);
                         }
                         if element.name == "face"
                             && (name == "vertex_indices" || name == "vertex_index")
@@ -204,6 +252,13 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                 }
             }
             if element.name == "vertex" {
+                if xyz.iter().any(|v| !v.is_finite()) {
+                    return Err(parse(
+                        path,
+                        1,
+                        format!("vertex {} is not finite: {xyz:?}", mesh.vertices.len()),
+                    ));
+                }
                 mesh.vertices.push(Vector3::new(xyz[0], xyz[1], xyz[2]));
             }
         }
@@ -217,6 +272,11 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
         ));
     }
     Ok(mesh)
+}
+
+/// A whole number in `0..2³²` (list counts and vertex indices), or `None`.
+fn whole(v: f64) -> Option<u32> {
+    (v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(&v)).then_some(v as u32)
 }
 
 struct Body<'a> {
