@@ -154,7 +154,10 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
             say(format!("step {}: skipped ({reason})", line["step"]));
         }
         if let Some(error) = line["bad_sample"].as_str() {
-            say(format!("step {}: bad sample skipped: {error}", line["step"]));
+            say(format!(
+                "step {}: bad sample skipped: {error}",
+                line["step"]
+            ));
         }
         if let Some(n) = line["skipped_samples"].as_u64() {
             say(format!("{n} bad samples skipped in this run"));

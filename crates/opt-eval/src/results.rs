@@ -455,10 +455,7 @@ pub fn read_bop_pairs(
             if let Some(defect) = opt_geometry::rotation_defect(&rotation) {
                 return Err(field(at(&format!("{key}.rotation")), &defect));
             }
-            Ok((
-                rotation,
-                Vector3::new(t[0], t[1], t[2]),
-            ))
+            Ok((rotation, Vector3::new(t[0], t[1], t[2])))
         };
         let k = json_numbers(&p["intrinsics"])
             .filter(|v| v.len() == 4)
@@ -482,9 +479,12 @@ pub fn read_bop_pairs(
                 }
                 let scale = match &p["depth_scale"] {
                     serde_json::Value::Null => 1.0,
-                    v => v.as_f64().filter(|s| s.is_finite() && *s > 0.0).ok_or_else(|| {
-                        field(at("depth_scale"), "expected a finite positive number")
-                    })?,
+                    v => v
+                        .as_f64()
+                        .filter(|s| s.is_finite() && *s > 0.0)
+                        .ok_or_else(|| {
+                            field(at("depth_scale"), "expected a finite positive number")
+                        })?,
                 };
                 Some(d.iter().map(|&v| v as f64 * scale).collect())
             }

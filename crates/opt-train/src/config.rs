@@ -593,7 +593,8 @@ impl TrainConfig {
             }
         }
         // Every float key: finite; loss weights and optimizer values not negative (a negative
-        // weight would silently turn its term into a reward), temperatures positive.
+        // weight would silently turn its term into a reward; a temperature of 0 is the hard
+        // minimum).
         let mut floats = Vec::new();
         float_leaves(
             "",
@@ -603,9 +604,6 @@ impl TrainConfig {
         for (key, v) in floats {
             if !v.is_finite() {
                 return bad(&key, &format!("must be a finite number, got {v}"));
-            }
-            if key.ends_with("temperature") && v <= 0.0 {
-                return bad(&key, "must be above 0");
             }
             if (key.starts_with("loss.") || key.starts_with("optim.")) && v < 0.0 {
                 return bad(&key, "must not be negative");

@@ -88,12 +88,8 @@ pub(crate) fn check_objects(
 
 /// An integer id read from a file as `u32`, or an error naming the file and the field.
 pub(crate) fn id_u32(path: &Path, what: &str, v: i64) -> Result<u32, DataError> {
-    u32::try_from(v).map_err(|_| {
-        inconsistent(
-            path,
-            format!("'{what}' value {v} is not an id in 0..2³²"),
-        )
-    })
+    u32::try_from(v)
+        .map_err(|_| inconsistent(path, format!("'{what}' value {v} is not an id in 0..2³²")))
 }
 
 /// [`id_u32`] of a number stored as a float (a pickled float array of ids or pixel

@@ -402,7 +402,10 @@ impl NocsDataset {
                     unit * scales[i],
                     scales[i],
                     handles.as_ref().is_none_or(|h| h[i] != 0),
-                    bboxes.as_ref().map(|b| bbox_in(path, &b[i * 4..i * 4 + 4])).transpose()?,
+                    bboxes
+                        .as_ref()
+                        .map(|b| bbox_in(path, &b[i * 4..i * 4 + 4]))
+                        .transpose()?,
                 ))
             })
             .collect()

@@ -154,7 +154,10 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
             return Err(parse(
                 path,
                 1,
-                format!("element '{}' has {} items but no properties", e.name, e.count),
+                format!(
+                    "element '{}' has {} items but no properties",
+                    e.name, e.count
+                ),
             ));
         }
         let per_item: usize = e
@@ -182,7 +185,11 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                 .iter()
                 .any(|p| matches!(p, Property::Scalar(n, _) if n == axis))
             {
-                return Err(parse(path, 1, format!("vertex element has no '{axis}' property")));
+                return Err(parse(
+                    path,
+                    1,
+                    format!("vertex element has no '{axis}' property"),
+                ));
             }
         }
     }
@@ -229,7 +236,11 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                             parse(path, 1, format!("{} data ends early", element.name))
                         })?;
                         let count = whole(count).ok_or_else(|| {
-                            parse(path, 1, format!("{} list count {count} is not a count", element.name))
+                            parse(
+                                path,
+                                1,
+                                format!("{} list count {count} is not a count", element.name),
+                            )
                         })? as usize;
                         // No preallocation from the file's word: the values must be there.
                         let mut idx = Vec::with_capacity(count.min(16));
@@ -238,7 +249,11 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                                 parse(path, 1, format!("{} data ends early", element.name))
                             })?;
                             idx.push(whole(v).ok_or_else(|| {
-                                parse(path, 1, format!("{} index {v} is not an index", element.name))
+                                parse(
+                                    path,
+                                    1,
+                                    format!("{} index {v} is not an index", element.name),
+                                )
                             })?);
                         }
                         if element.name == "face"

@@ -1,0 +1,686 @@
+//! Hostile inputs (issue 18): every corrupted file, bad value or broken state here is made by
+//! the test itself, and each must end in a clear error that names the file or key — never a
+//! panic, an abort, a hang or silently wrong numbers. `cargo test --test robustness` runs them
+//! all; add the next hostile case here.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::Arc;
+
+use opt_data::formats::{DataError, NocsDataset, NocsSource, read_ply};
+use opt_data::pickle::parse_pickle;
+use opt_data::pipeline::{BadDataPolicy, FrameSource, MultiViewDataset, Prefetcher, ViewGroup};
+use opt_data::record::FrameRecord;
+
+fn opt(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_opt"))
+        .args(args)
+        .env_remove("OPT_DEVICE")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("run opt")
+}
+
+/// The command failed with a message containing every one of `needles`, without a panic.
+fn assert_clear_failure(out: &Output, needles: &[&str]) {
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(!out.status.success(), "succeeded: {text}");
+    assert!(!text.contains("panicked"), "panicked: {text}");
+    for n in needles {
+        assert!(text.contains(n), "no '{n}' in: {text}");
+    }
+}
+
+// ------------------------------------------------------------------ a pickle writer
+
+/// The Python values the test pickles are made of.
+enum Py {
+    Int(i128),
+    List(Vec<Py>),
+    /// A numpy array via `numpy._core.numeric._frombuffer(bytes, dtype, shape, order)`.
+    Array {
+        dtype: &'static str,
+        shape: Vec<i128>,
+        bytes: Vec<u8>,
+        order: &'static str,
+    },
+    Dict(Vec<(&'static str, Py)>),
+}
+
+fn f64_array(values: &[f64], shape: &[i128]) -> Py {
+    Py::Array {
+        dtype: "<f8",
+        shape: shape.to_vec(),
+        bytes: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        order: "C",
+    }
+}
+
+fn i64_array(values: &[i64]) -> Py {
+    Py::Array {
+        dtype: "<i8",
+        shape: vec![values.len() as i128],
+        bytes: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        order: "C",
+    }
+}
+
+fn emit(v: &Py, out: &mut Vec<u8>) {
+    let text = |s: &str, out: &mut Vec<u8>| {
+        out.push(b'X');
+        out.extend((s.len() as u32).to_le_bytes());
+        out.extend(s.as_bytes());
+    };
+    match v {
+        Py::Int(i) => {
+            // LONG1: little-endian two's complement.
+            let bytes = i.to_le_bytes();
+            out.extend([0x8a, 16]);
+            out.extend(bytes);
+        }
+        Py::List(items) => {
+            out.extend(b"](");
+            for i in items {
+                emit(i, out);
+            }
+            out.push(b'e');
+        }
+        Py::Array {
+            dtype,
+            shape,
+            bytes,
+            order,
+        } => {
+            out.extend(b"cnumpy._core.numeric\n_frombuffer\n(");
+            out.push(b'B');
+            out.extend((bytes.len() as u32).to_le_bytes());
+            out.extend(bytes);
+            out.extend(b"cnumpy\ndtype\n(");
+            text(dtype, out);
+            out.extend(b"tR(");
+            for d in shape {
+                emit(&Py::Int(*d), out);
+            }
+            out.push(b't');
+            text(order, out);
+            out.extend(b"tR");
+        }
+        Py::Dict(pairs) => {
+            out.extend(b"}(");
+            for (k, v) in pairs {
+                text(k, out);
+                emit(v, out);
+            }
+            out.push(b'u');
+        }
+    }
+}
+
+fn pickle(v: &Py) -> Vec<u8> {
+    let mut out = vec![0x80, 2];
+    emit(v, &mut out);
+    out.push(b'.');
+    out
+}
+
+// ------------------------------------------------------------------ NOCS fixtures
+
+/// A copy of the NOCS fixture dataset (REAL test split, two frames of scene_1).
+fn nocs_copy() -> tempfile::TempDir {
+    let root = opt_fixtures::folder("datasets").join("nocs");
+    let dir = tempfile::tempdir().unwrap();
+    for sub in ["Real/test/scene_1", "gts/real_test", "obj_models/real_test"] {
+        std::fs::create_dir_all(dir.path().join(sub)).unwrap();
+        for e in std::fs::read_dir(root.join(sub)).unwrap() {
+            let p = e.unwrap().path();
+            std::fs::copy(&p, dir.path().join(sub).join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    dir
+}
+
+/// A NOCS label of the fixture's frame 0 (three objects, instance ids 1–3 of its meta file),
+/// with `edit` applied to the fields.
+fn nocs_label(edit: impl FnOnce(&mut Vec<(&'static str, Py)>)) -> Vec<u8> {
+    let eye: Vec<f64> = (0..3)
+        .flat_map(|_| [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+        .collect();
+    let mut fields = vec![
+        ("class_ids", i64_array(&[4, 3, 5])),
+        (
+            "instance_ids",
+            Py::List(vec![Py::Int(1), Py::Int(2), Py::Int(3)]),
+        ),
+        ("rotations", f64_array(&eye, &[3, 3, 3])),
+        (
+            "translations",
+            f64_array(&[0.0, 0.0, 0.6, 0.1, 0.0, 0.7, -0.1, 0.0, 0.8], &[3, 3]),
+        ),
+        ("scales", f64_array(&[0.2, 0.2, 0.3], &[3])),
+        ("size", f64_array(&[0.5; 9], &[3, 3])),
+        (
+            "bboxes",
+            i64_array(&[10, 10, 50, 50, 20, 20, 60, 60, 5, 5, 40, 40]),
+        ),
+        ("handle_visibility", i64_array(&[1, 1, 1])),
+    ];
+    edit(&mut fields);
+    pickle(&Py::Dict(fields))
+}
+
+fn set(fields: &mut [(&'static str, Py)], key: &str, value: Py) {
+    fields.iter_mut().find(|(k, _)| *k == key).unwrap().1 = value;
+}
+
+fn load_frame_0(root: &Path) -> Result<FrameRecord, DataError> {
+    let ds = NocsDataset::open(root, NocsSource::Real, "test").unwrap();
+    let id = ds.frames()[0].clone();
+    ds.load(&id)
+}
+
+fn label_path(root: &Path) -> PathBuf {
+    root.join("Real/test/scene_1/0000_label.pkl")
+}
+
+#[test]
+fn the_pickle_writer_makes_a_label_the_reader_accepts() {
+    let dir = nocs_copy();
+    std::fs::write(label_path(dir.path()), nocs_label(|_| {})).unwrap();
+    let frame = load_frame_0(dir.path()).unwrap();
+    assert_eq!(frame.objects.len(), 3);
+    assert_eq!(frame.objects[1].bbox, Some([20, 20, 60, 60]));
+}
+
+#[test]
+fn nocs_label_with_short_bboxes_is_named_in_data_check() {
+    let dir = nocs_copy();
+    let label = nocs_label(|f| set(f, "bboxes", i64_array(&[10, 10, 20, 20, 5, 5])));
+    std::fs::write(label_path(dir.path()), label).unwrap();
+    let out = opt(&[
+        "data",
+        "check",
+        "--format",
+        "nocs-real",
+        "--root",
+        dir.path().to_str().unwrap(),
+        "--split",
+        "test",
+    ]);
+    assert_clear_failure(
+        &out,
+        &["0000_label.pkl", "'bboxes' has 6 values, expected 12"],
+    );
+}
+
+#[test]
+fn nocs_labels_with_unusable_poses_or_ids_are_refused() {
+    let dir = nocs_copy();
+    let cases: Vec<(Vec<u8>, &str)> = vec![
+        (
+            nocs_label(|f| {
+                let mut t = vec![0.0, 0.0, 0.6, 0.1, 0.0, 0.7, -0.1, 0.0, 0.8];
+                t[2] = 1e300;
+                set(f, "translations", f64_array(&t, &[3, 3]));
+            }),
+            "translation",
+        ),
+        (
+            nocs_label(|f| set(f, "rotations", f64_array(&[0.0; 27], &[3, 3, 3]))),
+            "not a rotation matrix",
+        ),
+        (
+            nocs_label(|f| {
+                let mut r: Vec<f64> = (0..3)
+                    .flat_map(|_| [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0])
+                    .collect();
+                r[0] = f64::NAN;
+                set(f, "rotations", f64_array(&r, &[3, 3, 3]));
+            }),
+            "non-finite",
+        ),
+        (
+            nocs_label(|f| set(f, "scales", f64_array(&[0.2, -0.2, 0.3], &[3]))),
+            "size",
+        ),
+        (
+            nocs_label(|f| {
+                set(
+                    f,
+                    "instance_ids",
+                    Py::List(vec![Py::Int(1), Py::Int((1 << 32) + 2), Py::Int(3)]),
+                )
+            }),
+            "not an id in 0..2³²",
+        ),
+        (
+            nocs_label(|f| set(f, "handle_visibility", i64_array(&[]))),
+            "'handle_visibility' has 0 values, expected 3",
+        ),
+    ];
+    for (bytes, needle) in cases {
+        std::fs::write(label_path(dir.path()), bytes).unwrap();
+        let err = load_frame_0(dir.path()).expect_err(needle).to_string();
+        assert!(
+            err.contains("0000_label.pkl") && err.contains(needle),
+            "{needle}: {err}"
+        );
+    }
+}
+
+#[test]
+fn nocs_results_pickle_with_empty_handle_visibility_is_named() {
+    let dir = nocs_copy();
+    std::fs::remove_file(label_path(dir.path())).unwrap();
+    let mut rts = Vec::new();
+    for z in [0.6, 0.7, 0.8] {
+        rts.extend([
+            0.2, 0.0, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.2, z, 0.0, 0.0, 0.0, 1.0,
+        ]);
+    }
+    let results = pickle(&Py::Dict(vec![
+        ("gt_class_ids", i64_array(&[4, 3, 5])),
+        ("gt_RTs", f64_array(&rts, &[3, 4, 4])),
+        ("gt_scales", f64_array(&[0.5; 9], &[3, 3])),
+        ("gt_bboxes", i64_array(&[0; 12])),
+        ("gt_handle_visibility", i64_array(&[])),
+    ]));
+    let path = dir
+        .path()
+        .join("gts/real_test/results_real_test_scene_1_0000.pkl");
+    std::fs::write(&path, results).unwrap();
+    let err = load_frame_0(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("results_real_test_scene_1_0000.pkl")
+            && err.contains("'gt_handle_visibility' has 0 values, expected 3"),
+        "{err}"
+    );
+}
+
+// ------------------------------------------------------------------ pickles
+
+#[test]
+fn hostile_pickles_are_errors_not_crashes() {
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        // BINUNICODE8 announcing ~2⁶⁴ bytes.
+        ("huge length", {
+            let mut p = vec![0x80, 4, 0x8d];
+            p.extend(u64::MAX.to_le_bytes());
+            p
+        }),
+        // A dtype whose kind is a multi-byte character.
+        (
+            "non-ASCII dtype",
+            pickle(&Py::Array {
+                dtype: "é8",
+                shape: vec![1],
+                bytes: vec![0; 8],
+                order: "C",
+            }),
+        ),
+        // A Fortran-order array whose element count overflows.
+        (
+            "overflowing shape",
+            pickle(&Py::Array {
+                dtype: "<f8",
+                shape: vec![(1 << 63) + 1, 2],
+                bytes: vec![0; 16],
+                order: "F",
+            }),
+        ),
+        // 100 bytes that double a list 40 times through DUP + APPEND.
+        ("DUP bomb", {
+            let mut p = vec![0x80, 2, b']'];
+            for _ in 0..40 {
+                p.extend(b"2a");
+            }
+            p.push(b'.');
+            p
+        }),
+        // A million nested lists.
+        ("deep nesting", {
+            let mut p = vec![0x80, 2];
+            p.extend(std::iter::repeat_n(b']', 1_000_000));
+            p.extend(std::iter::repeat_n(b'a', 999_999));
+            p.push(b'.');
+            p
+        }),
+    ];
+    for (what, bytes) in cases {
+        let started = std::time::Instant::now();
+        let result = parse_pickle(&bytes);
+        assert!(result.is_err(), "{what}: accepted");
+        assert!(
+            started.elapsed().as_secs_f64() < 10.0,
+            "{what}: took {:?}",
+            started.elapsed()
+        );
+    }
+}
+
+#[test]
+fn a_hostile_pickle_inside_a_dataset_names_its_file() {
+    let dir = nocs_copy();
+    let mut p = vec![0x80, 2];
+    p.extend(std::iter::repeat_n(b']', 200_000));
+    p.extend(std::iter::repeat_n(b'a', 199_999));
+    p.push(b'.');
+    std::fs::write(label_path(dir.path()), p).unwrap();
+    let err = load_frame_0(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("0000_label.pkl") && err.contains("nested deeper"),
+        "{err}"
+    );
+}
+
+// ------------------------------------------------------------------ PLY
+
+#[test]
+fn hostile_ply_files_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let ascii = |body: &str| {
+        format!(
+            "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n\
+             property float z\nelement face 1\nproperty list uchar int vertex_indices\n\
+             end_header\n{body}"
+        )
+    };
+    let mut binary_16gib = b"ply\nformat binary_little_endian 1.0\nelement vertex 715827882\n\
+property double x\nproperty double y\nproperty double z\nend_header\n"
+        .to_vec();
+    binary_16gib.extend([0u8; 48]);
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        (
+            "face count 1e30",
+            ascii("0 0 0\n1 0 0\n0 1 0\n1e30 0 1 2\n").into_bytes(),
+            "not a count",
+        ),
+        ("16 GiB header", binary_16gib, "bytes of data"),
+        (
+            "NaN vertex",
+            ascii("0 0 0\nnan 0 0\n0 1 0\n3 0 1 2\n").into_bytes(),
+            "not finite",
+        ),
+        (
+            "negative index",
+            ascii("0 0 0\n1 0 0\n0 1 0\n3 0 -1 2\n").into_bytes(),
+            "not an index",
+        ),
+        (
+            "no coordinates",
+            b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nend_header\n1\n2\n"
+                .to_vec(),
+            "no 'y' property",
+        ),
+    ];
+    for (what, bytes, needle) in cases {
+        let path = dir.path().join(format!("{}.ply", what.replace(' ', "_")));
+        std::fs::write(&path, bytes).unwrap();
+        let err = read_ply(&path).expect_err(what).to_string();
+        assert!(
+            err.contains(path.file_name().unwrap().to_str().unwrap()) && err.contains(needle),
+            "{what}: {err}"
+        );
+    }
+}
+
+// ------------------------------------------------------------------ evaluation inputs
+
+#[test]
+fn omni6dpose_results_with_a_zero_rotation_or_negative_size_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let pair = |rotation: &str, size: &str| {
+        format!(
+            r#"{{"objects": [{{"class": "mug", "symmetry": "none",
+            "gt": {{"rotation": [[1,0,0],[0,1,0],[0,0,1]], "translation": [0,0,1], "size": [0.1,0.1,0.1]}},
+            "pred": {{"rotation": {rotation}, "translation": [0,0,1], "size": {size}}}}}]}}"#
+        )
+    };
+    for (json, needle) in [
+        (
+            pair("[[0,0,0],[0,0,0],[0,0,0]]", "[0.1,0.1,0.1]"),
+            "pred.rotation",
+        ),
+        (
+            pair("[[1,0,0],[0,1,0],[0,0,1]]", "[0.1,-0.1,0.1]"),
+            "pred.size",
+        ),
+    ] {
+        let file = dir.path().join("frame_0.json");
+        std::fs::write(&file, json).unwrap();
+        let err = opt_eval::results::read_omni6dpose_results(dir.path())
+            .expect_err(needle)
+            .to_string();
+        assert!(err.contains(needle), "{err}");
+    }
+}
+
+#[test]
+fn infer_refuses_a_zero_depth_scale() {
+    let out = opt(&[
+        "infer",
+        "--checkpoint",
+        "none",
+        "--images",
+        "a.png",
+        "--out",
+        "o",
+        "--depth-scale",
+        "0",
+    ]);
+    assert_clear_failure(&out, &["--depth-scale", "above 0"]);
+}
+
+// ------------------------------------------------------------------ configurations
+
+#[test]
+fn float_keys_must_be_finite_and_signed_right() {
+    let base = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/quickstart.toml"),
+    )
+    .unwrap();
+    for (key, value) in [
+        ("optim.heads_weight_decay", "nan"),
+        ("optim.backbone_weight_decay", "-0.1"),
+        ("loss.pose", "-1.0"),
+        ("loss.nocs", "nan"),
+        ("loss.pose_soft_min_temperature", "-0.05"),
+        ("optim.clip_norm", "inf"),
+        ("data.synthetic.width", "0"),
+        ("data.synthetic.height", "1"),
+    ] {
+        let err = opt_train::config::TrainConfig::from_toml_str(
+            &base,
+            "quickstart.toml",
+            &[format!("{key}={value}")],
+        )
+        .expect_err(key)
+        .to_string();
+        assert!(err.contains(key), "{key}={value}: {err}");
+    }
+}
+
+// ------------------------------------------------------------------ the loader
+
+/// Three frames of one object; loading frame 1 panics (a bug in a reader).
+struct PanickingSource;
+
+impl FrameSource for PanickingSource {
+    fn name(&self) -> String {
+        "panicking".into()
+    }
+    fn len(&self) -> usize {
+        3
+    }
+    fn scene(&self, _: usize) -> String {
+        "s".into()
+    }
+    fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
+        if i == 1 {
+            panic!("reader bug on frame {i}");
+        }
+        let scene = opt_data::synth::SynthConfig::default();
+        let sample = opt_data::synth::generate_sample(&scene, 7);
+        Ok(opt_data::pipeline::synthetic_frame_record(
+            &sample.views[0],
+            0,
+            0,
+        ))
+    }
+}
+
+#[test]
+fn a_loader_panic_is_the_samples_error_not_a_quiet_end() {
+    let source: Arc<dyn FrameSource> = Arc::new(PanickingSource);
+    let frame = source.load(0).unwrap();
+    let key = frame.objects[0].instance_key.clone();
+    let groups = (0..3)
+        .map(|f| ViewGroup {
+            frames: vec![f],
+            instance_key: key.clone(),
+        })
+        .collect();
+    let dataset = Arc::new(MultiViewDataset::new(
+        source,
+        groups,
+        opt_data::crop::CropConfig {
+            size: 28,
+            ..Default::default()
+        },
+        16,
+        None,
+        0,
+    ));
+    let fail_fast: Vec<_> = Prefetcher::new(
+        dataset.clone(),
+        vec![0, 1, 2],
+        0,
+        2,
+        2,
+        BadDataPolicy::FailFast,
+    )
+    .collect();
+    assert_eq!(fail_fast.len(), 3, "the epoch ended early");
+    let err = fail_fast[1].as_ref().unwrap_err().to_string();
+    assert!(
+        err.contains("panicked") && err.contains("reader bug"),
+        "{err}"
+    );
+    let mut skip = Prefetcher::new(dataset, vec![0, 1, 2], 0, 2, 2, BadDataPolicy::Skip);
+    assert_eq!(skip.by_ref().filter(Result::is_ok).count(), 2);
+    assert_eq!(skip.report().skipped.len(), 1);
+    assert_eq!(skip.consumed(), 3);
+}
+
+// ------------------------------------------------------------------ training runs
+
+/// `--set` overrides for a training run of seconds on synthetic scenes.
+fn tiny_run(out: &Path, steps: usize) -> Vec<String> {
+    [
+        format!("run.output_dir={:?}", out.display().to_string()),
+        format!("run.steps={steps}"),
+        "run.batch_size=2".into(),
+        "run.log_every=1".into(),
+        "run.eval_every=0".into(),
+        "run.checkpoint_every=1".into(),
+        "data.points=32".into(),
+        "data.image_size=28".into(),
+        "data.workers=0".into(),
+        "data.eval_samples=2".into(),
+        "data.synthetic.train_scenes=4".into(),
+        "data.synthetic.val_scenes=2".into(),
+        "data.synthetic.width=64".into(),
+        "data.synthetic.height=48".into(),
+    ]
+    .into_iter()
+    .flat_map(|s| ["--set".to_string(), s])
+    .collect()
+}
+
+fn opt_owned(args: &[String]) -> Output {
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    opt(&refs)
+}
+
+#[test]
+fn training_with_only_bad_samples_stops_with_an_error() {
+    let dir = nocs_copy();
+    for f in ["0000", "0001"] {
+        let color = dir.path().join(format!("Real/test/scene_1/{f}_color.png"));
+        std::fs::write(&color, b"not a png").unwrap();
+    }
+    let run = dir.path().join("run");
+    let config = format!(
+        r#"[run]
+output_dir = {run:?}
+steps = 3
+batch_size = 1
+eval_every = 0
+checkpoint_every = 0
+[model]
+preset = "tiny"
+[data]
+views = 1
+points = 16
+image_size = 28
+workers = 0
+skip_bad = true
+[[data.sources]]
+format = "nocs-real"
+root = {root:?}
+split = "test"
+"#,
+        run = run.display().to_string(),
+        root = dir.path().display().to_string()
+    );
+    let config_path = dir.path().join("bad.toml");
+    std::fs::write(&config_path, config).unwrap();
+    let started = std::time::Instant::now();
+    let out = opt(&["train", "--config", config_path.to_str().unwrap()]);
+    assert_clear_failure(&out, &["yielded no training sample", "0000_color.png"]);
+    assert!(
+        started.elapsed().as_secs() < 120,
+        "took {:?}",
+        started.elapsed()
+    );
+}
+
+#[test]
+fn a_state_position_past_the_epoch_is_a_clear_error_on_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut args: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        "configs/quickstart.toml".into(),
+    ];
+    args.extend(tiny_run(&run, 1));
+    let out = opt_owned(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let ckpt = std::fs::read_dir(run.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.join("state.json").is_file())
+        .expect("a checkpoint");
+    let state_path = ckpt.join("state.json");
+    let mut state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();
+    state["position"] = serde_json::json!(1_000_000);
+    state["step"] = serde_json::json!(0);
+    std::fs::write(&state_path, state.to_string()).unwrap();
+    let out = opt(&[
+        "train",
+        "--resume",
+        run.to_str().unwrap(),
+        "--set",
+        "run.steps=2",
+    ]);
+    assert_clear_failure(&out, &["state.json", "position 1000000 is past the end"]);
+}
