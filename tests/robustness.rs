@@ -684,3 +684,150 @@ fn a_state_position_past_the_epoch_is_a_clear_error_on_resume() {
     ]);
     assert_clear_failure(&out, &["state.json", "position 1000000 is past the end"]);
 }
+
+#[test]
+fn a_bop_continuous_symmetry_with_a_zero_axis_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("models_info.json");
+    std::fs::write(
+        &path,
+        r#"{"1": {"diameter": 100.0, "min_x": -50, "min_y": -50, "min_z": -50,
+            "size_x": 100, "size_y": 100, "size_z": 100,
+            "symmetries_continuous": [{"axis": [0, 0, 0], "offset": [0, 0, 0]}]}}"#,
+    )
+    .unwrap();
+    let err = opt_data::formats::read_models_info(&path)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("models_info.json") && err.contains("not a direction"),
+        "{err}"
+    );
+}
+
+/// `opt train` on the quickstart shrunk to `steps` steps into `run`, with `extra` arguments.
+fn train_tiny(run: &Path, steps: usize, extra: &[&str]) -> Output {
+    let mut args: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        "configs/quickstart.toml".into(),
+    ];
+    args.extend(tiny_run(run, steps));
+    args.extend(extra.iter().map(|s| s.to_string()));
+    opt_owned(&args)
+}
+
+#[test]
+fn a_new_run_refuses_a_folder_that_holds_a_run_unless_told_to_overwrite() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = train_tiny(&run, 1, &[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = train_tiny(&run, 1, &[]);
+    assert_clear_failure(&out, &["already holds a run", "--overwrite"]);
+    let out = train_tiny(&run, 2, &["--overwrite"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let steps: Vec<u64> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter(|v| v.get("objective").is_some())
+        .filter_map(|v| v["step"].as_u64())
+        .collect();
+    assert_eq!(steps, vec![1, 2], "only the new run's steps");
+}
+
+#[test]
+fn a_failed_resume_leaves_the_run_resumable() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = train_tiny(&run, 1, &[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
+    let run_s = run.to_str().unwrap();
+    let out = opt(&[
+        "train",
+        "--resume",
+        run_s,
+        "--set",
+        "model.num_keypoints=16",
+    ]);
+    assert_clear_failure(&out, &["model.bpk"]);
+    assert_eq!(
+        std::fs::read_to_string(run.join("config.toml")).unwrap(),
+        config,
+        "the failed resume rewrote config.toml"
+    );
+    let out = opt(&["train", "--resume", run_s, "--set", "run.steps=2"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+#[test]
+fn resume_falls_back_past_an_unreadable_checkpoint_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = train_tiny(&run, 2, &["--set", "run.keep_last=3"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let newest = run.join("checkpoints/step_00000002/model.bpk");
+    let bytes = std::fs::read(&newest).unwrap();
+    std::fs::write(&newest, &bytes[..bytes.len() / 3]).unwrap();
+    let out = opt(&[
+        "train",
+        "--resume",
+        run.to_str().unwrap(),
+        "--set",
+        "run.steps=3",
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("skipped an unreadable checkpoint")
+            && stderr.contains("step_00000002")
+            && stderr.contains("resuming from")
+            && stderr.contains("step_00000001"),
+        "{stderr}"
+    );
+}
+
+#[test]
+fn plots_skip_a_torn_or_corrupted_metrics_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = train_tiny(&run, 2, &[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let metrics = run.join("metrics.jsonl");
+    let mut bytes = std::fs::read(&metrics).unwrap();
+    bytes.extend(b"\xff\xfe not utf-8\n{\"step\": 3, \"objec");
+    std::fs::write(&metrics, bytes).unwrap();
+    let out = opt(&["plots", run.to_str().unwrap()]);
+    assert!(
+        out.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

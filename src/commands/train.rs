@@ -23,6 +23,10 @@ pub struct TrainArgs {
     /// Continue the run in this folder from its last checkpoint.
     #[arg(long, value_name = "RUN_DIR")]
     resume: Option<PathBuf>,
+    /// Start over in a run folder that already holds a run: its checkpoints, metrics,
+    /// TensorBoard events and plots are deleted first.
+    #[arg(long, conflicts_with = "resume")]
+    overwrite: bool,
     /// Devices to train on data-parallel (GPU backends: devices 0..N).
     #[arg(long, default_value_t = 1)]
     pub devices: usize,
@@ -43,6 +47,9 @@ pub struct FinetuneArgs {
     /// Override a configuration key (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
+    /// Start over in a run folder that already holds a run (see `opt train --overwrite`).
+    #[arg(long)]
+    overwrite: bool,
     /// Devices to train on data-parallel (GPU backends: devices 0..N).
     #[arg(long, default_value_t = 1)]
     pub devices: usize,
@@ -63,6 +70,7 @@ pub fn finetune(args: FinetuneArgs, devices: &[Device]) -> Result<()> {
             config: Some(args.config),
             overrides,
             resume: None,
+            overwrite: args.overwrite,
             devices: args.devices,
         },
         devices,
@@ -93,6 +101,16 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
         overrides.push(format!("run.output_dir={:?}", run.display().to_string()));
     }
     let config = TrainConfig::from_file(&config_path, &overrides)?;
+    if args.overwrite {
+        for f in opt_train::trainer::run_files(&config.run.output_dir) {
+            let removed = if f.is_dir() {
+                std::fs::remove_dir_all(&f)
+            } else {
+                std::fs::remove_file(&f)
+            };
+            removed.with_context(|| format!("--overwrite: removing {}", f.display()))?;
+        }
+    }
     let opener = |src: &opt_train::config::SourceSection, split: &str| {
         let format = format_of(&src.format)
             .ok_or_else(|| TrainError::Setup(format!("unknown format '{}'", src.format)))?;
@@ -153,13 +171,36 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
         if let Some(reason) = line.get("skipped") {
             say(format!("step {}: skipped ({reason})", line["step"]));
         }
+        if let Some(from) = line["resumed_from"].as_str() {
+            for e in line["unreadable_checkpoints"]
+                .as_array()
+                .into_iter()
+                .flatten()
+            {
+                say(format!(
+                    "skipped an unreadable checkpoint: {}",
+                    e.as_str().unwrap_or("")
+                ));
+            }
+            say(format!("resuming from {from}"));
+        }
+        if let Some(n) = line["skipped_samples"].as_u64()
+            && line.get("eval").is_some()
+        {
+            say(format!(
+                "validation skipped {n} unreadable samples (first: {})",
+                line["first_skipped"].as_str().unwrap_or("")
+            ));
+        }
         if let Some(error) = line["bad_sample"].as_str() {
             say(format!(
                 "step {}: bad sample skipped: {error}",
                 line["step"]
             ));
         }
-        if let Some(n) = line["skipped_samples"].as_u64() {
+        if let Some(n) = line["skipped_samples"].as_u64()
+            && line.get("eval").is_none()
+        {
             say(format!("{n} bad samples skipped in this run"));
         }
     };

@@ -21,7 +21,9 @@ const CURVE: Rgb<u8> = Rgb([31, 119, 180]);
 /// Every scalar series of a metrics file: `eval/<metric>` for validation lines, the logged key
 /// otherwise (`step` and `eta_s` excluded), each as (step, value) in file order.
 pub fn read_series(metrics: &Path) -> std::io::Result<BTreeMap<String, Vec<(f64, f64)>>> {
-    let text = std::fs::read_to_string(metrics)?;
+    // Lossy: a torn or corrupted line (a kill mid-write, a bad disk) is skipped like any
+    // line that does not parse, instead of failing the whole plot.
+    let text = String::from_utf8_lossy(&std::fs::read(metrics)?).into_owned();
     let mut series: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
     for line in text.lines() {
         let Ok(value) = serde_json::from_str::<serde_json::Value>(line) else {

@@ -558,8 +558,9 @@ pub fn evaluate(
     batch_size: usize,
     point_source: PointSource,
     device: &Device,
-) -> Result<PoseAccuracy, TrainError> {
+) -> Result<(PoseAccuracy, Vec<String>), TrainError> {
     let mut acc = PoseAccuracy::new();
+    let mut skipped = Vec::new();
     let mut items: Vec<MultiViewItem> = Vec::new();
     let flush = |items: &mut Vec<MultiViewItem>, acc: &mut PoseAccuracy| {
         if items.is_empty() {
@@ -572,14 +573,17 @@ pub fn evaluate(
     for i in 0..val.len() {
         match val.get(i, 0) {
             Ok(item) => items.push(item),
-            Err(_) => continue,
+            Err(e) => {
+                skipped.push(e.to_string());
+                continue;
+            }
         }
         if items.len() == batch_size {
             flush(&mut items, &mut acc);
         }
     }
     flush(&mut items, &mut acc);
-    Ok(acc)
+    Ok((acc, skipped))
 }
 
 /// Writes a checkpoint atomically: everything goes to a temporary folder renamed into place.
@@ -598,6 +602,11 @@ fn save_checkpoint(
     let tmp = root.join(format!(".step_{:08}.tmp", state.step));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    // Burn's `RunningState` (BatchNorm statistics) keeps a forward's newest value pending until
+    // the next forward or a `valid()`/`train()` folds it in, and a record reads the folded
+    // value: fold it now, or the checkpoint would hold the statistics one update out of date.
+    // (The fold is what the next forward would do anyway, so the run itself is unchanged.)
+    drop(model.valid());
     let model_path = tmp.join("model.bpk");
     model
         .save_into(&mut BurnpackStore::from_file(&model_path).overwrite(true))
@@ -674,6 +683,58 @@ pub fn load_weights(model: &mut OptPose, path: &Path) -> Result<(), TrainError> 
     Ok(())
 }
 
+/// The files of a run already in `run_dir` (checkpoints, metrics, TensorBoard events, plots;
+/// not the configuration, which may be the one a new run starts from): what a new run there
+/// would mix with, and what `--overwrite` removes.
+pub fn run_files(run_dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(run_dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                matches!(n, "checkpoints" | "metrics.jsonl" | "plots")
+                    || n.starts_with("events.out.tfevents.")
+            })
+        })
+        .collect();
+    found.sort();
+    found
+}
+
+/// Reads a checkpoint to resume from: its weights into `model`, both optimizer records and the
+/// loop state (checked against the run's epoch length, from the data's mixing `weights` and
+/// `seed`). Fails naming the file that does not read back.
+fn read_checkpoint(
+    model: &mut OptPose,
+    ckpt: &Path,
+    weights: &[f64],
+    seed: u64,
+) -> Result<(OptimizerRecord, OptimizerRecord, LoopState), TrainError> {
+    load_weights(model, ckpt)?;
+    let load = |name: &str| -> Result<OptimizerRecord, TrainError> {
+        let p = ckpt.join(name);
+        OptimizerRecord::load(&p).map_err(|e| io_err(&p, format!("{e:?}")))
+    };
+    let (heads, backbone) = (load("optim_heads.bin")?, load("optim_backbone.bin")?);
+    let p = ckpt.join("state.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| io_err(&p, e))?;
+    let state: LoopState = serde_json::from_str(&text).map_err(|e| io_err(&p, e))?;
+    let epoch_len = epoch_order(weights, seed, state.epoch).len();
+    if state.position > epoch_len {
+        return Err(io_err(
+            &p,
+            format!(
+                "position {} is past the end of epoch {} ({epoch_len} samples): not a \
+                 checkpoint of this run's data",
+                state.position, state.epoch
+            ),
+        ));
+    }
+    Ok((heads, backbone, state))
+}
+
 /// What a run did.
 #[derive(Debug, Clone)]
 pub struct TrainSummary {
@@ -722,9 +783,17 @@ pub fn train_on_devices(
         )));
     }
     let run_dir = config.run.output_dir.clone();
+    if !resume && let Some(found) = run_files(&run_dir).first() {
+        return Err(io_err(
+            &run_dir,
+            format!(
+                "already holds a run ({} exists): resume it with --resume, start over with \
+                 --overwrite, or choose another run.output_dir",
+                found.display()
+            ),
+        ));
+    }
     std::fs::create_dir_all(&run_dir).map_err(|e| io_err(&run_dir, e))?;
-    let resolved = run_dir.join("config.toml");
-    std::fs::write(&resolved, config.to_toml()).map_err(|e| io_err(&resolved, e))?;
     let mcfg = model_config(config)?;
     let point_source = mcfg.point_source;
     let multi_view = mcfg.pose.multi_view_aggregation;
@@ -749,13 +818,31 @@ pub fn train_on_devices(
     }
     // Resumed weights keep the parameter ids they were saved with (burn-store restores them), and
     // the optimizer state is keyed by those ids: load before the groups are formed.
-    let last = if resume {
-        list_checkpoints(&run_dir).pop()
-    } else {
-        None
-    };
-    if let Some(last) = &last {
-        load_weights(&mut model, last)?;
+    // The newest checkpoint that reads back whole; an unreadable one (a damaged disk, a
+    // tampered file) falls back to the one before, and the run says so.
+    let mut resumed: Option<(OptimizerRecord, OptimizerRecord, LoopState)> = None;
+    if resume {
+        let mut unreadable = Vec::new();
+        for ckpt in list_checkpoints(&run_dir).into_iter().rev() {
+            match read_checkpoint(&mut model, &ckpt, &data.weights, config.run.seed) {
+                Ok(parts) => {
+                    on_log(&serde_json::json!({
+                        "resumed_from": ckpt.display().to_string(),
+                        "unreadable_checkpoints": unreadable,
+                    }));
+                    resumed = Some(parts);
+                    break;
+                }
+                Err(e) => unreadable.push(e.to_string()),
+            }
+        }
+        if resumed.is_none() && !unreadable.is_empty() {
+            return Err(TrainError::Setup(format!(
+                "no checkpoint of {} can be resumed: {}",
+                run_dir.display(),
+                unreadable.join("; ")
+            )));
+        }
     }
     let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
     model = model.freeze(&names).map_err(TrainError::Setup)?;
@@ -780,27 +867,10 @@ pub fn train_on_devices(
         position: 0,
         bad_steps: 0,
     };
-    if let Some(last) = &last {
-        let load = |name: &str| -> Result<OptimizerRecord, TrainError> {
-            let p = last.join(name);
-            OptimizerRecord::load(&p).map_err(|e| io_err(&p, format!("{e:?}")))
-        };
-        heads = heads.load_record(load("optim_heads.bin")?);
-        backbone = backbone.load_record(load("optim_backbone.bin")?);
-        let p = last.join("state.json");
-        let text = std::fs::read_to_string(&p).map_err(|e| io_err(&p, e))?;
-        state = serde_json::from_str(&text).map_err(|e| io_err(&p, e))?;
-        let epoch_len = epoch_order(&data.weights, config.run.seed, state.epoch).len();
-        if state.position > epoch_len {
-            return Err(io_err(
-                &p,
-                format!(
-                    "position {} is past the end of epoch {} ({epoch_len} samples): not a \
-                     checkpoint of this run's data",
-                    state.position, state.epoch
-                ),
-            ));
-        }
+    if let Some((heads_record, backbone_record, loop_state)) = resumed {
+        heads = heads.load_record(heads_record);
+        backbone = backbone.load_record(backbone_record);
+        state = loop_state;
     }
     let steps = config.total_steps(data.train_samples());
     let sched = |peak: f64| {
@@ -811,6 +881,12 @@ pub fn train_on_devices(
         sched(config.optim.heads_lr)?,
         sched(config.optim.backbone_lr)?,
     );
+    // The resolved configuration, once the run has started (a resume that fails must not
+    // rewrite it), and atomically.
+    let resolved = run_dir.join("config.toml");
+    let tmp = run_dir.join(".config.toml.tmp");
+    std::fs::write(&tmp, config.to_toml()).map_err(|e| io_err(&tmp, e))?;
+    std::fs::rename(&tmp, &resolved).map_err(|e| io_err(&resolved, e))?;
     let metrics_path = run_dir.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
@@ -819,7 +895,11 @@ pub fn train_on_devices(
         .map_err(|e| io_err(&metrics_path, e))?;
     let mut events = EventWriter::create(&run_dir).map_err(|e| io_err(&run_dir, e))?;
     let mut log = |line: serde_json::Value| -> Result<(), TrainError> {
-        writeln!(metrics, "{line}").map_err(|e| io_err(&metrics_path, e))?;
+        // One write of the whole line: a kill leaves at most a torn last line (which readers
+        // skip), never a fragment merged into the next record.
+        metrics
+            .write_all(format!("{line}\n").as_bytes())
+            .map_err(|e| io_err(&metrics_path, e))?;
         if let Some(step) = line["step"].as_u64() {
             events
                 .scalars(step, &scalars_of_line(&line))
@@ -835,7 +915,7 @@ pub fn train_on_devices(
         let Some(val) = &data.val else {
             return Ok(None);
         };
-        let acc = evaluate(
+        let (acc, skipped) = evaluate(
             &model.clone().valid(),
             val,
             config.run.batch_size,
@@ -847,7 +927,13 @@ pub fn train_on_devices(
             .iter()
             .map(|(k, v)| (k.clone(), serde_json::json!(v)))
             .collect();
-        log(serde_json::json!({"step": step, "eval": fields, "objects": acc.len()}))?;
+        let mut line = serde_json::json!({"step": step, "eval": fields, "objects": acc.len()});
+        if let Some(first) = skipped.first() {
+            // Unreadable validation samples shrink what the figures average over: say so.
+            line["skipped_samples"] = serde_json::json!(skipped.len());
+            line["first_skipped"] = serde_json::json!(first);
+        }
+        log(line)?;
         Ok(Some(summary))
     };
     let first_eval = eval(&model, state.step, &mut log)?;

@@ -165,6 +165,15 @@ pub fn read_models_info(path: &Path) -> Result<BTreeMap<u32, ModelInfo>, DataErr
                     .map(|s| {
                         let a = numbers(&s["axis"], 3, path, "axis")?;
                         let o = numbers(&s["offset"], 3, path, "offset")?;
+                        let norm = (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+                        // A zero axis defines no rotation: the BOP metrics would sample the
+                        // identity only and score every error as perfect.
+                        if !(norm.is_finite() && norm > 1e-9) {
+                            return Err(inconsistent(
+                                path,
+                                format!("object {oid}: continuous symmetry axis {a:?} is not a direction"),
+                            ));
+                        }
                         Ok((
                             Vector3::new(a[0], a[1], a[2]),
                             Vector3::new(o[0], o[1], o[2]),
