@@ -831,3 +831,139 @@ fn plots_skip_a_torn_or_corrupted_metrics_line() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn an_optimizer_state_of_another_model_is_refused_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    for (run, extra) in [(&a, vec![]), (&b, vec!["--set", "model.num_keypoints=16"])] {
+        let out = train_tiny(run, 1, &extra);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let ckpt = |run: &Path| run.join("checkpoints/step_00000001");
+    std::fs::copy(
+        ckpt(&b).join("optim_heads.bin"),
+        ckpt(&a).join("optim_heads.bin"),
+    )
+    .unwrap();
+    let out = opt(&[
+        "train",
+        "--resume",
+        a.to_str().unwrap(),
+        "--set",
+        "run.steps=2",
+    ]);
+    assert_clear_failure(&out, &["optim_heads.bin", "state tensor"]);
+}
+
+/// A NOCS training configuration on `root` (the fixture copy) into `run`, skipping bad samples.
+fn nocs_skip_bad_config(root: &Path, run: &Path, steps: usize) -> String {
+    format!(
+        r#"[run]
+output_dir = {run:?}
+steps = {steps}
+batch_size = 1
+log_every = 1
+eval_every = 0
+checkpoint_every = 2
+keep_last = 5
+[model]
+preset = "tiny"
+[data]
+views = 1
+points = 16
+image_size = 28
+workers = 0
+skip_bad = true
+[[data.sources]]
+format = "nocs-real"
+root = {root:?}
+split = "test"
+"#,
+        run = run.display().to_string(),
+        root = root.display().to_string()
+    )
+}
+
+#[test]
+fn a_skip_bad_run_resumes_exactly_and_counts_every_skip() {
+    let dir = nocs_copy();
+    std::fs::write(
+        dir.path().join("Real/test/scene_1/0001_color.png"),
+        b"not a png",
+    )
+    .unwrap();
+    let objectives = |run: &Path| -> Vec<(u64, f64)> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
+            .collect()
+    };
+    let train = |run: &Path, steps: usize, resume: bool| {
+        let config = dir.path().join(format!(
+            "{}.toml",
+            run.file_name().unwrap().to_str().unwrap()
+        ));
+        std::fs::write(&config, nocs_skip_bad_config(dir.path(), run, steps)).unwrap();
+        let out = if resume {
+            opt(&[
+                "train",
+                "--resume",
+                run.to_str().unwrap(),
+                "--set",
+                &format!("run.steps={steps}"),
+            ])
+        } else {
+            opt(&["train", "--config", config.to_str().unwrap()])
+        };
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.success(), "{stderr}");
+        stderr
+    };
+    // Three good samples an epoch (frame 0's objects), three bad (frame 1's): seven steps run
+    // three epochs.
+    let whole = dir.path().join("whole");
+    let stderr = train(&whole, 7, false);
+    assert!(
+        stderr.contains("bad sample skipped") && stderr.contains("0001_color.png"),
+        "{stderr}"
+    );
+    let summary: serde_json::Value = std::fs::read_to_string(whole.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v.get("skipped_samples").is_some() && v.get("eval").is_none())
+        .expect("a skipped_samples line");
+    assert!(
+        summary["skipped_samples"].as_u64().unwrap() >= 6,
+        "every epoch's skips are counted: {summary}"
+    );
+    // The same run stopped after its step-4 checkpoint (mid-epoch, past skipped samples) and
+    // resumed.
+    let killed = dir.path().join("killed");
+    train(&killed, 7, false);
+    for late in ["step_00000006", "step_00000007"] {
+        std::fs::remove_dir_all(killed.join("checkpoints").join(late)).unwrap();
+    }
+    let metrics = killed.join("metrics.jsonl");
+    let kept: String = std::fs::read_to_string(&metrics)
+        .unwrap()
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                .as_u64()
+                .is_some_and(|s| s <= 4)
+                && l.contains("objective")
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    std::fs::write(&metrics, kept).unwrap();
+    train(&killed, 7, true);
+    assert_eq!(objectives(&killed), objectives(&whole));
+}

@@ -6,7 +6,7 @@
 //! reference refuses to start) are clipped with their top-level module at the default norm.
 //! Burn's `GradientClippingConfig::Norm` clips every tensor on its own, which is not the same.
 
-use std::collections::HashSet;
+use std::collections::{HashMap, HashSet};
 
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
@@ -33,6 +33,34 @@ pub(crate) fn param_paths<M: Module>(model: &M) -> Vec<(ParamId, String)> {
     let mut v = Paths {
         path: Vec::new(),
         out: Vec::new(),
+    };
+    model.visit(&mut v);
+    v.out
+}
+
+/// Module path and shape of every float parameter of `model`, by parameter id.
+pub(crate) fn param_shapes<M: Module>(model: &M) -> HashMap<u64, (String, Vec<usize>)> {
+    struct Shapes {
+        path: Vec<String>,
+        out: HashMap<u64, (String, Vec<usize>)>,
+    }
+    impl ModuleVisitor for Shapes {
+        fn enter_module(&mut self, name: &str, _container: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            self.out.insert(
+                param.id.val(),
+                (self.path.join("."), param.val().dims().to_vec()),
+            );
+        }
+    }
+    let mut v = Shapes {
+        path: Vec::new(),
+        out: HashMap::new(),
     };
     model.visit(&mut v);
     v.out

@@ -703,6 +703,48 @@ pub fn run_files(run_dir: &Path) -> Vec<PathBuf> {
     found
 }
 
+/// Every state tensor of an optimizer record belongs to a parameter of the model and has its
+/// shape (AdamW's moments do): Burn would otherwise drop a mismatched state silently and train
+/// on with fresh moments. The error names the tensor and the parameter.
+fn check_optimizer_state(
+    file: &Path,
+    params: &std::collections::HashMap<u64, (String, Vec<usize>)>,
+) -> Result<(), TrainError> {
+    let reader = burn_pack::Reader::from_file(file).map_err(|e| io_err(file, format!("{e:?}")))?;
+    let tensors = reader
+        .into_tensors()
+        .map_err(|e| io_err(file, format!("{e:?}")))?;
+    for t in &tensors {
+        let Some(id) = t.param_id else {
+            return Err(io_err(
+                file,
+                format!("state tensor '{}' has no parameter id", t.name),
+            ));
+        };
+        let Some((path, shape)) = params.get(&id) else {
+            return Err(io_err(
+                file,
+                format!(
+                    "state tensor '{}' belongs to parameter {id}, which the model does not \
+                     have: an optimizer state of another model",
+                    t.name
+                ),
+            ));
+        };
+        if t.shape.as_slice() != shape.as_slice() {
+            return Err(io_err(
+                file,
+                format!(
+                    "state tensor '{}' has shape {:?}, but its parameter {path} is {shape:?}",
+                    t.name,
+                    t.shape.as_slice()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Reads a checkpoint to resume from: its weights into `model`, both optimizer records and the
 /// loop state (checked against the run's epoch length, from the data's mixing `weights` and
 /// `seed`). Fails naming the file that does not read back.
@@ -713,8 +755,10 @@ fn read_checkpoint(
     seed: u64,
 ) -> Result<(OptimizerRecord, OptimizerRecord, LoopState), TrainError> {
     load_weights(model, ckpt)?;
+    let shapes = crate::clipping::param_shapes(model);
     let load = |name: &str| -> Result<OptimizerRecord, TrainError> {
         let p = ckpt.join(name);
+        check_optimizer_state(&p, &shapes)?;
         OptimizerRecord::load(&p).map_err(|e| io_err(&p, format!("{e:?}")))
     };
     let (heads, backbone) = (load("optim_heads.bin")?, load("optim_backbone.bin")?);
