@@ -416,6 +416,20 @@ property double x\nproperty double y\nproperty double z\nend_header\n"
             "no 'y' property",
         ),
     ];
+    let empty = dir.path().join("empty.ply");
+    std::fs::write(
+        &empty,
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\n\
+         property float z\nend_header\n",
+    )
+    .unwrap();
+    let err = opt_data::formats::read_mesh(&empty)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("empty.ply") && err.contains("no vertices"),
+        "{err}"
+    );
     for (what, bytes, needle) in cases {
         let path = dir.path().join(format!("{}.ply", what.replace(' ', "_")));
         std::fs::write(&path, bytes).unwrap();

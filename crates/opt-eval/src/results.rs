@@ -435,9 +435,6 @@ pub fn read_bop_pairs(
             let file = opt_data::formats::model_file(&models_dir, &format!("obj_{obj_id:06}"));
             let mesh =
                 opt_data::formats::read_mesh(&file).map_err(|e| read_err(&file, e.to_string()))?;
-            if mesh.vertices.is_empty() {
-                return Err(read_err(&file, "the object model has no vertices".into()));
-            }
             slot.insert(opt_data::formats::ObjectModel {
                 vertices: mesh.vertices,
                 faces: mesh.faces,

@@ -71,12 +71,17 @@ pub fn read_obj(path: &Path) -> Result<Mesh, DataError> {
     Ok(Mesh { vertices, faces })
 }
 
-/// Reads a mesh by its extension: `.ply` or `.obj`.
+/// Reads an object model by its extension: `.ply` or `.obj`. A model without vertices is an
+/// error (the pose metrics would score any error on it as perfect or as failed).
 pub fn read_mesh(path: &Path) -> Result<Mesh, DataError> {
-    match path.extension().and_then(|e| e.to_str()) {
-        Some(e) if e.eq_ignore_ascii_case("obj") => read_obj(path),
-        _ => super::read_ply(path),
+    let mesh = match path.extension().and_then(|e| e.to_str()) {
+        Some(e) if e.eq_ignore_ascii_case("obj") => read_obj(path)?,
+        _ => super::read_ply(path)?,
+    };
+    if mesh.vertices.is_empty() {
+        return Err(inconsistent(path, "the object model has no vertices"));
     }
+    Ok(mesh)
 }
 
 /// `dir/stem.ply`, else `dir/stem.obj` (the first that exists; the PLY path when neither does,
