@@ -784,11 +784,32 @@ fn a_failed_resume_leaves_the_run_resumable() {
         config,
         "the failed resume rewrote config.toml"
     );
+    // A kill mid-line left a torn record: the resumed run's records still parse.
+    let metrics = run.join("metrics.jsonl");
+    let mut bytes = std::fs::read(&metrics).unwrap();
+    bytes.extend(b"{\"step\": 1, \"obj");
+    std::fs::write(&metrics, bytes).unwrap();
     let out = opt(&["train", "--resume", run_s, "--set", "run.steps=2"]);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(&metrics).unwrap();
+    let fragment = "{\"step\": 1, \"obj";
+    for line in text.lines().filter(|l| *l != fragment) {
+        assert!(
+            serde_json::from_str::<serde_json::Value>(line).is_ok(),
+            "a record merged with the torn line: {line}"
+        );
+    }
+    assert!(text.lines().any(|l| l == fragment), "{text}");
+    assert!(
+        text.lines().any(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .is_ok_and(|v| v["step"] == 2 && v.get("objective").is_some())
+        }),
+        "{text}"
     );
 }
 

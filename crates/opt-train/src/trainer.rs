@@ -937,6 +937,17 @@ pub fn train_on_devices(
         .append(true)
         .open(&metrics_path)
         .map_err(|e| io_err(&metrics_path, e))?;
+    // A run killed mid-line left a torn last line: end it, so the first record of this run
+    // starts a line of its own instead of merging with the fragment.
+    let torn = std::fs::read(&metrics_path)
+        .map_err(|e| io_err(&metrics_path, e))?
+        .last()
+        .is_some_and(|b| *b != b'\n');
+    if torn {
+        metrics
+            .write_all(b"\n")
+            .map_err(|e| io_err(&metrics_path, e))?;
+    }
     let mut events = EventWriter::create(&run_dir).map_err(|e| io_err(&run_dir, e))?;
     let mut log = |line: serde_json::Value| -> Result<(), TrainError> {
         // One write of the whole line: a kill leaves at most a torn last line (which readers
