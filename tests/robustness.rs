@@ -795,15 +795,14 @@ fn a_failed_resume_leaves_the_run_resumable() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // Resume drops the torn line (and anything past the checkpoint) before appending.
     let text = std::fs::read_to_string(&metrics).unwrap();
-    let fragment = "{\"step\": 1, \"obj";
-    for line in text.lines().filter(|l| *l != fragment) {
+    for line in text.lines() {
         assert!(
             serde_json::from_str::<serde_json::Value>(line).is_ok(),
-            "a record merged with the torn line: {line}"
+            "a torn or merged record: {line}"
         );
     }
-    assert!(text.lines().any(|l| l == fragment), "{text}");
     assert!(
         text.lines().any(|l| {
             serde_json::from_str::<serde_json::Value>(l)

@@ -745,6 +745,30 @@ fn check_optimizer_state(
     Ok(())
 }
 
+/// Drops the records a killed run logged after the checkpoint it resumes from (`step` past
+/// `resumed_step`; the steps run again) and any torn or unreadable line, so the resumed run's
+/// metrics read as the uninterrupted run's. Rewritten atomically; no file is no work.
+fn trim_metrics(path: &Path, resumed_step: usize) -> Result<(), TrainError> {
+    let Ok(bytes) = std::fs::read(path) else {
+        return Ok(());
+    };
+    let text = String::from_utf8_lossy(&bytes);
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .is_ok_and(|v| v["step"].as_u64().is_none_or(|s| s <= resumed_step as u64))
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    if kept.as_bytes() == bytes.as_slice() {
+        return Ok(());
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept).map_err(|e| io_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+}
+
 /// Reads a checkpoint to resume from: its weights into `model`, both optimizer records and the
 /// loop state (checked against the run's epoch length, from the data's mixing `weights` and
 /// `seed`). Fails naming the file that does not read back.
@@ -932,22 +956,14 @@ pub fn train_on_devices(
     std::fs::write(&tmp, config.to_toml()).map_err(|e| io_err(&tmp, e))?;
     std::fs::rename(&tmp, &resolved).map_err(|e| io_err(&resolved, e))?;
     let metrics_path = run_dir.join("metrics.jsonl");
+    if resume {
+        trim_metrics(&metrics_path, state.step)?;
+    }
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&metrics_path)
         .map_err(|e| io_err(&metrics_path, e))?;
-    // A run killed mid-line left a torn last line: end it, so the first record of this run
-    // starts a line of its own instead of merging with the fragment.
-    let torn = std::fs::read(&metrics_path)
-        .map_err(|e| io_err(&metrics_path, e))?
-        .last()
-        .is_some_and(|b| *b != b'\n');
-    if torn {
-        metrics
-            .write_all(b"\n")
-            .map_err(|e| io_err(&metrics_path, e))?;
-    }
     let mut events = EventWriter::create(&run_dir).map_err(|e| io_err(&run_dir, e))?;
     let mut log = |line: serde_json::Value| -> Result<(), TrainError> {
         // One write of the whole line: a kill leaves at most a torn last line (which readers

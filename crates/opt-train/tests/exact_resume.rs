@@ -45,19 +45,8 @@ fn a_killed_run_resumes_exactly() {
     let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
     train(&cfg, &device, false, data, &mut |_| {}).unwrap();
     std::fs::remove_dir_all(killed.path().join("checkpoints/step_00000006")).unwrap();
-    let metrics = killed.path().join("metrics.jsonl");
-    let kept: Vec<String> = std::fs::read_to_string(&metrics)
-        .unwrap()
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
-                .as_u64()
-                .is_some_and(|s| s <= 3)
-                && l.contains("objective")
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    std::fs::write(&metrics, kept.concat()).unwrap();
+    // The killed run's metrics still hold steps 4..6: resume drops them before running them
+    // again.
     let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
     let resumed = train(&cfg, &device, true, data, &mut |_| {}).unwrap();
     assert_eq!(resumed.losses.len(), 3, "steps 4..6 ran again");
