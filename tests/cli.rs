@@ -1,15 +1,7 @@
 //! End-to-end checks of the `opt` binary.
 
-use std::process::Command;
-
-fn opt(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_opt"))
-        .args(args)
-        .env_remove("OPT_DEVICE")
-        .env_remove("RUST_BACKTRACE")
-        .output()
-        .expect("run opt")
-}
+mod common;
+use common::{opt, tiny_run};
 
 #[test]
 fn devices_lists_the_compiled_backends() {
@@ -273,14 +265,7 @@ fn data_check_counts_a_fixture_dataset_and_names_bad_files() {
     assert!(stdout.contains("laptop"), "{stdout}");
 
     // A copy with a truncated colour image: the check fails and names the file.
-    let dir = tempfile::tempdir().unwrap();
-    for sub in ["Real/test/scene_1", "gts/real_test", "obj_models/real_test"] {
-        std::fs::create_dir_all(dir.path().join(sub)).unwrap();
-        for e in std::fs::read_dir(root.join(sub)).unwrap() {
-            let p = e.unwrap().path();
-            std::fs::copy(&p, dir.path().join(sub).join(p.file_name().unwrap())).unwrap();
-        }
-    }
+    let dir = common::nocs_copy();
     let color = dir.path().join("Real/test/scene_1/0001_color.png");
     let bytes = std::fs::read(&color).unwrap();
     std::fs::write(&color, &bytes[..100]).unwrap();
@@ -301,29 +286,6 @@ fn data_check_counts_a_fixture_dataset_and_names_bad_files() {
     assert!(stdout.contains("1 frames loaded"), "{stdout}");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "{stderr}");
-}
-
-/// `--set` overrides that shrink the quickstart to seconds.
-fn tiny_run(out: &std::path::Path, steps: usize) -> Vec<String> {
-    [
-        format!("run.output_dir={:?}", out.display().to_string()),
-        format!("run.steps={steps}"),
-        "run.batch_size=2".into(),
-        "run.log_every=1".into(),
-        "run.eval_every=0".into(),
-        "run.checkpoint_every=1".into(),
-        "data.points=32".into(),
-        "data.image_size=28".into(),
-        "data.workers=0".into(),
-        "data.eval_samples=2".into(),
-        "data.synthetic.train_scenes=4".into(),
-        "data.synthetic.val_scenes=2".into(),
-        "data.synthetic.width=64".into(),
-        "data.synthetic.height=48".into(),
-    ]
-    .into_iter()
-    .flat_map(|s| ["--set".to_string(), s])
-    .collect()
 }
 
 fn run_opt(args: &[String]) -> std::process::Output {

@@ -4,7 +4,7 @@
 //! all; add the next hostile case here.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::sync::Arc;
 
 use opt_data::formats::{DataError, NocsDataset, NocsSource, read_ply};
@@ -12,14 +12,8 @@ use opt_data::pickle::parse_pickle;
 use opt_data::pipeline::{BadDataPolicy, FrameSource, MultiViewDataset, Prefetcher, ViewGroup};
 use opt_data::record::FrameRecord;
 
-fn opt(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_opt"))
-        .args(args)
-        .env_remove("OPT_DEVICE")
-        .env_remove("RUST_BACKTRACE")
-        .output()
-        .expect("run opt")
-}
+mod common;
+use common::{nocs_copy, opt, tiny_run};
 
 /// The command failed with a message containing every one of `needles`, without a panic.
 fn assert_clear_failure(out: &Output, needles: &[&str]) {
@@ -128,20 +122,6 @@ fn pickle(v: &Py) -> Vec<u8> {
 }
 
 // ------------------------------------------------------------------ NOCS fixtures
-
-/// A copy of the NOCS fixture dataset (REAL test split, two frames of scene_1).
-fn nocs_copy() -> tempfile::TempDir {
-    let root = opt_fixtures::folder("datasets").join("nocs");
-    let dir = tempfile::tempdir().unwrap();
-    for sub in ["Real/test/scene_1", "gts/real_test", "obj_models/real_test"] {
-        std::fs::create_dir_all(dir.path().join(sub)).unwrap();
-        for e in std::fs::read_dir(root.join(sub)).unwrap() {
-            let p = e.unwrap().path();
-            std::fs::copy(&p, dir.path().join(sub).join(p.file_name().unwrap())).unwrap();
-        }
-    }
-    dir
-}
 
 /// A NOCS label of the fixture's frame 0 (three objects, instance ids 1–3 of its meta file),
 /// with `edit` applied to the fields.
@@ -591,29 +571,6 @@ fn a_loader_panic_is_the_samples_error_not_a_quiet_end() {
 
 // ------------------------------------------------------------------ training runs
 
-/// `--set` overrides for a training run of seconds on synthetic scenes.
-fn tiny_run(out: &Path, steps: usize) -> Vec<String> {
-    [
-        format!("run.output_dir={:?}", out.display().to_string()),
-        format!("run.steps={steps}"),
-        "run.batch_size=2".into(),
-        "run.log_every=1".into(),
-        "run.eval_every=0".into(),
-        "run.checkpoint_every=1".into(),
-        "data.points=32".into(),
-        "data.image_size=28".into(),
-        "data.workers=0".into(),
-        "data.eval_samples=2".into(),
-        "data.synthetic.train_scenes=4".into(),
-        "data.synthetic.val_scenes=2".into(),
-        "data.synthetic.width=64".into(),
-        "data.synthetic.height=48".into(),
-    ]
-    .into_iter()
-    .flat_map(|s| ["--set".to_string(), s])
-    .collect()
-}
-
 fn opt_owned(args: &[String]) -> Output {
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     opt(&refs)
@@ -627,29 +584,7 @@ fn training_with_only_bad_samples_stops_with_an_error() {
         std::fs::write(&color, b"not a png").unwrap();
     }
     let run = dir.path().join("run");
-    let config = format!(
-        r#"[run]
-output_dir = {run:?}
-steps = 3
-batch_size = 1
-eval_every = 0
-checkpoint_every = 0
-[model]
-preset = "tiny"
-[data]
-views = 1
-points = 16
-image_size = 28
-workers = 0
-skip_bad = true
-[[data.sources]]
-format = "nocs-real"
-root = {root:?}
-split = "test"
-"#,
-        run = run.display().to_string(),
-        root = dir.path().display().to_string()
-    );
+    let config = nocs_skip_bad_config(dir.path(), &run, 3);
     let config_path = dir.path().join("bad.toml");
     std::fs::write(&config_path, config).unwrap();
     let started = std::time::Instant::now();
