@@ -184,12 +184,10 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
             }
             say(format!("resuming from {from}"));
         }
-        if let Some(n) = line["skipped_samples"].as_u64()
-            && line.get("eval").is_some()
-        {
+        if let Some(n) = line["unreadable_samples"].as_u64() {
             say(format!(
                 "validation skipped {n} unreadable samples (first: {})",
-                line["first_skipped"].as_str().unwrap_or("")
+                line["first_unreadable"].as_str().unwrap_or("")
             ));
         }
         if let Some(error) = line["bad_sample"].as_str() {
@@ -198,9 +196,7 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
                 line["step"]
             ));
         }
-        if let Some(n) = line["skipped_samples"].as_u64()
-            && line.get("eval").is_none()
-        {
+        if let Some(n) = line["skipped_samples"].as_u64() {
             say(format!("{n} bad samples skipped in this run"));
         }
     };

@@ -408,6 +408,8 @@ pub struct LoadReport {
 pub struct Prefetcher {
     receiver: mpsc::Receiver<(usize, Result<MultiViewItem, DataError>)>,
     pending: BTreeMap<usize, Result<MultiViewItem, DataError>>,
+    /// The dataset sample of each position.
+    order: Arc<Vec<usize>>,
     next: usize,
     total: usize,
     policy: BadDataPolicy,
@@ -467,6 +469,7 @@ impl Prefetcher {
         Self {
             receiver,
             pending: BTreeMap::new(),
+            order,
             next: 0,
             total,
             policy,
@@ -518,10 +521,14 @@ impl Iterator for Prefetcher {
                 }
                 // Every worker is gone with samples still owed: never end the epoch quietly.
                 Err(_) => {
+                    let at = self.next;
                     self.next = self.total;
                     return Some(Err(DataError::Panic {
-                        sample: self.next,
-                        message: "the loader threads stopped before the end of the epoch".into(),
+                        sample: self.order[at],
+                        message: format!(
+                            "the loader threads stopped at position {at} of {} in the epoch",
+                            self.total
+                        ),
                     }));
                 }
             }

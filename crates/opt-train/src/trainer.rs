@@ -764,8 +764,15 @@ fn trim_metrics(path: &Path, resumed_step: usize) -> Result<(), TrainError> {
     if kept.as_bytes() == bytes.as_slice() {
         return Ok(());
     }
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, kept).map_err(|e| io_err(&tmp, e))?;
+    write_atomically(path, kept.as_bytes())
+}
+
+/// Writes `contents` to a temporary file beside `path` and renames it into place, so a kill
+/// leaves either the old file or the new one.
+fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), TrainError> {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+    let tmp = path.with_file_name(format!(".{name}.tmp"));
+    std::fs::write(&tmp, contents).map_err(|e| io_err(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
 }
 
@@ -951,10 +958,7 @@ pub fn train_on_devices(
     );
     // The resolved configuration, once the run has started (a resume that fails must not
     // rewrite it), and atomically.
-    let resolved = run_dir.join("config.toml");
-    let tmp = run_dir.join(".config.toml.tmp");
-    std::fs::write(&tmp, config.to_toml()).map_err(|e| io_err(&tmp, e))?;
-    std::fs::rename(&tmp, &resolved).map_err(|e| io_err(&resolved, e))?;
+    write_atomically(&run_dir.join("config.toml"), config.to_toml().as_bytes())?;
     let metrics_path = run_dir.join("metrics.jsonl");
     if resume {
         trim_metrics(&metrics_path, state.step)?;
@@ -1001,8 +1005,8 @@ pub fn train_on_devices(
         let mut line = serde_json::json!({"step": step, "eval": fields, "objects": acc.len()});
         if let Some(first) = skipped.first() {
             // Unreadable validation samples shrink what the figures average over: say so.
-            line["skipped_samples"] = serde_json::json!(skipped.len());
-            line["first_skipped"] = serde_json::json!(first);
+            line["unreadable_samples"] = serde_json::json!(skipped.len());
+            line["first_unreadable"] = serde_json::json!(first);
         }
         log(line)?;
         Ok(Some(summary))

@@ -95,12 +95,11 @@ pub(crate) fn id_u32(path: &Path, what: &str, v: i64) -> Result<u32, DataError> 
 /// [`id_u32`] of a number stored as a float (a pickled float array of ids or pixel
 /// coordinates): it must be a whole number in range.
 pub(crate) fn id_u32_of_float(path: &Path, what: &str, v: f64) -> Result<u32, DataError> {
-    if v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(&v) {
-        Ok(v as u32)
-    } else {
-        Err(inconsistent(
-            path,
-            format!("'{what}' value {v} is not an id in 0..2³²"),
-        ))
-    }
+    whole_u32(v)
+        .ok_or_else(|| inconsistent(path, format!("'{what}' value {v} is not an id in 0..2³²")))
+}
+
+/// A whole number in `0..2³²` stored as a float (ids, counts, indices), or `None`.
+pub(crate) fn whole_u32(v: f64) -> Option<u32> {
+    (v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(&v)).then_some(v as u32)
 }

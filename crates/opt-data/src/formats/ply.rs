@@ -6,7 +6,7 @@ use std::path::Path;
 
 use nalgebra::Vector3;
 
-use super::error::{DataError, io, parse};
+use super::error::{DataError, io, parse, whole_u32};
 
 /// A triangle mesh.
 #[derive(Debug, Clone, PartialEq)]
@@ -235,7 +235,7 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                         let count = reader.scalar(*n).ok_or_else(|| {
                             parse(path, 1, format!("{} data ends early", element.name))
                         })?;
-                        let count = whole(count).ok_or_else(|| {
+                        let count = whole_u32(count).ok_or_else(|| {
                             parse(
                                 path,
                                 1,
@@ -248,7 +248,7 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                             let v = reader.scalar(*t).ok_or_else(|| {
                                 parse(path, 1, format!("{} data ends early", element.name))
                             })?;
-                            idx.push(whole(v).ok_or_else(|| {
+                            idx.push(whole_u32(v).ok_or_else(|| {
                                 parse(
                                     path,
                                     1,
@@ -287,11 +287,6 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
         ));
     }
     Ok(mesh)
-}
-
-/// A whole number in `0..2³²` (list counts and vertex indices), or `None`.
-fn whole(v: f64) -> Option<u32> {
-    (v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(&v)).then_some(v as u32)
 }
 
 struct Body<'a> {
