@@ -60,6 +60,7 @@ pub fn cases(folder_name: &str, suffix: &str) -> Vec<(String, PathBuf)> {
 #[derive(Debug, Clone, PartialEq)]
 pub enum Values {
     F32(Vec<f32>),
+    F64(Vec<f64>),
     I64(Vec<i64>),
     I32(Vec<i32>),
     Bool(Vec<bool>),
@@ -93,6 +94,11 @@ impl TensorFile {
                 Dtype::F32 => Values::F32(
                     data.chunks_exact(4)
                         .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                        .collect(),
+                ),
+                Dtype::F64 => Values::F64(
+                    data.chunks_exact(8)
+                        .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
                         .collect(),
                 ),
                 Dtype::I64 => Values::I64(
@@ -147,6 +153,18 @@ impl TensorFile {
             Values::F32(v) => v.clone(),
             other => panic!(
                 "{}: '{key}' is not float32 ({other:?})",
+                self.path.display()
+            ),
+        }
+    }
+
+    /// A float tensor's values (f64 or f32) as f64.
+    pub fn f64(&self, key: &str) -> Vec<f64> {
+        match &self.get(key).values {
+            Values::F64(v) => v.clone(),
+            Values::F32(v) => v.iter().map(|x| f64::from(*x)).collect(),
+            other => panic!(
+                "{}: '{key}' is not a float tensor ({other:?})",
                 self.path.display()
             ),
         }

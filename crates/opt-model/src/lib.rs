@@ -11,4 +11,5 @@ pub mod checkpoint;
 pub mod layers;
 pub mod object;
 pub mod opt_pose;
+pub mod sonata;
 pub mod vggt;
