@@ -107,6 +107,36 @@ impl ModuleAdapter for ScalarAsVectorAdapter {
     }
 }
 
+/// Parameters the reference stores 0-d and this crate as `[1]`.
+pub const SCALAR_PARAMETERS: &[&str] = &["obj_encoder.z_obj_mix_logit"];
+
+/// On export: writes the [`SCALAR_PARAMETERS`] 0-d again, as PyTorch's `load_state_dict`
+/// expects them.
+#[derive(Debug, Clone, Default)]
+pub struct VectorAsScalarAdapter;
+
+impl ModuleAdapter for VectorAsScalarAdapter {
+    fn adapt(
+        &self,
+        tensor: burn::store::burn_pack::Tensor,
+        _ctx: ModuleContext<'_>,
+    ) -> burn::store::burn_pack::Tensor {
+        let scalar = SCALAR_PARAMETERS.iter().any(|p| tensor.name.ends_with(p));
+        if !scalar || tensor.shape.as_slice() != [1] || tensor.dtype != DType::F32 {
+            return tensor;
+        }
+        let name = tensor.name.clone();
+        burn::store::bridge::map_data(tensor, name, DType::F32, Shape::new([0usize; 0]), |data| {
+            let v = data.try_to_vec::<f32>().unwrap_or_default();
+            TensorData::new(v, Shape::new([0usize; 0]))
+        })
+    }
+
+    fn clone_box(&self) -> Box<dyn ModuleAdapter> {
+        Box::new(self.clone())
+    }
+}
+
 /// Imports a reference checkpoint into `module`.
 ///
 /// `renames` are `(regex, replacement)` pairs applied to the file's keys in order;

@@ -14,8 +14,10 @@
 //!    (RGB only).
 //!
 //! Parameter names follow the reference's top-level attributes, so reference checkpoints load
-//! with [`OptPose::load_reference`] (the Sonata backbone of the paper is not part of this
-//! model: the geometric encoder is PointNet++ here, `geometric_encoder.*`).
+//! with [`OptPose::load_reference`]. The geometric encoder is the paper's Sonata
+//! (`sonata_backbone.model.*`, [`crate::sonata`]) or AG-Pose's PointNet++
+//! (`geometric_encoder.*`, no reference counterpart), chosen by
+//! [`OptPoseConfig::geometric_encoder`].
 
 use std::path::Path;
 
@@ -43,6 +45,10 @@ use crate::object::{
     VisualGeoFusion, VisualGeoFusionConfig, gather_pixels, object_renames, pool_over_views,
     sample_indices, scale_from_absolute,
 };
+use crate::sonata::{
+    FrameCloud, OPT_POSE_PREFIX, OrderShuffle, PointLookup, Sonata, SonataConfig, VoxelPick,
+    sonata_renames, sonata_renames_to_reference,
+};
 use crate::vggt::{
     Aggregator, CameraHead, DptActivation, DptHead, TRACK_HEAD_PREFIX, VggtConfig,
     reference_renames,
@@ -61,8 +67,18 @@ pub struct OptPoseConfig {
     pub feature_dim: usize,
     /// Width of the visual extractor's fused features.
     pub visual_features: usize,
-    /// The geometric point encoder on (xyz, colour, normal); its `dim_in` is 6.
+    /// Which geometric point encoder the object branch runs.
+    #[serde(default)]
+    pub geometric_encoder: GeometricEncoderKind,
+    /// The PointNet++ encoder on (xyz, colour, normal) (`geometric_encoder = pointnet2`); its
+    /// `dim_in` is 6.
     pub geometric: PointNet2MsgConfig,
+    /// The Sonata encoder (`geometric_encoder = sonata`).
+    #[serde(default = "SonataConfig::tiny")]
+    pub sonata: SonataConfig,
+    /// How Sonata's voxel features reach the points of frames ≥ 1.
+    #[serde(default)]
+    pub sonata_point_lookup: PointLookup,
     /// Neighbour counts of the fusion blocks.
     pub fusion_k: Vec<usize>,
     /// Attention heads of the object branch (a literal 4 in the reference).
@@ -89,6 +105,17 @@ pub struct OptPoseConfig {
     pub point_source: PointSource,
 }
 
+/// The geometric point encoder of the object branch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GeometricEncoderKind {
+    /// AG-Pose's PointNet++ MSG (`geometric_encoder.*`): fast, trained from scratch.
+    #[default]
+    Pointnet2,
+    /// The paper's Sonata (Point Transformer V3, `sonata_backbone.model.*`).
+    Sonata,
+}
+
 /// The points the object branch (keypoints, NOCS, pose) works on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -110,7 +137,19 @@ pub const POINTNET_RADII: [[f64; 2]; 4] = [[0.01, 0.02], [0.02, 0.04], [0.04, 0.
 pub const GEOMETRIC_INPUT_CHANNELS: usize = 6;
 
 impl OptPoseConfig {
-    /// The paper's model: VGGT-1B, M = 128, D = 256, the reference heads.
+    /// The paper's model as its evaluation script builds it: [`OptPoseConfig::paper`] plus the
+    /// relative-scale head (RGB-only metric scale), 2,490 tensors.
+    pub fn paper_with_rel_scale() -> Self {
+        Self {
+            relative_scale: Some(RelScaleHeadConfig::new(256, 256)),
+            ..Self::paper()
+        }
+    }
+
+    /// The paper's model as its HouseCat6D training config builds it (the official
+    /// `abs_pose_housecat.pt`): VGGT-1B, Sonata base with the reference's point lookup, M = 128,
+    /// D = 256, the reference heads with the absolute-scale head and without the relative-scale
+    /// head — 2,458 tensors.
     pub fn paper() -> Self {
         let vggt = VggtConfig::vggt_1b();
         let d = 256;
@@ -119,7 +158,10 @@ impl OptPoseConfig {
             num_keypoints: 128,
             feature_dim: d,
             visual_features: 256,
+            geometric_encoder: GeometricEncoderKind::Sonata,
             geometric: PointNet2MsgConfig::new(radii.clone(), GEOMETRIC_INPUT_CHANNELS),
+            sonata: SonataConfig::base(),
+            sonata_point_lookup: PointLookup::Reference,
             fusion_k: vec![8, 16, 32],
             num_heads: 4,
             cross_frame_attention: true,
@@ -132,7 +174,7 @@ impl OptPoseConfig {
                 d / 2,
                 PointNet2MsgConfig::new(radii, 3 + d / 2),
             )),
-            relative_scale: Some(RelScaleHeadConfig::new(d, 256)),
+            relative_scale: None,
             point_clamp: 5.0,
             point_source: PointSource::PointMap,
             vggt,
@@ -154,7 +196,10 @@ impl OptPoseConfig {
             num_keypoints: 8,
             feature_dim: d,
             visual_features: 32,
+            geometric_encoder: GeometricEncoderKind::Pointnet2,
             geometric: small_pn(GEOMETRIC_INPUT_CHANNELS),
+            sonata: SonataConfig::tiny(),
+            sonata_point_lookup: PointLookup::PerFrame,
             fusion_k: vec![4, 8],
             num_heads: 4,
             cross_frame_attention: true,
@@ -209,6 +254,9 @@ impl OptPoseConfig {
             self.geometric.dim_in == GEOMETRIC_INPUT_CHANNELS,
             format!("geometric.dim_in must be {GEOMETRIC_INPUT_CHANNELS} (colour + normal)"),
         )?;
+        if self.geometric_encoder == GeometricEncoderKind::Sonata {
+            self.sonata.validate()?;
+        }
         check(
             self.nocs.features == d,
             format!("nocs.features must equal feature_dim {d}"),
@@ -295,8 +343,10 @@ pub struct OptPose {
     pub nocs_head: NocsHead,
     /// `visual_projector.0`: visual features → D/2.
     pub visual_projector_0: Conv1d,
-    /// Geometric point encoder (PointNet++ here; the paper's Sonata is not included).
-    pub geometric_encoder: PointNet2Msg,
+    /// Geometric point encoder when it is PointNet++ (ours, no reference counterpart).
+    pub geometric_encoder: Option<PointNet2Msg>,
+    /// Geometric point encoder when it is the paper's Sonata (`sonata_backbone.model.*`).
+    pub sonata_backbone: Option<SonataBackbone>,
     /// Geometric features → D/2.
     pub pts_projector: Conv1d,
     /// Keypoint detector.
@@ -323,6 +373,79 @@ pub struct OptPose {
     point_source: PointSource,
 }
 
+/// OPT-Pose's `SonataBackbone`: the encoder (`model`) and how its features reach the points.
+#[derive(Module, Debug)]
+pub struct SonataBackbone {
+    /// `sonata_backbone.model`.
+    pub model: Sonata,
+    #[module(skip)]
+    point_lookup: PointLookup,
+}
+
+impl SonataBackbone {
+    /// Per-frame points `[F, K, 3]` (metres, the object branch's centred points), colours in
+    /// [0, 1] and normals `[F, K, 3]` → point features `[F, C, K]`. Host transform (no gradient
+    /// reaches the inputs, as in the reference's NumPy transform), then the encoder.
+    ///
+    /// # Panics
+    /// If a point is not finite or the cloud exceeds the serialization's range (a diverged point
+    /// map); the message names the frame and point.
+    pub fn encode(
+        &self,
+        points: Tensor<3>,
+        colors: Tensor<3>,
+        normals: Tensor<3>,
+        pins: Option<&SonataPins>,
+        seed: u64,
+    ) -> Tensor<3> {
+        let [f, k, _] = points.dims();
+        let host = |t: Tensor<3>| -> Vec<[f32; 3]> {
+            t.into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .expect("float data")
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect()
+        };
+        let (p, c, n) = (host(points), host(colors), host(normals));
+        let frames: Vec<FrameCloud> = (0..f)
+            .map(|i| FrameCloud {
+                coord: p[i * k..(i + 1) * k].to_vec(),
+                color: c[i * k..(i + 1) * k].to_vec(),
+                normal: n[i * k..(i + 1) * k].to_vec(),
+            })
+            .collect();
+        let (pick, shuffle) = match pins {
+            Some(pins) => (
+                VoxelPick::Given(&pins.picks),
+                OrderShuffle::Given(&pins.order_perms),
+            ),
+            None => (
+                VoxelPick::Seeded(seed ^ 0x50_4E_41_54_41),
+                OrderShuffle::Seeded(seed ^ 0x0_5E_41_A1),
+            ),
+        };
+        let out = self
+            .model
+            .forward(&frames, pick, shuffle, false)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let c_out = out.voxel_features.dims()[1];
+        out.point_features(self.point_lookup)
+            .reshape([f, k, c_out])
+            .swap_dims(1, 2)
+    }
+}
+
+/// Pinned random choices of Sonata for one forward (a fixture's): the GridSample pick of every
+/// voxel (frame-local point index, frames concatenated, voxels in ascending hash order) and the
+/// order permutation of every stage.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SonataPins {
+    pub picks: Vec<usize>,
+    pub order_perms: Vec<Vec<usize>>,
+}
+
 /// What the model reads. Only `images` is required.
 #[derive(Debug, Clone)]
 pub struct OptPoseInput {
@@ -344,6 +467,8 @@ pub struct OptPoseInput {
     pub nocs_map: Option<Tensor<5>>,
     /// Crop boxes `[B, S, 4]` (`cx, cy, log w, log h`, normalised) for the relative-scale head.
     pub crop_boxes: Option<Tensor<3>>,
+    /// Sonata's random choices, pinned (drawn from the forward's seed when absent).
+    pub sonata_pins: Option<SonataPins>,
 }
 
 impl OptPoseInput {
@@ -358,6 +483,7 @@ impl OptPoseInput {
             intrinsics: None,
             nocs_map: None,
             crop_boxes: None,
+            sonata_pins: None,
         }
     }
 }
@@ -551,12 +677,25 @@ impl OptPose {
             .with_features(config.visual_features)
             .with_feature_only(true)
             .init(device);
-        let pn_out = *config
-            .geometric
-            .fp_mlps
-            .first()
-            .and_then(|l| l.last())
-            .expect("geometric encoder widths");
+        let (geometric_encoder, sonata_backbone, geo_out) = match config.geometric_encoder {
+            GeometricEncoderKind::Pointnet2 => {
+                let out = *config
+                    .geometric
+                    .fp_mlps
+                    .first()
+                    .and_then(|l| l.last())
+                    .expect("geometric encoder widths");
+                (Some(config.geometric.init(device)), None, out)
+            }
+            GeometricEncoderKind::Sonata => (
+                None,
+                Some(SonataBackbone {
+                    model: config.sonata.init(device),
+                    point_lookup: config.sonata_point_lookup,
+                }),
+                config.sonata.out_channels(),
+            ),
+        };
         Self {
             aggregator: v.aggregator().with_use_mask_token(true).init(device),
             camera_head: v.camera_head().init(device),
@@ -567,8 +706,9 @@ impl OptPose {
                 nocs_predictor: config.nocs.init(device),
             },
             visual_projector_0: Conv1dConfig::new(config.visual_features, d / 2, 1).init(device),
-            geometric_encoder: config.geometric.init(device),
-            pts_projector: Conv1dConfig::new(pn_out, d / 2, 1).init(device),
+            geometric_encoder,
+            sonata_backbone,
+            pts_projector: Conv1dConfig::new(geo_out, d / 2, 1).init(device),
             keypoint_detector: KeypointDetectorConfig::new(config.num_keypoints, d)
                 .with_num_heads(config.num_heads)
                 .init(device),
@@ -599,14 +739,17 @@ impl OptPose {
     }
 
     /// Imports a reference OPT-Pose checkpoint (`.safetensors` or `.pt` with the reference key
-    /// names). VGGT-only checkpoints load their part; the track head and the Sonata backbone
-    /// are ignored (reported).
+    /// names). VGGT-only checkpoints load their part; the track head is ignored (reported), and
+    /// so is the Sonata backbone when this model's geometric encoder is PointNet++.
     pub fn load_reference(
         &mut self,
         path: &Path,
         mode: LoadMode,
     ) -> Result<LoadReport, CheckpointError> {
-        let mut renames = object_renames();
+        // Sonata's renames first: they are anchored at its prefix, and after them no Sonata key
+        // matches the object branch's `Sequential` patterns.
+        let mut renames = sonata_renames(OPT_POSE_PREFIX);
+        renames.extend(object_renames());
         renames.extend(reference_renames());
         renames.push((
             r"^visual_projector\.0\.".into(),
@@ -616,28 +759,17 @@ impl OptPose {
             .iter()
             .map(|(a, b)| (a.as_str(), b.as_str()))
             .collect();
-        import_checkpoint(
-            self,
-            path,
-            &pairs,
-            &[TRACK_HEAD_PREFIX, SONATA_PREFIX],
-            mode,
-        )
+        let mut ignored = vec![TRACK_HEAD_PREFIX];
+        if self.sonata_backbone.is_none() {
+            ignored.push(SONATA_PREFIX);
+        }
+        import_checkpoint(self, path, &pairs, &ignored, mode)
     }
 
-    /// Writes the weights as a `.safetensors` state dict under the reference key names and
-    /// PyTorch layouts (linear weights `[out, in]`; `Sequential` indices restored), readable by
-    /// [`OptPose::load_reference`] and by Python's `safetensors`. Written to a temporary file,
-    /// then renamed. Parameters the reference stores 0-d (`obj_encoder.z_obj_mix_logit`) are
-    /// written as `[1]`. `geometric_encoder.*` (our PointNet++) has no reference counterpart.
-    pub fn save_reference(&self, path: &Path) -> Result<(), CheckpointError> {
-        use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
-        let tmp = path.with_extension("safetensors.tmp");
-        let mut store = SafetensorsStore::from_file(&tmp)
-            .with_to_adapter(BurnToPyTorchAdapter)
-            .skip_enum_variants(true)
-            .overwrite(true);
-        let mut renames = crate::object::object_renames_to_reference();
+    /// Our parameter paths → reference keys (`(regex, replacement)`, applied in order).
+    fn renames_to_reference() -> Vec<(String, String)> {
+        let mut renames = sonata_renames_to_reference(OPT_POSE_PREFIX);
+        renames.extend(crate::object::object_renames_to_reference());
         for (reference, ours) in crate::vggt::REFERENCE_KEY_NAMES {
             renames.push((ours.replace('.', "\\."), reference.to_string()));
         }
@@ -645,7 +777,50 @@ impl OptPose {
             r"^visual_projector_0\.".into(),
             "visual_projector.0.".into(),
         ));
-        for (from, to) in &renames {
+        renames
+    }
+
+    /// Every tensor [`OptPose::save_reference`] writes, under its reference name and PyTorch
+    /// shape, sorted.
+    pub fn reference_state_dict_shapes(&self) -> Vec<(String, Vec<usize>)> {
+        use burn::store::{BurnToPyTorchAdapter, ModuleAdapter, ModuleSnapshot};
+        let renames: Vec<(regex::Regex, String)> = Self::renames_to_reference()
+            .into_iter()
+            .map(|(from, to)| (regex::Regex::new(&from).expect("a valid pattern"), to))
+            .collect();
+        let mut out: Vec<(String, Vec<usize>)> = self
+            .collect(
+                None,
+                Some(Box::new(
+                    BurnToPyTorchAdapter.chain(crate::checkpoint::VectorAsScalarAdapter),
+                )),
+                true,
+            )
+            .into_iter()
+            .map(|t| {
+                let name = renames.iter().fold(t.name.clone(), |k, (re, to)| {
+                    re.replace_all(&k, to.as_str()).into_owned()
+                });
+                (name, t.shape.to_vec())
+            })
+            .collect();
+        out.sort();
+        out
+    }
+
+    /// Writes the weights as a `.safetensors` state dict under the reference key names and
+    /// PyTorch layouts (linear weights `[out, in]`; `Sequential` indices restored), readable by
+    /// [`OptPose::load_reference`] and by Python's `safetensors`. Written to a temporary file,
+    /// then renamed. Parameters the reference stores 0-d (`obj_encoder.z_obj_mix_logit`) are
+    /// written 0-d. `geometric_encoder.*` (our PointNet++) has no reference counterpart.
+    pub fn save_reference(&self, path: &Path) -> Result<(), CheckpointError> {
+        use burn::store::{BurnToPyTorchAdapter, ModuleAdapter, ModuleSnapshot, SafetensorsStore};
+        let tmp = path.with_extension("safetensors.tmp");
+        let mut store = SafetensorsStore::from_file(&tmp)
+            .with_to_adapter(BurnToPyTorchAdapter.chain(crate::checkpoint::VectorAsScalarAdapter))
+            .skip_enum_variants(true)
+            .overwrite(true);
+        for (from, to) in &Self::renames_to_reference() {
             store = store.with_key_remapping(from.as_str(), to.as_str());
         }
         self.save_into(&mut store)
@@ -676,6 +851,7 @@ impl OptPose {
                 }
                 "rel_scale_head" => self.rel_scale_head = fresh.rel_scale_head.clone(),
                 "geometric_encoder" => self.geometric_encoder = fresh.geometric_encoder.clone(),
+                "sonata_backbone" => self.sonata_backbone = fresh.sonata_backbone.clone(),
                 "camera_head" => self.camera_head = fresh.camera_head.clone(),
                 other => {
                     return Err(format!(
@@ -788,9 +964,18 @@ impl OptPose {
             2,
         )
         .swap_dims(1, 2);
-        let pts_local = self
-            .pts_projector
-            .forward(self.geometric_encoder.encode(pts_flat.clone(), geo_in));
+        let geometric = match (&self.geometric_encoder, &self.sonata_backbone) {
+            (Some(pointnet), _) => pointnet.encode(pts_flat.clone(), geo_in),
+            (None, Some(sonata)) => sonata.encode(
+                pts_flat.clone(),
+                colors.clone().reshape([bs, k, 3]),
+                normals.clone().reshape([bs, k, 3]),
+                input.sonata_pins.as_ref(),
+                mode.seed(),
+            ),
+            (None, None) => unreachable!("OptPose is built with one geometric encoder"),
+        };
+        let pts_local = self.pts_projector.forward(geometric);
 
         // 4. Keypoints → NOCS → pose.
         let kp = self
@@ -1009,7 +1194,11 @@ impl OptPose {
                     ..self
                 },
                 "geometric_encoder" => Self {
-                    geometric_encoder: self.geometric_encoder.no_grad(),
+                    geometric_encoder: self.geometric_encoder.map(|m| m.no_grad()),
+                    ..self
+                },
+                "sonata_backbone" => Self {
+                    sonata_backbone: self.sonata_backbone.map(|m| m.no_grad()),
                     ..self
                 },
                 "pts_projector" => Self {
@@ -1070,6 +1259,7 @@ pub const FREEZABLE: &[&str] = &[
     "visual_extractor",
     "visual_projector",
     "geometric_encoder",
+    "sonata_backbone",
     "pts_projector",
     "keypoint_detector",
     "visual_geo_fusion",
@@ -1081,10 +1271,11 @@ pub const FREEZABLE: &[&str] = &[
     "rel_scale_head",
 ];
 
-/// What the paper freezes by default: the backbone and its geometry heads.
-pub const DEFAULT_FROZEN: &[&str] = &["aggregator", "depth_head", "point_head"];
+/// What the paper freezes by default: the backbone, its geometry heads and Sonata (the
+/// reference's frozen list has `*sonata_backbone*`; a no-op for a PointNet++ model).
+pub const DEFAULT_FROZEN: &[&str] = &["aggregator", "depth_head", "point_head", "sonata_backbone"];
 
-/// Key prefix of the paper's Sonata point encoder, which this model replaces.
+/// Key prefix of the paper's Sonata point encoder in an OPT-Pose state dict.
 pub const SONATA_PREFIX: &str = "sonata_backbone.";
 
 /// Replaces the field of view of an encoding `[B, S, 9]` by that of known intrinsics.

@@ -93,6 +93,15 @@ pub struct ModelSection {
     /// Keypoints M (preset default when absent).
     #[serde(default)]
     pub num_keypoints: Option<usize>,
+    /// The geometric point encoder: `sonata` (the paper's) or `pointnet2` (AG-Pose's); the
+    /// preset's when absent (paper: sonata, tiny: pointnet2).
+    #[serde(default)]
+    pub geometric_encoder: Option<String>,
+    /// How Sonata's features reach the points of frames ≥ 1: `reference` (OPT-Pose's
+    /// arithmetic, what the official checkpoints were trained with) or `per_frame` (correct);
+    /// the preset's when absent (paper: reference, tiny: per_frame).
+    #[serde(default)]
+    pub sonata_point_lookup: Option<String>,
     /// Modules to freeze (see `opt_model::opt_pose::FREEZABLE`).
     #[serde(default)]
     pub freeze: Vec<String>,
@@ -260,6 +269,7 @@ fn default_head_patterns() -> Vec<String> {
         "^visual_projector",
         "^pts_projector",
         "^geometric_encoder",
+        "^sonata_backbone",
         "^absolute_scale_head",
         "^rel_scale_head",
     ]
@@ -514,6 +524,19 @@ impl TrainConfig {
             return bad(
                 "model.point_source",
                 "must be 'point_map' or 'sensor_depth'",
+            );
+        }
+        if let Some(g) = &self.model.geometric_encoder
+            && !matches!(g.as_str(), "sonata" | "pointnet2")
+        {
+            return bad("model.geometric_encoder", "must be 'sonata' or 'pointnet2'");
+        }
+        if let Some(l) = &self.model.sonata_point_lookup
+            && !matches!(l.as_str(), "reference" | "per_frame")
+        {
+            return bad(
+                "model.sonata_point_lookup",
+                "must be 'reference' or 'per_frame'",
             );
         }
         if self.model.point_source == "sensor_depth" && self.model.multi_view_pose == Some(true) {

@@ -30,8 +30,10 @@ use opt_losses::{
     valid_camera_batches,
 };
 use opt_model::opt_pose::{
-    ForwardMode, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput, PointSource,
+    ForwardMode, GeometricEncoderKind, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput,
+    PointSource,
 };
+use opt_model::sonata::PointLookup;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -85,6 +87,16 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
         .unwrap_or(m.point_source == PointSource::PointMap);
     if let Some(k) = config.model.num_keypoints {
         m.num_keypoints = k;
+    }
+    match config.model.geometric_encoder.as_deref() {
+        Some("sonata") => m.geometric_encoder = GeometricEncoderKind::Sonata,
+        Some("pointnet2") => m.geometric_encoder = GeometricEncoderKind::Pointnet2,
+        _ => {}
+    }
+    match config.model.sonata_point_lookup.as_deref() {
+        Some("reference") => m.sonata_point_lookup = PointLookup::Reference,
+        Some("per_frame") => m.sonata_point_lookup = PointLookup::PerFrame,
+        _ => {}
     }
     if m.point_source == PointSource::SensorDepth {
         // Per-frame metric poses: the embedding stays per frame as well.

@@ -102,24 +102,27 @@ pub fn hilbert_code(locs: [u64; 3], depth: u32) -> u64 {
     }
     // bits[d][j]: bit (nb-1-j) of axis d.
     let mut bits = [[false; MAX_DEPTH as usize]; 3];
-    for d in 0..3 {
-        for j in 0..nb {
-            bits[d][j] = (locs[d] >> (nb - 1 - j)) & 1 == 1;
+    for (axis, loc) in bits.iter_mut().zip(locs) {
+        for (j, b) in axis[..nb].iter_mut().enumerate() {
+            *b = (loc >> (nb - 1 - j)) & 1 == 1;
         }
     }
     for bit in 0..nb {
         for dim in 0..3 {
-            if bits[dim][bit] {
-                // Invert axis 0's lower bits.
-                for l in bit + 1..nb {
-                    bits[0][l] = !bits[0][l];
+            let [first, rest @ ..] = &mut bits;
+            if dim == 0 {
+                if first[bit] {
+                    // Invert axis 0's lower bits.
+                    first[bit + 1..nb].iter_mut().for_each(|b| *b = !*b);
                 }
+                // Otherwise the exchange with itself is a no-op.
             } else {
-                // Exchange axis 0's lower bits with this axis'.
-                for l in bit + 1..nb {
-                    let (a, b) = (bits[0][l], bits[dim][l]);
-                    bits[0][l] = b;
-                    bits[dim][l] = a;
+                let other = &mut rest[dim - 1];
+                if other[bit] {
+                    first[bit + 1..nb].iter_mut().for_each(|b| *b = !*b);
+                } else {
+                    // Exchange axis 0's lower bits with this axis'.
+                    first[bit + 1..nb].swap_with_slice(&mut other[bit + 1..nb]);
                 }
             }
         }

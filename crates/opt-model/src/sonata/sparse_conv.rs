@@ -132,11 +132,11 @@ mod tests {
     /// A dense 3-D convolution (padding 1) of the scattered features, read back at the active
     /// voxels: what the submanifold convolution must equal.
     fn dense_reference(conv: &SubMConv3d, x: &[f32], grid: &[[i64; 3]], c_in: usize) -> Vec<f32> {
-        let w = conv.weight.val().into_data().to_vec::<f32>().unwrap();
+        let w = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
         let b = conv
             .bias
             .as_ref()
-            .map(|b| b.val().into_data().to_vec::<f32>().unwrap());
+            .map(|b| b.val().into_data().try_to_vec::<f32>().unwrap());
         let (_, c_out) = conv.channels();
         let side = grid.iter().flatten().copied().max().unwrap() as usize + 1;
         let at = |g: [i64; 3]| -> Option<usize> {
@@ -184,7 +184,6 @@ mod tests {
             [2, 1, 1],
         ];
         let (c_in, c_out) = (3, 4);
-        let conv = SubMConv3dConfig::new(c_in, c_out).init(&device);
         let conv = SubMConv3d {
             weight: Param::from_tensor(Tensor::random(
                 [c_out, 3, 3, 3, c_in],
@@ -196,13 +195,16 @@ mod tests {
                 Distribution::Normal(0.0, 1.0),
                 &device,
             ))),
-            ..conv
         };
         let l = layout(grid.clone(), vec![0; grid.len()]);
         let table = NeighbourTable::new(&l.neighbours(), l.len(), &device);
         let x = Tensor::<2>::random([grid.len(), c_in], Distribution::Normal(0.0, 1.0), &device);
-        let xs = x.clone().into_data().to_vec::<f32>().unwrap();
-        let got = conv.forward(x, &table).into_data().to_vec::<f32>().unwrap();
+        let xs = x.clone().into_data().try_to_vec::<f32>().unwrap();
+        let got = conv
+            .forward(x, &table)
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         let want = dense_reference(&conv, &xs, &grid, c_in);
         for (g, w) in got.iter().zip(&want) {
             assert!((g - w).abs() < 1e-4, "{g} vs {w}");
@@ -249,16 +251,21 @@ mod tests {
         };
         let x = x0.clone().require_grad();
         let grads = loss(x.clone(), &conv).backward();
-        let gx = x.grad(&grads).unwrap().into_data().to_vec::<f32>().unwrap();
+        let gx = x
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         let gw = conv
             .weight
             .val()
             .grad(&grads)
             .unwrap()
             .into_data()
-            .to_vec::<f32>()
+            .try_to_vec::<f32>()
             .unwrap();
-        let xs = x0.clone().into_data().to_vec::<f32>().unwrap();
+        let xs = x0.clone().into_data().try_to_vec::<f32>().unwrap();
         let eps = 1e-2f32;
         for i in 0..xs.len() {
             let bump = |s: f32| {
@@ -275,7 +282,7 @@ mod tests {
             );
         }
         // Two taps of the weight: the centre and one off-centre.
-        let w0 = conv.weight.val().into_data().to_vec::<f32>().unwrap();
+        let w0 = conv.weight.val().into_data().try_to_vec::<f32>().unwrap();
         for wi in [13 * 2, 22 * 2 + 1] {
             let bump = |s: f32| {
                 let mut w = w0.clone();
