@@ -63,6 +63,7 @@ pub enum Values {
     F64(Vec<f64>),
     I64(Vec<i64>),
     I32(Vec<i32>),
+    U8(Vec<u8>),
     Bool(Vec<bool>),
 }
 
@@ -111,6 +112,7 @@ impl TensorFile {
                         .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
                         .collect(),
                 ),
+                Dtype::U8 => Values::U8(data.to_vec()),
                 Dtype::BOOL => Values::Bool(data.iter().map(|b| *b != 0).collect()),
                 other => panic!(
                     "{}: tensor {name} has unsupported dtype {other:?}",
@@ -175,6 +177,7 @@ impl TensorFile {
         match &self.get(key).values {
             Values::I64(v) => v.clone(),
             Values::I32(v) => v.iter().map(|x| *x as i64).collect(),
+            Values::U8(v) => v.iter().map(|x| i64::from(*x)).collect(),
             other => panic!(
                 "{}: '{key}' is not an integer tensor ({other:?})",
                 self.path.display()

@@ -676,6 +676,7 @@ impl OptPose {
             .dpt_head(2, DptActivation::Exp)
             .with_features(config.visual_features)
             .with_feature_only(true)
+            .with_pos_embed(false)
             .init(device);
         let (geometric_encoder, sonata_backbone, geo_out) = match config.geometric_encoder {
             GeometricEncoderKind::Pointnet2 => {

@@ -41,6 +41,10 @@ pub struct DptHeadConfig {
     /// Return the fused features (the object branch's visual extractor) instead of predictions.
     #[config(default = false)]
     pub feature_only: bool,
+    /// Add the sinusoidal UV position embedding after every projection and to the output
+    /// (VGGT's heads: yes; OPT-Pose's NOCS visual extractor: no, `pos_embed=False`).
+    #[config(default = true)]
+    pub pos_embed: bool,
 }
 
 /// A residual conv unit: `relu(x) + conv2(relu(conv1(relu(x))))` (the reference's in-place ReLU).
@@ -165,6 +169,7 @@ pub struct DptHead {
     #[module(skip)]
     activation: DptActivation,
     feature_only: bool,
+    pos_embed: bool,
 }
 
 impl DptHeadConfig {
@@ -220,6 +225,7 @@ impl DptHeadConfig {
             patch_size: self.patch_size,
             activation: self.activation,
             feature_only: self.feature_only,
+            pos_embed: self.pos_embed,
         }
     }
 }
@@ -332,7 +338,10 @@ impl DptHead {
                     .reshape([b * s, ph * pw, c]),
             );
             let x = x.swap_dims(1, 2).reshape([b * s, c, ph, pw]);
-            let x = add_pos_embed(conv2d(&self.projects[i], x), aspect);
+            let mut x = conv2d(&self.projects[i], x);
+            if self.pos_embed {
+                x = add_pos_embed(x, aspect);
+            }
             features.push(match i {
                 0 => self.resize0.forward(x),
                 1 => self.resize1.forward(x),
@@ -358,10 +367,12 @@ impl DptHead {
             .forward(out, Some(l2.clone()), Some(size(&l1)));
         let out = sc.refinenet1.forward(out, Some(l1), None);
         let out = conv2d(&sc.output_conv1, out);
-        add_pos_embed(
-            bilinear_aligned(out, [ph * self.patch_size, pw * self.patch_size]),
-            aspect,
-        )
+        let out = bilinear_aligned(out, [ph * self.patch_size, pw * self.patch_size]);
+        if self.pos_embed {
+            add_pos_embed(out, aspect)
+        } else {
+            out
+        }
     }
 
     /// The visual features `[B, S, features, H, W]` of a feature-only head (the object branch's
