@@ -23,7 +23,7 @@ use std::path::Path;
 
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
-use burn::tensor::{Device, Int, Tensor, TensorData};
+use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use nalgebra::{Matrix3, Vector3};
 use opt_geometry::batched::{
     cameras_from_pose_encoding, depth_to_camera_points, normals_from_camera_points,
@@ -567,7 +567,11 @@ pub struct OptPoseOutput {
     pub abs_translation: Option<Tensor<3>>,
     /// Metric size from sensor depth.
     pub abs_size: Option<Tensor<3>>,
-    /// Metric scale derived from absolute vs normalised predictions `[B, S]` (RGB-D).
+    /// Which frames have a finite sensor point (`abs_valid_mask`) `[B, S]`; at evaluation the
+    /// absolute translation and size of the others are NaN.
+    pub abs_valid: Option<Tensor<2, Bool>>,
+    /// Metric scale derived from absolute vs normalised predictions `[B, S]` (RGB-D); at
+    /// evaluation the mean over a sample's valid frames (1 where none is).
     pub derived_scale: Option<Tensor<2>>,
     /// Relative-scale head: `log ŝ` per frame `[B, S]` and its confidence (RGB).
     pub log_scale_rgb: Option<Tensor<2>>,
@@ -1060,10 +1064,27 @@ impl OptPose {
 
         // 5. Scale.
         let (mut abs_translation, mut abs_size, mut derived_scale) = (None, None, None);
+        let mut abs_valid = None;
         if let (Some(head), Some(sensor)) = (&self.absolute_scale_head, &input.sensor_depth) {
             let sensor_pts = gather_pixels(
                 depth_to_camera_points(sensor.clone(), intrinsics.clone()),
                 choose.clone(),
+            );
+            // A frame is valid when one of its sampled sensor points is finite (the reference's
+            // `abs_valid_mask`). The points of an invalid frame are zeroed so that its
+            // (discarded) computation stays finite.
+            let valid = sensor_pts
+                .clone()
+                .is_finite()
+                .int()
+                .sum_dim(3)
+                .equal_elem(3)
+                .any_dim(2)
+                .reshape([b, s]);
+            let invalid = valid.clone().bool_not();
+            let sensor_pts = sensor_pts.mask_fill(
+                invalid.clone().reshape([b, s, 1, 1]).expand([b, s, k, 3]),
+                0.0,
             );
             let centre = sensor_pts.clone().mean_dim(2); // [B, S, 1, 3]
             let centred = (sensor_pts - centre.clone().expand([b, s, k, 3])).reshape([bs, k, 3]);
@@ -1087,7 +1108,12 @@ impl OptPose {
                 false => head.forward(centred, rgb, z_det),
             };
             let t = t_off + centre.reshape([bs, 3]);
-            let (t, size) = (t.reshape([b, s, 3]), size.reshape([b, s, 3]));
+            let (mut t, mut size) = (t.reshape([b, s, 3]), size.reshape([b, s, 3]));
+            if !training {
+                let nan = invalid.clone().reshape([b, s, 1]).expand([b, s, 3]);
+                t = t.mask_fill(nan.clone(), f32::NAN);
+                size = size.mask_fill(nan, f32::NAN);
+            }
             let mv = self.pose_head.multi_view() && s > 1;
             let pick = |x: Tensor<3>| if mv { x.narrow(1, 0, 1) } else { x };
             let derived = scale_from_absolute(
@@ -1096,9 +1122,22 @@ impl OptPose {
                 pick(pose.translation.clone()),
                 pick(pose.size.clone()),
             );
-            derived_scale = Some(if mv { derived.expand([b, s]) } else { derived });
+            let mut derived = if mv { derived.expand([b, s]) } else { derived };
+            if !training {
+                // Evaluation: the mean over the sample's valid frames with a finite scale,
+                // broadcast to its frames; 1 where there is none.
+                let usable = valid.clone().bool_and(derived.clone().is_finite());
+                let weight = usable.clone().float();
+                let sum = derived.mask_fill(usable.bool_not(), 0.0).sum_dim(1);
+                let count = weight.sum_dim(1);
+                let mean =
+                    (sum / count.clone().clamp_min(1.0)).mask_fill(count.equal_elem(0.0), 1.0);
+                derived = mean.expand([b, s]);
+            }
+            derived_scale = Some(derived);
             abs_translation = Some(t);
             abs_size = Some(size);
+            abs_valid = Some(valid);
         }
         let (mut log_scale_rgb, mut scale_confidence) = (None, None);
         if let Some(head) = &self.rel_scale_head {
@@ -1149,6 +1188,7 @@ impl OptPose {
             recon_delta,
             abs_translation,
             abs_size,
+            abs_valid,
             derived_scale,
             log_scale_rgb,
             scale_confidence,
@@ -1439,6 +1479,25 @@ fn two_step_per_frame(
 }
 
 impl OptPoseOutput {
+    /// The HouseCat6D evaluation script's final pose of every frame (`test_abs_housecat6d.py`):
+    /// the pose head's rotation with the absolute-scale head's translation and size —
+    /// `pred_RTs` = `[[R·‖size‖, t], [0 0 0 1]]` `[B, S, 4, 4]` and `pred_scales` =
+    /// `size / ‖size‖` `[B, S, 3]`. `None` without the absolute-scale head's output.
+    pub fn test_script_poses(&self) -> Option<(Tensor<4>, Tensor<3>)> {
+        let (t, size) = (self.abs_translation.clone()?, self.abs_size.clone()?);
+        let [b, s, _] = t.dims();
+        let norm = size.clone().square().sum_dim(2).sqrt(); // [B, S, 1]
+        let rs =
+            self.pose.rotation.clone() * norm.clone().reshape([b, s, 1, 1]).expand([b, s, 3, 3]);
+        let top = Tensor::cat(vec![rs, t.reshape([b, s, 3, 1])], 3);
+        let device = size.device();
+        let bottom = Tensor::<1>::from_floats([0.0, 0.0, 0.0, 1.0], &device)
+            .reshape([1, 1, 1, 4])
+            .expand([b, s, 1, 4]);
+        let rts = Tensor::cat(vec![top, bottom], 2);
+        Some((rts, size / norm.expand([b, s, 3])))
+    }
+
     /// The metric scale per sample: the derived scale (RGB-D) or `exp(log ŝ)` of frame 0 (RGB),
     /// `None` without either head's output.
     pub fn metric_scale(&self) -> Option<Vec<f64>> {

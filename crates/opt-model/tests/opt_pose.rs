@@ -279,3 +279,53 @@ fn augmentation_only_in_training_and_eval_is_deterministic() {
         .into_scalar::<f32>();
     assert!(err < 1e-4, "{err}");
 }
+
+#[test]
+fn frames_without_a_finite_sensor_point_are_invalid_at_evaluation() {
+    let device = Device::flex();
+    let model = OptPoseConfig::tiny().init(&device);
+    let host = |t: Tensor<3>| t.into_data().try_to_vec::<f32>().unwrap();
+    for bad in [1usize, 0] {
+        let mut input = batch(1, 3, &device, true);
+        let depth = input.sensor_depth.take().unwrap();
+        let inf = Tensor::<4>::full([1, 1, H, W], f32::INFINITY, &device);
+        input.sensor_depth = Some(depth.slice_assign([0..1, bad..bad + 1, 0..H, 0..W], inf));
+        let out = model.forward(input, ForwardMode::Eval { seed: 2 });
+        let valid: Vec<bool> = out
+            .abs_valid
+            .clone()
+            .unwrap()
+            .into_data()
+            .try_to_vec::<bool>()
+            .unwrap();
+        let want: Vec<bool> = (0..3).map(|f| f != bad).collect();
+        assert_eq!(valid, want);
+        let t = host(out.abs_translation.clone().unwrap());
+        for f in 0..3 {
+            let row = &t[f * 3..f * 3 + 3];
+            assert_eq!(
+                row.iter().all(|v| v.is_nan()),
+                f == bad,
+                "frame {f}: {row:?}"
+            );
+            assert!(f == bad || row.iter().all(|v| v.is_finite()));
+        }
+        // Multi-view: the scale comes from frame 0; without it there is none (1).
+        let scale = out
+            .derived_scale
+            .clone()
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        assert!(
+            scale.iter().all(|v| v.is_finite() && *v == scale[0]),
+            "{scale:?}"
+        );
+        if bad == 0 {
+            assert_eq!(scale[0], 1.0);
+        } else {
+            assert_ne!(scale[0], 1.0);
+        }
+    }
+}

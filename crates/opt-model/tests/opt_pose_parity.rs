@@ -35,15 +35,18 @@ fn case_folders() -> Vec<PathBuf> {
         })
         .collect();
     found.sort();
-    assert!(!found.is_empty(), "no opt-pose-* case in {}", root.display());
+    assert!(
+        !found.is_empty(),
+        "no opt-pose-* case in {}",
+        root.display()
+    );
     found
 }
 
 fn uint(v: &serde_json::Value, key: &str) -> usize {
     v[key]
         .as_u64()
-        .unwrap_or_else(|| panic!("config.json: '{key}' is not an integer"))
-        as usize
+        .unwrap_or_else(|| panic!("config.json: '{key}' is not an integer")) as usize
 }
 
 fn uints(v: &serde_json::Value, key: &str) -> Vec<usize> {
@@ -86,9 +89,16 @@ fn config_of(meta: &serde_json::Value, weights: &TensorFile) -> OptPoseConfig {
         ("enable_metric_scale", true),
         ("use_film_conditioning", true),
     ] {
-        assert_eq!(c[key].as_bool(), Some(want), "config.json: unsupported {key}");
+        assert_eq!(
+            c[key].as_bool(),
+            Some(want),
+            "config.json: unsupported {key}"
+        );
     }
-    assert_eq!(c["pose_head_type"], "mlp", "config.json: unsupported pose_head_type");
+    assert_eq!(
+        c["pose_head_type"], "mlp",
+        "config.json: unsupported pose_head_type"
+    );
     let agg = &c["aggregator_kwargs"];
     let dino = &agg["patch_embed_kwargs"];
     let cam = &c["camera_head_kwargs"];
@@ -152,7 +162,8 @@ fn config_of(meta: &serde_json::Value, weights: &TensorFile) -> OptPoseConfig {
     config.fusion_k = uints(c, "K_list");
     config.cross_frame_attention = c["cross_frame_nocs_attn"].as_bool().unwrap();
     config.cross_frame_z_obj = c["cross_frame_z_obj"].as_bool().unwrap();
-    config.nocs = NocsPredictorConfig::new(d, uint(nocs, "d_obj")).with_hidden(uint(nocs, "hidden"));
+    config.nocs =
+        NocsPredictorConfig::new(d, uint(nocs, "d_obj")).with_hidden(uint(nocs, "hidden"));
     config.pose = PoseHeadConfig::new(d, uint(pose, "d_obj"))
         .with_pts_hidden(uint(pose, "pts_hidden"))
         .with_pts_out(uint(pose, "pts_out"))
@@ -178,7 +189,10 @@ fn config_of(meta: &serde_json::Value, weights: &TensorFile) -> OptPoseConfig {
         .with_z_proj_dim(uint(abs, "zproj_dim"))
         .with_mlp_hidden(uints(abs, "head_hidden")),
     );
-    assert_eq!(uint(abs, "pn_out"), lists(pn2, "fp_mlps")[0].last().copied().unwrap());
+    assert_eq!(
+        uint(abs, "pn_out"),
+        lists(pn2, "fp_mlps")[0].last().copied().unwrap()
+    );
     config.relative_scale = c["enable_rel_scale"].as_bool().unwrap().then(|| {
         RelScaleHeadConfig::new(d, uint(nocs, "features"))
             .with_hidden_dim(uint(&c["rel_scale_kwargs"], "hidden_dim"))
@@ -279,7 +293,8 @@ impl Report<'_> {
             panic!("{key} is not bool")
         };
         if &got != want {
-            self.failures.push(format!("{key}: {got:?}, reference {want:?}"));
+            self.failures
+                .push(format!("{key}: {got:?}, reference {want:?}"));
         }
     }
 
@@ -302,6 +317,12 @@ fn check_outputs(r: &mut Report<'_>, p: &str, out: &OptPoseOutput) {
         r.check(&key(&format!("out.pose_enc_list.{i}")), enc.clone());
     }
     r.check(&key("out.pose_enc"), out.pose_enc_projection.clone());
+    if r.io.has(&key("out.intrinsics_enc_gt")) {
+        r.check(
+            &key("out.intrinsics_enc_gt"),
+            out.pose_enc_projection.clone().narrow(2, 7, 2),
+        );
+    }
     r.check(&key("out.depth"), out.depth.clone());
     r.check(&key("out.depth_conf"), out.depth_conf.clone());
     r.check(&key("out.world_points"), out.world_points.clone());
@@ -310,8 +331,15 @@ fn check_outputs(r: &mut Report<'_>, p: &str, out: &OptPoseOutput) {
     r.check(&key("out.normal"), out.normals.clone());
     r.check(&key("out.pts_3d_cam"), out.points_cam.clone());
     r.check(&key("out.pts_3d_pm"), out.points_pm.clone());
+    // The predicted-depth points' centre per frame (returned by the reference, unused).
+    let [b, s, k, _] = out.points_cam.dims();
+    let center = out.points_cam.clone().mean_dim(2);
+    r.check(&key("out.center"), center.clone());
+    r.check(
+        &key("out.pts_3d_cam_c"),
+        out.points_cam.clone() - center.expand([b, s, k, 3]),
+    );
     r.check(&key("out.center_pm"), out.center_pm.clone());
-    let [b, s, k, _] = out.points_pm.dims();
     r.check(
         &key("out.pts_3d_pm_c"),
         out.points_pm.clone() - out.center_pm.clone().expand([b, s, k, 3]),
@@ -325,10 +353,16 @@ fn check_outputs(r: &mut Report<'_>, p: &str, out: &OptPoseOutput) {
         r.check(&key("out.kpt_nocs_gt"), gt.clone());
     }
     r.check(&key("out.abs_pose.rotation"), out.pose.rotation.clone());
-    r.check(&key("out.abs_pose.translation"), out.pose.translation.clone());
+    r.check(
+        &key("out.abs_pose.translation"),
+        out.pose.translation.clone(),
+    );
     r.check(&key("out.abs_pose.size"), out.pose.size.clone());
     r.check(&key("out.abs_pose.scale"), out.pose.scale.clone());
-    r.check(&key("out.abs_pose.transform_4x4"), out.pose.transform.clone());
+    r.check(
+        &key("out.abs_pose.transform_4x4"),
+        out.pose.transform.clone(),
+    );
     r.check(&key("out.recon_model"), out.recon_model.clone());
     r.check(&key("out.recon_delta"), out.recon_delta.clone());
     if let Some(t) = &out.abs_translation {
@@ -336,6 +370,13 @@ fn check_outputs(r: &mut Report<'_>, p: &str, out: &OptPoseOutput) {
     }
     if let Some(sz) = &out.abs_size {
         r.check(&key("out.abs_size"), sz.clone());
+    }
+    if let Some(v) = &out.abs_valid {
+        r.check_bool(&key("out.abs_valid_mask"), v.clone());
+    }
+    if let Some((rts, scales)) = out.test_script_poses() {
+        r.check(&key("post.pred_RTs"), rts);
+        r.check(&key("post.pred_scales"), scales);
     }
     if let Some(d) = &out.derived_scale {
         r.check(&key("out.derived_scale"), d.clone());
