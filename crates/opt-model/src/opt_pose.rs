@@ -46,8 +46,8 @@ use crate::object::{
     sample_indices, scale_from_absolute,
 };
 use crate::sonata::{
-    FrameCloud, OPT_POSE_PREFIX, OrderShuffle, PointLookup, Sonata, SonataConfig, VoxelPick,
-    sonata_renames, sonata_renames_to_reference,
+    FrameCloud, OPT_POSE_PREFIX, OrderShuffle, PointLookup, Sonata, SonataConfig, SonataOutput,
+    VoxelPick, sonata_renames, sonata_renames_to_reference,
 };
 use crate::vggt::{
     Aggregator, CameraHead, DptActivation, DptHead, TRACK_HEAD_PREFIX, VggtConfig,
@@ -398,6 +398,21 @@ impl SonataBackbone {
         pins: Option<&SonataPins>,
         seed: u64,
     ) -> Tensor<3> {
+        self.encode_traced(points, colors, normals, pins, seed, false)
+            .0
+    }
+
+    /// [`SonataBackbone::encode`], also returning the encoder's whole output (with every
+    /// block's intermediates when `record`).
+    pub fn encode_traced(
+        &self,
+        points: Tensor<3>,
+        colors: Tensor<3>,
+        normals: Tensor<3>,
+        pins: Option<&SonataPins>,
+        seed: u64,
+        record: bool,
+    ) -> (Tensor<3>, SonataOutput) {
         let [f, k, _] = points.dims();
         let host = |t: Tensor<3>| -> Vec<[f32; 3]> {
             t.into_data()
@@ -428,12 +443,14 @@ impl SonataBackbone {
         };
         let out = self
             .model
-            .forward(&frames, pick, shuffle, false)
+            .forward(&frames, pick, shuffle, record)
             .unwrap_or_else(|e| panic!("{e}"));
         let c_out = out.voxel_features.dims()[1];
-        out.point_features(self.point_lookup)
+        let features = out
+            .point_features(self.point_lookup)
             .reshape([f, k, c_out])
-            .swap_dims(1, 2)
+            .swap_dims(1, 2);
+        (features, out)
     }
 }
 
@@ -444,6 +461,59 @@ impl SonataBackbone {
 pub struct SonataPins {
     pub picks: Vec<usize>,
     pub order_perms: Vec<Vec<usize>>,
+}
+
+/// The intermediates of one forward (kept when [`OptPoseInput::record`] is set), named after
+/// the reference's variables. N = B·S frames, K points, M keypoints, D = feature width.
+#[derive(Debug, Clone)]
+pub struct ForwardTrace {
+    /// Every aggregator output `[B, S, tokens, 2E]`.
+    pub tokens: Vec<Tensor<4>>,
+    /// Predicted-depth camera points, every pixel `[B, S, H, W, 3]`.
+    pub cam_pts_dense: Tensor<5>,
+    /// Normals of those points `[B, S, H, W, 3]`.
+    pub normals_dense: Tensor<5>,
+    /// The object-branch points (centred, clamped) `[N, K, 3]`.
+    pub branch_points: Tensor<3>,
+    /// Projected visual features at the points `[N, D/2, K]`.
+    pub rgb_local: Tensor<3>,
+    /// The geometric encoder's point features `[N, C_geo, K]`.
+    pub geometric: Tensor<3>,
+    /// Sonata's whole output (Sonata models).
+    pub sonata: Option<SonataOutput>,
+    /// Projected geometric features `[N, D/2, K]`.
+    pub pts_local: Tensor<3>,
+    /// The keypoint detector's refined queries, point features, positions, features.
+    pub keypoints: crate::object::Keypoints,
+    /// Every fusion block's output `[N, M, D]`.
+    pub fusion_blocks: Vec<Tensor<3>>,
+    /// After cross-frame attention `[N, M, D]` (the features NOCS, pose and reconstruction read).
+    pub feature_xframe: Tensor<3>,
+    /// The object embedding of every frame before pooling `[N, D]`.
+    pub z_obj_per_frame: Tensor<2>,
+    /// The embedding NOCS is conditioned on `[N, D]`.
+    pub z_obj: Tensor<2>,
+    /// NOCS logits `[N, 3·bins, M]`.
+    pub nocs_logits: Tensor<3>,
+    /// Reconstructor inputs `[N, 3, M]`, `[N, D, M]` and its model before the centre `[N, 3, M·P]`.
+    pub recon_inputs: (Tensor<3>, Tensor<3>),
+    pub recon_before_center: Tensor<3>,
+    /// Absolute-scale head: sensor points `[B, S, K, 3]`, centred `[N, K, 3]`, visual features
+    /// `[N, K, D/2]`, `z_obj` `[N, D]`, translation offset and size `[N, 3]`.
+    pub abs_head: Option<AbsHeadTrace>,
+    /// Relative-scale head inputs: `z_obj`, global and ROI visual descriptors, metadata.
+    pub rel_head: Option<(Tensor<3>, Tensor<3>, Tensor<3>, Tensor<3>)>,
+}
+
+/// The absolute-scale head's inputs and raw outputs.
+#[derive(Debug, Clone)]
+pub struct AbsHeadTrace {
+    pub sensor_points: Tensor<4>,
+    pub centred: Tensor<3>,
+    pub rgb: Tensor<3>,
+    pub z_obj: Tensor<2>,
+    pub head_t: Tensor<2>,
+    pub head_s: Tensor<2>,
 }
 
 /// What the model reads. Only `images` is required.
@@ -469,6 +539,8 @@ pub struct OptPoseInput {
     pub crop_boxes: Option<Tensor<3>>,
     /// Sonata's random choices, pinned (drawn from the forward's seed when absent).
     pub sonata_pins: Option<SonataPins>,
+    /// Keep the intermediates of the forward in [`OptPoseOutput::trace`].
+    pub record: bool,
 }
 
 impl OptPoseInput {
@@ -484,6 +556,7 @@ impl OptPoseInput {
             nocs_map: None,
             crop_boxes: None,
             sonata_pins: None,
+            record: false,
         }
     }
 }
@@ -510,6 +583,8 @@ impl ForwardMode {
 /// scaled by the mean point distance).
 #[derive(Debug, Clone)]
 pub struct OptPoseOutput {
+    /// The forward's intermediates, when [`OptPoseInput::record`] was set.
+    pub trace: Option<ForwardTrace>,
     /// Camera encodings of every iteration `[B, S, 9]`.
     pub pose_enc: Vec<Tensor<3>>,
     /// The encoding used for projections `[B, S, 9]` (known FoV substituted when given).
@@ -877,6 +952,7 @@ impl OptPose {
         let device = input.images.device();
         let image = ImageSize::new(h, w);
         let training = matches!(mode, ForwardMode::Train { .. });
+        let record = input.record;
         let mut rng = ChaCha8Rng::seed_from_u64(mode.seed() ^ 0x5EED_0F0B_7EC7);
 
         // 1. VGGT.
@@ -910,10 +986,9 @@ impl OptPose {
         let k = choose.dims()[2];
         let cam_dense =
             depth_to_camera_points(depth.clone().reshape([b, s, h, w]), intrinsics.clone());
-        let normals = gather_pixels(
-            normals_from_camera_points(cam_dense.clone()),
-            choose.clone(),
-        );
+        let normals_dense = normals_from_camera_points(cam_dense.clone());
+        let normals = gather_pixels(normals_dense.clone(), choose.clone());
+        let dense = record.then(|| (cam_dense.clone(), normals_dense));
         let points_cam = gather_pixels(cam_dense, choose.clone());
         let colors = gather_pixels(
             input.images.clone().permute([0, 1, 3, 4, 2]),
@@ -947,6 +1022,7 @@ impl OptPose {
             .detach()
             .clamp(-self.point_clamp, self.point_clamp);
         let pts_flat = pts.reshape([bs, k, 3]);
+        let pts_flat_kept = record.then(|| pts_flat.clone());
 
         // 3. Visual and geometric features at the pixels.
         let visual_feats = self
@@ -969,37 +1045,52 @@ impl OptPose {
             2,
         )
         .swap_dims(1, 2);
-        let geometric = match (&self.geometric_encoder, &self.sonata_backbone) {
-            (Some(pointnet), _) => pointnet.encode(pts_flat.clone(), geo_in),
-            (None, Some(sonata)) => sonata.encode(
-                pts_flat.clone(),
-                colors.clone().reshape([bs, k, 3]),
-                normals.clone().reshape([bs, k, 3]),
-                input.sonata_pins.as_ref(),
-                mode.seed(),
-            ),
+        let (geometric, sonata_out) = match (&self.geometric_encoder, &self.sonata_backbone) {
+            (Some(pointnet), _) => (pointnet.encode(pts_flat.clone(), geo_in), None),
+            (None, Some(sonata)) => {
+                let (f, out) = sonata.encode_traced(
+                    pts_flat.clone(),
+                    colors.clone().reshape([bs, k, 3]),
+                    normals.clone().reshape([bs, k, 3]),
+                    input.sonata_pins.as_ref(),
+                    mode.seed(),
+                    record,
+                );
+                (f, record.then_some(out))
+            }
             (None, None) => unreachable!("OptPose is built with one geometric encoder"),
         };
-        let pts_local = self.pts_projector.forward(geometric);
+        let pts_local = self.pts_projector.forward(geometric.clone());
+        let pts_local_kept = record.then(|| pts_local.clone());
 
         // 4. Keypoints → NOCS → pose.
         let kp = self
             .keypoint_detector
             .forward(rgb_local.clone(), pts_local, pts_flat.clone());
         let m = self.num_keypoints;
-        let mut kfeat = self.visual_geo_fusion.forward(
-            kp.features.clone(),
-            kp.positions.clone().detach(),
-            kp.fused.clone(),
-            pts_flat,
-        );
+        let kpt_3d = kp.positions.clone().detach();
+        let mut fusion_blocks = Vec::new();
+        let mut kfeat = kp.features.clone();
+        for block in &self.visual_geo_fusion.fusion_blocks {
+            kfeat = block.forward(kfeat, kpt_3d.clone(), kp.fused.clone(), pts_flat.clone());
+            if record {
+                fusion_blocks.push(kfeat.clone());
+            }
+        }
         if let Some(attn) = &self.cross_frame_attn {
             kfeat = attn.forward(kfeat, b, s, false);
         }
-        let mut z = self.obj_encoder.forward(kfeat.clone());
+        let z_per_frame = self.obj_encoder.forward(kfeat.clone());
+        let mut z = z_per_frame.clone();
         if self.cross_frame_z_obj {
             z = pool_over_views(z, b, s, false);
         }
+        let nocs_logits = record.then(|| {
+            self.nocs_head
+                .nocs_predictor
+                .logits(kfeat.clone(), Some(z.clone()))
+        });
+        let feature_xframe = kfeat.clone();
         let nocs = self
             .nocs_head
             .nocs_predictor
@@ -1028,14 +1119,21 @@ impl OptPose {
             pose = undo_augmentation(pose, a);
         }
 
+        let mut recon_trace = None;
         let p_total = {
-            let (recon, delta) = self.reconstructor.forward(
+            let recon_in = (
                 kpt_in.reshape([bs, m, 3]).swap_dims(1, 2),
                 kfeat4
                     .clone()
                     .reshape([bs, m, self.feature_width()])
                     .swap_dims(1, 2),
             );
+            let (recon, delta) = self
+                .reconstructor
+                .forward(recon_in.0.clone(), recon_in.1.clone());
+            if record {
+                recon_trace = Some((recon_in, recon.clone()));
+            }
             let n = recon.dims()[2];
             let mut pts_r = recon.swap_dims(1, 2); // [BS, n, 3]
             if let Some(a) = &aug {
@@ -1065,6 +1163,7 @@ impl OptPose {
         // 5. Scale.
         let (mut abs_translation, mut abs_size, mut derived_scale) = (None, None, None);
         let mut abs_valid = None;
+        let mut abs_trace = None;
         if let (Some(head), Some(sensor)) = (&self.absolute_scale_head, &input.sensor_depth) {
             let sensor_pts = gather_pixels(
                 depth_to_camera_points(sensor.clone(), intrinsics.clone()),
@@ -1087,7 +1186,8 @@ impl OptPose {
                 0.0,
             );
             let centre = sensor_pts.clone().mean_dim(2); // [B, S, 1, 3]
-            let centred = (sensor_pts - centre.clone().expand([b, s, k, 3])).reshape([bs, k, 3]);
+            let centred =
+                (sensor_pts.clone() - centre.clone().expand([b, s, k, 3])).reshape([bs, k, 3]);
             let rgb = rgb_local.clone().detach().swap_dims(1, 2);
             let z_det = z.clone().detach();
             let (t_off, size) = match training {
@@ -1096,7 +1196,7 @@ impl OptPose {
                     let p_aug = a
                         .apply(centred.clone().reshape([bs, 1, k, 3]))
                         .reshape([bs, k, 3]);
-                    let (t, sz) = head.forward(p_aug, rgb, z_det);
+                    let (t, sz) = head.forward(p_aug, rgb.clone(), z_det.clone());
                     let sc = a.scale.clone().reshape([bs, 1]);
                     let t = (t.reshape([bs, 1, 3])
                         * sc.clone().reshape([bs, 1, 1]).expand([bs, 1, 3]))
@@ -1105,8 +1205,18 @@ impl OptPose {
                         + a.translation.clone().reshape([bs, 3]);
                     (t, sz * sc.expand([bs, 3]))
                 }
-                false => head.forward(centred, rgb, z_det),
+                false => head.forward(centred.clone(), rgb.clone(), z_det.clone()),
             };
+            if record {
+                abs_trace = Some(AbsHeadTrace {
+                    sensor_points: sensor_pts.clone(),
+                    centred,
+                    rgb,
+                    z_obj: z_det,
+                    head_t: t_off.clone(),
+                    head_s: size.clone(),
+                });
+            }
             let t = t_off + centre.reshape([bs, 3]);
             let (mut t, mut size) = (t.reshape([b, s, 3]), size.reshape([b, s, 3]));
             if !training {
@@ -1140,6 +1250,7 @@ impl OptPose {
             abs_valid = Some(valid);
         }
         let (mut log_scale_rgb, mut scale_confidence) = (None, None);
+        let mut rel_trace = None;
         if let Some(head) = &self.rel_scale_head {
             let vis = visual_feats.clone().detach();
             let global = vis.clone().mean_dim(4).mean_dim(3).reshape([b, s, c_vis]);
@@ -1154,12 +1265,49 @@ impl OptPose {
                 b,
                 s,
             );
+            if record {
+                rel_trace = Some((
+                    z3.clone().detach(),
+                    global.clone(),
+                    roi.clone(),
+                    meta.clone(),
+                ));
+            }
             let (log_s, conf) = head.forward(z3.clone().detach(), global, roi, meta);
             log_scale_rgb = Some(log_s);
             scale_confidence = Some(conf);
         }
 
+        let trace = match (dense, recon_trace, nocs_logits, pts_local_kept) {
+            (
+                Some((cam_pts_dense, normals_dense)),
+                Some((recon_inputs, recon_before_center)),
+                Some(nocs_logits),
+                Some(pts_local),
+            ) => Some(ForwardTrace {
+                tokens: tokens.clone(),
+                cam_pts_dense,
+                normals_dense,
+                branch_points: pts_flat_kept.clone().expect("recorded"),
+                rgb_local: rgb_local.clone(),
+                geometric,
+                sonata: sonata_out,
+                pts_local,
+                keypoints: kp.clone(),
+                fusion_blocks,
+                feature_xframe,
+                z_obj_per_frame: z_per_frame,
+                z_obj: z.clone(),
+                nocs_logits,
+                recon_inputs,
+                recon_before_center,
+                abs_head: abs_trace,
+                rel_head: rel_trace,
+            }),
+            _ => None,
+        };
         OptPoseOutput {
+            trace,
             keypoints: kpt.clone() + center_pm.clone().expand([b, s, m, 3]),
             keypoints_centred: kpt,
             pose_enc,

@@ -247,16 +247,19 @@ struct Report<'a> {
 
 impl Report<'_> {
     fn check<const D: usize>(&mut self, key: &str, got: Tensor<D>) {
+        let shape = got.dims().to_vec();
+        self.check_flat(key, &shape, values(got));
+    }
+
+    /// `got` in row-major order with the given shape.
+    fn check_flat(&mut self, key: &str, shape: &[usize], got: Vec<f32>) {
         self.checked.insert(key.to_string());
         let want_shape = self.io.shape(key);
-        if got.dims().to_vec() != want_shape {
-            self.failures.push(format!(
-                "{key}: shape {:?}, reference {want_shape:?}",
-                got.dims()
-            ));
+        if shape != want_shape.as_slice() {
+            self.failures
+                .push(format!("{key}: shape {shape:?}, reference {want_shape:?}"));
             return;
         }
-        let got = values(got);
         let want = self.io.f32(key);
         let mut worst: Option<(usize, f32)> = None;
         for (i, (g, w)) in got.iter().zip(&want).enumerate() {
@@ -282,6 +285,28 @@ impl Report<'_> {
             self.failures.push(format!(
                 "{key}: entry {i} is {} but the reference has {} (max |diff| {max:.3e})",
                 got[i], want[i]
+            ));
+        }
+    }
+
+    /// Host values whose shape is the reference's when their count is.
+    fn values(&mut self, key: &str, got: Vec<f32>) {
+        let mut shape = self.io.shape(key);
+        if got.len() != shape.iter().product::<usize>() {
+            shape = vec![got.len()];
+        }
+        self.check_flat(key, &shape, got);
+    }
+
+    fn ints(&mut self, key: &str, got: Vec<i64>) {
+        self.checked.insert(key.to_string());
+        let want = self.io.i64(key);
+        if got != want {
+            let first = got.iter().zip(&want).position(|(g, w)| g != w);
+            self.failures.push(format!(
+                "{key}: {} integers, reference {}; first difference at {first:?}",
+                got.len(),
+                want.len()
             ));
         }
     }
@@ -390,6 +415,177 @@ fn check_outputs(r: &mut Report<'_>, p: &str, out: &OptPoseOutput) {
     }
 }
 
+fn flat3<T: Copy>(v: &[[T; 3]]) -> Vec<T> {
+    v.iter().flatten().copied().collect()
+}
+
+fn as_i64(v: &[usize]) -> Vec<i64> {
+    v.iter().map(|&x| x as i64).collect()
+}
+
+/// The stored intermediates (`mid.*`), where this port has them.
+fn check_intermediates(r: &mut Report<'_>, p: &str, model: &OptPose, out: &OptPoseOutput) {
+    let key = |k: &str| format!("{p}{k}");
+    let t = out.trace.as_ref().expect("a recorded forward");
+    let [b, s, k, _] = out.points_pm.dims();
+    let bs = b * s;
+    for (i, tok) in t.tokens.iter().enumerate() {
+        let name = key(&format!("mid.agg.tokens.{i}"));
+        if r.io.has(&name) {
+            r.check(&name, tok.clone());
+        }
+    }
+    let has = |r: &Report<'_>, k: &str| r.io.has(k);
+    if has(r, &key("mid.cam_pts_dense")) {
+        r.check(&key("mid.cam_pts_dense"), t.cam_pts_dense.clone());
+        r.check(&key("mid.normals_dense"), t.normals_dense.clone());
+        r.check(&key("mid.rgb_local"), t.rgb_local.clone());
+        r.check(&key("mid.pts_local"), t.pts_local.clone());
+    }
+    let c_geo = t.geometric.dims()[1];
+    r.check(
+        &key("mid.sonata_feat"),
+        t.geometric
+            .clone()
+            .swap_dims(1, 2)
+            .reshape([b, s, k, c_geo]),
+    );
+    let sonata = t.sonata.as_ref().expect("a Sonata model");
+    r.ints(
+        &key("mid.sonata.collated.inverse"),
+        as_i64(&sonata.sampled.inverse_local),
+    );
+    if has(r, &key("mid.kpt.feature_xframe")) {
+        r.check(&key("mid.kpt.feature_xframe"), t.feature_xframe.clone());
+    }
+    if let Some(abs) = &t.abs_head {
+        r.check(&key("mid.abs.pts_3d_sensor"), abs.sensor_points.clone());
+    }
+    if !p.is_empty() {
+        return; // call B stores only the entries above
+    }
+    r.check(
+        "mid.sonata_feat_if_inverse_had_offsets",
+        sonata
+            .point_features(PointLookup::PerFrame)
+            .reshape([b, s, k, c_geo]),
+    );
+    r.check("mid.sonata.in_coord_raw", t.branch_points.clone());
+    r.check(
+        "mid.sonata.in_color_raw",
+        out.colors.clone().reshape([bs, k, 3]),
+    );
+    r.check(
+        "mid.sonata.in_normal_raw",
+        out.normals.clone().reshape([bs, k, 3]),
+    );
+    let sm = &sonata.sampled;
+    r.values("mid.sonata.center_shift", flat3(&sm.shift));
+    r.values("mid.sonata.coord_centered", flat3(&sm.centered));
+    r.ints("mid.sonata.grid_coord_point", flat3(&sm.grid_coord_point));
+    r.ints(
+        "mid.sonata.fnv_hash_as_i64",
+        sm.hash.iter().map(|&h| h as i64).collect(),
+    );
+    r.ints("mid.sonata.inverse_local", as_i64(&sm.inverse_local));
+    r.values("mid.sonata.collated.coord", flat3(&sm.coord));
+    r.ints("mid.sonata.collated.grid_coord", flat3(&sm.grid_coord));
+    r.values("mid.sonata.collated.color", flat3(&sm.color));
+    r.values("mid.sonata.collated.feat", sm.features());
+    r.ints("mid.sonata.collated.offset", as_i64(&sm.offsets));
+    r.check("mid.sonata.embedding_out", sonata.embedding.clone());
+    for (i, stage) in sonata.stages.iter().enumerate() {
+        let l = &stage.layout;
+        let sk = |k: &str| format!("mid.sonata.stage{i}.{k}");
+        r.check(&sk("feat"), stage.out.clone());
+        r.ints(&sk("grid_coord"), flat3(&l.grid_coord));
+        r.ints(&sk("batch"), as_i64(&l.batch));
+        r.ints(&sk("offset"), as_i64(&l.offsets));
+        r.ints(
+            &sk("serialized_order"),
+            as_i64(&l.serialization.serialized_order.concat()),
+        );
+        r.ints(
+            &sk("serialized_code"),
+            l.serialization.serialized_code.concat(),
+        );
+        if let Some(inv) = &l.pooling_inverse {
+            r.ints(&sk("pooling_inverse"), as_i64(inv));
+        }
+    }
+    r.check("mid.sonata.upcast_voxel", sonata.voxel_features.clone());
+    r.check("mid.kpt.query_refined", t.keypoints.queries.clone());
+    r.check("mid.kpt.feature_initial", t.keypoints.features.clone());
+    r.check("mid.kpt.kpt_3d_flat", t.keypoints.positions.clone());
+    r.check("mid.kpt.fused_local", t.keypoints.fused.clone());
+    r.check("mid.kpt.pts_3d_reshaped", t.branch_points.clone());
+    for (i, f) in t.fusion_blocks.iter().enumerate() {
+        r.check(&format!("mid.fusion.block{i}_out"), f.clone());
+    }
+    r.check(
+        "mid.kpt.feature_fused",
+        t.fusion_blocks.last().expect("fusion blocks").clone(),
+    );
+    r.check("mid.z_obj_per_frame", t.z_obj_per_frame.clone());
+    r.check("mid.nocs.z_obj_in", t.z_obj.clone());
+    r.check("mid.nocs.logits", t.nocs_logits.clone());
+    if let Some((z, global, roi, meta)) = &t.rel_head {
+        r.check("mid.rel.z_obj", z.clone());
+        r.check("mid.rel.visual_global", global.clone());
+        r.check("mid.rel.visual_roi", roi.clone());
+        r.check("mid.rel.meta", meta.clone());
+    }
+    if let Some(abs) = &t.abs_head {
+        r.check("mid.abs.pts_centered", abs.centred.clone());
+        r.check("mid.abs.rgb_features", abs.rgb.clone());
+        r.check("mid.abs.z_obj", abs.z_obj.clone());
+        r.check("mid.abs.head_t", abs.head_t.clone());
+        r.check("mid.abs.head_s", abs.head_s.clone());
+        // The head's PointNet++ on these inputs: its input, output and every selection.
+        let input = Tensor::cat(
+            vec![abs.centred.clone(), abs.centred.clone(), abs.rgb.clone()],
+            2,
+        );
+        r.check("mid.abs.pn2_input", input.clone());
+        let head = model.absolute_scale_head.as_ref().unwrap();
+        let (features, sel) = head.pn2msg.forward_with_selections(abs.centred.clone(), {
+            let c = input.dims()[2];
+            input.narrow(2, 3, c - 3).swap_dims(1, 2)
+        });
+        r.check("mid.abs.pn2_features", features);
+        for (i, fps) in sel.fps.iter().enumerate() {
+            r.ints(&format!("mid.abs.pn2.sa{i}.fps_idx"), as_i64(fps));
+        }
+        for (i, scales) in sel.balls.iter().enumerate() {
+            for (j, ball) in scales.iter().enumerate() {
+                r.ints(
+                    &format!("mid.abs.pn2.sa{i}.scale{j}.ball_idx"),
+                    as_i64(ball),
+                );
+            }
+        }
+        for (i, nn) in sel.three_nn.iter().enumerate() {
+            r.ints(&format!("mid.abs.pn2.fp{i}.three_nn_idx"), as_i64(nn));
+        }
+    }
+    r.check("mid.pose.r6", out.pose.r6.clone());
+    let frame0 = |x: Tensor<3>| {
+        let c = x.dims()[2];
+        x.narrow(1, 0, 1).reshape([b, c])
+    };
+    r.check(
+        "mid.pose.t_raw",
+        frame0(out.pose.translation.clone()) - frame0(out.center_pm.clone().reshape([b, s, 3])),
+    );
+    r.check("mid.pose.s_vec", frame0(out.pose.size.clone()));
+    r.check("mid.recon.kpt_3d_in", t.recon_inputs.0.clone());
+    r.check("mid.recon.kpt_feature_in", t.recon_inputs.1.clone());
+    r.check(
+        "mid.recon.model_before_center",
+        t.recon_before_center.clone(),
+    );
+}
+
 fn run_case(dir: &Path) {
     let case = dir.file_name().unwrap().to_string_lossy().to_string();
     let meta = json(&dir.join("config.json"));
@@ -422,8 +618,10 @@ fn run_case(dir: &Path) {
     // Call A: the evaluation script's.
     let mut input = base_input();
     input.sonata_pins = Some(pins(&io, ""));
+    input.record = true;
     let out = model.forward(input, ForwardMode::Eval { seed: 0 });
     check_outputs(&mut report, "", &out);
+    check_intermediates(&mut report, "", &model, &out);
 
     // Call B: the trainer's, without the relative-scale head.
     model.rel_scale_head = None;
@@ -431,8 +629,34 @@ fn run_case(dir: &Path) {
     input.masks = Some(uint8_as_float::<4>(&io, "in.masks", &device));
     input.crop_boxes = Some(float::<3>(&io, "in.crop_boxes", &device));
     input.sonata_pins = Some(pins(&io, "b."));
+    input.record = true;
     let out = model.forward(input, ForwardMode::Eval { seed: 0 });
     check_outputs(&mut report, "b.", &out);
+    check_intermediates(&mut report, "b.", &model, &out);
+
+    // Every stored tensor is an input, a pin, compared, or one of these, each covered by its
+    // module's own fixture: the DINOv2 internals (vggt-tiny), the three-NN distances (the
+    // selections above are compared; opt-heads/pointnet2_ops has the distances).
+    let covered_elsewhere = [
+        "mid.agg.patch_embed_in",
+        "mid.agg.patch_embed_prenorm",
+        "mid.agg.patch_tokens",
+        "mid.agg.pos_embed_interp",
+        "b.mid.agg.patch_embed_in",
+    ];
+    let unchecked: Vec<&String> = io
+        .tensors
+        .keys()
+        .filter(|k| {
+            !(k.starts_with("in.")
+                || k.starts_with("pin.")
+                || k.starts_with("b.pin.")
+                || report.checked.contains(*k)
+                || covered_elsewhere.contains(&k.as_str())
+                || (k.contains(".three_nn_dist2")))
+        })
+        .collect();
+    assert!(unchecked.is_empty(), "{case}: not compared: {unchecked:?}");
     report.finish();
 }
 
