@@ -954,6 +954,75 @@ fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
         "{r}"
     );
     assert_eq!(result["units"], "metres");
+    // The same weights as a reference state dict (`opt export`), read with the run's
+    // configuration: the same poses.
+    let st = dir.join("infer-reference.safetensors");
+    run_opt(&[
+        "export".into(),
+        "--checkpoint".into(),
+        ckpt.display().to_string(),
+        "--out".into(),
+        st.display().to_string(),
+    ]);
+    let out_ref = dir.join("infer-reference");
+    let mut from_file: Vec<String> = with_k
+        .iter()
+        .map(|a| {
+            if a == &ckpt.display().to_string() {
+                st.display().to_string()
+            } else if a == &out.display().to_string() {
+                out_ref.display().to_string()
+            } else {
+                a.clone()
+            }
+        })
+        .collect();
+    from_file.extend([
+        "--config".into(),
+        ckpt.join("config.toml").display().to_string(),
+    ]);
+    run_opt(&from_file);
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_ref.join("result.json")).unwrap())
+            .unwrap();
+    for (a, b) in again["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(result["frames"].as_array().unwrap())
+    {
+        for key in ["pose", "camera", "crop_window"] {
+            assert_eq!(a[key], b[key], "the reference file gives the same {key}");
+        }
+    }
+    // A reference file the configuration's model does not take is an error naming the keys.
+    let sonata = dir.join("sonata.toml");
+    std::fs::write(
+        &sonata,
+        std::fs::read_to_string("configs/quickstart.toml")
+            .unwrap()
+            .replace("[model]\n", "[model]\ngeometric_encoder = \"sonata\"\n"),
+    )
+    .unwrap();
+    let err = opt(&[
+        "infer",
+        "--checkpoint",
+        st.to_str().unwrap(),
+        "--config",
+        sonata.to_str().unwrap(),
+        "--images",
+        &file(0, "color"),
+        "--out",
+        out_ref.to_str().unwrap(),
+    ]);
+    let stderr = String::from_utf8_lossy(&err.stderr);
+    assert!(
+        !err.status.success()
+            && stderr.contains("does not take it")
+            && stderr.contains("infer-reference.safetensors")
+            && !stderr.contains("panicked"),
+        "{stderr}"
+    );
     // A sensor-depth checkpoint refuses, with the reason, to run without intrinsics or depth.
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     let err = opt(&refs);

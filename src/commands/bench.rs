@@ -31,6 +31,9 @@ pub enum BenchCommand {
     /// The evaluation protocols on random inputs: NOCS mAP, Omni6DPose, BOP VSD/MSSD/MSPD and
     /// the reference-RANSAC relative pose.
     Metrics(MetricsBenchArgs),
+    /// The Sonata point encoder: forward and forward+backward on object-sized point clouds
+    /// (the paper's K = 1024 points × 4 frames by default), tiny or base sizes.
+    Sonata(SonataBenchArgs),
     /// Float32 matrix product `[m, k] · [k, n]` on the device (GFLOP/s; the context for every
     /// other figure: the linears and attention are matrix products).
     Matmul(MatmulArgs),
@@ -88,6 +91,22 @@ pub struct DataBenchArgs {
     /// Samples per batch.
     #[arg(long, default_value_t = 2)]
     batch: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct SonataBenchArgs {
+    /// `tiny` (3 stages, 16–32 channels) or `base` (the paper's, 108 M parameters).
+    #[arg(long, default_value = "base")]
+    size: String,
+    /// Frames (each its own batch element).
+    #[arg(long, default_value_t = 4)]
+    frames: usize,
+    /// Points per frame K.
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
+    /// Timed runs (after one warm-up run).
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
 }
 
 #[derive(Args, Debug)]
@@ -183,6 +202,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
         BenchCommand::Data(args) => data(args, device),
         BenchCommand::Metrics(args) => metrics(args),
         BenchCommand::Matmul(args) => matmul(args, device),
+        BenchCommand::Sonata(args) => sonata(args, device),
     }
 }
 
@@ -450,6 +470,116 @@ fn vggt(args: VggtBenchArgs, device: &Device) -> Result<()> {
             peak_memory_mib().unwrap_or(f64::NAN)
         );
     }
+    Ok(())
+}
+
+/// Points on the surface of a 12 × 8 × 10 cm box-like object 0.6 m away, with colours and
+/// normals: about one point per 4 mm voxel, as an object crop's K samples give.
+fn object_cloud(k: usize, rng: &mut ChaCha8Rng) -> opt_model::sonata::FrameCloud {
+    let half = [0.06f32, 0.04, 0.05];
+    let mut cloud = opt_model::sonata::FrameCloud::default();
+    for _ in 0..k {
+        let face = rng.random_range(0..6usize);
+        let axis = face / 2;
+        let sign = if face % 2 == 0 { -1.0 } else { 1.0 };
+        let mut p = [0f32; 3];
+        let mut n = [0f32; 3];
+        for (a, v) in p.iter_mut().enumerate() {
+            *v = if a == axis {
+                sign * half[a]
+            } else {
+                rng.random_range(-half[a]..half[a])
+            };
+        }
+        n[axis] = sign;
+        p[2] += 0.6;
+        cloud.coord.push(p);
+        cloud.color.push([rng.random(), rng.random(), rng.random()]);
+        cloud.normal.push(n);
+    }
+    cloud
+}
+
+fn sonata(args: SonataBenchArgs, device: &Device) -> Result<()> {
+    use opt_model::sonata::{OrderShuffle, PointLookup, SonataConfig, VoxelPick};
+    let config = match args.size.as_str() {
+        "tiny" => SonataConfig::tiny(),
+        "base" => SonataConfig::base(),
+        other => anyhow::bail!("--size must be 'tiny' or 'base', not '{other}'"),
+    };
+    ensure!(
+        args.frames > 0 && args.runs > 0 && args.points > 0,
+        "--frames, --runs and --points must be at least 1"
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let frames: Vec<_> = (0..args.frames)
+        .map(|_| object_cloud(args.points, &mut rng))
+        .collect();
+    let host = {
+        let start = Instant::now();
+        let sampled = opt_model::sonata::grid_sample::grid_sample(
+            &frames,
+            config.grid_size,
+            VoxelPick::Seeded(0),
+        )?;
+        let t = start.elapsed().as_secs_f64();
+        println!(
+            "{} frames × {} points → {} voxels; transform {:.1} ms",
+            args.frames,
+            args.points,
+            sampled.num_voxels(),
+            t * 1e3
+        );
+        t
+    };
+    let run = |device: &Device, backward: bool| -> Result<f64> {
+        let model = config.init(device);
+        let mut times = Vec::new();
+        for run in 0..=args.runs {
+            let start = Instant::now();
+            let out = model.forward(
+                &frames,
+                VoxelPick::Seeded(run as u64),
+                OrderShuffle::Seeded(run as u64),
+                false,
+            )?;
+            let loss = out.point_features(PointLookup::PerFrame).square().mean();
+            if backward {
+                let grads = loss.backward();
+                let g = model.enc[0].blocks[0]
+                    .cpe
+                    .conv
+                    .weight
+                    .val()
+                    .grad(&grads)
+                    .context("no gradient reached the first convolution")?;
+                ensure!(
+                    g.abs().sum().into_scalar::<f32>().is_finite(),
+                    "non-finite gradient"
+                );
+            } else {
+                ensure!(loss.into_scalar::<f32>().is_finite(), "non-finite output");
+            }
+            if run > 0 {
+                times.push(start.elapsed().as_secs_f64());
+            }
+        }
+        Ok(median(times))
+    };
+    let forward = run(device, false)?;
+    let step = run(&device.clone().autodiff(), true)?;
+    println!(
+        "sonata ({}, {} channels out) on {device:?}: {} frames × K = {}: forward {:.3} s, forward+backward {:.3} s (median of {}; the host transform is {:.1} ms of each), peak memory {:.0} MiB",
+        args.size,
+        config.out_channels(),
+        args.frames,
+        args.points,
+        forward,
+        step,
+        args.runs,
+        host * 1e3,
+        peak_memory_mib().unwrap_or(f64::NAN)
+    );
     Ok(())
 }
 

@@ -14,10 +14,10 @@ use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
 use opt_eval::nocs::{ImageResult, Protocol};
 use opt_geometry::SymmetryCodes;
 use opt_model::opt_pose::ForwardMode;
-use opt_train::{TrainConfig, TrainError, load_weights, model_config, model_input, predicted_sa3};
+use opt_train::{TrainConfig, TrainError, model_input, predicted_sa3};
 
 use crate::commands::data::open_source;
-use crate::commands::export::{checkpoint_config, checkpoint_dir};
+use crate::commands::export::load_model;
 use crate::commands::metrics::{IouChoice, print_omni, report_map};
 use crate::commands::train::format_of;
 
@@ -103,19 +103,18 @@ fn no_held_out_data(config: &std::path::Path) -> anyhow::Error {
     )
 }
 
-/// The model as it was trained (its checkpoint's own configuration); the data follow the
-/// evaluation's configuration (and `--set`).
+/// The model as it was trained (its checkpoint's own configuration; a reference state dict
+/// takes the evaluation configuration's `[model]`); the data follow the evaluation's
+/// configuration (and `--set`).
 fn trained_model(
     checkpoint: &std::path::Path,
+    eval_config: &std::path::Path,
     device: &Device,
 ) -> Result<(
     opt_model::opt_pose::OptPoseConfig,
     opt_model::opt_pose::OptPose,
 )> {
-    let dir = checkpoint_dir(checkpoint)?;
-    let mcfg = model_config(&checkpoint_config(&dir)?)?;
-    let mut model = mcfg.init(device);
-    load_weights(&mut model, &dir)?;
+    let (_, mcfg, model) = load_model(checkpoint, Some(eval_config), device)?;
     Ok((mcfg, model))
 }
 
@@ -140,7 +139,7 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         }
         let model = match (&args.predictions, &args.checkpoint) {
             (Some(_), _) => None,
-            (None, Some(ckpt)) => Some(trained_model(ckpt, device)?.1),
+            (None, Some(ckpt)) => Some(trained_model(ckpt, &args.config, device)?.1),
             (None, None) => bail!("give --checkpoint (or --predictions with --relative)"),
         };
         let opts = crate::commands::eval_relative::RelativeOptions {
@@ -169,7 +168,7 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
     let Some(checkpoint) = &args.checkpoint else {
         bail!("give --checkpoint (--predictions is for --relative)");
     };
-    let (mcfg, model) = trained_model(checkpoint, device)?;
+    let (mcfg, model) = trained_model(checkpoint, &args.config, device)?;
 
     // One result per source frame; each (frame, instance) is scored once.
     let mut images: Vec<(PathBuf, ImageResult)> = Vec::new();

@@ -19,18 +19,23 @@ use opt_data::{FrameRecord, ObjectRecord};
 use opt_geometry::{Intrinsics, Sa3, SymmetryCodes};
 use opt_model::opt_pose::{ForwardMode, PointSource};
 use opt_train::plots::{draw_text, line};
-use opt_train::{load_weights, model_config, model_input, predicted_sa3};
+use opt_train::{model_input, predicted_sa3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use crate::commands::export::{checkpoint_config, checkpoint_dir};
+use crate::commands::export::load_model;
 
 #[derive(Args, Debug)]
 pub struct InferArgs {
-    /// Checkpoint folder or run folder (its last checkpoint).
+    /// Checkpoint folder, run folder (its last checkpoint), or a reference state dict
+    /// (`.pt`, `.pth`, `.safetensors`).
     #[arg(long)]
     checkpoint: PathBuf,
+    /// With a reference state dict: the run configuration whose `[model]` and `[data]` describe
+    /// it (the paper's, configs/housecat6d.toml, when omitted).
+    #[arg(long)]
+    config: Option<PathBuf>,
     /// The views of one object (frame 0 first).
     #[arg(long, num_args = 1.., required = true)]
     images: Vec<PathBuf>,
@@ -286,9 +291,8 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
         "{} masks for {n} views",
         args.mask.len()
     );
-    let dir = checkpoint_dir(&args.checkpoint)?;
-    let config = checkpoint_config(&dir)?;
-    let mcfg = model_config(&config)?;
+    let dir = args.checkpoint.clone();
+    let (config, mcfg, model) = load_model(&args.checkpoint, args.config.as_deref(), device)?;
     if mcfg.point_source == PointSource::SensorDepth && args.depth.is_empty() {
         bail!(
             "{}: this checkpoint reads sensor depth (model.point_source = \"sensor_depth\"): give --depth for every view",
@@ -301,8 +305,6 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
             dir.display()
         );
     }
-    let mut model = mcfg.init(device);
-    load_weights(&mut model, &dir)?;
     let crop_config = CropConfig {
         size: config.data.image_size,
         ..CropConfig::default()
