@@ -62,3 +62,94 @@ impl GridPooling {
         (reduced, out)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sonata::SerializationOrder;
+    use crate::sonata::structure::StageLayout;
+    use burn::tensor::Distribution;
+
+    fn pooled() -> Pooled {
+        let grid = vec![
+            [0, 0, 0],
+            [1, 1, 0],
+            [1, 0, 1],
+            [2, 0, 0],
+            [3, 1, 1],
+            [0, 2, 0],
+        ];
+        let n = grid.len();
+        StageLayout::new(
+            grid,
+            vec![0; n],
+            vec![[0.0; 3]; n],
+            vec![[0.0; 3]; n],
+            &SerializationOrder::ALL,
+            &[0, 1, 2, 3],
+            16,
+        )
+        .unwrap()
+        .pool(2)
+    }
+
+    #[test]
+    fn reduces_each_cluster_by_its_maximum() {
+        let device = Device::flex();
+        let p = pooled();
+        assert_eq!(p.members.len(), 3);
+        let pool = GridPoolingConfig::new(2, 3).init(&device);
+        let x = Tensor::<2>::random([6, 2], Distribution::Normal(0.0, 1.0), &device);
+        let proj = linear(&pool.proj, x.clone())
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let (reduced, out) = pool.forward(x, &p);
+        assert_eq!(out.dims(), [3, 3]);
+        let reduced = reduced.into_data().try_to_vec::<f32>().unwrap();
+        for (c, members) in p.members.iter().enumerate() {
+            for ch in 0..3 {
+                let want = members
+                    .iter()
+                    .map(|&m| proj[m * 3 + ch])
+                    .fold(f32::NEG_INFINITY, f32::max);
+                assert_eq!(reduced[c * 3 + ch], want);
+            }
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences() {
+        let device = Device::flex().autodiff();
+        let p = pooled();
+        let pool = GridPoolingConfig::new(2, 3).init(&device);
+        let x0 = Tensor::<2>::random([6, 2], Distribution::Normal(0.0, 1.0), &device);
+        let loss = |x: Tensor<2>| {
+            let (_, out) = pool.forward(x, &p);
+            (out.clone() * out).sum()
+        };
+        let x = x0.clone().require_grad();
+        let grads = loss(x.clone()).backward();
+        let gx = x
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
+        let xs = x0.into_data().try_to_vec::<f32>().unwrap();
+        let eps = 1e-3f32;
+        for i in 0..xs.len() {
+            let bump = |s: f32| {
+                let mut v = xs.clone();
+                v[i] += s;
+                loss(Tensor::from_data(TensorData::new(v, [6, 2]), &device)).into_scalar::<f32>()
+            };
+            let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
+            assert!(
+                (fd - gx[i]).abs() < 2e-2 * (1.0 + fd.abs()),
+                "d/dx[{i}]: {fd} vs {}",
+                gx[i]
+            );
+        }
+    }
+}
