@@ -1181,6 +1181,7 @@ impl OptPose {
                 .any_dim(2)
                 .reshape([b, s]);
             let invalid = valid.clone().bool_not();
+            let raw_sensor_pts = record.then(|| sensor_pts.clone());
             let sensor_pts = sensor_pts.mask_fill(
                 invalid.clone().reshape([b, s, 1, 1]).expand([b, s, k, 3]),
                 0.0,
@@ -1208,13 +1209,21 @@ impl OptPose {
                 false => head.forward(centred.clone(), rgb.clone(), z_det.clone()),
             };
             if record {
+                // An invalid frame's values are NaN, as the reference computes them from its
+                // non-finite points (here they were zeroed for the computation).
+                let nan = |x: Tensor<2>| {
+                    x.mask_fill(invalid.clone().reshape([bs, 1]).expand([bs, 3]), f32::NAN)
+                };
                 abs_trace = Some(AbsHeadTrace {
-                    sensor_points: sensor_pts.clone(),
-                    centred,
+                    sensor_points: raw_sensor_pts.expect("recorded"),
+                    centred: centred.mask_fill(
+                        invalid.clone().reshape([bs, 1, 1]).expand([bs, k, 3]),
+                        f32::NAN,
+                    ),
                     rgb,
                     z_obj: z_det,
-                    head_t: t_off.clone(),
-                    head_s: size.clone(),
+                    head_t: nan(t_off.clone()),
+                    head_s: nan(size.clone()),
                 });
             }
             let t = t_off + centre.reshape([bs, 3]);
