@@ -996,12 +996,15 @@ fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
         }
     }
     // A reference file the configuration's model does not take is an error naming the keys.
-    let sonata = dir.join("sonata.toml");
+    let other = dir.join("pointnet2.toml");
     std::fs::write(
-        &sonata,
+        &other,
         std::fs::read_to_string("configs/quickstart.toml")
             .unwrap()
-            .replace("[model]\n", "[model]\ngeometric_encoder = \"sonata\"\n"),
+            .replace(
+                "geometric_encoder = \"sonata\"",
+                "geometric_encoder = \"pointnet2\"",
+            ),
     )
     .unwrap();
     let err = opt(&[
@@ -1009,7 +1012,7 @@ fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
         "--checkpoint",
         st.to_str().unwrap(),
         "--config",
-        sonata.to_str().unwrap(),
+        other.to_str().unwrap(),
         "--images",
         &file(0, "color"),
         "--out",
@@ -1077,7 +1080,8 @@ fn infer_with_a_point_map_checkpoint_uses_the_predicted_camera() {
     let mask = |f: usize| scene.join(format!("{f:04}_mask.png")).display().to_string();
     // One training step from a seeded initialisation: seed 4's camera head predicts a usable
     // field of view, seed 0's a zero one (its ReLU), which must be a clear error naming the
-    // image and the way out, not a panic or an infinite camera.
+    // image and the way out, not a panic or an infinite camera. (Checked with PointNet++ as the
+    // geometric encoder: the seeds' behaviour depends on the whole first step.)
     for (seed, usable) in [(4, true), (0, false)] {
         let run = dir.path().join(format!("run{seed}"));
         let mut args = ["train", "--config", "configs/quickstart.toml"]
@@ -1087,6 +1091,8 @@ fn infer_with_a_point_map_checkpoint_uses_the_predicted_camera() {
         args.extend([
             "--set".to_string(),
             "model.point_source=\"point_map\"".into(),
+            "--set".into(),
+            "model.geometric_encoder=\"pointnet2\"".into(),
             "--set".into(),
             format!("run.seed={seed}"),
         ]);

@@ -757,25 +757,18 @@ impl OptPose {
             .with_feature_only(true)
             .with_pos_embed(false)
             .init(device);
-        let (geometric_encoder, sonata_backbone, geo_out) = match config.geometric_encoder {
-            GeometricEncoderKind::Pointnet2 => {
-                let out = *config
-                    .geometric
-                    .fp_mlps
-                    .first()
-                    .and_then(|l| l.last())
-                    .expect("geometric encoder widths");
-                (Some(config.geometric.init(device)), None, out)
-            }
-            GeometricEncoderKind::Sonata => (
-                None,
-                Some(SonataBackbone {
-                    model: config.sonata.init(device),
-                    point_lookup: config.sonata_point_lookup,
-                }),
-                config.sonata.out_channels(),
-            ),
+        let kind = config.geometric_encoder;
+        let geo_out = match kind {
+            GeometricEncoderKind::Pointnet2 => *config
+                .geometric
+                .fp_mlps
+                .first()
+                .and_then(|l| l.last())
+                .expect("geometric encoder widths"),
+            GeometricEncoderKind::Sonata => config.sonata.out_channels(),
         };
+        // The modules are initialised in field order (the device's RNG draws in sequence), so
+        // the geometric encoder comes between the visual projector and `pts_projector`.
         Self {
             aggregator: v.aggregator().with_use_mask_token(true).init(device),
             camera_head: v.camera_head().init(device),
@@ -786,8 +779,12 @@ impl OptPose {
                 nocs_predictor: config.nocs.init(device),
             },
             visual_projector_0: Conv1dConfig::new(config.visual_features, d / 2, 1).init(device),
-            geometric_encoder,
-            sonata_backbone,
+            geometric_encoder: (kind == GeometricEncoderKind::Pointnet2)
+                .then(|| config.geometric.init(device)),
+            sonata_backbone: (kind == GeometricEncoderKind::Sonata).then(|| SonataBackbone {
+                model: config.sonata.init(device),
+                point_lookup: config.sonata_point_lookup,
+            }),
             pts_projector: Conv1dConfig::new(geo_out, d / 2, 1).init(device),
             keypoint_detector: KeypointDetectorConfig::new(config.num_keypoints, d)
                 .with_num_heads(config.num_heads)
