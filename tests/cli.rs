@@ -319,6 +319,22 @@ fn train_resumes_finetunes_and_exports() {
     args.extend(tiny_run(&run, 2));
     let out = run_opt(&args);
     assert!(String::from_utf8_lossy(&out.stdout).contains("validation after"));
+    // Validation lines carry the pose and the depth metrics.
+    let evals: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v.get("eval").is_some())
+        .collect();
+    assert!(!evals.is_empty());
+    for key in ["rot_deg", "10deg5cm", "depth_abs_rel", "depth_delta_1.25"] {
+        assert!(
+            evals
+                .iter()
+                .all(|e| e["eval"][key].as_f64().is_some_and(f64::is_finite)),
+            "{key} missing: {evals:?}"
+        );
+    }
     // stderr is a pipe here, not a terminal: plain progress lines instead of the bar.
     let progress = String::from_utf8_lossy(&out.stderr);
     for step in 1..=2 {

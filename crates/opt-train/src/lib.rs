@@ -7,6 +7,7 @@
 pub mod clipping;
 pub mod config;
 pub mod data_parallel;
+pub mod geometry_metrics;
 pub mod plots;
 pub mod schedule;
 pub mod tensorboard;

@@ -26,8 +26,7 @@ use opt_losses::{
     KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
     ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig, RotationDistance,
     absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
-    normalize_vggt_ground_truth, point_loss, pose_loss, reconstruction_loss, relative_scale_loss,
-    valid_camera_batches,
+    point_loss, pose_loss, reconstruction_loss, relative_scale_loss, valid_camera_batches,
 };
 use opt_model::opt_pose::{
     ForwardMode, GeometricEncoderKind, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput,
@@ -41,6 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::clipping::ClipGroups;
 use crate::data_parallel::{StepGradients, step_gradients};
+use crate::geometry_metrics::DepthAccuracy;
 use crate::tensorboard::{EventWriter, scalars_of_line};
 use thiserror::Error;
 
@@ -335,7 +335,7 @@ pub fn objective_with(
     gathered: Option<GatheredLatents>,
 ) -> Objective {
     let w = &config.loss;
-    let [b, s, _, h, wd] = batch.images.dims();
+    let [_, _, _, h, wd] = batch.images.dims();
     let mult = ObjectiveConfig::new()
         .with_camera(w.camera)
         .with_depth(w.depth)
@@ -345,22 +345,8 @@ pub fn objective_with(
         .with_absolute_scale(w.absolute_scale)
         .with_relative_scale(w.relative_scale);
     let mut objective = Objective::new();
-    let valid = batch.depth.clone().greater_elem(0.0);
     // VGGT's ground-truth normalisation (relative to view 0, divided by the mean point norm).
-    let cam = opt_geometry::batched::depth_to_camera_points(
-        batch.depth.clone(),
-        batch.intrinsics.clone(),
-    );
-    let ext = batch.extrinsics.clone();
-    let r = ext.clone().narrow(3, 0, 3);
-    let t = ext.clone().narrow(3, 3, 1);
-    let flat = cam.clone().reshape([b, s, h * wd, 3]);
-    // world (= camera 0) = Rᵀ (p − t).
-    let world = (flat - t.swap_dims(2, 3).expand([b, s, h * wd, 3]))
-        .matmul(r)
-        .reshape([b, s, h, wd, 3]);
-    let norm =
-        normalize_vggt_ground_truth(ext, cam, world, batch.depth.clone(), valid.clone(), true);
+    let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(batch);
     if w.camera > 0.0 {
         let valid_b = valid_camera_batches(valid.clone());
         objective.camera(
@@ -570,17 +556,26 @@ pub fn evaluate(
     batch_size: usize,
     point_source: PointSource,
     device: &Device,
-) -> Result<(PoseAccuracy, Vec<String>), TrainError> {
+) -> Result<(PoseAccuracy, DepthAccuracy, Vec<String>), TrainError> {
     let mut acc = PoseAccuracy::new();
+    let mut depth = DepthAccuracy::new();
     let mut skipped = Vec::new();
     let mut items: Vec<MultiViewItem> = Vec::new();
-    let flush = |items: &mut Vec<MultiViewItem>, acc: &mut PoseAccuracy| {
+    let mut flush = |items: &mut Vec<MultiViewItem>, acc: &mut PoseAccuracy| {
         if items.is_empty() {
             return;
         }
         let batch = OptPoseBatcher.batch(std::mem::take(items), device);
         let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
         pose_accuracy(&out, &batch, point_source, acc);
+        let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(&batch);
+        let [b, s, h, w, _] = out.depth.dims();
+        depth.add(
+            out.depth.clone().reshape([b, s, h, w]),
+            norm.depths,
+            valid,
+            batch.masks.clone(),
+        );
     };
     for i in 0..val.len() {
         match val.get(i, 0) {
@@ -595,7 +590,7 @@ pub fn evaluate(
         }
     }
     flush(&mut items, &mut acc);
-    Ok((acc, skipped))
+    Ok((acc, depth, skipped))
 }
 
 /// Writes a checkpoint atomically: everything goes to a temporary folder renamed into place.
@@ -1002,14 +997,15 @@ pub fn train_on_devices(
         let Some(val) = &data.val else {
             return Ok(None);
         };
-        let (acc, skipped) = evaluate(
+        let (acc, depth, skipped) = evaluate(
             &model.clone().valid(),
             val,
             config.run.batch_size,
             point_source,
             &device.clone(),
         )?;
-        let summary = acc.summary();
+        let mut summary = acc.summary();
+        summary.extend(depth.summary());
         let fields: serde_json::Map<String, serde_json::Value> = summary
             .iter()
             .map(|(k, v)| (k.clone(), serde_json::json!(v)))

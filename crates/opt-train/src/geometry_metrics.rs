@@ -1,0 +1,144 @@
+//! Validation of the geometry the backbone predicts, next to the pose metrics: depth AbsRel and
+//! δ < 1.25 against the ground truth in the units the depth loss uses (VGGT's normalisation:
+//! relative to view 0, divided by the mean point norm), over the loss's valid pixels (every crop
+//! pixel with sensor depth) and over the object's pixels alone.
+
+use burn::tensor::{Bool, Tensor};
+use opt_data::pipeline::OptPoseBatch;
+use opt_losses::{NormalizedGroundTruth, normalize_vggt_ground_truth};
+
+/// The ground truth the geometry losses compare with, and its valid pixels (`depth > 0`)
+/// `[B, S, H, W]`.
+pub fn normalised_ground_truth(batch: &OptPoseBatch) -> (NormalizedGroundTruth, Tensor<4, Bool>) {
+    let [b, s, _, h, w] = batch.images.dims();
+    let valid = batch.depth.clone().greater_elem(0.0);
+    let cam = opt_geometry::batched::depth_to_camera_points(
+        batch.depth.clone(),
+        batch.intrinsics.clone(),
+    );
+    let ext = batch.extrinsics.clone();
+    let r = ext.clone().narrow(3, 0, 3);
+    let t = ext.clone().narrow(3, 3, 1);
+    let flat = cam.clone().reshape([b, s, h * w, 3]);
+    // world (= camera 0) = Rᵀ (p − t).
+    let world = (flat - t.swap_dims(2, 3).expand([b, s, h * w, 3]))
+        .matmul(r)
+        .reshape([b, s, h, w, 3]);
+    let norm =
+        normalize_vggt_ground_truth(ext, cam, world, batch.depth.clone(), valid.clone(), true);
+    (norm, valid)
+}
+
+/// Running depth accuracy over validation batches.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct DepthAccuracy {
+    abs_rel: f64,
+    within: f64,
+    pixels: f64,
+    object_abs_rel: f64,
+    object_pixels: f64,
+}
+
+impl DepthAccuracy {
+    /// An empty accumulator.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds predicted depths `[B, S, H, W]` against the ground truth `[B, S, H, W]` (same
+    /// units) at the valid pixels, and at the valid pixels inside `object` (> 0.5).
+    pub fn add(
+        &mut self,
+        pred: Tensor<4>,
+        gt: Tensor<4>,
+        valid: Tensor<4, Bool>,
+        object: Tensor<4>,
+    ) {
+        let valid = valid.bool_and(gt.clone().greater_elem(0.0));
+        let weight = valid.float();
+        let object = weight.clone() * object.greater_elem(0.5).float();
+        let safe_gt = gt.clone().clamp_min(1e-12);
+        let rel = (pred.clone() - gt).abs() / safe_gt.clone();
+        let ratio = (pred.clone() / safe_gt.clone()).max_pair(safe_gt / pred.clamp_min(1e-12));
+        let within = ratio.lower_elem(1.25).float();
+        let sum = |x: Tensor<4>| x.sum().into_scalar::<f32>() as f64;
+        self.abs_rel += sum(rel.clone() * weight.clone());
+        self.within += sum(within * weight.clone());
+        self.pixels += sum(weight);
+        self.object_abs_rel += sum(rel * object.clone());
+        self.object_pixels += sum(object);
+    }
+
+    /// Pixels counted.
+    pub fn pixels(&self) -> usize {
+        self.pixels as usize
+    }
+
+    /// `depth_abs_rel` (mean |d̂ − d| / d), `depth_delta_1.25` (% of pixels with
+    /// max(d̂/d, d/d̂) < 1.25) and `depth_abs_rel_object` (AbsRel on the object's pixels); empty
+    /// when no pixel was counted.
+    pub fn summary(&self) -> Vec<(String, f64)> {
+        let mut out = Vec::new();
+        if self.pixels > 0.0 {
+            out.push(("depth_abs_rel".into(), self.abs_rel / self.pixels));
+            out.push(("depth_delta_1.25".into(), 100.0 * self.within / self.pixels));
+        }
+        if self.object_pixels > 0.0 {
+            out.push((
+                "depth_abs_rel_object".into(),
+                self.object_abs_rel / self.object_pixels,
+            ));
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, Distribution};
+
+    fn summary(acc: &DepthAccuracy) -> std::collections::BTreeMap<String, f64> {
+        acc.summary().into_iter().collect()
+    }
+
+    #[test]
+    fn abs_rel_and_delta_of_scaled_predictions() {
+        let device = Device::flex();
+        let gt = Tensor::<4>::random([1, 2, 4, 5], Distribution::Uniform(0.5, 1.5), &device);
+        let valid = gt.clone().greater_elem(0.0);
+        // The object is the left half of every frame.
+        let object = Tensor::<4>::ones([1, 2, 4, 2], &device);
+        let object = Tensor::cat(vec![object, Tensor::zeros([1, 2, 4, 3], &device)], 3);
+        for (scale, abs_rel, delta) in [(1.0, 0.0, 100.0), (1.1, 0.1, 100.0), (1.3, 0.3, 0.0)] {
+            let mut acc = DepthAccuracy::new();
+            acc.add(
+                gt.clone() * scale,
+                gt.clone(),
+                valid.clone(),
+                object.clone(),
+            );
+            let s = summary(&acc);
+            assert!((s["depth_abs_rel"] - abs_rel).abs() < 1e-5, "{s:?}");
+            assert!((s["depth_abs_rel_object"] - abs_rel).abs() < 1e-5, "{s:?}");
+            assert!((s["depth_delta_1.25"] - delta).abs() < 1e-9, "{s:?}");
+            assert_eq!(acc.pixels(), 40);
+        }
+    }
+
+    #[test]
+    fn invalid_pixels_do_not_count() {
+        let device = Device::flex();
+        let gt = Tensor::<4>::ones([1, 1, 2, 2], &device);
+        let pred = Tensor::<4>::from_floats([[[[1.0, 2.0], [1.0, 1.0]]]], &device);
+        let valid =
+            Tensor::<4>::from_floats([[[[1.0, 0.0], [1.0, 1.0]]]], &device).greater_elem(0.5);
+        let mut acc = DepthAccuracy::new();
+        acc.add(pred, gt, valid, Tensor::zeros([1, 1, 2, 2], &device));
+        let s = summary(&acc);
+        assert_eq!(s["depth_abs_rel"], 0.0);
+        assert!(!s.contains_key("depth_abs_rel_object"));
+        assert_eq!(acc.pixels(), 3);
+        assert!(DepthAccuracy::new().summary().is_empty());
+    }
+}
