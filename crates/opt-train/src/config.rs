@@ -341,6 +341,15 @@ pub struct LossSection {
     /// rotation term with no gradient (docs/training.md); 0 takes the hard minimum.
     #[serde(default = "default_tau")]
     pub pose_soft_min_temperature: f64,
+    /// The pixels the depth and point-map losses read: `crop` (every crop pixel with sensor
+    /// depth, the reference's `depth > 0`) or `object` (only the object mask's). The ground
+    /// truth is normalised over the crop either way.
+    #[serde(default = "default_geometry_pixels")]
+    pub geometry_pixels: String,
+}
+
+fn default_geometry_pixels() -> String {
+    "crop".into()
 }
 
 fn default_tau() -> f64 {
@@ -525,6 +534,9 @@ impl TrainConfig {
                 "model.point_source",
                 "must be 'point_map' or 'sensor_depth'",
             );
+        }
+        if !matches!(self.loss.geometry_pixels.as_str(), "crop" | "object") {
+            return bad("loss.geometry_pixels", "must be 'crop' or 'object'");
         }
         if let Some(g) = &self.model.geometric_encoder
             && !matches!(g.as_str(), "sonata" | "pointnet2")
@@ -741,6 +753,16 @@ val_scenes = 2
         .unwrap_err()
         .to_string();
         assert!(e.contains("model.multi_view_pose"), "{e}");
+        for (key, value) in [
+            ("loss.geometry_pixels", "\"mask\""),
+            ("model.geometric_encoder", "\"ptv3\""),
+            ("model.sonata_point_lookup", "\"local\""),
+        ] {
+            let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &[format!("{key}={value}")])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{e}");
+        }
         let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.precision=\"bf16\"".into()])
             .unwrap_err()
             .to_string();

@@ -347,6 +347,12 @@ pub fn objective_with(
     let mut objective = Objective::new();
     // VGGT's ground-truth normalisation (relative to view 0, divided by the mean point norm).
     let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(batch);
+    let loss_pixels = match w.geometry_pixels.as_str() {
+        "object" => valid
+            .clone()
+            .bool_and(batch.masks.clone().greater_elem(0.5)),
+        _ => valid.clone(),
+    };
     if w.camera > 0.0 {
         let valid_b = valid_camera_batches(valid.clone());
         objective.camera(
@@ -367,7 +373,7 @@ pub fn objective_with(
                 out.depth.clone(),
                 out.depth_conf.clone(),
                 norm.depths.clone(),
-                valid.clone(),
+                loss_pixels.clone(),
                 &RegressionLossConfig::new(),
             ),
             &mult,
@@ -379,7 +385,7 @@ pub fn objective_with(
                 out.world_points.clone(),
                 out.world_points_conf.clone(),
                 norm.world_points.clone(),
-                valid.clone(),
+                loss_pixels.clone(),
                 &RegressionLossConfig::new().with_gradient(GradientLoss::Grad),
             ),
             &mult,
