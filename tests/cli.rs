@@ -319,7 +319,7 @@ fn train_resumes_finetunes_and_exports() {
     args.extend(tiny_run(&run, 2));
     let out = run_opt(&args);
     assert!(String::from_utf8_lossy(&out.stdout).contains("validation after"));
-    // Validation lines carry the pose and the depth metrics.
+    // Validation lines carry the pose, depth and camera metrics.
     let evals: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
         .lines()
@@ -327,7 +327,14 @@ fn train_resumes_finetunes_and_exports() {
         .filter(|v| v.get("eval").is_some())
         .collect();
     assert!(!evals.is_empty());
-    for key in ["rot_deg", "10deg5cm", "depth_abs_rel", "depth_delta_1.25"] {
+    for key in [
+        "rot_deg",
+        "10deg5cm",
+        "depth_abs_rel",
+        "depth_delta_1.25",
+        "camera_rot_deg",
+        "camera_trans",
+    ] {
         assert!(
             evals
                 .iter()

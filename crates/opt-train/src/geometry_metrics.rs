@@ -1,7 +1,8 @@
 //! Validation of the geometry the backbone predicts, next to the pose metrics: depth AbsRel and
 //! δ < 1.25 against the ground truth in the units the depth loss uses (VGGT's normalisation:
 //! relative to view 0, divided by the mean point norm), over the loss's valid pixels (every crop
-//! pixel with sensor depth) and over the object's pixels alone.
+//! pixel with sensor depth) and over the object's pixels alone; and the cameras of views ≥ 1
+//! relative to view 0 (rotation angle, translation in the same normalised units).
 
 use burn::tensor::{Bool, Tensor};
 use opt_data::pipeline::OptPoseBatch;
@@ -93,6 +94,73 @@ impl DepthAccuracy {
     }
 }
 
+/// The validation's geometry accumulators.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GeometryAccuracy {
+    pub depth: DepthAccuracy,
+    pub camera: CameraAccuracy,
+}
+
+/// Running camera accuracy of the views after the first, relative to view 0.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct CameraAccuracy {
+    rotation_deg: f64,
+    translation: f64,
+    views: usize,
+}
+
+impl CameraAccuracy {
+    /// An empty accumulator.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds predicted and ground-truth camera-from-view-0 extrinsics `[B, S, 3, 4]` (the same
+    /// units); view 0 of every sample is skipped (the identity on both sides).
+    pub fn add(&mut self, pred: Tensor<4>, gt: Tensor<4>) {
+        let [b, s, _, _] = pred.dims();
+        let host = |t: Tensor<4>| -> Vec<f64> {
+            t.into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .expect("float data")
+                .into_iter()
+                .map(f64::from)
+                .collect()
+        };
+        let (p, g) = (host(pred), host(gt));
+        for i in 0..b {
+            for v in 1..s {
+                let at = |m: &[f64], r: usize, c: usize| m[((i * s + v) * 3 + r) * 4 + c];
+                let rp = nalgebra::Matrix3::from_fn(|r, c| at(&p, r, c));
+                let rg = nalgebra::Matrix3::from_fn(|r, c| at(&g, r, c));
+                let tp = nalgebra::Vector3::from_fn(|r, _| at(&p, r, 3));
+                let tg = nalgebra::Vector3::from_fn(|r, _| at(&g, r, 3));
+                let angle = opt_geometry::geodesic_angle(&rp, &rg).to_degrees();
+                let dist = (tp - tg).norm();
+                if angle.is_finite() && dist.is_finite() {
+                    self.rotation_deg += angle;
+                    self.translation += dist;
+                    self.views += 1;
+                }
+            }
+        }
+    }
+
+    /// `camera_rot_deg` and `camera_trans` (normalised units), means over the views counted;
+    /// empty when none was (single-view samples).
+    pub fn summary(&self) -> Vec<(String, f64)> {
+        if self.views == 0 {
+            return Vec::new();
+        }
+        let n = self.views as f64;
+        vec![
+            ("camera_rot_deg".into(), self.rotation_deg / n),
+            ("camera_trans".into(), self.translation / n),
+        ]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -124,6 +192,48 @@ mod tests {
             assert!((s["depth_delta_1.25"] - delta).abs() < 1e-9, "{s:?}");
             assert_eq!(acc.pixels(), 40);
         }
+    }
+
+    #[test]
+    fn camera_errors_of_the_views_after_the_first() {
+        let device = Device::flex();
+        let angle = 10f64.to_radians();
+        let (c, sn) = (angle.cos() as f32, angle.sin() as f32);
+        // View 1 of the prediction is turned 10° about z and shifted by 0.5 from the truth.
+        let gt = Tensor::<4>::from_floats(
+            [[
+                [
+                    [1.0, 0.0, 0.0, 0.0],
+                    [0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                ],
+                [
+                    [1.0, 0.0, 0.0, 1.0],
+                    [0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                ],
+            ]],
+            &device,
+        );
+        let pred = Tensor::<4>::from_floats(
+            [[
+                [
+                    [1.0, 0.0, 0.0, 0.0],
+                    [0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0],
+                ],
+                [[c, -sn, 0.0, 1.5], [sn, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]],
+            ]],
+            &device,
+        );
+        let mut acc = CameraAccuracy::new();
+        acc.add(pred, gt.clone());
+        let s: std::collections::BTreeMap<String, f64> = acc.summary().into_iter().collect();
+        assert!((s["camera_rot_deg"] - 10.0).abs() < 1e-4, "{s:?}");
+        assert!((s["camera_trans"] - 0.5).abs() < 1e-6, "{s:?}");
+        let mut single = CameraAccuracy::new();
+        single.add(gt.clone().narrow(1, 0, 1), gt.narrow(1, 0, 1));
+        assert!(single.summary().is_empty());
     }
 
     #[test]

@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::clipping::ClipGroups;
 use crate::data_parallel::{StepGradients, step_gradients};
-use crate::geometry_metrics::DepthAccuracy;
+use crate::geometry_metrics::GeometryAccuracy;
 use crate::tensorboard::{EventWriter, scalars_of_line};
 use thiserror::Error;
 
@@ -562,9 +562,9 @@ pub fn evaluate(
     batch_size: usize,
     point_source: PointSource,
     device: &Device,
-) -> Result<(PoseAccuracy, DepthAccuracy, Vec<String>), TrainError> {
+) -> Result<(PoseAccuracy, GeometryAccuracy, Vec<String>), TrainError> {
     let mut acc = PoseAccuracy::new();
-    let mut depth = DepthAccuracy::new();
+    let mut geometry = GeometryAccuracy::default();
     let mut skipped = Vec::new();
     let mut items: Vec<MultiViewItem> = Vec::new();
     let mut flush = |items: &mut Vec<MultiViewItem>, acc: &mut PoseAccuracy| {
@@ -576,12 +576,15 @@ pub fn evaluate(
         pose_accuracy(&out, &batch, point_source, acc);
         let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(&batch);
         let [b, s, h, w, _] = out.depth.dims();
-        depth.add(
+        geometry.depth.add(
             out.depth.clone().reshape([b, s, h, w]),
             norm.depths,
             valid,
             batch.masks.clone(),
         );
+        geometry
+            .camera
+            .add(out.extrinsics.clone(), norm.extrinsics.clone());
     };
     for i in 0..val.len() {
         match val.get(i, 0) {
@@ -596,7 +599,7 @@ pub fn evaluate(
         }
     }
     flush(&mut items, &mut acc);
-    Ok((acc, depth, skipped))
+    Ok((acc, geometry, skipped))
 }
 
 /// Writes a checkpoint atomically: everything goes to a temporary folder renamed into place.
@@ -1003,7 +1006,7 @@ pub fn train_on_devices(
         let Some(val) = &data.val else {
             return Ok(None);
         };
-        let (acc, depth, skipped) = evaluate(
+        let (acc, geometry, skipped) = evaluate(
             &model.clone().valid(),
             val,
             config.run.batch_size,
@@ -1011,7 +1014,8 @@ pub fn train_on_devices(
             &device.clone(),
         )?;
         let mut summary = acc.summary();
-        summary.extend(depth.summary());
+        summary.extend(geometry.depth.summary());
+        summary.extend(geometry.camera.summary());
         let fields: serde_json::Map<String, serde_json::Value> = summary
             .iter()
             .map(|(k, v)| (k.clone(), serde_json::json!(v)))
