@@ -32,6 +32,30 @@ pub fn folder(name: &str) -> PathBuf {
     dir
 }
 
+/// Every case folder of the root whose name starts with `prefix` (e.g. `sonata-`) and that holds
+/// an `io.safetensors`, sorted; fails when there is none.
+pub fn case_folders(prefix: &str) -> Vec<PathBuf> {
+    let root = root();
+    let mut found: Vec<PathBuf> = std::fs::read_dir(&root)
+        .unwrap_or_else(|e| panic!("cannot list {}: {e}", root.display()))
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name()
+                    .and_then(|n| n.to_str())
+                    .is_some_and(|n| n.starts_with(prefix))
+                && p.join("io.safetensors").is_file()
+        })
+        .collect();
+    found.sort();
+    assert!(
+        !found.is_empty(),
+        "no {prefix}* case folder in {}",
+        root.display()
+    );
+    found
+}
+
 /// Every case `<name><suffix>` in a fixture folder, sorted by name; fails when there is none.
 pub fn cases(folder_name: &str, suffix: &str) -> Vec<(String, PathBuf)> {
     let dir = folder(folder_name);

@@ -5,10 +5,10 @@
 //! fixture's `config.json`; every case folder `opt-pose-*` with an `io.safetensors` runs.
 
 use std::collections::BTreeSet;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::tensor::{Device, Tensor, TensorData};
-use opt_fixtures::{TensorFile, Values, json, root, values};
+use opt_fixtures::{TensorFile, Values, json, values};
 use opt_model::checkpoint::LoadMode;
 use opt_model::object::{
     AbsoluteScaleHeadConfig, NocsPredictorConfig, PointNet2MsgConfig, PoseHeadConfig,
@@ -20,28 +20,6 @@ use opt_model::opt_pose::{
 };
 use opt_model::sonata::{PointLookup, SerializationOrder, SonataConfig};
 use opt_model::vggt::VggtConfig;
-
-fn case_folders() -> Vec<PathBuf> {
-    let root = root();
-    let mut found: Vec<PathBuf> = std::fs::read_dir(&root)
-        .unwrap_or_else(|e| panic!("cannot list {}: {e}", root.display()))
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.is_dir()
-                && p.file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with("opt-pose-"))
-                && p.join("io.safetensors").is_file()
-        })
-        .collect();
-    found.sort();
-    assert!(
-        !found.is_empty(),
-        "no opt-pose-* case in {}",
-        root.display()
-    );
-    found
-}
 
 fn uint(v: &serde_json::Value, key: &str) -> usize {
     v[key]
@@ -662,7 +640,7 @@ fn run_case(dir: &Path) {
 
 #[test]
 fn opt_pose_matches_the_reference_end_to_end() {
-    for dir in case_folders() {
+    for dir in opt_fixtures::case_folders("opt-pose-") {
         run_case(&dir);
     }
 }

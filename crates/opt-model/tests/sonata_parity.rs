@@ -3,34 +3,15 @@
 //! and both point lookups. Floats within the fixture's tolerance, integers exactly. Every case
 //! folder `sonata-*` with an `io.safetensors` runs, each sized by its own `config.json`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::tensor::{Device, Tensor};
-use opt_fixtures::{TensorFile, assert_close, json, root, values};
+use opt_fixtures::{TensorFile, assert_close, json, values};
 use opt_model::checkpoint::LoadMode;
 use opt_model::sonata::{
     FrameCloud, GridSampled, OrderShuffle, PointLookup, SerializationOrder, Sonata, SonataConfig,
     VoxelPick,
 };
-
-/// Every `sonata-*` case folder of the fixture root.
-fn case_folders() -> Vec<PathBuf> {
-    let root = root();
-    let mut found: Vec<PathBuf> = std::fs::read_dir(&root)
-        .unwrap_or_else(|e| panic!("cannot list {}: {e}", root.display()))
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| {
-            p.is_dir()
-                && p.file_name()
-                    .and_then(|n| n.to_str())
-                    .is_some_and(|n| n.starts_with("sonata-"))
-                && p.join("io.safetensors").is_file()
-        })
-        .collect();
-    found.sort();
-    assert!(!found.is_empty(), "no sonata-* case in {}", root.display());
-    found
-}
 
 fn usizes(v: &serde_json::Value, key: &str) -> Vec<usize> {
     v[key]
@@ -279,7 +260,7 @@ fn run_case(dir: &Path) {
 
 #[test]
 fn sonata_matches_the_reference_fixtures() {
-    for dir in case_folders() {
+    for dir in opt_fixtures::case_folders("sonata-") {
         run_case(&dir);
     }
 }

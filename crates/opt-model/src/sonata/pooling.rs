@@ -66,7 +66,6 @@ impl GridPooling {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sonata::SerializationOrder;
     use crate::sonata::structure::StageLayout;
     use burn::tensor::Distribution;
 
@@ -80,17 +79,7 @@ mod tests {
             [0, 2, 0],
         ];
         let n = grid.len();
-        StageLayout::new(
-            grid,
-            vec![0; n],
-            vec![[0.0; 3]; n],
-            vec![[0.0; 3]; n],
-            &SerializationOrder::ALL,
-            &[0, 1, 2, 3],
-            16,
-        )
-        .unwrap()
-        .pool(2)
+        StageLayout::for_test(grid, vec![0; n]).pool(2)
     }
 
     #[test]

@@ -112,21 +112,10 @@ impl SubMConv3d {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sonata::SerializationOrder;
     use crate::sonata::structure::StageLayout;
 
     fn layout(grid: Vec<[i64; 3]>, batch: Vec<usize>) -> StageLayout {
-        let n = grid.len();
-        StageLayout::new(
-            grid,
-            batch,
-            vec![[0.0; 3]; n],
-            vec![[0.0; 3]; n],
-            &SerializationOrder::ALL,
-            &[0, 1, 2, 3],
-            16,
-        )
-        .unwrap()
+        StageLayout::for_test(grid, batch)
     }
 
     /// A dense 3-D convolution (padding 1) of the scattered features, read back at the active

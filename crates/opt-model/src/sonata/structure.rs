@@ -87,6 +87,23 @@ impl StageLayout {
         })
     }
 
+    /// A stage of voxels with zero coordinates and colours, the four orders unpermuted and
+    /// windows of at most 16 (unit tests of this module and its users).
+    #[cfg(test)]
+    pub(crate) fn for_test(grid: Vec<[i64; 3]>, batch: Vec<usize>) -> Self {
+        let n = grid.len();
+        Self::new(
+            grid,
+            batch,
+            vec![[0.0; 3]; n],
+            vec![[0.0; 3]; n],
+            &SerializationOrder::ALL,
+            &[0, 1, 2, 3],
+            16,
+        )
+        .expect("a valid test stage")
+    }
+
     /// Voxel counts per frame.
     pub fn counts(&self) -> Vec<usize> {
         offsets_to_counts(&self.offsets)
@@ -289,17 +306,7 @@ mod tests {
     }
 
     fn layout(grid: Vec<[i64; 3]>, batch: Vec<usize>) -> StageLayout {
-        let n = grid.len();
-        StageLayout::new(
-            grid,
-            batch,
-            vec![[0.0; 3]; n],
-            vec![[0.0; 3]; n],
-            &SerializationOrder::ALL,
-            &[0, 1, 2, 3],
-            16,
-        )
-        .unwrap()
+        StageLayout::for_test(grid, batch)
     }
 
     #[test]
