@@ -251,6 +251,25 @@ pub fn json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))
 }
 
+/// The `name → shape` map of a key listing's JSON object (`{"name": [d0, d1, …], …}`, as the
+/// `*-state-dict-keys.json` fixtures store it).
+pub fn shape_map(listing: &serde_json::Value) -> BTreeMap<String, Vec<usize>> {
+    listing
+        .as_object()
+        .expect("a JSON object of tensor shapes")
+        .iter()
+        .map(|(k, v)| {
+            let shape = v
+                .as_array()
+                .unwrap_or_else(|| panic!("'{k}': not a shape list"))
+                .iter()
+                .map(|d| d.as_u64().expect("a dimension") as usize)
+                .collect();
+            (k.clone(), shape)
+        })
+        .collect()
+}
+
 /// Float values of a tensor, for comparisons.
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data()

@@ -140,9 +140,13 @@ impl OptPoseConfig {
     /// The paper's model as its evaluation script builds it: [`OptPoseConfig::paper`] plus the
     /// relative-scale head (RGB-only metric scale), 2,490 tensors.
     pub fn paper_with_rel_scale() -> Self {
+        let paper = Self::paper();
         Self {
-            relative_scale: Some(RelScaleHeadConfig::new(256, 256)),
-            ..Self::paper()
+            relative_scale: Some(RelScaleHeadConfig::new(
+                paper.feature_dim,
+                paper.visual_features,
+            )),
+            ..paper
         }
     }
 
@@ -384,27 +388,14 @@ pub struct SonataBackbone {
 
 impl SonataBackbone {
     /// Per-frame points `[F, K, 3]` (metres, the object branch's centred points), colours in
-    /// [0, 1] and normals `[F, K, 3]` → point features `[F, C, K]`. Host transform (no gradient
+    /// [0, 1] and normals `[F, K, 3]` → point features `[F, C, K]`, and the encoder's whole
+    /// output (with every block's intermediates when `record`). Host transform (no gradient
     /// reaches the inputs, as in the reference's NumPy transform), then the encoder.
     ///
     /// # Panics
     /// If a point is not finite or the cloud exceeds the serialization's range (a diverged point
     /// map); the message names the frame and point.
     pub fn encode(
-        &self,
-        points: Tensor<3>,
-        colors: Tensor<3>,
-        normals: Tensor<3>,
-        pins: Option<&SonataPins>,
-        seed: u64,
-    ) -> Tensor<3> {
-        self.encode_traced(points, colors, normals, pins, seed, false)
-            .0
-    }
-
-    /// [`SonataBackbone::encode`], also returning the encoder's whole output (with every
-    /// block's intermediates when `record`).
-    pub fn encode_traced(
         &self,
         points: Tensor<3>,
         colors: Tensor<3>,
@@ -1045,7 +1036,7 @@ impl OptPose {
         let (geometric, sonata_out) = match (&self.geometric_encoder, &self.sonata_backbone) {
             (Some(pointnet), _) => (pointnet.encode(pts_flat.clone(), geo_in), None),
             (None, Some(sonata)) => {
-                let (f, out) = sonata.encode_traced(
+                let (f, out) = sonata.encode(
                     pts_flat.clone(),
                     colors.clone().reshape([bs, k, 3]),
                     normals.clone().reshape([bs, k, 3]),
@@ -1065,15 +1056,13 @@ impl OptPose {
             .keypoint_detector
             .forward(rgb_local.clone(), pts_local, pts_flat.clone());
         let m = self.num_keypoints;
-        let kpt_3d = kp.positions.clone().detach();
-        let mut fusion_blocks = Vec::new();
-        let mut kfeat = kp.features.clone();
-        for block in &self.visual_geo_fusion.fusion_blocks {
-            kfeat = block.forward(kfeat, kpt_3d.clone(), kp.fused.clone(), pts_flat.clone());
-            if record {
-                fusion_blocks.push(kfeat.clone());
-            }
-        }
+        let fusion_blocks = self.visual_geo_fusion.forward_blocks(
+            kp.features.clone(),
+            kp.positions.clone().detach(),
+            kp.fused.clone(),
+            pts_flat.clone(),
+        );
+        let mut kfeat = fusion_blocks.last().cloned().expect("the fusion's output");
         if let Some(attn) = &self.cross_frame_attn {
             kfeat = attn.forward(kfeat, b, s, false);
         }

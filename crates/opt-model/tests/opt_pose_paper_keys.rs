@@ -6,22 +6,8 @@
 use std::collections::BTreeMap;
 
 use burn::tensor::Device;
-use opt_fixtures::{json, root};
+use opt_fixtures::{json, root, shape_map};
 use opt_model::opt_pose::{OptPose, OptPoseConfig};
-
-fn shapes(v: &serde_json::Map<String, serde_json::Value>) -> BTreeMap<String, Vec<usize>> {
-    v.iter()
-        .map(|(k, v)| {
-            let shape = v
-                .as_array()
-                .expect("a shape list")
-                .iter()
-                .map(|d| d.as_u64().unwrap() as usize)
-                .collect();
-            (k.clone(), shape)
-        })
-        .collect()
-}
 
 fn compare(
     what: &str,
@@ -53,14 +39,10 @@ fn compare(
 #[test]
 fn paper_preset_matches_the_paper_state_dict() {
     let listing = json(&root().join("opt-pose-paper-state-dict-keys.json"));
-    let mut reference = shapes(listing["tensors"].as_object().expect("'tensors'"));
+    let mut reference = shape_map(&listing["tensors"]);
     // PyTorch's BatchNorm step counters have no Burn counterpart (skipped on import).
     reference.retain(|k, _| !k.ends_with(opt_model::checkpoint::BATCH_NORM_COUNTER));
-    let extra = shapes(
-        listing["test_script_variant"]["extra_tensors"]
-            .as_object()
-            .expect("'test_script_variant.extra_tensors'"),
-    );
+    let extra = shape_map(&listing["test_script_variant"]["extra_tensors"]);
 
     let device = Device::flex();
     let start = std::time::Instant::now();

@@ -4,25 +4,13 @@
 use std::collections::BTreeMap;
 
 use burn::tensor::Device;
-use opt_fixtures::{json, root};
+use opt_fixtures::{json, root, shape_map};
 use opt_model::sonata::SonataConfig;
 
 #[test]
 fn base_preset_matches_the_reference_state_dict() {
     let listing = json(&root().join("sonata-base-state-dict-keys.json"));
-    let keys = listing["keys"].as_object().expect("a 'keys' object");
-    let reference: BTreeMap<String, Vec<usize>> = keys
-        .iter()
-        .map(|(k, v)| {
-            let shape = v
-                .as_array()
-                .expect("a shape list")
-                .iter()
-                .map(|d| d.as_u64().unwrap() as usize)
-                .collect();
-            (k.clone(), shape)
-        })
-        .collect();
+    let reference = shape_map(&listing["keys"]);
     let ours: BTreeMap<String, Vec<usize>> = SonataConfig::base()
         .init(&Device::flex())
         .reference_state_dict_shapes()

@@ -4,25 +4,17 @@
 use std::collections::BTreeMap;
 
 use burn::tensor::Device;
-use opt_fixtures::{json, root};
+use opt_fixtures::{json, root, shape_map};
 use opt_model::vggt::{TRACK_HEAD_PREFIX, VggtConfig};
 
 #[test]
 fn vggt_1b_preset_matches_the_released_state_dict() {
     let listing = json(&root().join("vggt-1b-state-dict-keys.json"));
-    let tensors = listing["tensors"].as_object().expect("a 'tensors' object");
+    let tensors = shape_map(&listing["tensors"]);
     let reference: BTreeMap<String, Vec<usize>> = tensors
-        .iter()
+        .clone()
+        .into_iter()
         .filter(|(k, _)| !k.starts_with(TRACK_HEAD_PREFIX))
-        .map(|(k, v)| {
-            let shape = v
-                .as_array()
-                .expect("a shape list")
-                .iter()
-                .map(|d| d.as_u64().unwrap() as usize)
-                .collect();
-            (k.clone(), shape)
-        })
         .collect();
     let ignored = tensors.len() - reference.len();
     assert!(ignored > 0, "the listing has no track head keys to ignore");

@@ -3,15 +3,10 @@
 //! Here the "devices" are the CPU device twice (no machine here has two); the cross-device
 //! moves are then no-ops, everything else runs as on several GPUs.
 
-use std::sync::Arc;
-
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
-use opt_data::crop::CropConfig;
-use opt_data::pipeline::{MultiViewDataset, OptPoseBatcher, SyntheticSource, group_consecutive};
-use opt_data::synth::SynthConfig;
-use opt_geometry::ImageSize;
+use opt_data::pipeline::OptPoseBatcher;
 use opt_losses::GatheredLatents;
 use opt_model::opt_pose::ForwardMode;
 use opt_train::data_parallel::{shard_sizes, step_gradients};
@@ -22,7 +17,7 @@ use opt_train::{
 use burn::data::dataloader::batcher::Batcher;
 
 mod common;
-use common::config;
+use common::{config, synthetic_items};
 
 // One test function: the device RNG is process-global, and the two parts would race for it.
 #[test]
@@ -42,26 +37,7 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
             "loss.relative_scale=0".into(),
         ],
     );
-    let synth = SynthConfig {
-        size: ImageSize::new(72, 96),
-        views: 2,
-        distractors: 0,
-        ..SynthConfig::default()
-    };
-    let source = Arc::new(SyntheticSource::new(synth, 3, 5));
-    let groups = group_consecutive(source.as_ref(), 2).unwrap();
-    let set = MultiViewDataset::new(
-        source,
-        groups,
-        CropConfig {
-            size: 56,
-            ..CropConfig::default()
-        },
-        64,
-        None,
-        0,
-    );
-    let items: Vec<_> = (0..set.len()).map(|i| set.get(i, 0).unwrap()).collect();
+    let items = synthetic_items(3, 5);
     assert_eq!(items.len(), 3);
     let device = Device::flex().autodiff();
     let mcfg = model_config(&cfg).unwrap();

@@ -4,21 +4,16 @@
 //! Alone in its binary: the initialisation is seeded through the device's global RNG, which
 //! tests running in parallel in one process would share.
 
-use std::sync::Arc;
-
 use burn::data::dataloader::batcher::Batcher;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
-use opt_data::crop::CropConfig;
-use opt_data::pipeline::{MultiViewDataset, OptPoseBatcher, SyntheticSource, group_consecutive};
-use opt_data::synth::SynthConfig;
+use opt_data::pipeline::OptPoseBatcher;
 use opt_eval::PoseAccuracy;
-use opt_geometry::ImageSize;
 use opt_model::opt_pose::ForwardMode;
 use opt_train::{model_config, model_input, objective, pose_accuracy};
 
 mod common;
-use common::config;
+use common::{config, synthetic_items};
 
 /// Checked by hand with the seeds 0–9: the assertions below hold for every one of them.
 const SEED: u64 = 7;
@@ -27,26 +22,7 @@ const SEED: u64 = 7;
 fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path(), &[]);
-    let synth = SynthConfig {
-        size: ImageSize::new(72, 96),
-        views: 2,
-        distractors: 0,
-        ..SynthConfig::default()
-    };
-    let source = Arc::new(SyntheticSource::new(synth, 2, 11));
-    let groups = group_consecutive(source.as_ref(), 2).unwrap();
-    let set = MultiViewDataset::new(
-        source,
-        groups,
-        CropConfig {
-            size: 56,
-            ..CropConfig::default()
-        },
-        64,
-        None,
-        0,
-    );
-    let items: Vec<_> = (0..set.len()).map(|i| set.get(i, 0).unwrap()).collect();
+    let items = synthetic_items(2, 11);
     let device = Device::flex().autodiff();
     let batch = OptPoseBatcher.batch(items, &device);
     let mcfg = model_config(&cfg).unwrap();

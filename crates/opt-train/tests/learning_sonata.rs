@@ -4,45 +4,21 @@
 //!
 //! Alone in its binary: the initialisation is seeded through the device's global RNG.
 
-use std::sync::Arc;
-
 use burn::data::dataloader::batcher::Batcher;
 use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
-use opt_data::crop::CropConfig;
-use opt_data::pipeline::{MultiViewDataset, OptPoseBatcher, SyntheticSource, group_consecutive};
-use opt_data::synth::SynthConfig;
-use opt_geometry::ImageSize;
+use opt_data::pipeline::OptPoseBatcher;
 use opt_model::opt_pose::{ForwardMode, GeometricEncoderKind};
 use opt_train::{model_config, model_input, objective};
 
 mod common;
-use common::config;
+use common::{config, synthetic_items};
 
 #[test]
 fn a_sonata_model_trains_and_its_loss_falls() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(dir.path(), &["model.geometric_encoder=\"sonata\"".into()]);
-    let synth = SynthConfig {
-        size: ImageSize::new(72, 96),
-        views: 2,
-        distractors: 0,
-        ..SynthConfig::default()
-    };
-    let source = Arc::new(SyntheticSource::new(synth, 2, 11));
-    let groups = group_consecutive(source.as_ref(), 2).unwrap();
-    let set = MultiViewDataset::new(
-        source,
-        groups,
-        CropConfig {
-            size: 56,
-            ..CropConfig::default()
-        },
-        64,
-        None,
-        0,
-    );
-    let items: Vec<_> = (0..set.len()).map(|i| set.get(i, 0).unwrap()).collect();
+    let items = synthetic_items(2, 11);
     let device = Device::flex().autodiff();
     let batch = OptPoseBatcher.batch(items, &device);
     let mcfg = model_config(&cfg).unwrap();

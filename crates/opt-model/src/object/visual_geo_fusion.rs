@@ -230,9 +230,30 @@ impl VisualGeoFusion {
         pts_feature: Tensor<3>,
         pts: Tensor<3>,
     ) -> Tensor<3> {
-        self.fusion_blocks.iter().fold(kpt_feature, |f, block| {
-            block.forward(f, kpt_3d.clone(), pts_feature.clone(), pts.clone())
-        })
+        self.forward_blocks(kpt_feature, kpt_3d, pts_feature, pts)
+            .pop()
+            .expect("the fusion has blocks")
+    }
+
+    /// [`VisualGeoFusion::forward`], returning every block's output `[B, M, D]` (the last is
+    /// the fusion's output; the input when there is no block).
+    pub fn forward_blocks(
+        &self,
+        kpt_feature: Tensor<3>,
+        kpt_3d: Tensor<3>,
+        pts_feature: Tensor<3>,
+        pts: Tensor<3>,
+    ) -> Vec<Tensor<3>> {
+        let mut out = Vec::with_capacity(self.fusion_blocks.len());
+        let mut f = kpt_feature;
+        for block in &self.fusion_blocks {
+            f = block.forward(f, kpt_3d.clone(), pts_feature.clone(), pts.clone());
+            out.push(f.clone());
+        }
+        if out.is_empty() {
+            out.push(f);
+        }
+        out
     }
 }
 

@@ -298,28 +298,6 @@ impl Sonata {
         &self.order
     }
 
-    /// Channels of the up-cast point features.
-    pub fn out_channels(&self) -> usize {
-        let widths: Vec<usize> = self
-            .enc
-            .iter()
-            .enumerate()
-            .map(|(s, stage)| match (stage.blocks.last(), &stage.down) {
-                (Some(b), _) => b.norm1.gamma.dims()[0],
-                (None, Some(d)) => d.norm.gamma.dims()[0],
-                (None, None) => {
-                    if s == 0 {
-                        self.embedding.stem.norm.gamma.dims()[0]
-                    } else {
-                        0
-                    }
-                }
-            })
-            .collect();
-        let first = widths.len().saturating_sub(self.upcast_levels + 1);
-        widths[first..].iter().sum()
-    }
-
     /// Runs the transform and the encoder on raw frames. `record` keeps every block's and
     /// pooling's intermediates in the output.
     pub fn forward(
@@ -479,10 +457,11 @@ impl Sonata {
     /// Every parameter under its reference name and PyTorch shape, sorted.
     pub fn reference_state_dict_shapes(&self) -> Vec<(String, Vec<usize>)> {
         use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot};
+        let renames = compiled(&sonata_renames_to_reference(""));
         let mut out: Vec<(String, Vec<usize>)> = self
             .collect(None, Some(Box::new(BurnToPyTorchAdapter)), true)
             .into_iter()
-            .map(|t| (to_reference_key(&t.name, ""), t.shape.to_vec()))
+            .map(|t| (apply(&renames, &t.name), t.shape.to_vec()))
             .collect();
         out.sort();
         out
@@ -544,16 +523,27 @@ pub fn sonata_renames_to_reference(prefix: &str) -> Vec<(String, String)> {
     out
 }
 
+fn compiled(renames: &[(String, String)]) -> Vec<(regex::Regex, String)> {
+    renames
+        .iter()
+        .map(|(from, to)| {
+            (
+                regex::Regex::new(from).expect("a valid rename pattern"),
+                to.clone(),
+            )
+        })
+        .collect()
+}
+
+fn apply(renames: &[(regex::Regex, String)], path: &str) -> String {
+    renames.iter().fold(path.to_string(), |k, (re, to)| {
+        re.replace(&k, to.as_str()).into_owned()
+    })
+}
+
 /// One of this module's parameter paths (under `prefix`) → the reference key.
 pub fn to_reference_key(path: &str, prefix: &str) -> String {
-    sonata_renames_to_reference(prefix)
-        .iter()
-        .fold(path.to_string(), |k, (from, to)| {
-            regex::Regex::new(from)
-                .expect("a valid rename pattern")
-                .replace(&k, to.as_str())
-                .into_owned()
-        })
+    apply(&compiled(&sonata_renames_to_reference(prefix)), path)
 }
 
 #[cfg(test)]
@@ -582,15 +572,7 @@ mod tests {
         ];
         for prefix in ["", "sonata_backbone.model."] {
             for (r, o) in reference.iter().zip(ours) {
-                let forward =
-                    sonata_renames(prefix)
-                        .iter()
-                        .fold(format!("{prefix}{r}"), |k, (from, to)| {
-                            regex::Regex::new(from)
-                                .unwrap()
-                                .replace(&k, to.as_str())
-                                .into_owned()
-                        });
+                let forward = apply(&compiled(&sonata_renames(prefix)), &format!("{prefix}{r}"));
                 assert_eq!(forward, format!("{prefix}{o}"));
                 assert_eq!(to_reference_key(&forward, prefix), format!("{prefix}{r}"));
             }
@@ -602,7 +584,6 @@ mod tests {
         let device = Device::flex();
         let config = SonataConfig::tiny();
         let model = config.init(&device);
-        assert_eq!(model.out_channels(), config.out_channels());
         let frame = |dx: f32| FrameCloud {
             coord: (0..200)
                 .map(|i| {

@@ -41,3 +41,32 @@ pub fn config(out: &std::path::Path, overrides: &[String]) -> TrainConfig {
     )
     .unwrap()
 }
+
+/// The multi-view items of `scenes` synthetic scenes (seed `seed`) as the loop tests use them:
+/// 72 × 96 renders of 2 views, no distractors, 56² crops, K = 64 pixels.
+#[allow(dead_code)]
+pub fn synthetic_items(scenes: usize, seed: u64) -> Vec<opt_data::pipeline::MultiViewItem> {
+    use opt_data::crop::CropConfig;
+    use opt_data::pipeline::{MultiViewDataset, SyntheticSource, group_consecutive};
+    use opt_data::synth::SynthConfig;
+    let synth = SynthConfig {
+        size: opt_geometry::ImageSize::new(72, 96),
+        views: 2,
+        distractors: 0,
+        ..SynthConfig::default()
+    };
+    let source = std::sync::Arc::new(SyntheticSource::new(synth, scenes, seed));
+    let groups = group_consecutive(source.as_ref(), 2).unwrap();
+    let set = MultiViewDataset::new(
+        source,
+        groups,
+        CropConfig {
+            size: 56,
+            ..CropConfig::default()
+        },
+        64,
+        None,
+        0,
+    );
+    (0..set.len()).map(|i| set.get(i, 0).unwrap()).collect()
+}
