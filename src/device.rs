@@ -92,13 +92,14 @@ pub fn select_training_device(name: Option<&str>) -> Result<Device> {
     Ok(device)
 }
 
-/// `count` training devices of one backend (`count` = 1: [`select_training_device`]). GPU
-/// backends give their devices 0..count; the CPU backends have a single device.
-#[allow(unreachable_code)]
-pub fn select_training_devices(name: Option<&str>, count: usize) -> Result<Vec<Device>> {
+/// The training device of a rank that drives local device `index` (the rank's place on its
+/// node): GPU backends give their device `index`; the CPU backends have one device, which
+/// every rank of a node shares (each rank then wants its own cores: `RAYON_NUM_THREADS`).
+#[allow(unreachable_code, unused_variables)]
+pub fn select_training_device_at(name: Option<&str>, index: usize) -> Result<Device> {
     let first = select_training_device(name)?;
-    if count <= 1 {
-        return Ok(vec![first]);
+    if index == 0 {
+        return Ok(first);
     }
     let chosen = name
         .map(str::to_ascii_lowercase)
@@ -106,18 +107,11 @@ pub fn select_training_devices(name: Option<&str>, count: usize) -> Result<Vec<D
         .unwrap_or_default();
     Ok(match chosen.as_str() {
         #[cfg(feature = "cuda")]
-        "cuda" => (0..count).map(Device::cuda).collect(),
+        "cuda" => Device::cuda(index),
         #[cfg(feature = "wgpu")]
-        "wgpu" => (0..count)
-            .map(|i| Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(i)))
-            .collect(),
+        "wgpu" => Device::wgpu(burn::tensor::DeviceKind::DiscreteGpu(index)),
         #[cfg(feature = "vulkan")]
-        "vulkan" => (0..count)
-            .map(|i| Device::vulkan(burn::tensor::DeviceKind::DiscreteGpu(i)))
-            .collect(),
-        other => bail!(
-            "--devices {count}: backend '{other}' has a single device; data-parallel training \
-             needs a GPU backend (cuda, wgpu, vulkan)"
-        ),
+        "vulkan" => Device::vulkan(burn::tensor::DeviceKind::DiscreteGpu(index)),
+        _ => first,
     })
 }

@@ -93,14 +93,8 @@ fn main() -> Result<()> {
             let device = device::select_device(cli.device.as_deref())?;
             commands::infer::run(args, &device)
         }
-        Command::Train(args) => {
-            let devices = device::select_training_devices(cli.device.as_deref(), args.devices)?;
-            commands::train::run(args, &devices)
-        }
-        Command::Finetune(args) => {
-            let devices = device::select_training_devices(cli.device.as_deref(), args.devices)?;
-            commands::train::finetune(args, &devices)
-        }
+        Command::Train(args) => commands::train::run(args, cli.device.as_deref()),
+        Command::Finetune(args) => commands::train::finetune(args, cli.device.as_deref()),
         Command::Export(args) => {
             let device = device::select_device(cli.device.as_deref())?;
             commands::export::run(args, &device)

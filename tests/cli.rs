@@ -528,8 +528,26 @@ fn train_names_a_bad_config_key() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no/such.toml"));
 }
 
+#[cfg(not(feature = "mpi"))]
 #[test]
-fn data_parallel_training_needs_a_gpu_backend() {
+fn an_mpi_launch_of_a_build_without_mpi_is_refused() {
+    // What mpirun puts in each rank's environment: N copies of this binary would each train
+    // alone into the same run folder.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_opt"))
+        .env("OMPI_COMM_WORLD_SIZE", "2")
+        .args(["train", "--config", "configs/quickstart.toml"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("without the `mpi` feature") && err.contains("--features mpi"),
+        "{err}"
+    );
+}
+
+#[test]
+fn the_removed_devices_flag_points_to_mpirun() {
     let out = opt(&[
         "train",
         "--config",
@@ -540,7 +558,7 @@ fn data_parallel_training_needs_a_gpu_backend() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("single device") && !err.contains("panicked"),
+        err.contains("mpirun -np N") && !err.contains("panicked"),
         "{err}"
     );
 }

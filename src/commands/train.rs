@@ -5,10 +5,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
-use burn::tensor::Device;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use opt_train::{TrainConfig, TrainError, run_data, train_on_devices};
+use opt_train::{Collective, SingleProcess, TrainConfig, TrainError, Trainer, run_data};
 
 use crate::commands::data::{Format, open_source};
 
@@ -27,9 +26,9 @@ pub struct TrainArgs {
     /// TensorBoard events and plots are deleted first.
     #[arg(long, conflicts_with = "resume")]
     overwrite: bool,
-    /// Devices to train on data-parallel (GPU backends: devices 0..N).
-    #[arg(long, default_value_t = 1)]
-    pub devices: usize,
+    /// Removed: data-parallel training runs one process per device under MPI.
+    #[arg(long, hide = true)]
+    devices: Option<usize>,
 }
 
 #[derive(Args, Debug)]
@@ -50,13 +49,13 @@ pub struct FinetuneArgs {
     /// Start over in a run folder that already holds a run (see `opt train --overwrite`).
     #[arg(long)]
     overwrite: bool,
-    /// Devices to train on data-parallel (GPU backends: devices 0..N).
-    #[arg(long, default_value_t = 1)]
-    pub devices: usize,
+    /// Removed: data-parallel training runs one process per device under MPI.
+    #[arg(long, hide = true)]
+    devices: Option<usize>,
 }
 
 /// `opt finetune`: `opt train` with `model.init` and `model.reinit` set from the arguments.
-pub fn finetune(args: FinetuneArgs, devices: &[Device]) -> Result<()> {
+pub fn finetune(args: FinetuneArgs, device: Option<&str>) -> Result<()> {
     if !args.from.exists() {
         bail!("{}: no such checkpoint", args.from.display());
     }
@@ -73,7 +72,7 @@ pub fn finetune(args: FinetuneArgs, devices: &[Device]) -> Result<()> {
             overwrite: args.overwrite,
             devices: args.devices,
         },
-        devices,
+        device,
     )
 }
 
@@ -90,7 +89,91 @@ pub fn format_of(name: &str) -> Option<Format> {
     })
 }
 
-pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
+/// This process's place in the job: a rank of an MPI job when a launcher started it (a build
+/// with the `mpi` feature), else a single process.
+enum World {
+    Single(SingleProcess),
+    #[cfg(feature = "mpi")]
+    Mpi(opt_train::mpi_collective::MpiCollective),
+}
+
+impl World {
+    fn join() -> Result<Self> {
+        let launched = opt_train::collective::launcher_world_size();
+        #[cfg(feature = "mpi")]
+        if launched.is_some() {
+            return opt_train::mpi_collective::MpiCollective::init()
+                .map(World::Mpi)
+                .context("MPI was already initialised in this process");
+        }
+        #[cfg(not(feature = "mpi"))]
+        if let Some(n) = launched
+            && n > 1
+        {
+            bail!(
+                "started as one of {n} MPI ranks, but this binary was built without the `mpi` \
+                 feature: every rank would train alone into the same run folder. Rebuild with \
+                 `cargo build --release --features mpi` (docs/training.md)"
+            );
+        }
+        Ok(World::Single(SingleProcess))
+    }
+
+    fn collective(&self) -> &dyn Collective {
+        match self {
+            World::Single(c) => c,
+            #[cfg(feature = "mpi")]
+            World::Mpi(c) => c,
+        }
+    }
+
+    fn local_rank(&self) -> usize {
+        match self {
+            World::Single(_) => 0,
+            #[cfg(feature = "mpi")]
+            World::Mpi(c) => c.local_rank(),
+        }
+    }
+
+    /// Ends the job after an error on this rank: the other ranks must not wait for it.
+    fn fail(&self, error: anyhow::Error) -> anyhow::Error {
+        match self {
+            World::Single(_) => error,
+            #[cfg(feature = "mpi")]
+            World::Mpi(c) => {
+                eprintln!(
+                    "error on rank {} of {}: {error:#}",
+                    c.rank(),
+                    c.world_size()
+                );
+                c.abort(1)
+            }
+        }
+    }
+}
+
+pub fn run(args: TrainArgs, device: Option<&str>) -> Result<()> {
+    if args.devices.is_some() {
+        bail!(
+            "--devices was removed: data-parallel training runs one process per device under \
+             MPI, `mpirun -np N opt train --config C.toml` with a build of `--features mpi` \
+             (docs/training.md)"
+        );
+    }
+    let world = World::join()?;
+    run_rank(args, device, &world).map_err(|e| world.fail(e))
+}
+
+fn run_rank(args: TrainArgs, device: Option<&str>, world: &World) -> Result<()> {
+    let collective = world.collective();
+    let (rank, ranks) = (collective.rank(), collective.world_size());
+    let device = crate::device::select_training_device_at(device, world.local_rank())?;
+    if ranks > 1 {
+        eprintln!(
+            "rank {rank} of {ranks}: pid {}, device {device:?}",
+            std::process::id()
+        );
+    }
     let config_path = match (&args.config, &args.resume) {
         (Some(c), _) => c.clone(),
         (None, Some(run)) => run.join("config.toml"),
@@ -101,8 +184,8 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
         overrides.push(format!("run.output_dir={:?}", run.display().to_string()));
     }
     let config = TrainConfig::from_file(&config_path, &overrides)?;
-    if args.overwrite {
-        for f in opt_train::trainer::run_files(&config.run.output_dir) {
+    if args.overwrite && rank == 0 {
+        for f in opt_train::run_files(&config.run.output_dir) {
             let removed = if f.is_dir() {
                 std::fs::remove_dir_all(&f)
             } else {
@@ -117,13 +200,15 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
         open_source(format, &src.root, split, src.object_meta.as_deref())
             .map_err(|e| TrainError::Setup(format!("{e:#}")))
     };
+    // The other ranks look at the run folder once rank 0 has cleared it.
+    collective.all_gather_bytes("barrier after --overwrite", &[])?;
     let data = run_data(&config, &opener).context("cannot prepare the data")?;
-    let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
+    let device = device.autodiff();
     let total = config.total_steps(data.train_samples()) as u64;
     // A cluster job, `nohup` or a pipe gets plain lines (as tqdm prints them) instead of the bar,
     // which indicatif hides when stderr is not a terminal.
     let plain = !std::io::stderr().is_terminal();
-    let bar = if plain {
+    let bar = if plain || rank > 0 {
         ProgressBar::hidden()
     } else {
         ProgressBar::new(total)
@@ -199,10 +284,28 @@ pub fn run(args: TrainArgs, devices: &[Device]) -> Result<()> {
         if let Some(n) = line["skipped_samples"].as_u64() {
             say(format!("{n} bad samples skipped in this run"));
         }
+        if let Some(r) = line.get("resumed_ranks") {
+            say(format!(
+                "the checkpoint was written by {} ranks ({} shards), this run has {} ranks \
+                 ({} shards); the global batch stays {} samples",
+                r["checkpoint"], r["shards_before"], r["now"], r["shards_now"], r["batch_size"]
+            ));
+        }
     };
-    let summary = train_on_devices(&config, &devices, args.resume.is_some(), data, &mut on_log)
-        .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
+    let summary = Trainer::new(
+        &config,
+        &device,
+        args.resume.is_some(),
+        data,
+        collective,
+        &mut on_log,
+    )
+    .and_then(Trainer::run)
+    .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
     bar.finish();
+    if rank > 0 {
+        return Ok(());
+    }
     let show = |e: &Option<Vec<(String, f64)>>| {
         e.as_ref()
             .map(|v| {

@@ -63,6 +63,28 @@ pub struct RunConfig {
     /// Stop after this many consecutive non-finite losses (each such step is skipped).
     #[serde(default = "default_max_bad_steps")]
     pub max_bad_steps: usize,
+    /// The pieces the global batch is split into for the loss — the reference's DDP, one per
+    /// GPU: each shard's loss is over its own samples (loss normalisation, BatchNorm
+    /// statistics) and its InfoNCE sees the other shards' latents as constants. A multiple of
+    /// the number of ranks; default (absent): one per rank. Fixing it makes a run's numbers
+    /// independent of how many ranks compute it (docs/training.md).
+    #[serde(default)]
+    pub shards: Option<usize>,
+    /// Multi-process runs: a rank that waits longer than this for the others in a collective
+    /// (a rank died or hangs) stops the job with an error. Covers rank 0's validation.
+    #[serde(default = "default_collective_timeout_s")]
+    pub collective_timeout_s: f64,
+    /// Multi-process runs: compare a hash of the parameters across ranks every N steps
+    /// (0 = never); a rank whose replica diverged stops the run, named.
+    #[serde(default = "default_check_replicas_every")]
+    pub check_replicas_every: usize,
+}
+
+fn default_collective_timeout_s() -> f64 {
+    1800.0
+}
+fn default_check_replicas_every() -> usize {
+    100
 }
 
 fn default_precision() -> String {
@@ -510,6 +532,17 @@ impl TrainConfig {
         }
         if self.run.batch_size == 0 {
             return bad("run.batch_size", "must be at least 1");
+        }
+        if let Some(shards) = self.run.shards
+            && (shards == 0 || shards > self.run.batch_size)
+        {
+            return bad(
+                "run.shards",
+                "must be between 1 and run.batch_size (every shard holds at least one sample)",
+            );
+        }
+        if self.run.collective_timeout_s.is_nan() || self.run.collective_timeout_s <= 0.0 {
+            return bad("run.collective_timeout_s", "must be > 0 seconds");
         }
         if self.data.views == 0 {
             return bad("data.views", "must be at least 1");

@@ -1,24 +1,36 @@
 //! The training framework of OPT-Pose (DESIGN.md §6): configuration, optimizer parameter groups,
 //! learning-rate schedule, per-module gradient clipping, checkpoints and the loop.
 //!
-//! [`config`] reads the TOML run configuration, [`schedule`] is the warm-up + cosine schedule of
-//! the reference configs and [`trainer`] the loop with its checkpoints (docs/training.md).
+//! [`config`] reads the TOML run configuration, [`data`] builds the run's samples, [`objective`]
+//! is the paper's loss on a batch, [`step`] one data-parallel step over the [`collective`]s,
+//! [`schedule`] the warm-up + cosine schedule of the reference configs, [`checkpoint`] the
+//! atomic, resumable checkpoints, [`validation`] the held-out metrics and [`trainer`] the
+//! [`Trainer`] that runs them (docs/training.md).
 
+pub mod checkpoint;
 pub mod clipping;
+pub mod collective;
 pub mod config;
-pub mod data_parallel;
+pub mod data;
+pub mod error;
 pub mod geometry_metrics;
+#[cfg(feature = "mpi")]
+pub mod mpi_collective;
+pub mod objective;
 pub mod plots;
 pub mod schedule;
+pub mod step;
 pub mod tensorboard;
 pub mod trainer;
+pub mod validation;
 
+pub use checkpoint::{LoopState, list_checkpoints, load_weights, run_files};
 pub use clipping::ClipGroups;
+pub use collective::{Collective, CollectiveError, SingleProcess};
 pub use config::{ConfigError, TrainConfig, apply_overrides};
+pub use data::{RunData, epoch_order, run_data, validation_sources};
+pub use error::TrainError;
+pub use objective::{model_input, objective, objective_with};
 pub use schedule::{ScheduleError, WarmupCosine};
-pub use trainer::{
-    LoopState, RunData, TrainError, TrainSummary, epoch_order, evaluate, list_checkpoints,
-    load_weights, model_config, model_input, objective, objective_with, optimizer_groups,
-    pose_accuracy, predicted_poses, predicted_sa3, run_data, train, train_on_devices,
-    validation_sources,
-};
+pub use trainer::{TrainSummary, Trainer, model_config, optimizer_groups, train};
+pub use validation::{evaluate, pose_accuracy, predicted_poses, predicted_sa3};

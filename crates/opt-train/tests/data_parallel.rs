@@ -1,7 +1,7 @@
-//! Data-parallel steps: the per-device backward passes, moved to the first device and summed,
-//! give the gradient of the whole batch's objective; and the loop trains over several devices.
-//! Here the "devices" are the CPU device twice (no machine here has two); the cross-device
-//! moves are then no-ops, everything else runs as on several GPUs.
+//! Data-parallel steps in one process: the per-shard backward passes, summed, give the gradient
+//! of the whole batch's sharded objective (the reference's DDP: each shard's loss over its own
+//! samples, InfoNCE over every shard's latents with the other shards' as constants); and the
+//! loop trains with `run.shards = 2`. The multi-process (MPI) side is tests/mpi.rs.
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
@@ -9,9 +9,9 @@ use burn::tensor::{Device, Tensor};
 use opt_data::pipeline::OptPoseBatcher;
 use opt_losses::GatheredLatents;
 use opt_model::opt_pose::ForwardMode;
-use opt_train::data_parallel::{shard_sizes, step_gradients};
+use opt_train::step::{ShardPlan, shard_sizes, step_gradients};
 use opt_train::{
-    model_config, model_input, objective_with, optimizer_groups, run_data, train_on_devices,
+    SingleProcess, model_config, model_input, objective_with, optimizer_groups, run_data, train,
 };
 
 use burn::data::dataloader::batcher::Batcher;
@@ -23,7 +23,7 @@ use common::{config, synthetic_items};
 #[test]
 fn data_parallel_training() {
     per_device_gradients_sum_to_the_batch_gradient();
-    the_loop_trains_over_two_devices();
+    the_loop_trains_over_two_shards();
 }
 
 fn per_device_gradients_sum_to_the_batch_gradient() {
@@ -45,17 +45,20 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
     let (heads, backbone) = optimizer_groups(&model, &cfg.optim.head_patterns).unwrap();
     let (ps, mv) = (mcfg.point_source, mcfg.pose.multi_view_aggregation);
     let seed = 17;
-    let devices = [device.clone(), device.clone()];
+    let plan = ShardPlan::new(3, 2, 0, 1);
     let dp = step_gradients(
         &model,
         items.clone(),
-        &devices,
+        &plan,
+        &device,
         seed,
         &cfg,
         ps,
         mv,
         (&heads, &backbone),
+        &SingleProcess,
     )
+    .unwrap()
     .expect("finite");
 
     // The same objective in one graph and one backward pass.
@@ -156,28 +159,32 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
     assert!(c.worst < 1e-3, "relative difference {}", c.worst);
 }
 
-fn the_loop_trains_over_two_devices() {
+fn the_loop_trains_over_two_shards() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config(
         dir.path(),
-        &["run.steps=3".into(), "run.eval_every=0".into()],
+        &[
+            "run.steps=3".into(),
+            "run.eval_every=0".into(),
+            "run.shards=2".into(),
+        ],
     );
     let device = Device::flex().autodiff();
     let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    let summary = train_on_devices(
-        &cfg,
-        &[device.clone(), device.clone()],
-        false,
-        data,
-        &mut |_| {},
-    )
-    .unwrap();
+    let summary = train(&cfg, &device, false, data, &mut |_| {}).unwrap();
     assert_eq!(summary.losses.len(), 3);
     assert!(summary.losses.iter().all(|l| l.is_finite()));
-    assert!(summary.checkpoint.is_some());
+    let ckpt = summary.checkpoint.expect("a checkpoint");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ckpt.join("state.json")).unwrap()).unwrap();
+    assert_eq!(
+        (state["ranks"].as_u64(), state["shards"].as_u64()),
+        (Some(1), Some(2))
+    );
 
-    let too_many = vec![device; cfg.run.batch_size + 1];
-    let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    let err = train_on_devices(&cfg, &too_many, false, data, &mut |_| {}).unwrap_err();
-    assert!(err.to_string().contains("batch_size"), "{err}");
+    // More shards than samples is refused with the key's name.
+    let too_many = format!("run.shards={}", cfg.run.batch_size + 1);
+    let err =
+        opt_train::TrainConfig::from_toml_str(&cfg.to_toml(), "test", &[too_many]).unwrap_err();
+    assert!(err.to_string().contains("run.shards"), "{err}");
 }

@@ -1,0 +1,256 @@
+//! Checkpoints: written atomically (a temporary folder renamed into place), listed, checked
+//! and read back to resume; and the run folder's files a new run would mix with.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::{ModuleOptimizer, OptimizerRecord};
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use opt_model::opt_pose::OptPose;
+use serde::{Deserialize, Serialize};
+
+use crate::data::epoch_order;
+use crate::error::{TrainError, io_err};
+
+/// The state a checkpoint restores besides the weights and optimizers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LoopState {
+    /// Optimizer steps done.
+    pub step: usize,
+    /// Data epoch.
+    pub epoch: u64,
+    /// Samples of the epoch's order consumed.
+    pub position: usize,
+    /// Consecutive non-finite steps.
+    pub bad_steps: usize,
+    /// Ranks that wrote the checkpoint (0: a checkpoint of before multi-process training).
+    #[serde(default)]
+    pub ranks: usize,
+    /// Shards the global batch was split into ([`crate::step::ShardPlan`]; 0: unknown).
+    #[serde(default)]
+    pub shards: usize,
+}
+
+/// Writes a checkpoint atomically: everything goes to a temporary folder renamed into place.
+pub(crate) fn save_checkpoint(
+    dir: &Path,
+    model: &OptPose,
+    heads: &ModuleOptimizer,
+    backbone: &ModuleOptimizer,
+    state: &LoopState,
+    config_toml: &str,
+    keep_last: usize,
+) -> Result<PathBuf, TrainError> {
+    let root = dir.join("checkpoints");
+    std::fs::create_dir_all(&root).map_err(|e| io_err(&root, e))?;
+    let final_dir = root.join(format!("step_{:08}", state.step));
+    let tmp = root.join(format!(".step_{:08}.tmp", state.step));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    // Burn's `RunningState` (BatchNorm statistics) keeps a forward's newest value pending until
+    // the next forward or a `valid()`/`train()` folds it in, and a record reads the folded
+    // value: fold it now, or the checkpoint would hold the statistics one update out of date.
+    // (The fold is what the next forward would do anyway, so the run itself is unchanged.)
+    drop(model.valid());
+    let model_path = tmp.join("model.bpk");
+    model
+        .save_into(&mut BurnpackStore::from_file(&model_path).overwrite(true))
+        .map_err(|e| io_err(&model_path, e))?;
+    for (name, optim) in [("optim_heads.bin", heads), ("optim_backbone.bin", backbone)] {
+        let p = tmp.join(name);
+        optim
+            .to_record()
+            .save(&p)
+            .map_err(|e| io_err(&p, format!("{e:?}")))?;
+    }
+    let p = tmp.join("state.json");
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(state).expect("state serialises"),
+    )
+    .map_err(|e| io_err(&p, e))?;
+    let p = tmp.join("config.toml");
+    std::fs::write(&p, config_toml).map_err(|e| io_err(&p, e))?;
+    if final_dir.exists() {
+        std::fs::remove_dir_all(&final_dir).map_err(|e| io_err(&final_dir, e))?;
+    }
+    std::fs::rename(&tmp, &final_dir).map_err(|e| io_err(&final_dir, e))?;
+    let mut all = list_checkpoints(dir);
+    while all.len() > keep_last.max(1) {
+        let old = all.remove(0);
+        let _ = std::fs::remove_dir_all(&old);
+    }
+    Ok(final_dir)
+}
+
+/// Complete checkpoints of a run, oldest first.
+pub fn list_checkpoints(run_dir: &Path) -> Vec<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
+        .map(|r| {
+            r.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("step_"))
+                        && p.join("state.json").is_file()
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    dirs.sort();
+    dirs
+}
+
+/// Loads the weights of a checkpoint folder (or a `model.bpk`) into `model`.
+pub fn load_weights(model: &mut OptPose, path: &Path) -> Result<(), TrainError> {
+    let file = if path.is_dir() {
+        path.join("model.bpk")
+    } else {
+        path.to_path_buf()
+    };
+    if !file.is_file() {
+        return Err(io_err(&file, "no such checkpoint"));
+    }
+    let result = model
+        .load_from(&mut BurnpackStore::from_file(&file))
+        .map_err(|e| io_err(&file, e))?;
+    if !result.errors.is_empty() {
+        return Err(io_err(
+            &file,
+            format!(
+                "{} tensors do not fit the model: {:?}",
+                result.errors.len(),
+                result.errors
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The files of a run already in `run_dir` (checkpoints, metrics, TensorBoard events, plots;
+/// not the configuration, which may be the one a new run starts from): what a new run there
+/// would mix with, and what `--overwrite` removes.
+pub fn run_files(run_dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(run_dir) else {
+        return Vec::new();
+    };
+    let mut found: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+                matches!(n, "checkpoints" | "metrics.jsonl" | "plots")
+                    || n.starts_with("events.out.tfevents.")
+            })
+        })
+        .collect();
+    found.sort();
+    found
+}
+
+/// Every state tensor of an optimizer record belongs to a parameter of the model and has its
+/// shape (AdamW's moments do): Burn would otherwise drop a mismatched state silently and train
+/// on with fresh moments. The error names the tensor and the parameter.
+fn check_optimizer_state(
+    file: &Path,
+    params: &std::collections::HashMap<u64, (String, Vec<usize>)>,
+) -> Result<(), TrainError> {
+    let reader = burn_pack::Reader::from_file(file).map_err(|e| io_err(file, format!("{e:?}")))?;
+    let tensors = reader
+        .into_tensors()
+        .map_err(|e| io_err(file, format!("{e:?}")))?;
+    for t in &tensors {
+        let Some(id) = t.param_id else {
+            return Err(io_err(
+                file,
+                format!("state tensor '{}' has no parameter id", t.name),
+            ));
+        };
+        let Some((path, shape)) = params.get(&id) else {
+            return Err(io_err(
+                file,
+                format!(
+                    "state tensor '{}' belongs to parameter {id}, which the model does not \
+                     have: an optimizer state of another model",
+                    t.name
+                ),
+            ));
+        };
+        if t.shape.as_slice() != shape.as_slice() {
+            return Err(io_err(
+                file,
+                format!(
+                    "state tensor '{}' has shape {:?}, but its parameter {path} is {shape:?}",
+                    t.name,
+                    t.shape.as_slice()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Drops the records a killed run logged after the checkpoint it resumes from (`step` past
+/// `resumed_step`; the steps run again) and any torn or unreadable line, so the resumed run's
+/// metrics read as the uninterrupted run's. Rewritten atomically; no file is no work.
+pub(crate) fn trim_metrics(path: &Path, resumed_step: usize) -> Result<(), TrainError> {
+    let Ok(bytes) = std::fs::read(path) else {
+        return Ok(());
+    };
+    let text = String::from_utf8_lossy(&bytes);
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .is_ok_and(|v| v["step"].as_u64().is_none_or(|s| s <= resumed_step as u64))
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    if kept.as_bytes() == bytes.as_slice() {
+        return Ok(());
+    }
+    write_atomically(path, kept.as_bytes())
+}
+
+/// Writes `contents` to a temporary file beside `path` and renames it into place, so a kill
+/// leaves either the old file or the new one.
+pub(crate) fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), TrainError> {
+    let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("file");
+    let tmp = path.with_file_name(format!(".{name}.tmp"));
+    std::fs::write(&tmp, contents).map_err(|e| io_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+}
+
+/// Reads a checkpoint to resume from: its weights into `model`, both optimizer records and the
+/// loop state (checked against the run's epoch length, from the data's mixing `weights` and
+/// `seed`). Fails naming the file that does not read back.
+pub(crate) fn read_checkpoint(
+    model: &mut OptPose,
+    ckpt: &Path,
+    weights: &[f64],
+    seed: u64,
+) -> Result<(OptimizerRecord, OptimizerRecord, LoopState), TrainError> {
+    load_weights(model, ckpt)?;
+    let shapes = crate::clipping::param_shapes(model);
+    let load = |name: &str| -> Result<OptimizerRecord, TrainError> {
+        let p = ckpt.join(name);
+        check_optimizer_state(&p, &shapes)?;
+        OptimizerRecord::load(&p).map_err(|e| io_err(&p, format!("{e:?}")))
+    };
+    let (heads, backbone) = (load("optim_heads.bin")?, load("optim_backbone.bin")?);
+    let p = ckpt.join("state.json");
+    let text = std::fs::read_to_string(&p).map_err(|e| io_err(&p, e))?;
+    let state: LoopState = serde_json::from_str(&text).map_err(|e| io_err(&p, e))?;
+    let epoch_len = epoch_order(weights, seed, state.epoch).len();
+    if state.position > epoch_len {
+        return Err(io_err(
+            &p,
+            format!(
+                "position {} is past the end of epoch {} ({epoch_len} samples): not a \
+                 checkpoint of this run's data",
+                state.position, state.epoch
+            ),
+        ));
+    }
+    Ok((heads, backbone, state))
+}

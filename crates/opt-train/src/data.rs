@@ -1,0 +1,289 @@
+//! A run's data: the training samples with their mixing order, the held-out validation samples,
+//! and the sample order of each epoch.
+
+use std::sync::Arc;
+
+use opt_data::crop::{Augmentations, CropConfig};
+use opt_data::pipeline::{
+    BadDataPolicy, ConcatSource, FrameSource, MultiViewDataset, MultiViewItem, Prefetcher,
+    SyntheticSource, group_consecutive,
+};
+use opt_data::synth::SynthConfig;
+use opt_geometry::ImageSize;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::checkpoint::LoopState;
+use crate::config::TrainConfig;
+use crate::error::TrainError;
+
+/// A run's data: training samples (with their mixing order) and held-out validation samples.
+pub struct RunData {
+    pub(crate) train: Arc<MultiViewDataset>,
+    pub(crate) weights: Vec<f64>,
+    pub(crate) val: Option<Arc<MultiViewDataset>>,
+}
+
+impl RunData {
+    /// The held-out samples (validation splits and synthetic validation scenes), if any.
+    pub fn validation(&self) -> Option<&Arc<MultiViewDataset>> {
+        self.val.as_ref()
+    }
+
+    /// Training samples per epoch.
+    pub fn train_samples(&self) -> usize {
+        self.weights.len()
+    }
+}
+
+fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn FrameSource>> {
+    let s = config.data.synthetic.as_ref()?;
+    let mut synth = SynthConfig {
+        size: ImageSize::new(s.height, s.width),
+        views: config.data.views,
+        distractors: s.distractors,
+        ..SynthConfig::default()
+    };
+    if !s.families.is_empty() {
+        // Validated with the configuration.
+        synth.families = s
+            .families
+            .iter()
+            .filter_map(|f| opt_data::synth::Family::from_name(f))
+            .collect();
+    }
+    Some(Arc::new(SyntheticSource::new(synth, scenes, seed)))
+}
+
+/// Opens a configured dataset on disk for a split.
+pub type SourceOpener =
+    dyn Fn(&crate::config::SourceSection, &str) -> Result<Arc<dyn FrameSource>, TrainError>;
+
+/// A frame source with the name of its split.
+pub type NamedSource = (Arc<dyn FrameSource>, String);
+
+/// The held-out sources of a configuration, each with its split's name: the synthetic
+/// validation scenes (`val`) and every source's `val_split`.
+pub fn validation_sources(
+    config: &TrainConfig,
+    open_source: &SourceOpener,
+) -> Result<Vec<NamedSource>, TrainError> {
+    let mut out = Vec::new();
+    if let Some(s) = &config.data.synthetic
+        && s.val_scenes > 0
+    {
+        out.push((
+            synthetic(config, s.val_scenes, config.run.seed + 1_000_000)
+                .expect("synthetic section"),
+            "val".to_string(),
+        ));
+    }
+    for src in &config.data.sources {
+        if let Some(v) = &src.val_split {
+            out.push((open_source(src, v)?, v.clone()));
+        }
+    }
+    Ok(out)
+}
+
+/// Builds the datasets of a configuration (`open_source` opens a dataset on disk).
+pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunData, TrainError> {
+    let mut sources: Vec<(Arc<dyn FrameSource>, f64)> = Vec::new();
+    if let Some(s) = &config.data.synthetic {
+        sources.push((
+            synthetic(config, s.train_scenes, config.run.seed).expect("synthetic section"),
+            1.0,
+        ));
+    }
+    for src in &config.data.sources {
+        // Weight 0: a validation-only source.
+        if src.weight > 0.0 {
+            sources.push((open_source(src, &src.split)?, src.weight));
+        }
+    }
+    let val_sources: Vec<Arc<dyn FrameSource>> = validation_sources(config, open_source)?
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect();
+    let crop = CropConfig {
+        size: config.data.image_size,
+        ..CropConfig::default()
+    };
+    let concat = ConcatSource::new(sources.iter().map(|(s, _)| s.clone()).collect());
+    let groups = group_consecutive(&concat, config.data.views)?;
+    if groups.is_empty() {
+        return Err(TrainError::Setup(format!(
+            "the training data has no group of {} views of one object",
+            config.data.views
+        )));
+    }
+    let weights: Vec<f64> = groups
+        .iter()
+        .map(|g| sources[concat.locate(g.frames[0]).0].1)
+        .collect();
+    let aug = config.data.augment.then(Augmentations::default);
+    let train = Arc::new(MultiViewDataset::new(
+        Arc::new(concat),
+        groups,
+        crop.clone(),
+        config.data.points,
+        aug,
+        config.run.seed,
+    ));
+    let val = if val_sources.is_empty() {
+        None
+    } else {
+        let concat = ConcatSource::new(val_sources);
+        let mut groups = group_consecutive(&concat, config.data.views)?;
+        groups.truncate(config.data.eval_samples.max(1));
+        Some(Arc::new(MultiViewDataset::new(
+            Arc::new(concat),
+            groups,
+            crop,
+            config.data.points,
+            None,
+            config.run.seed + 7,
+        )))
+    };
+    Ok(RunData {
+        train,
+        weights,
+        val,
+    })
+}
+
+/// The sample order of an epoch: `len` draws in proportion to the weights (a plain shuffle when
+/// every weight is equal), deterministic in (seed, epoch).
+pub fn epoch_order(weights: &[f64], seed: u64, epoch: u64) -> Vec<usize> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xE90C_5EED ^ epoch.wrapping_mul(0x9E37_79B9));
+    if weights.iter().all(|w| (*w - weights[0]).abs() < 1e-12) {
+        let mut order: Vec<usize> = (0..weights.len()).collect();
+        order.shuffle(&mut rng);
+        return order;
+    }
+    let total: f64 = weights.iter().sum();
+    (0..weights.len())
+        .map(|_| {
+            let mut x = rng.random::<f64>() * total;
+            weights
+                .iter()
+                .position(|w| {
+                    x -= w;
+                    x <= 0.0
+                })
+                .unwrap_or(weights.len() - 1)
+        })
+        .collect()
+}
+
+/// The training samples of a run, batch after batch: the epochs' orders one after the other
+/// (a batch that ends an epoch is completed from the next), loaded ahead on worker threads,
+/// bad samples skipped or fatal per `data.skip_bad`. Where it is ([`LoopState`]'s epoch and
+/// position) is what a checkpoint records, so a resumed run draws the same batches.
+pub(crate) struct BatchLoader {
+    dataset: Arc<MultiViewDataset>,
+    weights: Vec<f64>,
+    seed: u64,
+    workers: usize,
+    policy: BadDataPolicy,
+    order_len: usize,
+    loader: Prefetcher,
+    /// Where the current loader's order starts in the epoch's (a resumed loader starts
+    /// mid-epoch) and the samples it delivered.
+    loader_start: usize,
+    epoch_samples: usize,
+    skipped_seen: usize,
+    /// Bad samples skipped over the whole run, and the first one's error.
+    pub skipped_total: usize,
+    pub first_skipped: Option<String>,
+}
+
+impl BatchLoader {
+    /// Starts at `state`'s epoch and position.
+    pub fn new(data: &RunData, config: &TrainConfig, state: &LoopState) -> Self {
+        let policy = if config.data.skip_bad {
+            BadDataPolicy::Skip
+        } else {
+            BadDataPolicy::FailFast
+        };
+        let order = epoch_order(&data.weights, config.run.seed, state.epoch);
+        let workers = config.data.workers;
+        Self {
+            dataset: data.train.clone(),
+            weights: data.weights.clone(),
+            seed: config.run.seed,
+            workers,
+            policy,
+            order_len: order.len(),
+            loader: Prefetcher::new(
+                data.train.clone(),
+                order[state.position..].to_vec(),
+                state.epoch,
+                workers,
+                2 * workers.max(1),
+                policy,
+            ),
+            loader_start: state.position,
+            epoch_samples: 0,
+            skipped_seen: 0,
+            skipped_total: 0,
+            first_skipped: None,
+        }
+    }
+
+    /// The next `batch_size` samples; advances `state`'s epoch and position. `on_bad` receives
+    /// the error of every sample skipped on the way.
+    pub fn next_batch(
+        &mut self,
+        batch_size: usize,
+        state: &mut LoopState,
+        on_bad: &mut dyn FnMut(&str) -> Result<(), TrainError>,
+    ) -> Result<Vec<MultiViewItem>, TrainError> {
+        let mut items = Vec::with_capacity(batch_size);
+        while items.len() < batch_size {
+            let next = self.loader.next();
+            let skipped = &self.loader.report().skipped;
+            for e in &skipped[self.skipped_seen..] {
+                self.first_skipped.get_or_insert_with(|| e.clone());
+                on_bad(e)?;
+            }
+            self.skipped_total += skipped.len() - self.skipped_seen;
+            self.skipped_seen = skipped.len();
+            match next {
+                Some(item) => {
+                    items.push(item?);
+                    // Counts skipped samples too, so a resumed loader restarts after them.
+                    state.position = self.loader_start + self.loader.consumed();
+                    self.epoch_samples += 1;
+                }
+                None => {
+                    if self.epoch_samples == 0 && self.loader_start == 0 {
+                        return Err(TrainError::Setup(format!(
+                            "epoch {} yielded no training sample: all {} were bad ({} \
+                             skipped; first: {})",
+                            state.epoch,
+                            self.order_len,
+                            skipped.len(),
+                            skipped.first().map_or("none", String::as_str)
+                        )));
+                    }
+                    state.epoch += 1;
+                    state.position = 0;
+                    (self.loader_start, self.epoch_samples, self.skipped_seen) = (0, 0, 0);
+                    let order = epoch_order(&self.weights, self.seed, state.epoch);
+                    self.order_len = order.len();
+                    self.loader = Prefetcher::new(
+                        self.dataset.clone(),
+                        order,
+                        state.epoch,
+                        self.workers,
+                        2 * self.workers.max(1),
+                        self.policy,
+                    );
+                }
+            }
+        }
+        Ok(items)
+    }
+}

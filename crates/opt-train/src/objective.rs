@@ -1,0 +1,194 @@
+//! The paper's objective on a batch: the model input of a batch and the weighted sum of the
+//! geometry, object and contrastive terms (DESIGN.md §5).
+
+use opt_data::pipeline::OptPoseBatch;
+use opt_geometry::ImageSize;
+use opt_losses::{
+    AbsoluteScaleLossConfig, CameraLossConfig, GatheredLatents, GradientLoss, InfoNceBlockConfig,
+    KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
+    ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig, RotationDistance,
+    absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
+    point_loss, pose_loss, reconstruction_loss, relative_scale_loss, valid_camera_batches,
+};
+use opt_model::opt_pose::{OptPoseInput, OptPoseOutput, PointSource};
+
+use crate::config::TrainConfig;
+
+/// The model input of a batch.
+pub fn model_input(batch: &OptPoseBatch) -> OptPoseInput {
+    let mut input = OptPoseInput::new(batch.images.clone());
+    input.masks = Some(batch.masks.clone());
+    input.choose = Some(batch.choose.clone());
+    input.sensor_depth = Some(batch.depth.clone());
+    input.intrinsics = Some(batch.intrinsics.clone());
+    input.nocs_map = batch.nocs.clone();
+    input.crop_boxes = Some(batch.crop_boxes.clone());
+    input
+}
+
+/// The paper's objective on one batch.
+pub fn objective(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    config: &TrainConfig,
+    point_source: PointSource,
+    multi_view: bool,
+) -> Objective {
+    objective_with(out, batch, config, point_source, multi_view, None)
+}
+
+/// [`objective`] with the InfoNCE term over latents gathered from every device (data-parallel
+/// training; `None` = this batch only).
+pub fn objective_with(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    config: &TrainConfig,
+    point_source: PointSource,
+    multi_view: bool,
+    gathered: Option<GatheredLatents>,
+) -> Objective {
+    let w = &config.loss;
+    let [_, _, _, h, wd] = batch.images.dims();
+    let mult = ObjectiveConfig::new()
+        .with_camera(w.camera)
+        .with_depth(w.depth)
+        .with_point(w.point)
+        .with_nocs(w.nocs)
+        .with_pose(w.pose)
+        .with_absolute_scale(w.absolute_scale)
+        .with_relative_scale(w.relative_scale);
+    let mut objective = Objective::new();
+    // VGGT's ground-truth normalisation (relative to view 0, divided by the mean point norm).
+    let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(batch);
+    let loss_pixels = match w.geometry_pixels.as_str() {
+        "object" => valid
+            .clone()
+            .bool_and(batch.masks.clone().greater_elem(0.5)),
+        _ => valid.clone(),
+    };
+    if w.camera > 0.0 {
+        let valid_b = valid_camera_batches(valid.clone());
+        objective.camera(
+            camera_loss(
+                &out.pose_enc,
+                &valid_b,
+                norm.extrinsics.clone(),
+                batch.intrinsics.clone(),
+                ImageSize::new(h, wd),
+                &CameraLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    if w.depth > 0.0 {
+        objective.depth(
+            depth_loss(
+                out.depth.clone(),
+                out.depth_conf.clone(),
+                norm.depths.clone(),
+                loss_pixels.clone(),
+                &RegressionLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    if w.point > 0.0 {
+        objective.point(
+            point_loss(
+                out.world_points.clone(),
+                out.world_points_conf.clone(),
+                norm.world_points.clone(),
+                loss_pixels.clone(),
+                &RegressionLossConfig::new().with_gradient(GradientLoss::Grad),
+            ),
+            &mult,
+        );
+    }
+    if w.nocs > 0.0
+        && let Some(gt) = &out.kpt_nocs_gt
+    {
+        objective.nocs(
+            nocs_loss(
+                out.nocs.clone(),
+                gt.clone(),
+                Some(&batch.symmetry),
+                &NocsLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    let points_c =
+        out.branch_points.clone() - out.center_pm.clone().expand(out.branch_points.dims());
+    if w.keypoint > 0.0 {
+        objective.keypoints(keypoint_losses(
+            out.keypoints_centred.clone(),
+            points_c,
+            batch.sizes.clone(),
+            &KeypointLossConfig::new().with_keypoint_weight(w.keypoint),
+        ));
+    }
+    if w.reconstruction > 0.0 {
+        objective.reconstruction(reconstruction_loss(
+            out.recon_model.clone(),
+            out.recon_delta.clone(),
+            out.branch_points.clone(),
+            &ReconstructionLossConfig::new().with_weight(w.reconstruction),
+        ));
+    }
+    if w.pose > 0.0 {
+        let scale = (point_source == PointSource::PointMap).then(|| norm.scale.clone());
+        objective.pose(
+            pose_loss(
+                out.pose.rotation.clone(),
+                out.pose.translation.clone(),
+                out.pose.size.clone(),
+                batch.abs_extrinsics.clone(),
+                batch.sizes.clone(),
+                scale,
+                Some(&batch.symmetry),
+                &PoseLossConfig::new()
+                    .with_rotation_distance(RotationDistance::Frobenius)
+                    .with_soft_min_temperature(w.pose_soft_min_temperature)
+                    .with_multi_view_aggregation(multi_view),
+            ),
+            &mult,
+        );
+    }
+    if w.infonce > 0.0 {
+        objective.infonce(infonce_block(
+            out.z_obj.clone(),
+            Some(&batch.seq_ids),
+            Some(&batch.categories),
+            gathered,
+            &InfoNceBlockConfig::new().with_weight(w.infonce),
+        ));
+    }
+    if w.absolute_scale > 0.0
+        && let (Some(t_abs), Some(s_abs)) = (&out.abs_translation, &out.abs_size)
+    {
+        let gt_pose = batch.abs_extrinsics.clone();
+        objective.absolute_scale(
+            absolute_scale_loss(
+                t_abs.clone(),
+                s_abs.clone(),
+                gt_pose,
+                batch.sizes.clone(),
+                &AbsoluteScaleLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    if w.relative_scale > 0.0
+        && let Some(log_s) = &out.log_scale_rgb
+    {
+        objective.relative_scale(
+            relative_scale_loss(
+                log_s.clone(),
+                norm.scale.clone(),
+                &RelativeScaleLossConfig::new(),
+            ),
+            &mult,
+        );
+    }
+    objective
+}

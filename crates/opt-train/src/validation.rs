@@ -1,0 +1,136 @@
+//! Validation: the predicted poses of a batch, their errors against the ground truth, and the
+//! pass over the held-out samples (pose, depth and camera accuracy).
+
+use burn::data::dataloader::batcher::Batcher;
+use burn::tensor::{Device, Tensor};
+use nalgebra::{Matrix3, Vector3};
+use opt_data::pipeline::{MultiViewDataset, MultiViewItem, OptPoseBatch, OptPoseBatcher};
+use opt_eval::{PoseAccuracy, rotation_error_deg, translation_error_cm};
+use opt_geometry::SymmetryCodes;
+use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput, PointSource};
+
+use crate::error::TrainError;
+use crate::geometry_metrics::GeometryAccuracy;
+use crate::objective::model_input;
+
+/// Per-frame absolute poses `[B·S]` (sample-major) with per-axis sizes: the pose head's
+/// per-frame metric poses with sensor-depth points; with point-map points the frame-0 pose
+/// carried to every frame by the predicted cameras, in metres where a metric scale is
+/// predicted (normalised units otherwise).
+pub fn predicted_sa3(out: &OptPoseOutput, point_source: PointSource) -> Vec<opt_geometry::Sa3> {
+    let host = |t: Tensor<3>| -> Vec<f64> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("f32 tensor")
+            .into_iter()
+            .map(f64::from)
+            .collect()
+    };
+    match point_source {
+        PointSource::SensorDepth => {
+            let [b, s, _, _] = out.pose.rotation.dims();
+            let r = host(out.pose.rotation.clone().flatten::<3>(2, 3));
+            let t = host(out.pose.translation.clone());
+            let z = host(out.pose.size.clone());
+            (0..b * s)
+                .map(|i| opt_geometry::Sa3 {
+                    rotation: Matrix3::from_fn(|a, c| r[i * 9 + a * 3 + c]),
+                    translation: Vector3::new(t[i * 3], t[i * 3 + 1], t[i * 3 + 2]),
+                    size: Vector3::new(z[i * 3], z[i * 3 + 1], z[i * 3 + 2]),
+                })
+                .collect()
+        }
+        PointSource::PointMap => {
+            let scale = out.metric_scale();
+            out.absolute_poses(scale.as_deref())
+                .into_iter()
+                .flatten()
+                .collect()
+        }
+    }
+}
+
+/// Per-frame (rotation, translation) of [`predicted_sa3`].
+pub fn predicted_poses(
+    out: &OptPoseOutput,
+    point_source: PointSource,
+) -> Vec<(Matrix3<f64>, Vector3<f64>)> {
+    predicted_sa3(out, point_source)
+        .into_iter()
+        .map(|p| (p.rotation, p.translation))
+        .collect()
+}
+
+/// Pose errors of every view against the batch's ground truth.
+pub fn pose_accuracy(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    point_source: PointSource,
+    acc: &mut PoseAccuracy,
+) {
+    let gt = batch
+        .abs_extrinsics
+        .clone()
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("poses");
+    for (i, (r, t)) in predicted_poses(out, point_source).into_iter().enumerate() {
+        let g = &gt[i * 12..i * 12 + 12];
+        let rg = Matrix3::new(g[0], g[1], g[2], g[4], g[5], g[6], g[8], g[9], g[10]).cast::<f64>();
+        let tg = Vector3::new(g[3], g[7], g[11]).cast::<f64>();
+        let y_sym = batch.symmetry[i] == SymmetryCodes::CONTINUOUS_Y;
+        acc.add(
+            rotation_error_deg(&r, &rg, y_sym),
+            translation_error_cm(&t, &tg),
+        );
+    }
+}
+
+/// Validation: pose accuracy of the model on the held-out samples (evaluation mode).
+pub fn evaluate(
+    model: &OptPose,
+    val: &MultiViewDataset,
+    batch_size: usize,
+    point_source: PointSource,
+    device: &Device,
+) -> Result<(PoseAccuracy, GeometryAccuracy, Vec<String>), TrainError> {
+    let mut acc = PoseAccuracy::new();
+    let mut geometry = GeometryAccuracy::default();
+    let mut skipped = Vec::new();
+    let mut items: Vec<MultiViewItem> = Vec::new();
+    let mut flush = |items: &mut Vec<MultiViewItem>, acc: &mut PoseAccuracy| {
+        if items.is_empty() {
+            return;
+        }
+        let batch = OptPoseBatcher.batch(std::mem::take(items), device);
+        let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
+        pose_accuracy(&out, &batch, point_source, acc);
+        let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(&batch);
+        let [b, s, h, w, _] = out.depth.dims();
+        geometry.depth.add(
+            out.depth.clone().reshape([b, s, h, w]),
+            norm.depths,
+            valid,
+            batch.masks.clone(),
+        );
+        geometry
+            .camera
+            .add(out.extrinsics.clone(), norm.extrinsics.clone());
+    };
+    for i in 0..val.len() {
+        match val.get(i, 0) {
+            Ok(item) => items.push(item),
+            Err(e) => {
+                skipped.push(e.to_string());
+                continue;
+            }
+        }
+        if items.len() == batch_size {
+            flush(&mut items, &mut acc);
+        }
+    }
+    flush(&mut items, &mut acc);
+    Ok((acc, geometry, skipped))
+}
