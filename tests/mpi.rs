@@ -125,6 +125,19 @@ fn rank_pid(launcher: u32, rank: usize) -> Option<u32> {
     })
 }
 
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let target = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_dir(&p, &target);
+        } else {
+            std::fs::copy(&p, &target).unwrap();
+        }
+    }
+}
+
 fn worst_relative(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
@@ -136,16 +149,40 @@ fn worst_relative(a: &[f64], b: &[f64]) -> f64 {
 fn two_ranks_compute_what_one_process_computes_with_two_shards() {
     let dir = tempfile::tempdir().unwrap();
     let (one, two) = (dir.path().join("one"), dir.path().join("two"));
-    let steps = 4;
+    // 5 samples an epoch in batches of 2: batches straddle epochs and the step-3 checkpoint
+    // sits at an odd position (epoch 1, position 1).
+    let steps = 5;
     succeeded(
-        mpirun(1, &train_args(&one, steps, &["run.shards=2"]))
-            .output()
-            .unwrap(),
+        mpirun(
+            1,
+            &train_args(
+                &one,
+                steps,
+                &[
+                    "run.shards=2",
+                    "data.synthetic.train_scenes=5",
+                    "run.keep_last=3",
+                ],
+            ),
+        )
+        .output()
+        .unwrap(),
     );
     succeeded(
-        mpirun(2, &train_args(&two, steps, &["run.check_replicas_every=1"]))
-            .output()
-            .unwrap(),
+        mpirun(
+            2,
+            &train_args(
+                &two,
+                steps,
+                &[
+                    "run.check_replicas_every=1",
+                    "data.synthetic.train_scenes=5",
+                    "run.keep_last=3",
+                ],
+            ),
+        )
+        .output()
+        .unwrap(),
     );
     // Rank 0 alone writes the run folder; InfoNCE is part of the objective (its negatives
     // come from both ranks).
@@ -158,10 +195,16 @@ fn two_ranks_compute_what_one_process_computes_with_two_shards() {
     assert_eq!(step_lines.len(), steps);
     for line in &step_lines {
         let infonce = line["loss_infonce"].as_f64().expect("an InfoNCE term");
-        assert!(infonce.is_finite() && infonce > 0.0, "{line}");
+        assert!(infonce.is_finite(), "{line}");
         assert!(line["collective_fraction"].as_f64().is_some(), "{line}");
     }
-
+    // A batch whose rows all show one instance has no negative (the term is 0), not all do.
+    assert!(
+        step_lines
+            .iter()
+            .any(|l| l["loss_infonce"].as_f64() > Some(0.0)),
+        "InfoNCE never contributed"
+    );
     let (a, b) = (objectives(&one), objectives(&two));
     assert_eq!(a.len(), steps);
     assert_eq!(
@@ -191,6 +234,27 @@ fn two_ranks_compute_what_one_process_computes_with_two_shards() {
     );
     assert!(worst_loss < 1e-5, "objective differs by {worst_loss:.2e}");
     assert!(worst_weight < 1e-5, "weights differ by {worst_weight:.2e}");
+
+    // Two ranks resumed mid-run (from step 3: each rank restarts its own slice of the data
+    // stream there) end where the uninterrupted run ended.
+    let resumed = dir.path().join("resumed");
+    copy_dir(&two, &resumed);
+    let state = std::fs::read_to_string(resumed.join("checkpoints/step_00000003/state.json"));
+    assert!(
+        state.unwrap().contains("\"position\": 1"),
+        "an odd resume position"
+    );
+    for late in ["step_00000004", "step_00000005"] {
+        std::fs::remove_dir_all(resumed.join("checkpoints").join(late)).unwrap();
+    }
+    let args: Vec<String> = ["train", "--resume", resumed.to_str().unwrap()]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    succeeded(mpirun(2, &args).output().unwrap());
+    let pr = parameters(&resumed);
+    let same = pb.iter().zip(&pr).all(|((_, x), (_, y))| x == y);
+    assert!(same, "the resumed two-rank run ends elsewhere");
 
     // One process with its default single shard computes the same global batch with the loss
     // over all of it (and InfoNCE's gradient through every row): close, not equal.

@@ -197,17 +197,53 @@ pub(crate) struct BatchLoader {
     /// Bad samples skipped over the whole run, and the first one's error.
     pub skipped_total: usize,
     pub first_skipped: Option<String>,
+    /// The items of each global batch this rank computes.
+    items: std::ops::Range<usize>,
+    /// `Some` when this rank loads only its own items (see [`BatchLoader::new`]): the epoch and
+    /// position the run (re)started at, and the epoch the current loader reads.
+    own: Option<OwnItems>,
+}
+
+#[derive(Clone, Copy)]
+struct OwnItems {
+    origin: (u64, usize),
+    epoch: u64,
 }
 
 impl BatchLoader {
-    /// Starts at `state`'s epoch and position.
-    pub fn new(data: &RunData, config: &TrainConfig, state: &LoopState) -> Self {
+    /// Starts at `state`'s epoch and position; [`BatchLoader::next_batch`] gives the `items`
+    /// of each global batch (a rank's slice). Without bad-sample skipping, a batch is exactly
+    /// the next `run.batch_size` positions of the epochs' orders, so a rank loads only its own
+    /// items; with skipping, which samples fill a batch is known only once they are loaded, so
+    /// every rank loads the whole batch and keeps its slice.
+    pub fn new(
+        data: &RunData,
+        config: &TrainConfig,
+        state: &LoopState,
+        items: std::ops::Range<usize>,
+    ) -> Self {
         let policy = if config.data.skip_bad {
             BadDataPolicy::Skip
         } else {
             BadDataPolicy::FailFast
         };
-        let order = epoch_order(&data.weights, config.run.seed, state.epoch);
+        let own = (policy == BadDataPolicy::FailFast && items.len() < config.run.batch_size)
+            .then_some(OwnItems {
+                origin: (state.epoch, state.position),
+                epoch: state.epoch,
+            });
+        let full = epoch_order(&data.weights, config.run.seed, state.epoch);
+        let order_len = full.len();
+        let order = match own {
+            Some(_) => own_positions(
+                &full,
+                state.epoch,
+                (state.epoch, state.position),
+                config.run.batch_size,
+                &items,
+            ),
+            None => full[state.position..].to_vec(),
+        };
         let workers = config.data.workers;
         Self {
             dataset: data.train.clone(),
@@ -215,10 +251,10 @@ impl BatchLoader {
             seed: config.run.seed,
             workers,
             policy,
-            order_len: order.len(),
+            order_len,
             loader: Prefetcher::new(
                 data.train.clone(),
-                order[state.position..].to_vec(),
+                order,
                 state.epoch,
                 workers,
                 2 * workers.max(1),
@@ -229,12 +265,61 @@ impl BatchLoader {
             skipped_seen: 0,
             skipped_total: 0,
             first_skipped: None,
+            items,
+            own,
         }
     }
 
-    /// The next `batch_size` samples; advances `state`'s epoch and position. `on_bad` receives
-    /// the error of every sample skipped on the way.
+    /// The next global batch's items of this rank (its share of `batch_size` samples: the
+    /// range given to [`BatchLoader::new`]); advances `state`'s epoch and position. `on_bad`
+    /// receives the error of every sample skipped on the way.
     pub fn next_batch(
+        &mut self,
+        batch_size: usize,
+        state: &mut LoopState,
+        on_bad: &mut dyn FnMut(&str) -> Result<(), TrainError>,
+    ) -> Result<Vec<MultiViewItem>, TrainError> {
+        let Some(mut own) = self.own else {
+            let batch = self.next_whole_batch(batch_size, state, on_bad)?;
+            return Ok(batch
+                .into_iter()
+                .skip(self.items.start)
+                .take(self.items.len())
+                .collect());
+        };
+        let mut items = Vec::with_capacity(self.items.len());
+        while items.len() < self.items.len() {
+            match self.loader.next() {
+                Some(item) => items.push(item?),
+                None => {
+                    own.epoch += 1;
+                    let full = epoch_order(&self.weights, self.seed, own.epoch);
+                    let order =
+                        own_positions(&full, own.epoch, own.origin, batch_size, &self.items);
+                    self.loader = Prefetcher::new(
+                        self.dataset.clone(),
+                        order,
+                        own.epoch,
+                        self.workers,
+                        2 * self.workers.max(1),
+                        self.policy,
+                    );
+                }
+            }
+        }
+        self.own = Some(own);
+        // Where the whole batch ends, as one process loading all of it would record it: an
+        // epoch ends only when the next batch starts past it.
+        state.position += batch_size;
+        while state.position > self.order_len {
+            state.epoch += 1;
+            state.position -= self.order_len;
+        }
+        Ok(items)
+    }
+
+    /// The next `batch_size` good samples; advances `state`'s epoch and position.
+    fn next_whole_batch(
         &mut self,
         batch_size: usize,
         state: &mut LoopState,
@@ -285,5 +370,49 @@ impl BatchLoader {
             }
         }
         Ok(items)
+    }
+}
+
+/// The samples of `epoch`'s order (`order`) that fall in the `items` of their global batch,
+/// batches of `batch` positions counted from `origin` (epoch, position), in order.
+fn own_positions(
+    order: &[usize],
+    epoch: u64,
+    origin: (u64, usize),
+    batch: usize,
+    items: &std::ops::Range<usize>,
+) -> Vec<usize> {
+    let len = order.len();
+    let start = if epoch == origin.0 { origin.1 } else { 0 };
+    (start..len)
+        .filter(|&q| {
+            let stream = (epoch - origin.0) as usize * len + q - origin.1;
+            items.contains(&(stream % batch))
+        })
+        .map(|q| order[q])
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_ranks_own_positions_tile_the_stream_of_batches() {
+        // 7 samples an epoch, batches of 3 from position 2 of epoch 0, two ranks (items 0..2
+        // and 2..3): every position of the stream belongs to exactly one rank.
+        let order: Vec<usize> = (0..7).map(|i| 100 + i).collect();
+        let (a, b) = (0..2, 2..3);
+        assert_eq!(
+            own_positions(&order, 0, (0, 2), 3, &a),
+            [102, 103, 105, 106]
+        );
+        assert_eq!(own_positions(&order, 0, (0, 2), 3, &b), [104]);
+        // Epoch 1: the batch from position 5 of epoch 0 ends at its position 0.
+        assert_eq!(
+            own_positions(&order, 1, (0, 2), 3, &a),
+            [101, 102, 104, 105]
+        );
+        assert_eq!(own_positions(&order, 1, (0, 2), 3, &b), [100, 103, 106]);
     }
 }

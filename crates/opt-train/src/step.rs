@@ -80,11 +80,12 @@ impl ShardPlan {
     }
 }
 
-/// What a rank tells the others about its shards' latents (for InfoNCE).
+/// What a rank tells the others about its shards' latents (for InfoNCE). Floats travel as
+/// their bit patterns: exact, and NaN survives (JSON has no NaN).
 #[derive(Serialize, Deserialize)]
 struct SharedLatents {
     /// Per shard: rows, then the rows × width values.
-    shards: Vec<(usize, Vec<f32>)>,
+    shards: Vec<(usize, Vec<u32>)>,
     width: usize,
     seq_ids: Vec<i64>,
     categories: Vec<String>,
@@ -94,8 +95,9 @@ struct SharedLatents {
 #[derive(Serialize, Deserialize)]
 struct SharedObjective {
     finite: bool,
-    objective: f32,
-    scalars: Vec<(String, f32)>,
+    objective: u32,
+    /// Logged terms (diagnostics may be NaN where undefined).
+    scalars: Vec<(String, u32)>,
 }
 
 fn mismatch(c: &dyn Collective, operation: &str, message: String) -> CollectiveError {
@@ -164,7 +166,10 @@ pub fn step_gradients(
         let mine = SharedLatents {
             shards: latents
                 .iter()
-                .map(|z| (z.dims()[0], host(z.clone().detach())))
+                .map(|z| {
+                    let values = host(z.clone().detach());
+                    (z.dims()[0], values.into_iter().map(f32::to_bits).collect())
+                })
                 .collect(),
             width,
             seq_ids: runs.iter().flat_map(|(b, _)| b.seq_ids.clone()).collect(),
@@ -194,6 +199,7 @@ pub fn step_gradients(
                 all_rows.extend(latents.iter().map(|_| None));
             } else {
                 all_rows.extend(theirs.shards.into_iter().map(|(rows, values)| {
+                    let values: Vec<f32> = values.into_iter().map(f32::from_bits).collect();
                     Some(Tensor::<2>::from_data(
                         TensorData::new(values, [rows, width]),
                         device,
@@ -245,15 +251,16 @@ pub fn step_gradients(
                 }
             }
         }
-        SharedObjective {
-            finite,
-            objective: value,
-            scalars,
-        }
+        (finite, value, scalars)
     };
     let (finite, value, scalars) = if collective.world_size() > 1 {
         const OP: &str = "all-gather of the shard objectives";
-        let bytes = serde_json::to_vec(&mine).expect("objective serialises");
+        let shared = SharedObjective {
+            finite: mine.0,
+            objective: mine.1.to_bits(),
+            scalars: mine.2.into_iter().map(|(k, v)| (k, v.to_bits())).collect(),
+        };
+        let bytes = serde_json::to_vec(&shared).expect("objective serialises");
         let mut finite = true;
         let mut value = 0.0f32;
         let mut scalars: Vec<(String, f32)> = Vec::new();
@@ -261,8 +268,9 @@ pub fn step_gradients(
             let theirs: SharedObjective = serde_json::from_slice(bytes)
                 .map_err(|e| mismatch(collective, OP, format!("rank {rank} sent {e}")))?;
             finite &= theirs.finite;
-            value += theirs.objective;
+            value += f32::from_bits(theirs.objective);
             for (k, v) in theirs.scalars {
+                let v = f32::from_bits(v);
                 match scalars.iter_mut().find(|(name, _)| *name == k) {
                     Some((_, acc)) => *acc += v,
                     None => scalars.push((k, v)),
@@ -271,7 +279,7 @@ pub fn step_gradients(
         }
         (finite, value, scalars)
     } else {
-        (mine.finite, mine.objective, mine.scalars)
+        mine
     };
     if !finite {
         return Ok(None);

@@ -352,7 +352,7 @@ impl<'a> Trainer<'a> {
         } else {
             None
         };
-        let loader = BatchLoader::new(&data, config, &state);
+        let loader = BatchLoader::new(&data, config, &state, plan.items());
         let mut trainer = Self {
             config,
             device: device.clone(),
@@ -426,7 +426,7 @@ impl<'a> Trainer<'a> {
         let in_collectives = self.collective.seconds_in_collectives();
         let state_step = self.state.step;
         let log = &mut self.log;
-        let batch = self.loader.next_batch(
+        let local = self.loader.next_batch(
             self.config.run.batch_size,
             &mut self.state,
             &mut |e| match log {
@@ -434,11 +434,6 @@ impl<'a> Trainer<'a> {
                 None => Ok(()),
             },
         )?;
-        let local: Vec<_> = batch
-            .into_iter()
-            .skip(self.plan.items().start)
-            .take(self.plan.items().len())
-            .collect();
         let seed =
             self.config.run.seed ^ (self.state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
         let step = step_gradients(
