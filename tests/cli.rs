@@ -1267,3 +1267,64 @@ fn metrics_scores_relative_pose_pairs_with_bop_metrics() {
     let from_obj = metrics(&dir.path().join("bop_obj.json"));
     assert_eq!(from_obj, figures);
 }
+
+#[test]
+fn two_stages_run_in_one_command_the_second_from_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let (geo, obj) = (dir.path().join("geo"), dir.path().join("obj"));
+    // The shipped stage configurations, each into its own run folder.
+    let stage = |shipped: &str, run: &std::path::Path| -> String {
+        let text = std::fs::read_to_string(shipped).unwrap();
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("output_dir"))
+            .expect("an output_dir line");
+        let path = dir
+            .path()
+            .join(std::path::Path::new(shipped).file_name().unwrap());
+        let moved = text.replace(
+            line,
+            &format!("output_dir = {:?}", run.display().to_string()),
+        );
+        std::fs::write(&path, moved).unwrap();
+        path.display().to_string()
+    };
+    let mut args: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        stage("configs/pretrain-geometry.toml", &geo),
+        "--config".into(),
+        stage("configs/quickstart-object.toml", &obj),
+    ];
+    // The tiny sizes for both stages (not the output folder).
+    args.extend(tiny_run(&geo, 2).into_iter().skip(2));
+    let out = run_opt(&args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let first = geo.join("checkpoints").join("step_00000002");
+    assert!(
+        stderr.contains("stage 2 of 2") && stderr.contains(&format!("from {}", first.display())),
+        "{stderr}"
+    );
+    let evals = |run: &std::path::Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+            .filter_map(|v| v.get("eval").cloned())
+            .collect()
+    };
+    // The geometry stage validates the geometry alone; the object stage the poses as well.
+    let g = evals(&geo);
+    assert!(!g.is_empty());
+    for e in &g {
+        assert!(e.get("point_error_aligned").is_some() && e.get("depth_abs_rel").is_some());
+        assert!(e.get("rot_deg").is_none(), "{e}");
+    }
+    assert!(evals(&obj).iter().all(|e| e.get("rot_deg").is_some()));
+    let config = std::fs::read_to_string(obj.join("config.toml")).unwrap();
+    assert!(config.contains("step_00000002"), "{config}");
+    // The same command again continues both run folders instead of refusing them.
+    let out = run_opt(&args);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("continuing its run folder"), "{stderr}");
+}

@@ -30,7 +30,9 @@ fn every_shipped_config_is_valid() {
             "housecat6d",
             "nocs-real275",
             "omni6dpose",
-            "quickstart"
+            "pretrain-geometry",
+            "quickstart",
+            "quickstart-object"
         ]
     );
 }

@@ -14,8 +14,13 @@ use crate::commands::data::{Format, open_source};
 #[derive(Args, Debug)]
 pub struct TrainArgs {
     /// Training configuration (TOML). With --resume, defaults to the run folder's config.toml.
+    /// Repeated: stages run in order (`--config configs/pretrain-geometry.toml --config
+    /// configs/quickstart-object.toml`), each starting from the previous stage's last checkpoint
+    /// unless its `model.init` says otherwise; a stage whose run folder already holds a run is
+    /// resumed (a finished one only validates again), so the same command continues a killed
+    /// run.
     #[arg(long)]
-    config: Option<PathBuf>,
+    config: Vec<PathBuf>,
     /// Override a configuration key: `--set run.steps=1000` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -66,7 +71,7 @@ pub fn finetune(args: FinetuneArgs, device: Option<&str>) -> Result<()> {
     overrides.extend(args.overrides);
     run(
         TrainArgs {
-            config: Some(args.config),
+            config: vec![args.config],
             overrides,
             resume: None,
             overwrite: args.overwrite,
@@ -174,7 +179,47 @@ fn run_rank(args: TrainArgs, device: Option<&str>, world: &World) -> Result<()> 
             std::process::id()
         );
     }
-    let config_path = match (&args.config, &args.resume) {
+    if args.config.len() > 1 {
+        if args.resume.is_some() {
+            bail!("--resume continues one run folder: give at most one --config with it");
+        }
+        let mut previous: Option<PathBuf> = None;
+        for (i, path) in args.config.iter().enumerate() {
+            let mut config = TrainConfig::from_file(path, &args.overrides)?;
+            if config.model.init.is_none()
+                && let Some(previous) = &previous
+            {
+                config.model.init = Some(previous.clone());
+            }
+            let resume =
+                !args.overwrite && !opt_train::run_files(&config.run.output_dir).is_empty();
+            if rank == 0 {
+                eprintln!(
+                    "stage {} of {}: {}{}{}",
+                    i + 1,
+                    args.config.len(),
+                    path.display(),
+                    config
+                        .model
+                        .init
+                        .as_ref()
+                        .map(|p| format!(", from {}", p.display()))
+                        .unwrap_or_default(),
+                    if resume {
+                        ", continuing its run folder"
+                    } else {
+                        ""
+                    }
+                );
+            }
+            let checkpoint = run_stage(config, resume, args.overwrite, &device, world)?;
+            previous = Some(checkpoint.with_context(|| {
+                format!("stage {} ({}) wrote no checkpoint", i + 1, path.display())
+            })?);
+        }
+        return Ok(());
+    }
+    let config_path = match (args.config.first(), &args.resume) {
         (Some(c), _) => c.clone(),
         (None, Some(run)) => run.join("config.toml"),
         (None, None) => bail!("give --config FILE (or --resume RUN_DIR)"),
@@ -184,7 +229,28 @@ fn run_rank(args: TrainArgs, device: Option<&str>, world: &World) -> Result<()> 
         overrides.push(format!("run.output_dir={:?}", run.display().to_string()));
     }
     let config = TrainConfig::from_file(&config_path, &overrides)?;
-    if args.overwrite && rank == 0 {
+    run_stage(
+        config,
+        args.resume.is_some(),
+        args.overwrite,
+        &device,
+        world,
+    )
+    .map(|_| ())
+}
+
+/// Trains one run (`resume`: continue its run folder; `overwrite`: clear it first) and
+/// returns its last checkpoint.
+fn run_stage(
+    config: TrainConfig,
+    resume: bool,
+    overwrite: bool,
+    device: &burn::tensor::Device,
+    world: &World,
+) -> Result<Option<PathBuf>> {
+    let collective = world.collective();
+    let rank = collective.rank();
+    if overwrite && rank == 0 {
         for f in opt_train::run_files(&config.run.output_dir) {
             let removed = if f.is_dir() {
                 std::fs::remove_dir_all(&f)
@@ -203,7 +269,7 @@ fn run_rank(args: TrainArgs, device: Option<&str>, world: &World) -> Result<()> 
     // The other ranks look at the run folder once rank 0 has cleared it.
     collective.all_gather_bytes("barrier after --overwrite", &[])?;
     let data = run_data(&config, &opener).context("cannot prepare the data")?;
-    let device = device.autodiff();
+    let device = device.clone().autodiff();
     let total = config.total_steps(data.train_samples()) as u64;
     // A cluster job, `nohup` or a pipe gets plain lines (as tqdm prints them) instead of the bar,
     // which indicatif hides when stderr is not a terminal.
@@ -292,19 +358,15 @@ fn run_rank(args: TrainArgs, device: Option<&str>, world: &World) -> Result<()> 
             ));
         }
     };
-    let summary = Trainer::new(
-        &config,
-        &device,
-        args.resume.is_some(),
-        data,
-        collective,
-        &mut on_log,
-    )
-    .and_then(Trainer::run)
-    .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
+    let summary = Trainer::new(&config, &device, resume, data, collective, &mut on_log)
+        .and_then(Trainer::run)
+        .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
     bar.finish();
+    // Every rank can read the last checkpoint once rank 0 has written it.
+    collective.all_gather_bytes("barrier after the run", &[])?;
+    let last = opt_train::list_checkpoints(&config.run.output_dir).pop();
     if rank > 0 {
-        return Ok(());
+        return Ok(last);
     }
     let show = |e: &Option<Vec<(String, f64)>>| {
         e.as_ref()
@@ -322,7 +384,7 @@ fn run_rank(args: TrainArgs, device: Option<&str>, world: &World) -> Result<()> 
     if let Some(c) = &summary.checkpoint {
         println!("checkpoint: {}", c.display());
     }
-    Ok(())
+    Ok(last)
 }
 
 /// `h:mm:ss` of a duration in seconds.

@@ -570,6 +570,27 @@ impl ForwardMode {
     }
 }
 
+/// What VGGT predicts ([`OptPose::forward_geometry`]; the same fields of [`OptPoseOutput`]).
+#[derive(Debug, Clone)]
+pub struct GeometryOutput {
+    /// Camera encodings of every iteration `[B, S, 9]`.
+    pub pose_enc: Vec<Tensor<3>>,
+    /// The encoding used for projections `[B, S, 9]` (known FoV substituted when given).
+    pub pose_enc_projection: Tensor<3>,
+    /// Camera-from-frame-0 extrinsics `[B, S, 3, 4]`.
+    pub extrinsics: Tensor<4>,
+    /// Intrinsics `[B, S, 3, 3]`.
+    pub intrinsics: Tensor<4>,
+    /// Depth `[B, S, H, W, 1]`.
+    pub depth: Tensor<5>,
+    /// Depth confidence `[B, S, H, W]`.
+    pub depth_conf: Tensor<4>,
+    /// Point map in frame 0's camera frame `[B, S, H, W, 3]`.
+    pub world_points: Tensor<5>,
+    /// Point-map confidence `[B, S, H, W]`.
+    pub world_points_conf: Tensor<4>,
+}
+
 /// Everything [`OptPose::forward`] predicts (normalised units are VGGT's: frame 0's camera,
 /// scaled by the mean point distance).
 #[derive(Debug, Clone)]
@@ -931,19 +952,17 @@ impl OptPose {
         Ok(self)
     }
 
-    /// Runs the model.
-    ///
-    /// # Panics
-    /// If the input shapes disagree (masks, indices, depth must match the images).
-    pub fn forward(&self, input: OptPoseInput, mode: ForwardMode) -> OptPoseOutput {
-        let [b, s, _, h, w] = input.images.dims();
-        let device = input.images.device();
-        let image = ImageSize::new(h, w);
-        let training = matches!(mode, ForwardMode::Train { .. });
-        let record = input.record;
-        let mut rng = ChaCha8Rng::seed_from_u64(mode.seed() ^ 0x5EED_0F0B_7EC7);
+    /// VGGT alone — aggregator, camera head, depth and point-map heads — on `input`'s images
+    /// (with its masks' OPT mask token and its known intrinsics' field of view, when given):
+    /// what the geometry pretraining stage trains. The object branch does not run.
+    pub fn forward_geometry(&self, input: &OptPoseInput) -> GeometryOutput {
+        self.geometry(input).1
+    }
 
-        // 1. VGGT.
+    /// The aggregator's tokens of every layer and the geometry heads' outputs.
+    fn geometry(&self, input: &OptPoseInput) -> (Vec<Tensor<4>>, GeometryOutput) {
+        let [_, _, _, h, w] = input.images.dims();
+        let image = ImageSize::new(h, w);
         let tokens = self
             .aggregator
             .forward_masked(input.images.clone(), input.masks.clone());
@@ -958,6 +977,43 @@ impl OptPose {
         let (depth, depth_conf) = self.depth_head.forward(&tokens, (h, w), patch_start);
         let (world_points, world_points_conf) =
             self.point_head.forward(&tokens, (h, w), patch_start);
+        let out = GeometryOutput {
+            pose_enc,
+            pose_enc_projection: projection,
+            extrinsics,
+            intrinsics,
+            depth,
+            depth_conf,
+            world_points,
+            world_points_conf,
+        };
+        (tokens, out)
+    }
+
+    /// Runs the model.
+    ///
+    /// # Panics
+    /// If the input shapes disagree (masks, indices, depth must match the images).
+    pub fn forward(&self, input: OptPoseInput, mode: ForwardMode) -> OptPoseOutput {
+        let [b, s, _, h, w] = input.images.dims();
+        let device = input.images.device();
+        let training = matches!(mode, ForwardMode::Train { .. });
+        let record = input.record;
+        let mut rng = ChaCha8Rng::seed_from_u64(mode.seed() ^ 0x5EED_0F0B_7EC7);
+
+        // 1. VGGT.
+        let (tokens, geometry) = self.geometry(&input);
+        let patch_start = self.aggregator.patch_start_idx();
+        let GeometryOutput {
+            pose_enc,
+            pose_enc_projection: projection,
+            extrinsics,
+            intrinsics,
+            depth,
+            depth_conf,
+            world_points,
+            world_points_conf,
+        } = geometry;
 
         // 2. Pixels and their points.
         let choose = match &input.choose {

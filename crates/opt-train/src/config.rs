@@ -74,12 +74,20 @@ pub struct RunConfig {
     /// (a rank died or hangs) stops the job with an error. Covers rank 0's validation.
     #[serde(default = "default_collective_timeout_s")]
     pub collective_timeout_s: f64,
+    /// What the run trains: `full` (the whole model on the paper's objective) or `geometry`
+    /// (the geometry pretraining stage: VGGT alone — aggregator, camera, depth and point-map
+    /// heads — on the camera, depth and point-map terms; the object branch does not run).
+    #[serde(default = "default_stage")]
+    pub stage: String,
     /// Multi-process runs: compare a hash of the parameters across ranks every N steps
     /// (0 = never); a rank whose replica diverged stops the run, named.
     #[serde(default = "default_check_replicas_every")]
     pub check_replicas_every: usize,
 }
 
+fn default_stage() -> String {
+    "full".into()
+}
 fn default_collective_timeout_s() -> f64 {
     1800.0
 }
@@ -540,6 +548,9 @@ impl TrainConfig {
                 "run.shards",
                 "must be between 1 and run.batch_size (every shard holds at least one sample)",
             );
+        }
+        if !matches!(self.run.stage.as_str(), "full" | "geometry") {
+            return bad("run.stage", "must be 'full' or 'geometry'");
         }
         if self.run.collective_timeout_s.is_nan() || self.run.collective_timeout_s <= 0.0 {
             return bad("run.collective_timeout_s", "must be > 0 seconds");

@@ -99,6 +99,93 @@ impl DepthAccuracy {
 pub struct GeometryAccuracy {
     pub depth: DepthAccuracy,
     pub camera: CameraAccuracy,
+    pub points: PointAccuracy,
+}
+
+impl GeometryAccuracy {
+    /// Every accumulator's summary.
+    pub fn summary(&self) -> Vec<(String, f64)> {
+        let mut out = self.depth.summary();
+        out.extend(self.camera.summary());
+        out.extend(self.points.summary());
+        out
+    }
+}
+
+/// Running point-map accuracy: the mean distance between predicted and ground-truth points
+/// (view 0's frame, the normalised units, so relative to the scene's mean point distance) over
+/// the valid pixels, after aligning each sample's prediction by the scale s that minimises
+/// Σ‖s·p − g‖² (the least-squares scale of a scale-ambiguous reconstruction), and without it.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PointAccuracy {
+    aligned: f64,
+    raw: f64,
+    pixels: f64,
+}
+
+impl PointAccuracy {
+    /// Adds predicted point maps `[B, S, H, W, 3]` against the ground truth (same shape) at the
+    /// valid pixels `[B, S, H, W]`.
+    pub fn add(&mut self, pred: Tensor<5>, gt: Tensor<5>, valid: Tensor<4, Bool>) {
+        let [b, s, h, w, _] = pred.dims();
+        let host = |t: Tensor<5>| -> Vec<f64> {
+            t.into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .expect("float data")
+                .into_iter()
+                .map(f64::from)
+                .collect()
+        };
+        let (p, g) = (host(pred), host(gt));
+        let valid = valid
+            .into_data()
+            .convert::<bool>()
+            .try_to_vec::<bool>()
+            .expect("bool data");
+        let per_sample = s * h * w;
+        for i in 0..b {
+            let pixels: Vec<usize> = (i * per_sample..(i + 1) * per_sample)
+                .filter(|&j| {
+                    valid[j] && (0..3).all(|c| p[3 * j + c].is_finite() && g[3 * j + c].is_finite())
+                })
+                .collect();
+            if pixels.is_empty() {
+                continue;
+            }
+            let dot = |a: &[f64], b: &[f64]| -> f64 {
+                pixels
+                    .iter()
+                    .map(|&j| (0..3).map(|c| a[3 * j + c] * b[3 * j + c]).sum::<f64>())
+                    .sum()
+            };
+            let pp = dot(&p, &p);
+            let scale = if pp > 0.0 { dot(&p, &g) / pp } else { 0.0 };
+            for &j in &pixels {
+                let dist = |k: f64| {
+                    (0..3)
+                        .map(|c| (k * p[3 * j + c] - g[3 * j + c]).powi(2))
+                        .sum::<f64>()
+                        .sqrt()
+                };
+                self.aligned += dist(scale);
+                self.raw += dist(1.0);
+            }
+            self.pixels += pixels.len() as f64;
+        }
+    }
+
+    /// `point_error_aligned` and `point_error` (normalised units); empty when no pixel was
+    /// counted.
+    pub fn summary(&self) -> Vec<(String, f64)> {
+        if self.pixels == 0.0 {
+            return Vec::new();
+        }
+        vec![
+            ("point_error_aligned".into(), self.aligned / self.pixels),
+            ("point_error".into(), self.raw / self.pixels),
+        ]
+    }
 }
 
 /// Running camera accuracy of the views after the first, relative to view 0.
@@ -234,6 +321,27 @@ mod tests {
         let mut single = CameraAccuracy::new();
         single.add(gt.clone().narrow(1, 0, 1), gt.narrow(1, 0, 1));
         assert!(single.summary().is_empty());
+    }
+
+    #[test]
+    fn the_point_error_is_aligned_by_the_least_squares_scale() {
+        let device = Device::flex();
+        // Two pixels of one sample: the prediction is the ground truth at half scale, plus a
+        // third pixel that is not valid.
+        let gt = Tensor::<1>::from_floats([2.0, 0.0, 0.0, 0.0, 4.0, 0.0, 9.0, 9.0, 9.0], &device)
+            .reshape([1, 1, 1, 3, 3]);
+        let pred = gt.clone() * 0.5;
+        let valid = Tensor::<1, Bool>::from_bool(
+            burn::tensor::TensorData::from([true, true, false]),
+            &device,
+        )
+        .reshape([1, 1, 1, 3]);
+        let mut acc = PointAccuracy::default();
+        acc.add(pred, gt, valid);
+        let s: std::collections::BTreeMap<String, f64> = acc.summary().into_iter().collect();
+        assert!(s["point_error_aligned"].abs() < 1e-9, "{s:?}");
+        // Unaligned: half of each valid point's norm, (1 + 2) / 2.
+        assert!((s["point_error"] - 1.5).abs() < 1e-9, "{s:?}");
     }
 
     #[test]

@@ -1,8 +1,10 @@
 //! The paper's objective on a batch: the model input of a batch and the weighted sum of the
 //! geometry, object and contrastive terms (DESIGN.md §5).
 
+use burn::tensor::Tensor;
 use opt_data::pipeline::OptPoseBatch;
 use opt_geometry::ImageSize;
+use opt_losses::NormalizedGroundTruth;
 use opt_losses::{
     AbsoluteScaleLossConfig, CameraLossConfig, GatheredLatents, GradientLoss, InfoNceBlockConfig,
     KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
@@ -10,7 +12,7 @@ use opt_losses::{
     absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
     point_loss, pose_loss, reconstruction_loss, relative_scale_loss, valid_camera_batches,
 };
-use opt_model::opt_pose::{OptPoseInput, OptPoseOutput, PointSource};
+use opt_model::opt_pose::{GeometryOutput, OptPoseInput, OptPoseOutput, PointSource};
 
 use crate::config::TrainConfig;
 
@@ -37,27 +39,66 @@ pub fn objective(
     objective_with(out, batch, config, point_source, multi_view, None)
 }
 
-/// [`objective`] with the InfoNCE term over latents gathered from every device (data-parallel
-/// training; `None` = this batch only).
-pub fn objective_with(
-    out: &OptPoseOutput,
+/// The geometry pretraining stage's objective (`run.stage = "geometry"`): VGGT's camera, depth
+/// and point-map terms alone, on [`OptPose::forward_geometry`]'s output.
+///
+/// [`OptPose::forward_geometry`]: opt_model::opt_pose::OptPose::forward_geometry
+pub fn geometry_objective(
+    out: &GeometryOutput,
     batch: &OptPoseBatch,
     config: &TrainConfig,
-    point_source: PointSource,
-    multi_view: bool,
-    gathered: Option<GatheredLatents>,
 ) -> Objective {
+    let mut objective = Objective::new();
+    let geometry = GeometryView {
+        pose_enc: &out.pose_enc,
+        depth: &out.depth,
+        depth_conf: &out.depth_conf,
+        world_points: &out.world_points,
+        world_points_conf: &out.world_points_conf,
+    };
+    geometry_terms(
+        &mut objective,
+        geometry,
+        batch,
+        config,
+        &multipliers(config),
+    );
+    objective
+}
+
+/// The loss weights of the configuration as the objective's multipliers.
+fn multipliers(config: &TrainConfig) -> ObjectiveConfig {
     let w = &config.loss;
-    let [_, _, _, h, wd] = batch.images.dims();
-    let mult = ObjectiveConfig::new()
+    ObjectiveConfig::new()
         .with_camera(w.camera)
         .with_depth(w.depth)
         .with_point(w.point)
         .with_nocs(w.nocs)
         .with_pose(w.pose)
         .with_absolute_scale(w.absolute_scale)
-        .with_relative_scale(w.relative_scale);
-    let mut objective = Objective::new();
+        .with_relative_scale(w.relative_scale)
+}
+
+/// The predictions the geometry terms read.
+struct GeometryView<'a> {
+    pose_enc: &'a [Tensor<3>],
+    depth: &'a Tensor<5>,
+    depth_conf: &'a Tensor<4>,
+    world_points: &'a Tensor<5>,
+    world_points_conf: &'a Tensor<4>,
+}
+
+/// Adds the camera, depth and point-map terms; returns the normalised ground truth (the pose
+/// and relative-scale terms read its scale).
+fn geometry_terms(
+    objective: &mut Objective,
+    out: GeometryView<'_>,
+    batch: &OptPoseBatch,
+    config: &TrainConfig,
+    mult: &ObjectiveConfig,
+) -> NormalizedGroundTruth {
+    let w = &config.loss;
+    let [_, _, _, h, wd] = batch.images.dims();
     // VGGT's ground-truth normalisation (relative to view 0, divided by the mean point norm).
     let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(batch);
     let loss_pixels = match w.geometry_pixels.as_str() {
@@ -70,14 +111,14 @@ pub fn objective_with(
         let valid_b = valid_camera_batches(valid.clone());
         objective.camera(
             camera_loss(
-                &out.pose_enc,
+                out.pose_enc,
                 &valid_b,
                 norm.extrinsics.clone(),
                 batch.intrinsics.clone(),
                 ImageSize::new(h, wd),
                 &CameraLossConfig::new(),
             ),
-            &mult,
+            mult,
         );
     }
     if w.depth > 0.0 {
@@ -89,7 +130,7 @@ pub fn objective_with(
                 loss_pixels.clone(),
                 &RegressionLossConfig::new(),
             ),
-            &mult,
+            mult,
         );
     }
     if w.point > 0.0 {
@@ -98,12 +139,36 @@ pub fn objective_with(
                 out.world_points.clone(),
                 out.world_points_conf.clone(),
                 norm.world_points.clone(),
-                loss_pixels.clone(),
+                loss_pixels,
                 &RegressionLossConfig::new().with_gradient(GradientLoss::Grad),
             ),
-            &mult,
+            mult,
         );
     }
+    norm
+}
+
+/// [`objective`] with the InfoNCE term over latents gathered from every device (data-parallel
+/// training; `None` = this batch only).
+pub fn objective_with(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    config: &TrainConfig,
+    point_source: PointSource,
+    multi_view: bool,
+    gathered: Option<GatheredLatents>,
+) -> Objective {
+    let w = &config.loss;
+    let mult = multipliers(config);
+    let mut objective = Objective::new();
+    let geometry = GeometryView {
+        pose_enc: &out.pose_enc,
+        depth: &out.depth,
+        depth_conf: &out.depth_conf,
+        world_points: &out.world_points,
+        world_points_conf: &out.world_points_conf,
+    };
+    let norm = geometry_terms(&mut objective, geometry, batch, config, &mult);
     if w.nocs > 0.0
         && let Some(gt) = &out.kpt_nocs_gt
     {

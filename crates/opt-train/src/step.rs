@@ -21,13 +21,13 @@ use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
-use opt_losses::GatheredLatents;
+use opt_losses::{GatheredLatents, Objective};
 use opt_model::opt_pose::{ForwardMode, OptPose, PointSource};
 use serde::{Deserialize, Serialize};
 
 use crate::collective::{Collective, CollectiveError};
 use crate::config::TrainConfig;
-use crate::objective::{model_input, objective_with};
+use crate::objective::{geometry_objective, model_input, objective_with};
 
 /// Floats per all-reduce bucket (25 MiB, DDP's default bucket size).
 pub const BUCKET_FLOATS: usize = 25 * 1024 * 1024 / 4;
@@ -129,7 +129,7 @@ pub fn step_gradients(
     config: &TrainConfig,
     point_source: PointSource,
     multi_view: bool,
-    (head_ids, backbone_ids): (&[ParamId], &[ParamId]),
+    groups: (&[ParamId], &[ParamId]),
     collective: &dyn Collective,
 ) -> Result<Option<StepGradients>, CollectiveError> {
     let total_items: usize = plan.sizes.iter().sum();
@@ -138,6 +138,18 @@ pub fn step_gradients(
     for &n in &plan.sizes[plan.local.clone()] {
         let tail = rest.split_off(n.min(rest.len()));
         shards.push(std::mem::replace(&mut rest, tail));
+    }
+    if config.run.stage == "geometry" {
+        // VGGT alone: no latents to exchange.
+        let mut objectives = Vec::with_capacity(shards.len());
+        for (shard, index) in shards.into_iter().zip(plan.local.clone()) {
+            let batch = OptPoseBatcher.batch(shard, device);
+            device.seed(seed.wrapping_add(index as u64));
+            let out = model.forward_geometry(&model_input(&batch));
+            let share = plan.sizes[index] as f32 / total_items as f32;
+            objectives.push((geometry_objective(&out, &batch, config), share));
+        }
+        return reduce_step(model, objectives, device, groups, collective);
     }
     // Forward every shard first: each shard's InfoNCE needs every shard's latents.
     let mut runs = Vec::with_capacity(shards.len());
@@ -235,6 +247,19 @@ pub fn step_gradients(
         let share = plan.sizes[shard] as f32 / total_items as f32;
         objectives.push((objective, share));
     }
+    reduce_step(model, objectives, device, groups, collective)
+}
+
+/// The step after the shards' objectives: every rank learns whether all are finite and the
+/// batch's logged terms, back-propagates its shards, and the gradients are summed over the
+/// ranks.
+fn reduce_step(
+    model: &OptPose,
+    objectives: Vec<(Objective, f32)>,
+    device: &Device,
+    (head_ids, backbone_ids): (&[ParamId], &[ParamId]),
+    collective: &dyn Collective,
+) -> Result<Option<StepGradients>, CollectiveError> {
     // Every rank learns whether every shard is finite, and the batch's logged terms.
     let mine = {
         let finite = objectives.iter().all(|(o, _)| o.is_finite());

@@ -574,11 +574,15 @@ impl<'a> Trainer<'a> {
             val,
             self.config.run.batch_size,
             self.point_source,
+            self.config.run.stage == "geometry",
             &self.device,
         )?;
-        let mut summary = acc.summary();
-        summary.extend(geometry.depth.summary());
-        summary.extend(geometry.camera.summary());
+        let mut summary = if acc.is_empty() {
+            Vec::new()
+        } else {
+            acc.summary()
+        };
+        summary.extend(geometry.summary());
         let fields: serde_json::Map<String, serde_json::Value> = summary
             .iter()
             .map(|(k, v)| (k.clone(), serde_json::json!(v)))

@@ -7,7 +7,7 @@ use nalgebra::{Matrix3, Vector3};
 use opt_data::pipeline::{MultiViewDataset, MultiViewItem, OptPoseBatch, OptPoseBatcher};
 use opt_eval::{PoseAccuracy, rotation_error_deg, translation_error_cm};
 use opt_geometry::SymmetryCodes;
-use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput, PointSource};
+use opt_model::opt_pose::{ForwardMode, GeometryOutput, OptPose, OptPoseOutput, PointSource};
 
 use crate::error::TrainError;
 use crate::geometry_metrics::GeometryAccuracy;
@@ -88,12 +88,14 @@ pub fn pose_accuracy(
     }
 }
 
-/// Validation: pose accuracy of the model on the held-out samples (evaluation mode).
+/// Validation: pose accuracy (not with `geometry_only`: VGGT alone runs) and the geometry
+/// accuracy of the model on the held-out samples (evaluation mode).
 pub fn evaluate(
     model: &OptPose,
     val: &MultiViewDataset,
     batch_size: usize,
     point_source: PointSource,
+    geometry_only: bool,
     device: &Device,
 ) -> Result<(PoseAccuracy, GeometryAccuracy, Vec<String>), TrainError> {
     let mut acc = PoseAccuracy::new();
@@ -105,19 +107,37 @@ pub fn evaluate(
             return;
         }
         let batch = OptPoseBatcher.batch(std::mem::take(items), device);
-        let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
-        pose_accuracy(&out, &batch, point_source, acc);
+        let input = model_input(&batch);
+        let out = if geometry_only {
+            model.forward_geometry(&input)
+        } else {
+            let out = model.forward(input, ForwardMode::Eval { seed: 0 });
+            pose_accuracy(&out, &batch, point_source, acc);
+            GeometryOutput {
+                pose_enc: out.pose_enc,
+                pose_enc_projection: out.pose_enc_projection,
+                extrinsics: out.extrinsics,
+                intrinsics: out.intrinsics,
+                depth: out.depth,
+                depth_conf: out.depth_conf,
+                world_points: out.world_points,
+                world_points_conf: out.world_points_conf,
+            }
+        };
         let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(&batch);
         let [b, s, h, w, _] = out.depth.dims();
         geometry.depth.add(
             out.depth.clone().reshape([b, s, h, w]),
             norm.depths,
-            valid,
+            valid.clone(),
             batch.masks.clone(),
         );
         geometry
             .camera
             .add(out.extrinsics.clone(), norm.extrinsics.clone());
+        geometry
+            .points
+            .add(out.world_points, norm.world_points, valid);
     };
     for i in 0..val.len() {
         match val.get(i, 0) {
