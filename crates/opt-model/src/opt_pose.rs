@@ -1678,6 +1678,20 @@ fn two_step_per_frame(
 }
 
 impl OptPoseOutput {
+    /// VGGT's part of the output (tensor handles, no copy).
+    pub fn geometry(&self) -> GeometryOutput {
+        GeometryOutput {
+            pose_enc: self.pose_enc.clone(),
+            pose_enc_projection: self.pose_enc_projection.clone(),
+            extrinsics: self.extrinsics.clone(),
+            intrinsics: self.intrinsics.clone(),
+            depth: self.depth.clone(),
+            depth_conf: self.depth_conf.clone(),
+            world_points: self.world_points.clone(),
+            world_points_conf: self.world_points_conf.clone(),
+        }
+    }
+
     /// The HouseCat6D evaluation script's final pose of every frame (`test_abs_housecat6d.py`):
     /// the pose head's rotation with the absolute-scale head's translation and size —
     /// `pred_RTs` = `[[R·‖size‖, t], [0 0 0 1]]` `[B, S, 4, 4]` and `pred_scales` =

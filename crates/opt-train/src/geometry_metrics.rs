@@ -94,6 +94,17 @@ impl DepthAccuracy {
     }
 }
 
+/// A tensor's values on the host, in f64.
+fn host<const D: usize>(t: Tensor<D>) -> Vec<f64> {
+    t.into_data()
+        .convert::<f32>()
+        .try_to_vec::<f32>()
+        .expect("float data")
+        .into_iter()
+        .map(f64::from)
+        .collect()
+}
+
 /// The validation's geometry accumulators.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct GeometryAccuracy {
@@ -128,15 +139,6 @@ impl PointAccuracy {
     /// valid pixels `[B, S, H, W]`.
     pub fn add(&mut self, pred: Tensor<5>, gt: Tensor<5>, valid: Tensor<4, Bool>) {
         let [b, s, h, w, _] = pred.dims();
-        let host = |t: Tensor<5>| -> Vec<f64> {
-            t.into_data()
-                .convert::<f32>()
-                .try_to_vec::<f32>()
-                .expect("float data")
-                .into_iter()
-                .map(f64::from)
-                .collect()
-        };
         let (p, g) = (host(pred), host(gt));
         let valid = valid
             .into_data()
@@ -206,15 +208,6 @@ impl CameraAccuracy {
     /// units); view 0 of every sample is skipped (the identity on both sides).
     pub fn add(&mut self, pred: Tensor<4>, gt: Tensor<4>) {
         let [b, s, _, _] = pred.dims();
-        let host = |t: Tensor<4>| -> Vec<f64> {
-            t.into_data()
-                .convert::<f32>()
-                .try_to_vec::<f32>()
-                .expect("float data")
-                .into_iter()
-                .map(f64::from)
-                .collect()
-        };
         let (p, g) = (host(pred), host(gt));
         for i in 0..b {
             for v in 1..s {

@@ -1,7 +1,6 @@
 //! The paper's objective on a batch: the model input of a batch and the weighted sum of the
 //! geometry, object and contrastive terms (DESIGN.md §5).
 
-use burn::tensor::Tensor;
 use opt_data::pipeline::OptPoseBatch;
 use opt_geometry::ImageSize;
 use opt_losses::NormalizedGroundTruth;
@@ -49,20 +48,7 @@ pub fn geometry_objective(
     config: &TrainConfig,
 ) -> Objective {
     let mut objective = Objective::new();
-    let geometry = GeometryView {
-        pose_enc: &out.pose_enc,
-        depth: &out.depth,
-        depth_conf: &out.depth_conf,
-        world_points: &out.world_points,
-        world_points_conf: &out.world_points_conf,
-    };
-    geometry_terms(
-        &mut objective,
-        geometry,
-        batch,
-        config,
-        &multipliers(config),
-    );
+    geometry_terms(&mut objective, out, batch, config, &multipliers(config));
     objective
 }
 
@@ -79,20 +65,11 @@ fn multipliers(config: &TrainConfig) -> ObjectiveConfig {
         .with_relative_scale(w.relative_scale)
 }
 
-/// The predictions the geometry terms read.
-struct GeometryView<'a> {
-    pose_enc: &'a [Tensor<3>],
-    depth: &'a Tensor<5>,
-    depth_conf: &'a Tensor<4>,
-    world_points: &'a Tensor<5>,
-    world_points_conf: &'a Tensor<4>,
-}
-
 /// Adds the camera, depth and point-map terms; returns the normalised ground truth (the pose
 /// and relative-scale terms read its scale).
 fn geometry_terms(
     objective: &mut Objective,
-    out: GeometryView<'_>,
+    out: &GeometryOutput,
     batch: &OptPoseBatch,
     config: &TrainConfig,
     mult: &ObjectiveConfig,
@@ -111,7 +88,7 @@ fn geometry_terms(
         let valid_b = valid_camera_batches(valid.clone());
         objective.camera(
             camera_loss(
-                out.pose_enc,
+                &out.pose_enc,
                 &valid_b,
                 norm.extrinsics.clone(),
                 batch.intrinsics.clone(),
@@ -161,14 +138,7 @@ pub fn objective_with(
     let w = &config.loss;
     let mult = multipliers(config);
     let mut objective = Objective::new();
-    let geometry = GeometryView {
-        pose_enc: &out.pose_enc,
-        depth: &out.depth,
-        depth_conf: &out.depth_conf,
-        world_points: &out.world_points,
-        world_points_conf: &out.world_points_conf,
-    };
-    let norm = geometry_terms(&mut objective, geometry, batch, config, &mult);
+    let norm = geometry_terms(&mut objective, &out.geometry(), batch, config, &mult);
     if w.nocs > 0.0
         && let Some(gt) = &out.kpt_nocs_gt
     {

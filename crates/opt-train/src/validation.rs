@@ -7,7 +7,7 @@ use nalgebra::{Matrix3, Vector3};
 use opt_data::pipeline::{MultiViewDataset, MultiViewItem, OptPoseBatch, OptPoseBatcher};
 use opt_eval::{PoseAccuracy, rotation_error_deg, translation_error_cm};
 use opt_geometry::SymmetryCodes;
-use opt_model::opt_pose::{ForwardMode, GeometryOutput, OptPose, OptPoseOutput, PointSource};
+use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput, PointSource};
 
 use crate::error::TrainError;
 use crate::geometry_metrics::GeometryAccuracy;
@@ -113,16 +113,7 @@ pub fn evaluate(
         } else {
             let out = model.forward(input, ForwardMode::Eval { seed: 0 });
             pose_accuracy(&out, &batch, point_source, acc);
-            GeometryOutput {
-                pose_enc: out.pose_enc,
-                pose_enc_projection: out.pose_enc_projection,
-                extrinsics: out.extrinsics,
-                intrinsics: out.intrinsics,
-                depth: out.depth,
-                depth_conf: out.depth_conf,
-                world_points: out.world_points,
-                world_points_conf: out.world_points_conf,
-            }
+            out.geometry()
         };
         let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(&batch);
         let [b, s, h, w, _] = out.depth.dims();
