@@ -376,6 +376,14 @@ pub struct LossSection {
     /// truth is normalised over the crop either way.
     #[serde(default = "default_geometry_pixels")]
     pub geometry_pixels: String,
+    /// The pose term's rotation distance: `frobenius` (‖R̂ − R‖_F, the reference's HouseCat6D
+    /// config; its gradient vanishes at a 180° error) or `geodesic` (the angle).
+    #[serde(default = "default_rotation_distance")]
+    pub rotation_distance: String,
+}
+
+fn default_rotation_distance() -> String {
+    "frobenius".into()
 }
 
 fn default_geometry_pixels() -> String {
@@ -577,6 +585,15 @@ impl TrainConfig {
             return bad(
                 "model.point_source",
                 "must be 'point_map' or 'sensor_depth'",
+            );
+        }
+        if !matches!(
+            self.loss.rotation_distance.as_str(),
+            "frobenius" | "geodesic"
+        ) {
+            return bad(
+                "loss.rotation_distance",
+                "must be 'frobenius' or 'geodesic'",
             );
         }
         if !matches!(self.loss.geometry_pixels.as_str(), "crop" | "object") {
@@ -799,6 +816,10 @@ val_scenes = 2
         assert!(e.contains("model.multi_view_pose"), "{e}");
         for (key, value) in [
             ("loss.geometry_pixels", "\"mask\""),
+            ("loss.rotation_distance", "\"cosine\""),
+            ("run.stage", "\"objects\""),
+            ("run.shards", "0"),
+            ("run.collective_timeout_s", "0"),
             ("model.geometric_encoder", "\"ptv3\""),
             ("model.sonata_point_lookup", "\"local\""),
         ] {

@@ -182,7 +182,10 @@ pub fn objective_with(
                 scale,
                 Some(&batch.symmetry),
                 &PoseLossConfig::new()
-                    .with_rotation_distance(RotationDistance::Frobenius)
+                    .with_rotation_distance(match w.rotation_distance.as_str() {
+                        "geodesic" => RotationDistance::Geodesic,
+                        _ => RotationDistance::Frobenius,
+                    })
                     .with_soft_min_temperature(w.pose_soft_min_temperature)
                     .with_multi_view_aggregation(multi_view),
             ),
