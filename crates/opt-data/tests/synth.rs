@@ -320,3 +320,31 @@ fn written_files_decode_to_the_in_memory_frame() {
         );
     }
 }
+
+#[test]
+fn family_weights_set_how_often_each_family_is_drawn() {
+    let count = |weights: Vec<f64>| {
+        let config = SynthConfig {
+            size: ImageSize::new(24, 32),
+            views: 1,
+            distractors: 0,
+            family_weights: weights,
+            ..SynthConfig::default()
+        };
+        let mut cameras = 0;
+        for seed in 0..60 {
+            let sample = generate_sample(&config, seed);
+            let families: Vec<Family> = sample.views[0].objects.iter().map(|o| o.family).collect();
+            assert_eq!(families.len(), 1, "the target alone is in view");
+            if families[0] == Family::Camera {
+                cameras += 1;
+            }
+        }
+        cameras
+    };
+    // Only cameras; then none; uniform draws some.
+    assert_eq!(count(vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0]), 60);
+    assert_eq!(count(vec![1.0, 1.0, 0.0, 1.0, 1.0, 1.0]), 0);
+    let uniform = count(Vec::new());
+    assert!(uniform > 0 && uniform < 60, "{uniform}");
+}

@@ -167,6 +167,11 @@ pub struct SyntheticSection {
     /// Object families to draw from (NOCS class names); all six when empty.
     #[serde(default)]
     pub families: Vec<String>,
+    /// How often the *training* scenes draw each family, relative to the others (one weight per
+    /// entry of `families`, or per class in the order bottle, bowl, camera, can, laptop, mug when
+    /// `families` is empty); empty: uniform. The validation scenes stay uniform.
+    #[serde(default)]
+    pub train_family_weights: Vec<f64>,
 }
 
 fn default_width() -> usize {
@@ -629,6 +634,25 @@ impl TrainConfig {
                 &format!("unknown family '{f}' (known: bottle, bowl, camera, can, laptop, mug)"),
             );
         }
+        if let Some(synthetic) = &self.data.synthetic
+            && !synthetic.train_family_weights.is_empty()
+        {
+            let families = if synthetic.families.is_empty() {
+                opt_data::synth::Family::CATEGORIES.len()
+            } else {
+                synthetic.families.len()
+            };
+            let w = &synthetic.train_family_weights;
+            if w.len() != families
+                || w.iter().any(|x| !x.is_finite() || *x < 0.0)
+                || w.iter().sum::<f64>() <= 0.0
+            {
+                return bad(
+                    "data.synthetic.train_family_weights",
+                    &format!("needs one weight ≥ 0 per family ({families}), not all 0; got {w:?}"),
+                );
+            }
+        }
         if let Some(synthetic) = &self.data.synthetic {
             for (key, v) in [
                 ("data.synthetic.width", synthetic.width),
@@ -814,6 +838,21 @@ val_scenes = 2
         .unwrap_err()
         .to_string();
         assert!(e.contains("model.multi_view_pose"), "{e}");
+        let quickstart =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/quickstart.toml");
+        for weights in [
+            "[1.0]",
+            "[1.0, 1.0, 1.0, 1.0, 1.0, -1.0]",
+            "[0.0, 0.0, 0.0, 0.0, 0.0, 0.0]",
+        ] {
+            let set = format!("data.synthetic.train_family_weights={weights}");
+            let e = TrainConfig::from_file(&quickstart, &[set])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("data.synthetic.train_family_weights"), "{e}");
+        }
+        let set = "data.synthetic.train_family_weights=[1.0, 1.0, 3.0, 1.0, 3.0, 3.0]".to_string();
+        assert!(TrainConfig::from_file(&quickstart, &[set]).is_ok());
         for (key, value) in [
             ("loss.geometry_pixels", "\"mask\""),
             ("loss.rotation_distance", "\"cosine\""),

@@ -37,7 +37,12 @@ impl RunData {
     }
 }
 
-fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn FrameSource>> {
+fn synthetic(
+    config: &TrainConfig,
+    scenes: usize,
+    seed: u64,
+    training: bool,
+) -> Option<Arc<dyn FrameSource>> {
     let s = config.data.synthetic.as_ref()?;
     let mut synth = SynthConfig {
         size: ImageSize::new(s.height, s.width),
@@ -52,6 +57,9 @@ fn synthetic(config: &TrainConfig, scenes: usize, seed: u64) -> Option<Arc<dyn F
             .iter()
             .filter_map(|f| opt_data::synth::Family::from_name(f))
             .collect();
+    }
+    if training {
+        synth.family_weights = s.train_family_weights.clone();
     }
     Some(Arc::new(SyntheticSource::new(synth, scenes, seed)))
 }
@@ -74,7 +82,7 @@ pub fn validation_sources(
         && s.val_scenes > 0
     {
         out.push((
-            synthetic(config, s.val_scenes, config.run.seed + 1_000_000)
+            synthetic(config, s.val_scenes, config.run.seed + 1_000_000, false)
                 .expect("synthetic section"),
             "val".to_string(),
         ));
@@ -92,7 +100,7 @@ pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunD
     let mut sources: Vec<(Arc<dyn FrameSource>, f64)> = Vec::new();
     if let Some(s) = &config.data.synthetic {
         sources.push((
-            synthetic(config, s.train_scenes, config.run.seed).expect("synthetic section"),
+            synthetic(config, s.train_scenes, config.run.seed, true).expect("synthetic section"),
             1.0,
         ));
     }

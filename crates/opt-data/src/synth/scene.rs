@@ -42,6 +42,8 @@ pub struct SynthConfig {
     pub distractors: usize,
     /// Families the target object is drawn from.
     pub families: Vec<Family>,
+    /// Relative frequency of each family (same length as `families`); empty: uniform.
+    pub family_weights: Vec<f64>,
     /// Range of the horizontal field of view (degrees).
     pub fov_deg: (f64, f64),
     /// Whether each view draws its own intrinsics (camera-agnostic training) or all share one.
@@ -63,6 +65,7 @@ impl Default for SynthConfig {
             views: 2,
             distractors: 2,
             families: Family::CATEGORIES.to_vec(),
+            family_weights: Vec::new(),
             fov_deg: (50.0, 70.0),
             per_view_intrinsics: true,
             elevation_deg: (10.0, 60.0),
@@ -218,7 +221,21 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
         "at most 249 distractors fit the 8-bit instance mask"
     );
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let family = config.families[rng.random_range(0..config.families.len())];
+    let family = if config.family_weights.len() == config.families.len() {
+        let total: f64 = config.family_weights.iter().sum();
+        let mut x = rng.random::<f64>() * total;
+        let at = config
+            .family_weights
+            .iter()
+            .position(|w| {
+                x -= w;
+                x <= 0.0
+            })
+            .unwrap_or(config.families.len() - 1);
+        config.families[at]
+    } else {
+        config.families[rng.random_range(0..config.families.len())]
+    };
     let target = sample_model(family, &mut rng);
     let up = Vector3::new(0.0, 1.0, 0.0);
     // Canonical y is up; NOCS y points up as well, while world y is up: the object's canonical
