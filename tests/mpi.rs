@@ -12,7 +12,7 @@ use burn::module::{ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
 
 mod common;
-use common::tiny_run;
+use common::{logged_objectives as objectives, tiny_run};
 
 /// `mpirun -np {np} opt {args}`, each rank on one core. Fails with a clear message where no
 /// MPI is installed.
@@ -58,16 +58,6 @@ fn train_args(run: &Path, steps: usize, extra: &[&str]) -> Vec<String> {
         args.extend(["--set".to_string(), e.to_string()]);
     }
     args
-}
-
-/// (step, objective) of every logged step.
-fn objectives(run: &Path) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
-        .collect()
 }
 
 /// Every trainable parameter of a run's last checkpoint with its module path, flattened, in

@@ -13,7 +13,7 @@ use opt_data::pipeline::{BadDataPolicy, FrameSource, MultiViewDataset, Prefetche
 use opt_data::record::FrameRecord;
 
 mod common;
-use common::{nocs_copy, opt, tiny_run};
+use common::{logged_objectives, nocs_copy, opt, tiny_run};
 
 /// The command failed with a message containing every one of `needles`, without a panic.
 fn assert_clear_failure(out: &Output, needles: &[&str]) {
@@ -866,14 +866,6 @@ fn a_skip_bad_run_resumes_exactly_and_counts_every_skip() {
         b"not a png",
     )
     .unwrap();
-    let objectives = |run: &Path| -> Vec<(u64, f64)> {
-        std::fs::read_to_string(run.join("metrics.jsonl"))
-            .unwrap()
-            .lines()
-            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-            .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
-            .collect()
-    };
     let train = |run: &Path, steps: usize, resume: bool| {
         let config = dir.path().join(format!(
             "{}.toml",
@@ -934,5 +926,5 @@ fn a_skip_bad_run_resumes_exactly_and_counts_every_skip() {
         .collect();
     std::fs::write(&metrics, kept).unwrap();
     train(&killed, 7, true);
-    assert_eq!(objectives(&killed), objectives(&whole));
+    assert_eq!(logged_objectives(&killed), logged_objectives(&whole));
 }

@@ -50,3 +50,15 @@ pub fn nocs_copy() -> tempfile::TempDir {
     }
     dir
 }
+
+/// (step, objective) of every logged step of a run folder's metrics.jsonl (torn or unreadable
+/// lines skipped, as the trainer's readers do).
+#[allow(dead_code)]
+pub fn logged_objectives(run: &std::path::Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
+        .collect()
+}
