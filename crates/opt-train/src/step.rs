@@ -173,7 +173,15 @@ pub fn step_gradients(
     let mut seq_ids: Vec<i64> = Vec::new();
     let mut categories: Vec<String> = Vec::new();
     let mut local_first = 0;
-    if multi {
+    if multi && collective.world_size() == 1 {
+        // Every shard is here: its rows are the live tensors, nothing to exchange.
+        all_rows.extend(latents.iter().map(|_| None));
+        seq_ids = runs.iter().flat_map(|(b, _)| b.seq_ids.clone()).collect();
+        categories = runs
+            .iter()
+            .flat_map(|(b, _)| b.categories.clone())
+            .collect();
+    } else if multi {
         let width = latents.first().map_or(0, |z| z.dims()[1]);
         let mine = SharedLatents {
             shards: latents
