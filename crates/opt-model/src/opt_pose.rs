@@ -103,6 +103,15 @@ pub struct OptPoseConfig {
     /// Where the object branch takes its points from.
     #[serde(default)]
     pub point_source: PointSource,
+    /// In training, the pose head reads its keypoint positions under a random rigid-and-scale
+    /// perturbation (±20° per axis, ±2 cm, ×[0.8, 1.2]; the reference's `generate_augmentation`)
+    /// and the predicted pose is mapped back; `false` switches it off.
+    #[serde(default = "default_true")]
+    pub keypoint_augmentation: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// The geometric point encoder of the object branch.
@@ -135,6 +144,15 @@ pub const POINTNET_RADII: [[f64; 2]; 4] = [[0.01, 0.02], [0.02, 0.04], [0.04, 0.
 
 /// Channels the geometric encoder reads besides xyz: colour (3) and normal (3).
 pub const GEOMETRIC_INPUT_CHANNELS: usize = 6;
+
+/// The two-level PointNet++ of the tiny and small presets (input `dim_in` channels).
+fn tiny_pointnet(dim_in: usize) -> PointNet2MsgConfig {
+    PointNet2MsgConfig::new(vec![vec![0.1, 0.2], vec![0.2, 0.4]], dim_in)
+        .with_npoints(vec![16, 8])
+        .with_nsamples(vec![4, 8])
+        .with_sa_mlps(vec![vec![8, 16], vec![16, 32]])
+        .with_fp_mlps(vec![vec![32], vec![32]])
+}
 
 impl OptPoseConfig {
     /// The paper's model as its evaluation script builds it: [`OptPoseConfig::paper`] plus the
@@ -180,21 +198,16 @@ impl OptPoseConfig {
             )),
             relative_scale: None,
             point_clamp: 5.0,
+            keypoint_augmentation: true,
             point_source: PointSource::PointMap,
             vggt,
         }
     }
 
-    /// A small model (tiny VGGT, M = 8, D = 32, narrow heads) for tests and CPU training.
+    /// A small model (tiny VGGT, M = 8, D = 32, narrow heads) for tests.
     pub fn tiny() -> Self {
         let d = 32;
-        let small_pn = |dim_in: usize| {
-            PointNet2MsgConfig::new(vec![vec![0.1, 0.2], vec![0.2, 0.4]], dim_in)
-                .with_npoints(vec![16, 8])
-                .with_nsamples(vec![4, 8])
-                .with_sa_mlps(vec![vec![8, 16], vec![16, 32]])
-                .with_fp_mlps(vec![vec![32], vec![32]])
-        };
+        let small_pn = tiny_pointnet;
         Self {
             vggt: VggtConfig::tiny(),
             num_keypoints: 8,
@@ -230,7 +243,47 @@ impl OptPoseConfig {
             ),
             relative_scale: Some(RelScaleHeadConfig::new(d, 32).with_hidden_dim(32)),
             point_clamp: 5.0,
+            keypoint_augmentation: true,
             point_source: PointSource::PointMap,
+        }
+    }
+
+    /// The tiny VGGT with an object branch wide enough to learn poses in a CPU session: M = 32
+    /// keypoints, D = 128, a two-block NOCS head and pose/size MLPs a quarter to half of the
+    /// reference's widths, Sonata at twice the tiny widths. The backbone (most of a step's time)
+    /// stays tiny; the object branch's capacity is what the tiny preset's M = 8, D = 32 lacks
+    /// (docs/training.md).
+    pub fn small() -> Self {
+        let d = 128;
+        let tiny = Self::tiny();
+        Self {
+            num_keypoints: 32,
+            feature_dim: d,
+            visual_features: 64,
+            sonata: SonataConfig::small(),
+            fusion_k: vec![8, 16],
+            nocs: NocsPredictorConfig::new(d, d)
+                .with_hidden(128)
+                .with_attn_blocks(2),
+            pose: PoseHeadConfig::new(d, d)
+                .with_pts_hidden(32)
+                .with_pts_out(64)
+                .with_pose_hidden(256)
+                .with_pose_local(128)
+                .with_pose_global(256)
+                .with_film_hidden(64)
+                .with_est_hidden(vec![128, 64]),
+            reconstructor: ReconstructorConfig::new(d)
+                .with_pts_per_kpt(4)
+                .with_pos_enc_hidden(vec![32, 32])
+                .with_decoder_hidden(64),
+            absolute_scale: Some(
+                AbsoluteScaleHeadConfig::new(d, d / 2, tiny_pointnet(3 + d / 2))
+                    .with_z_proj_dim(64)
+                    .with_mlp_hidden(vec![64, 32]),
+            ),
+            relative_scale: Some(RelScaleHeadConfig::new(d, 64).with_hidden_dim(64)),
+            ..tiny
         }
     }
 
@@ -375,6 +428,7 @@ pub struct OptPose {
     point_clamp: f64,
     #[module(skip)]
     point_source: PointSource,
+    keypoint_augmentation: bool,
 }
 
 /// OPT-Pose's `SonataBackbone`: the encoder (`model`) and how its features reach the points.
@@ -818,6 +872,7 @@ impl OptPose {
             num_keypoints: config.num_keypoints,
             cross_frame_z_obj: config.cross_frame_z_obj,
             point_clamp: config.point_clamp,
+            keypoint_augmentation: config.keypoint_augmentation,
             point_source: config.point_source,
         }
     }
@@ -1144,7 +1199,7 @@ impl OptPose {
         let kfeat4 = kfeat.reshape([b, s, m, self.feature_width()]);
         let heat_map = kp.heatmap.clone().reshape([b, s, m, k]);
 
-        let aug = training
+        let aug = (training && self.keypoint_augmentation)
             .then(|| Augmentation::draw(b, s, self.pose_head.multi_view(), &mut rng, &device));
         let (kpt_in, center_in) = match &aug {
             Some(a) => (a.apply(kpt.clone()), a.apply(center_pm.clone())),

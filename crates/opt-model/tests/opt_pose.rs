@@ -140,6 +140,21 @@ fn tiny_model_outputs_have_the_documented_shapes() {
 }
 
 #[test]
+fn small_preset_validates_and_runs() {
+    let device = Device::flex();
+    let config = OptPoseConfig::small();
+    config.validate().unwrap();
+    assert!(config.num_keypoints > OptPoseConfig::tiny().num_keypoints);
+    assert!(config.feature_dim > OptPoseConfig::tiny().feature_dim);
+    let model = config.init(&device);
+    let out = model.forward(batch(2, 2, &device, true), ForwardMode::Train { seed: 3 });
+    assert_eq!(out.nocs.dims(), [2, 2, config.num_keypoints, 3]);
+    assert_eq!(out.z_obj.dims(), [2, 2, config.feature_dim]);
+    let r = out.pose.rotation.into_data().try_to_vec::<f32>().unwrap();
+    assert!(r.iter().all(|v| v.is_finite()));
+}
+
+#[test]
 fn multi_view_pools_one_pose_and_single_view_does_not() {
     let device = Device::flex();
     let mut config = OptPoseConfig::tiny();

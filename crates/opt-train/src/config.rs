@@ -112,7 +112,8 @@ fn default_max_bad_steps() -> usize {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSection {
-    /// `tiny` (tests, CPU quickstart) or `paper` (VGGT-1B and the reference heads).
+    /// `tiny` (tests), `small` (the tiny VGGT with a wider object branch: the CPU quickstart) or
+    /// `paper` (VGGT-1B and the reference heads).
     pub preset: String,
     /// `point_map` (the paper) or `sensor_depth` (AG-Pose: sensor points, per-frame metric poses).
     #[serde(default = "default_point_source")]
@@ -132,6 +133,10 @@ pub struct ModelSection {
     /// the preset's when absent (paper: reference, tiny: per_frame).
     #[serde(default)]
     pub sonata_point_lookup: Option<String>,
+    /// The reference's keypoint augmentation in training (the pose head reads perturbed
+    /// keypoint positions: ±20° per axis, ±2 cm, ×[0.8, 1.2]); on when absent.
+    #[serde(default)]
+    pub keypoint_augmentation: Option<bool>,
     /// Modules to freeze (see `opt_model::opt_pose::FREEZABLE`).
     #[serde(default)]
     pub freeze: Vec<String>,
@@ -580,8 +585,8 @@ impl TrainConfig {
                 "must be a positive multiple of the patch size 14",
             );
         }
-        if !matches!(self.model.preset.as_str(), "tiny" | "paper") {
-            return bad("model.preset", "must be 'tiny' or 'paper'");
+        if !matches!(self.model.preset.as_str(), "tiny" | "small" | "paper") {
+            return bad("model.preset", "must be 'tiny', 'small' or 'paper'");
         }
         if !matches!(
             self.model.point_source.as_str(),

@@ -36,6 +36,7 @@ use crate::validation::evaluate;
 pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
     let mut m = match config.model.preset.as_str() {
         "paper" => OptPoseConfig::paper(),
+        "small" => OptPoseConfig::small(),
         _ => OptPoseConfig::tiny(),
     };
     m.point_source = match config.model.point_source.as_str() {
@@ -46,6 +47,9 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
         .model
         .multi_view_pose
         .unwrap_or(m.point_source == PointSource::PointMap);
+    if let Some(on) = config.model.keypoint_augmentation {
+        m.keypoint_augmentation = on;
+    }
     if let Some(k) = config.model.num_keypoints {
         m.num_keypoints = k;
     }
@@ -652,5 +656,50 @@ impl<'a> Trainer<'a> {
             losses: self.losses,
             checkpoint: self.checkpoint,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CONFIG: &str = r#"
+[run]
+output_dir = "runs/x"
+steps = 10
+batch_size = 2
+[model]
+preset = "small"
+[data]
+views = 2
+points = 64
+image_size = 56
+[data.synthetic]
+train_scenes = 4
+val_scenes = 2
+"#;
+
+    #[test]
+    fn model_keys_reach_the_model_config() {
+        let c = TrainConfig::from_toml_str(CONFIG, "test", &[]).unwrap();
+        let m = model_config(&c).unwrap();
+        assert_eq!(m.num_keypoints, OptPoseConfig::small().num_keypoints);
+        assert_eq!(m.feature_dim, OptPoseConfig::small().feature_dim);
+        assert!(
+            m.keypoint_augmentation,
+            "the reference's augmentation by default"
+        );
+        let c = TrainConfig::from_toml_str(
+            CONFIG,
+            "test",
+            &[
+                "model.keypoint_augmentation=false".into(),
+                "model.preset=\"tiny\"".into(),
+            ],
+        )
+        .unwrap();
+        let m = model_config(&c).unwrap();
+        assert!(!m.keypoint_augmentation);
+        assert_eq!(m.num_keypoints, OptPoseConfig::tiny().num_keypoints);
     }
 }

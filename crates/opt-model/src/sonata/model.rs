@@ -88,6 +88,18 @@ impl SonataConfig {
         )
     }
 
+    /// The tiny encoder at twice its widths (the `small` OPT-Pose preset): 144-channel features.
+    pub fn small() -> Self {
+        Self::new(
+            SerializationOrder::ALL.to_vec(),
+            vec![2, 2],
+            vec![1, 1, 1],
+            vec![32, 48, 64],
+            vec![2, 2, 4],
+            vec![64; 3],
+        )
+    }
+
     /// Number of stages.
     pub fn stages(&self) -> usize {
         self.enc_depths.len()
