@@ -102,15 +102,30 @@ pub fn list_checkpoints(run_dir: &Path) -> Vec<PathBuf> {
     dirs
 }
 
-/// Loads the weights of a checkpoint folder (or a `model.bpk`) into `model`.
+/// The `model.bpk` of a checkpoint folder, of a run folder's last checkpoint, or `path` itself.
+pub fn weights_file(path: &Path) -> PathBuf {
+    if !path.is_dir() {
+        return path.to_path_buf();
+    }
+    if path.join("model.bpk").is_file() {
+        return path.join("model.bpk");
+    }
+    list_checkpoints(path)
+        .pop()
+        .unwrap_or_else(|| path.to_path_buf())
+        .join("model.bpk")
+}
+
+/// Loads the weights of a checkpoint folder, a run folder (its last checkpoint) or a
+/// `model.bpk` into `model`.
 pub fn load_weights(model: &mut OptPose, path: &Path) -> Result<(), TrainError> {
-    let file = if path.is_dir() {
-        path.join("model.bpk")
-    } else {
-        path.to_path_buf()
-    };
+    let file = weights_file(path);
     if !file.is_file() {
-        return Err(io_err(&file, "no such checkpoint"));
+        return Err(io_err(
+            &file,
+            "no such checkpoint (expected a checkpoint folder with model.bpk, a run folder with \
+             checkpoints/step_*, or a .bpk file)",
+        ));
     }
     let result = model
         .load_from(&mut BurnpackStore::from_file(&file))
@@ -253,4 +268,28 @@ pub(crate) fn read_checkpoint(
         ));
     }
     Ok((heads, backbone, state))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_of_a_run_folder_are_its_last_checkpoint() {
+        let run = tempfile::tempdir().unwrap();
+        for step in ["step_00000002", "step_00000010"] {
+            let dir = run.path().join("checkpoints").join(step);
+            std::fs::create_dir_all(&dir).unwrap();
+            std::fs::write(dir.join("state.json"), "{}").unwrap();
+            std::fs::write(dir.join("model.bpk"), "").unwrap();
+        }
+        let last = run.path().join("checkpoints/step_00000010");
+        assert_eq!(weights_file(run.path()), last.join("model.bpk"));
+        assert_eq!(weights_file(&last), last.join("model.bpk"));
+        let file = last.join("model.bpk");
+        assert_eq!(weights_file(&file), file);
+        // A folder that is neither: the error names the file it looked for.
+        let empty = tempfile::tempdir().unwrap();
+        assert_eq!(weights_file(empty.path()), empty.path().join("model.bpk"));
+    }
 }

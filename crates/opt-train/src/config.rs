@@ -140,7 +140,8 @@ pub struct ModelSection {
     /// Modules to freeze (see `opt_model::opt_pose::FREEZABLE`).
     #[serde(default)]
     pub freeze: Vec<String>,
-    /// Initial weights: an opt-pose checkpoint folder or a reference `.safetensors`/`.pt`.
+    /// Initial weights: an opt-pose checkpoint folder, a run folder (its last checkpoint), a
+    /// `.bpk`, or a reference `.safetensors`/`.pt`.
     #[serde(default)]
     pub init: Option<PathBuf>,
     /// Heads re-initialised after loading `init` (fine-tuning on a new dataset).

@@ -38,6 +38,7 @@ pub struct DepthAccuracy {
     pixels: f64,
     object_abs_rel: f64,
     object_pixels: f64,
+    aligned_abs_rel: f64,
 }
 
 impl DepthAccuracy {
@@ -56,11 +57,13 @@ impl DepthAccuracy {
         object: Tensor<4>,
     ) {
         let valid = valid.bool_and(gt.clone().greater_elem(0.0));
-        let weight = valid.float();
+        let gt_host = gt.clone();
+        let weight = valid.clone().float();
         let object = weight.clone() * object.greater_elem(0.5).float();
         let safe_gt = gt.clone().clamp_min(1e-12);
         let rel = (pred.clone() - gt).abs() / safe_gt.clone();
-        let ratio = (pred.clone() / safe_gt.clone()).max_pair(safe_gt / pred.clamp_min(1e-12));
+        let ratio =
+            (pred.clone() / safe_gt.clone()).max_pair(safe_gt / pred.clone().clamp_min(1e-12));
         let within = ratio.lower_elem(1.25).float();
         let sum = |x: Tensor<4>| x.sum().into_scalar::<f32>() as f64;
         self.abs_rel += sum(rel.clone() * weight.clone());
@@ -68,6 +71,7 @@ impl DepthAccuracy {
         self.pixels += sum(weight);
         self.object_abs_rel += sum(rel * object.clone());
         self.object_pixels += sum(object);
+        self.aligned_abs_rel += median_aligned_abs_rel(pred, gt_host, valid);
     }
 
     /// Pixels counted.
@@ -84,6 +88,12 @@ impl DepthAccuracy {
             out.push(("depth_abs_rel".into(), self.abs_rel / self.pixels));
             out.push(("depth_delta_1.25".into(), 100.0 * self.within / self.pixels));
         }
+        if self.pixels > 0.0 {
+            out.push((
+                "depth_abs_rel_aligned".into(),
+                self.aligned_abs_rel / self.pixels,
+            ));
+        }
         if self.object_pixels > 0.0 {
             out.push((
                 "depth_abs_rel_object".into(),
@@ -92,6 +102,53 @@ impl DepthAccuracy {
         }
         out
     }
+}
+
+/// Σ |s·d̂ − d| / d over the valid pixels of each sample, with the sample's median scale
+/// s = median(d) / median(d̂) (the scale-ambiguous depth protocol of DUSt3R-style evaluations):
+/// what is left of the error once the normalisation's overall scale is granted. Non-finite
+/// predictions count as an error of 1.
+fn median_aligned_abs_rel(pred: Tensor<4>, gt: Tensor<4>, valid: Tensor<4, Bool>) -> f64 {
+    let [b, s, h, w] = pred.dims();
+    let (p, g) = (host(pred), host(gt));
+    let valid = valid
+        .into_data()
+        .convert::<bool>()
+        .try_to_vec::<bool>()
+        .expect("bool data");
+    let per_sample = s * h * w;
+    let median = |mut v: Vec<f64>| -> f64 {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        if n % 2 == 1 {
+            v[n / 2]
+        } else {
+            0.5 * (v[n / 2 - 1] + v[n / 2])
+        }
+    };
+    let mut total = 0.0;
+    for i in 0..b {
+        let pixels: Vec<usize> = (i * per_sample..(i + 1) * per_sample)
+            .filter(|&j| valid[j])
+            .collect();
+        let finite: Vec<usize> = pixels
+            .iter()
+            .copied()
+            .filter(|&j| p[j].is_finite() && p[j] > 0.0)
+            .collect();
+        if finite.is_empty() {
+            total += pixels.len() as f64;
+            continue;
+        }
+        let scale = median(finite.iter().map(|&j| g[j]).collect())
+            / median(finite.iter().map(|&j| p[j]).collect());
+        total += (pixels.len() - finite.len()) as f64;
+        total += finite
+            .iter()
+            .map(|&j| (scale * p[j] - g[j]).abs() / g[j])
+            .sum::<f64>();
+    }
+    total
 }
 
 /// A tensor's values on the host, in f64.
@@ -270,6 +327,8 @@ mod tests {
             assert!((s["depth_abs_rel"] - abs_rel).abs() < 1e-5, "{s:?}");
             assert!((s["depth_abs_rel_object"] - abs_rel).abs() < 1e-5, "{s:?}");
             assert!((s["depth_delta_1.25"] - delta).abs() < 1e-9, "{s:?}");
+            // A uniformly scaled prediction is exact once the sample's scale is granted.
+            assert!(s["depth_abs_rel_aligned"].abs() < 1e-6, "{s:?}");
             assert_eq!(acc.pixels(), 40);
         }
     }
@@ -335,6 +394,36 @@ mod tests {
         assert!(s["point_error_aligned"].abs() < 1e-9, "{s:?}");
         // Unaligned: half of each valid point's norm, (1 + 2) / 2.
         assert!((s["point_error"] - 1.5).abs() < 1e-9, "{s:?}");
+    }
+
+    #[test]
+    fn the_aligned_abs_rel_takes_each_samples_median_scale() {
+        let device = Device::flex();
+        // Sample 0 is predicted at twice the scale, sample 1 at half, except that one of sample
+        // 1's three valid pixels is 50 % too deep after that scale; sample 1's fourth pixel is
+        // not valid.
+        let gt = Tensor::<4>::from_floats(
+            [[[[1.0, 2.0], [3.0, 4.0]]], [[[1.0, 2.0], [4.0, 5.0]]]],
+            &device,
+        );
+        let pred = Tensor::<4>::from_floats(
+            [[[[2.0, 4.0], [6.0, 8.0]]], [[[0.5, 1.0], [3.0, 0.0]]]],
+            &device,
+        );
+        let valid = Tensor::<4>::from_floats(
+            [[[[1.0, 1.0], [1.0, 1.0]]], [[[1.0, 1.0], [1.0, 0.0]]]],
+            &device,
+        )
+        .greater_elem(0.5);
+        let mut acc = DepthAccuracy::new();
+        acc.add(pred, gt, valid, Tensor::zeros([2, 1, 2, 2], &device));
+        let s = summary(&acc);
+        // Sample 1: medians 2 and 1, scale 2: errors 0, 0 and |6 − 4| / 4 over 7 pixels.
+        assert!(
+            (s["depth_abs_rel_aligned"] - 0.5 / 7.0).abs() < 1e-9,
+            "{s:?}"
+        );
+        assert!(s["depth_abs_rel"] > 0.4, "{s:?}");
     }
 
     #[test]
