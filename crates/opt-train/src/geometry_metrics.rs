@@ -120,10 +120,10 @@ fn median_aligned_abs_rel(pred: Tensor<4>, gt: Tensor<4>, valid: Tensor<4, Bool>
     let median = |mut v: Vec<f64>| -> f64 {
         v.sort_by(f64::total_cmp);
         let n = v.len();
-        if n % 2 == 1 {
-            v[n / 2]
-        } else {
+        if n.is_multiple_of(2) {
             0.5 * (v[n / 2 - 1] + v[n / 2])
+        } else {
+            v[n / 2]
         }
     };
     let mut total = 0.0;
