@@ -348,3 +348,52 @@ fn family_weights_set_how_often_each_family_is_drawn() {
     let uniform = count(Vec::new());
     assert!(uniform > 0 && uniform < 60, "{uniform}");
 }
+
+#[test]
+fn views_turn_at_most_view_turn_deg_from_the_first() {
+    // The camera centre's azimuth about the world's vertical (y) axis, in degrees.
+    let azimuth = |frame: &opt_data::synth::Frame| {
+        let pose = frame.camera_from_world;
+        let centre = -(pose.rotation.transpose() * pose.translation);
+        centre.z.atan2(centre.x).to_degrees()
+    };
+    let wrapped = |d: f64| (d + 540.0).rem_euclid(360.0) - 180.0;
+    let mut widest: f64 = 0.0;
+    for (turn, seeds) in [(20.0, 0..16), (0.0, 0..4)] {
+        let config = SynthConfig {
+            views: 4,
+            view_turn_deg: Some(turn),
+            ..small_config()
+        };
+        for seed in seeds {
+            let sample = generate_sample(&config, seed);
+            let first = azimuth(&sample.views[0]);
+            for frame in &sample.views[1..] {
+                let d = wrapped(azimuth(frame) - first).abs();
+                assert!(
+                    d <= turn + 1e-6,
+                    "seed {seed}: a view turned {d}° (at most {turn}°)"
+                );
+                widest = widest.max(d);
+            }
+        }
+    }
+    // The turns are drawn, not all zero.
+    assert!(widest > 5.0, "{widest}");
+    // Without the bound the views' azimuths are independent: some pair turns far more.
+    let free = SynthConfig {
+        views: 4,
+        ..small_config()
+    };
+    let far = (0..16)
+        .flat_map(|seed| {
+            let sample = generate_sample(&free, seed);
+            let first = azimuth(&sample.views[0]);
+            sample.views[1..]
+                .iter()
+                .map(|f| wrapped(azimuth(f) - first).abs())
+                .collect::<Vec<_>>()
+        })
+        .fold(0.0, f64::max);
+    assert!(far > 90.0, "{far}");
+}

@@ -178,6 +178,10 @@ pub struct SyntheticSection {
     /// `families` is empty); empty: uniform. The validation scenes stay uniform.
     #[serde(default)]
     pub train_family_weights: Vec<f64>,
+    /// Largest turn of a view about the object from view 0's, in azimuth (degrees, 0–180), for
+    /// the training and validation scenes alike; absent: independent azimuths (pairs turn ~100°).
+    #[serde(default)]
+    pub view_turn_deg: Option<f64>,
 }
 
 fn default_width() -> usize {
@@ -674,6 +678,14 @@ impl TrainConfig {
             if synthetic.train_scenes == 0 {
                 return bad("data.synthetic.train_scenes", "must be at least 1");
             }
+            if let Some(turn) = synthetic.view_turn_deg
+                && !(0.0..=180.0).contains(&turn)
+            {
+                return bad(
+                    "data.synthetic.view_turn_deg",
+                    &format!("must be within 0–180 degrees, got {turn}"),
+                );
+            }
         }
         if self.data.synthetic.is_none() && self.data.sources.is_empty() {
             return bad(
@@ -858,6 +870,15 @@ val_scenes = 2
             assert!(e.contains("data.synthetic.train_family_weights"), "{e}");
         }
         let set = "data.synthetic.train_family_weights=[1.0, 1.0, 3.0, 1.0, 3.0, 3.0]".to_string();
+        assert!(TrainConfig::from_file(&quickstart, &[set]).is_ok());
+        for turn in ["-1.0", "190.0", "nan"] {
+            let set = format!("data.synthetic.view_turn_deg={turn}");
+            let e = TrainConfig::from_file(&quickstart, &[set])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("data.synthetic.view_turn_deg"), "{e}");
+        }
+        let set = "data.synthetic.view_turn_deg=30.0".to_string();
         assert!(TrainConfig::from_file(&quickstart, &[set]).is_ok());
         for (key, value) in [
             ("loss.geometry_pixels", "\"mask\""),

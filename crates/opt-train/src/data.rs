@@ -48,6 +48,7 @@ fn synthetic(
         size: ImageSize::new(s.height, s.width),
         views: config.data.views,
         distractors: s.distractors,
+        view_turn_deg: s.view_turn_deg,
         ..SynthConfig::default()
     };
     if !s.families.is_empty() {

@@ -50,6 +50,10 @@ pub struct SynthConfig {
     pub per_view_intrinsics: bool,
     /// Camera elevation above the table (degrees).
     pub elevation_deg: (f64, f64),
+    /// Largest azimuth of a view about the object from view 0's (degrees; views after the first
+    /// draw theirs uniformly within ± this of view 0's); `None`: every view's azimuth is
+    /// independent (pairs turn ~90° about the vertical on average).
+    pub view_turn_deg: Option<f64>,
     /// Camera distance as a multiple of the object's NOCS scale.
     pub distance_factor: (f64, f64),
     /// Draw a textured table the object stands on.
@@ -69,6 +73,7 @@ impl Default for SynthConfig {
             fov_deg: (50.0, 70.0),
             per_view_intrinsics: true,
             elevation_deg: (10.0, 60.0),
+            view_turn_deg: None,
             distance_factor: (2.5, 4.0),
             table: true,
             sensor: SensorEffects::default(),
@@ -269,6 +274,7 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
         colours: [grey(&mut rng, 0.1, 0.9), grey(&mut rng, 0.1, 0.9)],
     };
     let mut views = Vec::with_capacity(config.views);
+    let mut first_azimuth = None;
     for view in 0..config.views {
         let fov = if config.per_view_intrinsics {
             rng.random_range(config.fov_deg.0..=config.fov_deg.1)
@@ -299,7 +305,14 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
         let elevation = rng
             .random_range(config.elevation_deg.0..=config.elevation_deg.1)
             .to_radians();
-        let azimuth = rng.random_range(0.0..std::f64::consts::TAU);
+        let azimuth = match (config.view_turn_deg, first_azimuth) {
+            (Some(turn), Some(first)) if turn > 0.0 => {
+                first + rng.random_range(-turn..=turn).to_radians()
+            }
+            (Some(_), Some(first)) => first,
+            _ => rng.random_range(0.0..std::f64::consts::TAU),
+        };
+        first_azimuth.get_or_insert(azimuth);
         let distance =
             models[0].scale * rng.random_range(config.distance_factor.0..=config.distance_factor.1);
         let eye = distance
