@@ -207,14 +207,13 @@ impl OptPoseConfig {
     /// A small model (tiny VGGT, M = 8, D = 32, narrow heads) for tests.
     pub fn tiny() -> Self {
         let d = 32;
-        let small_pn = tiny_pointnet;
         Self {
             vggt: VggtConfig::tiny(),
             num_keypoints: 8,
             feature_dim: d,
             visual_features: 32,
             geometric_encoder: GeometricEncoderKind::Pointnet2,
-            geometric: small_pn(GEOMETRIC_INPUT_CHANNELS),
+            geometric: tiny_pointnet(GEOMETRIC_INPUT_CHANNELS),
             sonata: SonataConfig::tiny(),
             sonata_point_lookup: PointLookup::PerFrame,
             fusion_k: vec![4, 8],
@@ -237,7 +236,7 @@ impl OptPoseConfig {
                 .with_pos_enc_hidden(vec![16, 16])
                 .with_decoder_hidden(32),
             absolute_scale: Some(
-                AbsoluteScaleHeadConfig::new(d, d / 2, small_pn(3 + d / 2))
+                AbsoluteScaleHeadConfig::new(d, d / 2, tiny_pointnet(3 + d / 2))
                     .with_z_proj_dim(32)
                     .with_mlp_hidden(vec![32, 16]),
             ),

@@ -112,8 +112,8 @@ fn default_max_bad_steps() -> usize {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSection {
-    /// `tiny` (tests), `small` (the tiny VGGT with a wider object branch: the CPU quickstart) or
-    /// `paper` (VGGT-1B and the reference heads).
+    /// `tiny` (tests and the CPU quickstart), `small` (the tiny VGGT with a wider object branch)
+    /// or `paper` (VGGT-1B and the reference heads).
     pub preset: String,
     /// `point_map` (the paper) or `sensor_depth` (AG-Pose: sensor points, per-frame metric poses).
     #[serde(default = "default_point_source")]
@@ -792,10 +792,11 @@ fn regex_ok(p: &str) -> Result<(), ()> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    const MINIMAL: &str = r#"
+    /// The smallest valid configuration (the crate's tests start from it).
+    pub(crate) const MINIMAL: &str = r#"
 [run]
 output_dir = "runs/x"
 steps = 10

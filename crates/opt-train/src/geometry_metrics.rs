@@ -57,13 +57,12 @@ impl DepthAccuracy {
         object: Tensor<4>,
     ) {
         let valid = valid.bool_and(gt.clone().greater_elem(0.0));
-        let gt_host = gt.clone();
-        let weight = valid.clone().float();
+        self.aligned_abs_rel += median_aligned_abs_rel(pred.clone(), gt.clone(), valid.clone());
+        let weight = valid.float();
         let object = weight.clone() * object.greater_elem(0.5).float();
         let safe_gt = gt.clone().clamp_min(1e-12);
         let rel = (pred.clone() - gt).abs() / safe_gt.clone();
-        let ratio =
-            (pred.clone() / safe_gt.clone()).max_pair(safe_gt / pred.clone().clamp_min(1e-12));
+        let ratio = (pred.clone() / safe_gt.clone()).max_pair(safe_gt / pred.clamp_min(1e-12));
         let within = ratio.lower_elem(1.25).float();
         let sum = |x: Tensor<4>| x.sum().into_scalar::<f32>() as f64;
         self.abs_rel += sum(rel.clone() * weight.clone());
@@ -71,7 +70,6 @@ impl DepthAccuracy {
         self.pixels += sum(weight);
         self.object_abs_rel += sum(rel * object.clone());
         self.object_pixels += sum(object);
-        self.aligned_abs_rel += median_aligned_abs_rel(pred, gt_host, valid);
     }
 
     /// Pixels counted.
@@ -87,8 +85,6 @@ impl DepthAccuracy {
         if self.pixels > 0.0 {
             out.push(("depth_abs_rel".into(), self.abs_rel / self.pixels));
             out.push(("depth_delta_1.25".into(), 100.0 * self.within / self.pixels));
-        }
-        if self.pixels > 0.0 {
             out.push((
                 "depth_abs_rel_aligned".into(),
                 self.aligned_abs_rel / self.pixels,
@@ -106,16 +102,12 @@ impl DepthAccuracy {
 
 /// Σ |s·d̂ − d| / d over the valid pixels of each sample, with the sample's median scale
 /// s = median(d) / median(d̂) (the scale-ambiguous depth protocol of DUSt3R-style evaluations):
-/// what is left of the error once the normalisation's overall scale is granted. Non-finite
-/// predictions count as an error of 1.
+/// what is left of the error once the normalisation's overall scale is granted. Non-finite or
+/// non-positive predictions count as an error of 1.
 fn median_aligned_abs_rel(pred: Tensor<4>, gt: Tensor<4>, valid: Tensor<4, Bool>) -> f64 {
     let [b, s, h, w] = pred.dims();
     let (p, g) = (host(pred), host(gt));
-    let valid = valid
-        .into_data()
-        .convert::<bool>()
-        .try_to_vec::<bool>()
-        .expect("bool data");
+    let valid = host_bool(valid);
     let per_sample = s * h * w;
     let median = |mut v: Vec<f64>| -> f64 {
         v.sort_by(f64::total_cmp);
@@ -149,6 +141,14 @@ fn median_aligned_abs_rel(pred: Tensor<4>, gt: Tensor<4>, valid: Tensor<4, Bool>
             .sum::<f64>();
     }
     total
+}
+
+/// A mask's values on the host.
+fn host_bool<const D: usize>(t: Tensor<D, Bool>) -> Vec<bool> {
+    t.into_data()
+        .convert::<bool>()
+        .try_to_vec::<bool>()
+        .expect("bool data")
 }
 
 /// A tensor's values on the host, in f64.
@@ -197,11 +197,7 @@ impl PointAccuracy {
     pub fn add(&mut self, pred: Tensor<5>, gt: Tensor<5>, valid: Tensor<4, Bool>) {
         let [b, s, h, w, _] = pred.dims();
         let (p, g) = (host(pred), host(gt));
-        let valid = valid
-            .into_data()
-            .convert::<bool>()
-            .try_to_vec::<bool>()
-            .expect("bool data");
+        let valid = host_bool(valid);
         let per_sample = s * h * w;
         for i in 0..b {
             let pixels: Vec<usize> = (i * per_sample..(i + 1) * per_sample)

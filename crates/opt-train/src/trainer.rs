@@ -662,26 +662,12 @@ impl<'a> Trainer<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    const CONFIG: &str = r#"
-[run]
-output_dir = "runs/x"
-steps = 10
-batch_size = 2
-[model]
-preset = "small"
-[data]
-views = 2
-points = 64
-image_size = 56
-[data.synthetic]
-train_scenes = 4
-val_scenes = 2
-"#;
+    use crate::config::tests::MINIMAL;
 
     #[test]
     fn model_keys_reach_the_model_config() {
-        let c = TrainConfig::from_toml_str(CONFIG, "test", &[]).unwrap();
+        let small = ["model.preset=\"small\"".to_string()];
+        let c = TrainConfig::from_toml_str(MINIMAL, "test", &small).unwrap();
         let m = model_config(&c).unwrap();
         assert_eq!(m.num_keypoints, OptPoseConfig::small().num_keypoints);
         assert_eq!(m.feature_dim, OptPoseConfig::small().feature_dim);
@@ -690,12 +676,9 @@ val_scenes = 2
             "the reference's augmentation by default"
         );
         let c = TrainConfig::from_toml_str(
-            CONFIG,
+            MINIMAL,
             "test",
-            &[
-                "model.keypoint_augmentation=false".into(),
-                "model.preset=\"tiny\"".into(),
-            ],
+            &["model.keypoint_augmentation=false".into()],
         )
         .unwrap();
         let m = model_config(&c).unwrap();
