@@ -277,6 +277,16 @@ pub struct MultiViewItem {
     pub files: Vec<PathBuf>,
 }
 
+impl MultiViewItem {
+    /// Keeps the first `views` views (all of them when there are fewer): a batch of a smaller
+    /// view count drawn from groups of more frames.
+    pub fn keep_views(&mut self, views: usize) {
+        self.views.truncate(views);
+        self.choose.truncate(views);
+        self.files.truncate(views);
+    }
+}
+
 /// What to do with a sample whose files are bad.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BadDataPolicy {

@@ -224,8 +224,15 @@ fn default_weight() -> f64 {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DataSection {
-    /// Views per sample S.
+    /// Views per sample S (validation and evaluation always use this many).
     pub views: usize,
+    /// Training only, `[min, max]`: each batch draws its view count uniformly from
+    /// `min..=max` (the reference's 2–4 views per sample), the same for every sample of the
+    /// batch and on every rank (a function of the run's seed and the step, so a resumed run
+    /// draws the same). The training groups hold `max` frames and a batch keeps the first S.
+    /// Unset: every batch has `views`.
+    #[serde(default)]
+    pub train_views: Option<[usize; 2]>,
     /// Pixels per view K.
     pub points: usize,
     /// Crop side (a multiple of the patch size, 14).
@@ -581,6 +588,14 @@ impl TrainConfig {
         if self.data.views == 0 {
             return bad("data.views", "must be at least 1");
         }
+        if let Some([min, max]) = self.data.train_views
+            && (min == 0 || max < min)
+        {
+            return bad(
+                "data.train_views",
+                "must be [min, max] with 1 <= min <= max",
+            );
+        }
         if self.data.points == 0 {
             return bad("data.points", "must be at least 1");
         }
@@ -889,6 +904,8 @@ val_scenes = 2
             ("run.collective_timeout_s", "0"),
             ("model.geometric_encoder", "\"ptv3\""),
             ("model.sonata_point_lookup", "\"local\""),
+            ("data.train_views", "[0, 2]"),
+            ("data.train_views", "[3, 2]"),
         ] {
             let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &[format!("{key}={value}")])
                 .unwrap_err()

@@ -46,7 +46,11 @@ fn synthetic(
     let s = config.data.synthetic.as_ref()?;
     let mut synth = SynthConfig {
         size: ImageSize::new(s.height, s.width),
-        views: config.data.views,
+        views: if training {
+            training_views(config)
+        } else {
+            config.data.views
+        },
         distractors: s.distractors,
         view_turn_deg: s.view_turn_deg,
         ..SynthConfig::default()
@@ -120,11 +124,11 @@ pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunD
         ..CropConfig::default()
     };
     let concat = ConcatSource::new(sources.iter().map(|(s, _)| s.clone()).collect());
-    let groups = group_consecutive(&concat, config.data.views)?;
+    let groups = group_consecutive(&concat, training_views(config))?;
     if groups.is_empty() {
         return Err(TrainError::Setup(format!(
             "the training data has no group of {} views of one object",
-            config.data.views
+            training_views(config)
         )));
     }
     let weights: Vec<f64> = groups
@@ -160,6 +164,33 @@ pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunD
         weights,
         val,
     })
+}
+
+/// The range of training view counts: `data.train_views`, else `data.views` alone.
+fn train_view_range(config: &TrainConfig) -> (usize, usize) {
+    match config.data.train_views {
+        Some([min, max]) => (min, max),
+        None => (config.data.views, config.data.views),
+    }
+}
+
+/// Frames per training group: the most views a training batch has.
+fn training_views(config: &TrainConfig) -> usize {
+    train_view_range(config).1
+}
+
+/// The view count of the training batch of `step`: uniform in `data.train_views` (the
+/// reference's random view count), deterministic in (seed, step) so every rank and a resumed
+/// run draw the same; `data.views` when that is unset.
+pub fn batch_views(config: &TrainConfig, step: usize) -> usize {
+    let (min, max) = train_view_range(config);
+    if max == min {
+        return min;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(
+        config.run.seed ^ 0x7669_6577_7300 ^ (step as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+    );
+    rng.random_range(min..=max)
 }
 
 /// The sample order of an epoch: `len` draws in proportion to the weights (a plain shuffle when
@@ -423,5 +454,22 @@ mod tests {
             [101, 102, 104, 105]
         );
         assert_eq!(own_positions(&order, 1, (0, 2), 3, &b), [100, 103, 106]);
+    }
+
+    #[test]
+    fn batch_view_counts_cover_the_train_views_range_and_repeat() {
+        use crate::config::tests::MINIMAL;
+        let fixed = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &[]).unwrap();
+        assert!((0..50).all(|s| batch_views(&fixed, s) == fixed.data.views));
+        let set = ["data.train_views=[2, 4]".to_string()];
+        let ranged = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &set).unwrap();
+        let counts: Vec<usize> = (0..300).map(|s| batch_views(&ranged, s)).collect();
+        for v in 2..=4 {
+            let n = counts.iter().filter(|&&c| c == v).count();
+            assert!(n > 60, "{v} views in {n} of 300 batches");
+        }
+        assert!(counts.iter().all(|c| (2..=4).contains(c)), "{counts:?}");
+        let again: Vec<usize> = (0..300).map(|s| batch_views(&ranged, s)).collect();
+        assert_eq!(counts, again);
     }
 }

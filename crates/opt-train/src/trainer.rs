@@ -25,7 +25,7 @@ use crate::checkpoint::{
 use crate::clipping::ClipGroups;
 use crate::collective::{Collective, SingleProcess};
 use crate::config::TrainConfig;
-use crate::data::{BatchLoader, RunData};
+use crate::data::{BatchLoader, RunData, batch_views};
 use crate::error::{TrainError, io_err};
 use crate::schedule::WarmupCosine;
 use crate::step::{ShardPlan, StepGradients, parameter_hash, step_gradients};
@@ -438,6 +438,11 @@ impl<'a> Trainer<'a> {
                 None => Ok(()),
             },
         )?;
+        let views = batch_views(self.config, state_step);
+        let mut local = local;
+        for item in &mut local {
+            item.keep_views(views);
+        }
         let seed =
             self.config.run.seed ^ (self.state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
         let step = step_gradients(
@@ -496,6 +501,7 @@ impl<'a> Trainer<'a> {
         {
             let mut line = serde_json::Map::new();
             line.insert("step".into(), serde_json::json!(self.state.step));
+            line.insert("views".into(), serde_json::json!(views));
             line.insert("lr_heads".into(), serde_json::json!(lr_h));
             line.insert("lr_backbone".into(), serde_json::json!(lr_b));
             let total: f64 = norms.iter().map(|n| n * n).sum();

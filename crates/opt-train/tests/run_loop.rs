@@ -36,3 +36,37 @@ fn the_loop_logs_checkpoints_and_resumes() {
     assert_eq!(resumed.steps, 8);
     assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
 }
+
+#[test]
+fn each_batch_draws_its_view_count_from_train_views() {
+    let dir = tempfile::tempdir().unwrap();
+    let device = Device::flex().autodiff();
+    let set = [
+        "data.train_views=[1, 3]".to_string(),
+        "run.log_every=1".into(),
+        "run.eval_every=0".into(),
+        "run.checkpoint_every=0".into(),
+    ];
+    let cfg = config(dir.path(), &set);
+    let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
+    let summary = train(&cfg, &device, false, data, &mut |_| {}).unwrap();
+    assert_eq!(summary.steps, 6);
+    let logged: Vec<u64> = std::fs::read_to_string(dir.path().join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter_map(|v| v["views"].as_u64())
+        .collect();
+    // The log line of step n + 1 is written after the batch of step n.
+    let drawn: Vec<u64> = (0..6)
+        .map(|s| opt_train::data::batch_views(&cfg, s) as u64)
+        .collect();
+    assert_eq!(logged, drawn);
+    assert!(logged.iter().all(|v| (1..=3).contains(v)), "{logged:?}");
+    let mut distinct = logged.clone();
+    distinct.dedup();
+    assert!(
+        distinct.len() > 1,
+        "one view count in every batch: {logged:?}"
+    );
+}
