@@ -36,3 +36,21 @@ fn every_shipped_config_is_valid() {
         ]
     );
 }
+
+#[test]
+fn every_shipped_backbone_size_is_valid() {
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir("configs/models").unwrap() {
+        let path = entry.unwrap().path();
+        let vggt = opt_model::vggt::VggtConfig::from_toml_file(&path)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(
+            vggt.dpt_layer_idx.iter().all(|&i| i < vggt.depth),
+            "{}",
+            path.display()
+        );
+        names.push(path.file_stem().unwrap().to_str().unwrap().to_string());
+    }
+    names.sort();
+    assert_eq!(names, ["vggt-1b", "vggt-small"]);
+}

@@ -147,6 +147,10 @@ pub struct ModelSection {
     /// Heads re-initialised after loading `init` (fine-tuning on a new dataset).
     #[serde(default)]
     pub reinit: Vec<String>,
+    /// The VGGT backbone's sizes from a model-config TOML (`configs/models/vggt-1b.toml`'s
+    /// format) instead of the preset's: a wider or deeper backbone to pretrain from scratch.
+    #[serde(default)]
+    pub vggt: Option<PathBuf>,
 }
 
 fn default_point_source() -> String {

@@ -17,6 +17,7 @@ use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
 use opt_model::opt_pose::{GeometricEncoderKind, OptPose, OptPoseConfig, PointSource};
 use opt_model::sonata::PointLookup;
+use opt_model::vggt::VggtConfig;
 
 use crate::checkpoint::{
     LoopState, list_checkpoints, load_weights, read_checkpoint, run_files, save_checkpoint,
@@ -39,6 +40,9 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
         "small" => OptPoseConfig::small(),
         _ => OptPoseConfig::tiny(),
     };
+    if let Some(path) = &config.model.vggt {
+        m.vggt = VggtConfig::from_toml_file(path).map_err(|e| TrainError::Setup(e.to_string()))?;
+    }
     m.point_source = match config.model.point_source.as_str() {
         "sensor_depth" => PointSource::SensorDepth,
         _ => PointSource::PointMap,
@@ -690,5 +694,23 @@ mod tests {
         let m = model_config(&c).unwrap();
         assert!(!m.keypoint_augmentation);
         assert_eq!(m.num_keypoints, OptPoseConfig::tiny().num_keypoints);
+        let small_vggt = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../configs/models/vggt-small.toml"
+        );
+        let c =
+            TrainConfig::from_toml_str(MINIMAL, "test", &[format!("model.vggt=\"{small_vggt}\"")])
+                .unwrap();
+        let m = model_config(&c).unwrap();
+        assert_eq!(
+            m.vggt,
+            VggtConfig::from_toml_file(small_vggt.as_ref()).unwrap()
+        );
+        assert_ne!(m.vggt, VggtConfig::tiny());
+        let c =
+            TrainConfig::from_toml_str(MINIMAL, "test", &["model.vggt=\"no/such.toml\"".into()])
+                .unwrap();
+        let e = model_config(&c).unwrap_err().to_string();
+        assert!(e.contains("no/such.toml"), "{e}");
     }
 }
