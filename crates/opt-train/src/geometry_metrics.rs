@@ -39,6 +39,7 @@ pub struct DepthAccuracy {
     object_abs_rel: f64,
     object_pixels: f64,
     aligned_abs_rel: f64,
+    object_aligned_abs_rel: f64,
 }
 
 impl DepthAccuracy {
@@ -58,8 +59,11 @@ impl DepthAccuracy {
     ) {
         let valid = valid.bool_and(gt.clone().greater_elem(0.0));
         self.aligned_abs_rel += median_aligned_abs_rel(pred.clone(), gt.clone(), valid.clone());
+        let on_object = valid.clone().bool_and(object.greater_elem(0.5));
+        self.object_aligned_abs_rel +=
+            median_aligned_abs_rel(pred.clone(), gt.clone(), on_object.clone());
         let weight = valid.float();
-        let object = weight.clone() * object.greater_elem(0.5).float();
+        let object = on_object.float();
         let safe_gt = gt.clone().clamp_min(1e-12);
         let rel = (pred.clone() - gt).abs() / safe_gt.clone();
         let ratio = (pred.clone() / safe_gt.clone()).max_pair(safe_gt / pred.clamp_min(1e-12));
@@ -78,8 +82,9 @@ impl DepthAccuracy {
     }
 
     /// `depth_abs_rel` (mean |d̂ − d| / d), `depth_delta_1.25` (% of pixels with
-    /// max(d̂/d, d/d̂) < 1.25) and `depth_abs_rel_object` (AbsRel on the object's pixels); empty
-    /// when no pixel was counted.
+    /// max(d̂/d, d/d̂) < 1.25), `depth_abs_rel_object` (AbsRel on the object's pixels), and
+    /// `depth_abs_rel_aligned` / `depth_abs_rel_object_aligned`, the same after each sample's
+    /// median scale over the crop's / the object's pixels; empty when no pixel was counted.
     pub fn summary(&self) -> Vec<(String, f64)> {
         let mut out = Vec::new();
         if self.pixels > 0.0 {
@@ -94,6 +99,10 @@ impl DepthAccuracy {
             out.push((
                 "depth_abs_rel_object".into(),
                 self.object_abs_rel / self.object_pixels,
+            ));
+            out.push((
+                "depth_abs_rel_object_aligned".into(),
+                self.object_aligned_abs_rel / self.object_pixels,
             ));
         }
         out
@@ -325,8 +334,18 @@ mod tests {
             assert!((s["depth_delta_1.25"] - delta).abs() < 1e-9, "{s:?}");
             // A uniformly scaled prediction is exact once the sample's scale is granted.
             assert!(s["depth_abs_rel_aligned"].abs() < 1e-6, "{s:?}");
+            assert!(s["depth_abs_rel_object_aligned"].abs() < 1e-6, "{s:?}");
             assert_eq!(acc.pixels(), 40);
         }
+        // The object 20 % too far against an exact background: the crop's median scale cannot
+        // undo that, the object's own can.
+        let mut acc = DepthAccuracy::new();
+        let pred = gt.clone() * (object.clone() * 0.2 + 1.0);
+        acc.add(pred, gt.clone(), valid.clone(), object.clone());
+        let s = summary(&acc);
+        assert!((s["depth_abs_rel_object"] - 0.2).abs() < 1e-5, "{s:?}");
+        assert!(s["depth_abs_rel_object_aligned"].abs() < 1e-6, "{s:?}");
+        assert!(s["depth_abs_rel_aligned"] > 0.05, "{s:?}");
     }
 
     #[test]
