@@ -434,7 +434,7 @@ impl<'a> Trainer<'a> {
         let in_collectives = self.collective.seconds_in_collectives();
         let state_step = self.state.step;
         let log = &mut self.log;
-        let local = self.loader.next_batch(
+        let mut local = self.loader.next_batch(
             self.config.run.batch_size,
             &mut self.state,
             &mut |e| match log {
@@ -442,8 +442,8 @@ impl<'a> Trainer<'a> {
                 None => Ok(()),
             },
         )?;
+        // The batch's view count (the groups hold the most a batch can have).
         let views = batch_views(self.config, state_step);
-        let mut local = local;
         for item in &mut local {
             item.keep_views(views);
         }
