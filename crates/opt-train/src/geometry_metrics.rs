@@ -58,10 +58,15 @@ impl DepthAccuracy {
         object: Tensor<4>,
     ) {
         let valid = valid.bool_and(gt.clone().greater_elem(0.0));
-        self.aligned_abs_rel += median_aligned_abs_rel(pred.clone(), gt.clone(), valid.clone());
         let on_object = valid.clone().bool_and(object.greater_elem(0.5));
+        // One host copy of the depths serves both median alignments.
+        let [_, s, h, w] = pred.dims();
+        let (p, g) = (host(pred.clone()), host(gt.clone()));
+        let per_sample = s * h * w;
+        self.aligned_abs_rel +=
+            median_aligned_abs_rel(&p, &g, &host_bool(valid.clone()), per_sample);
         self.object_aligned_abs_rel +=
-            median_aligned_abs_rel(pred.clone(), gt.clone(), on_object.clone());
+            median_aligned_abs_rel(&p, &g, &host_bool(on_object.clone()), per_sample);
         let weight = valid.float();
         let object = on_object.float();
         let safe_gt = gt.clone().clamp_min(1e-12);
@@ -113,11 +118,10 @@ impl DepthAccuracy {
 /// s = median(d) / median(d̂) (the scale-ambiguous depth protocol of DUSt3R-style evaluations):
 /// what is left of the error once the normalisation's overall scale is granted. Non-finite or
 /// non-positive predictions count as an error of 1.
-fn median_aligned_abs_rel(pred: Tensor<4>, gt: Tensor<4>, valid: Tensor<4, Bool>) -> f64 {
-    let [b, s, h, w] = pred.dims();
-    let (p, g) = (host(pred), host(gt));
-    let valid = host_bool(valid);
-    let per_sample = s * h * w;
+///
+/// `p`, `g` and `valid` are the batch's host values, `per_sample` of them per sample.
+fn median_aligned_abs_rel(p: &[f64], g: &[f64], valid: &[bool], per_sample: usize) -> f64 {
+    let b = p.len() / per_sample;
     let median = |mut v: Vec<f64>| -> f64 {
         v.sort_by(f64::total_cmp);
         let n = v.len();

@@ -442,11 +442,12 @@ impl<'a> Trainer<'a> {
                 None => Ok(()),
             },
         )?;
-        // The batch's view count (the groups hold the most a batch can have).
-        let views = batch_views(self.config, state_step);
+        // The batch's view count (the groups hold the most a batch can have); what is logged is
+        // the count the batch has after that.
         for item in &mut local {
-            item.keep_views(views);
+            item.keep_views(batch_views(self.config, state_step));
         }
+        let views = local.first().map_or(0, |item| item.views.len());
         let seed =
             self.config.run.seed ^ (self.state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
         let step = step_gradients(
