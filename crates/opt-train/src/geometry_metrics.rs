@@ -39,6 +39,7 @@ pub struct DepthAccuracy {
     object_abs_rel: f64,
     object_pixels: f64,
     aligned_abs_rel: f64,
+    view_aligned_abs_rel: f64,
     object_aligned_abs_rel: f64,
 }
 
@@ -63,8 +64,9 @@ impl DepthAccuracy {
         let [_, s, h, w] = pred.dims();
         let (p, g) = (host(pred.clone()), host(gt.clone()));
         let per_sample = s * h * w;
-        self.aligned_abs_rel +=
-            median_aligned_abs_rel(&p, &g, &host_bool(valid.clone()), per_sample);
+        let valid_host = host_bool(valid.clone());
+        self.aligned_abs_rel += median_aligned_abs_rel(&p, &g, &valid_host, per_sample);
+        self.view_aligned_abs_rel += median_aligned_abs_rel(&p, &g, &valid_host, h * w);
         self.object_aligned_abs_rel +=
             median_aligned_abs_rel(&p, &g, &host_bool(on_object.clone()), per_sample);
         let weight = valid.float();
@@ -89,7 +91,10 @@ impl DepthAccuracy {
     /// `depth_abs_rel` (mean |d̂ − d| / d), `depth_delta_1.25` (% of pixels with
     /// max(d̂/d, d/d̂) < 1.25), `depth_abs_rel_object` (AbsRel on the object's pixels), and
     /// `depth_abs_rel_aligned` / `depth_abs_rel_object_aligned`, the same after each sample's
-    /// median scale over the crop's / the object's pixels; empty when no pixel was counted.
+    /// median scale over the crop's / the object's pixels, and `depth_abs_rel_view_aligned`,
+    /// after each view's own median scale over its crop (the monocular protocol: what is left
+    /// once the distance of every view is granted, which an object-centred crop resized to the
+    /// model's size hides); empty when no pixel was counted.
     pub fn summary(&self) -> Vec<(String, f64)> {
         let mut out = Vec::new();
         if self.pixels > 0.0 {
@@ -98,6 +103,10 @@ impl DepthAccuracy {
             out.push((
                 "depth_abs_rel_aligned".into(),
                 self.aligned_abs_rel / self.pixels,
+            ));
+            out.push((
+                "depth_abs_rel_view_aligned".into(),
+                self.view_aligned_abs_rel / self.pixels,
             ));
         }
         if self.object_pixels > 0.0 {
@@ -338,6 +347,7 @@ mod tests {
             assert!((s["depth_delta_1.25"] - delta).abs() < 1e-9, "{s:?}");
             // A uniformly scaled prediction is exact once the sample's scale is granted.
             assert!(s["depth_abs_rel_aligned"].abs() < 1e-6, "{s:?}");
+            assert!(s["depth_abs_rel_view_aligned"].abs() < 1e-6, "{s:?}");
             assert!(s["depth_abs_rel_object_aligned"].abs() < 1e-6, "{s:?}");
             assert_eq!(acc.pixels(), 40);
         }
@@ -350,6 +360,21 @@ mod tests {
         assert!((s["depth_abs_rel_object"] - 0.2).abs() < 1e-5, "{s:?}");
         assert!(s["depth_abs_rel_object_aligned"].abs() < 1e-6, "{s:?}");
         assert!(s["depth_abs_rel_aligned"] > 0.05, "{s:?}");
+        // View 1 20 % too far, view 0 exact: one scale per sample cannot undo that, one per
+        // view can.
+        let mut acc = DepthAccuracy::new();
+        let view_one = Tensor::cat(
+            vec![
+                Tensor::<4>::zeros([1, 1, 4, 5], &device),
+                Tensor::<4>::ones([1, 1, 4, 5], &device),
+            ],
+            1,
+        );
+        acc.add(gt.clone() * (view_one * 0.2 + 1.0), gt, valid, object);
+        let s = summary(&acc);
+        assert!((s["depth_abs_rel"] - 0.1).abs() < 1e-5, "{s:?}");
+        assert!(s["depth_abs_rel_aligned"] > 0.05, "{s:?}");
+        assert!(s["depth_abs_rel_view_aligned"].abs() < 1e-6, "{s:?}");
     }
 
     #[test]
