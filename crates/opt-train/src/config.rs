@@ -147,10 +147,22 @@ pub struct ModelSection {
     /// Heads re-initialised after loading `init` (fine-tuning on a new dataset).
     #[serde(default)]
     pub reinit: Vec<String>,
-    /// The VGGT backbone's sizes from a model-config TOML (`configs/models/vggt-1b.toml`'s
-    /// format) instead of the preset's: a wider or deeper backbone to pretrain from scratch.
+    /// The VGGT backbone's sizes instead of the preset's (a wider or deeper backbone to
+    /// pretrain from scratch): the path of a model-config TOML (`configs/models/vggt-1b.toml`'s
+    /// format), read when the configuration is loaded, or the sizes themselves — what the run
+    /// folder's config.toml records, so a run and its checkpoints do not depend on that file.
     #[serde(default)]
-    pub vggt: Option<PathBuf>,
+    pub vggt: Option<VggtSizes>,
+}
+
+/// `model.vggt`: a model-config file, or the sizes read from it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum VggtSizes {
+    /// A model-config TOML (paths relative to the working directory, as every path here).
+    File(PathBuf),
+    /// The sizes.
+    Sizes(opt_model::vggt::VggtConfig),
 }
 
 fn default_point_source() -> String {
@@ -506,12 +518,22 @@ impl TrainConfig {
             message: e.to_string(),
         })?;
         let tree = apply_overrides(tree, overrides)?;
-        let config: TrainConfig =
+        let mut config: TrainConfig =
             tree.try_into()
                 .map_err(|e: toml::de::Error| ConfigError::Parse {
                     origin: origin.to_string(),
                     message: e.to_string(),
                 })?;
+        if let Some(VggtSizes::File(path)) = &config.model.vggt {
+            let sizes = opt_model::vggt::VggtConfig::from_toml_file(path).map_err(|e| {
+                ConfigError::Invalid {
+                    origin: origin.to_string(),
+                    key: "model.vggt".into(),
+                    message: e.to_string(),
+                }
+            })?;
+            config.model.vggt = Some(VggtSizes::Sizes(sizes));
+        }
         config.validate(origin)?;
         Ok(config)
     }
@@ -554,6 +576,11 @@ impl TrainConfig {
                 "run.steps",
                 "give exactly one of run.steps and run.epochs (at least 1)",
             );
+        }
+        if let Some(VggtSizes::Sizes(sizes)) = &self.model.vggt
+            && let Err(message) = sizes.validate()
+        {
+            return bad("model.vggt", &message);
         }
         let non_negative = |x: f64| x >= 0.0;
         if !non_negative(self.optim.clip_norm)

@@ -25,7 +25,7 @@ use crate::checkpoint::{
 };
 use crate::clipping::ClipGroups;
 use crate::collective::{Collective, SingleProcess};
-use crate::config::TrainConfig;
+use crate::config::{TrainConfig, VggtSizes};
 use crate::data::{BatchLoader, RunData, batch_views};
 use crate::error::{TrainError, io_err};
 use crate::schedule::WarmupCosine;
@@ -40,8 +40,14 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
         "small" => OptPoseConfig::small(),
         _ => OptPoseConfig::tiny(),
     };
-    if let Some(path) = &config.model.vggt {
-        m.vggt = VggtConfig::from_toml_file(path).map_err(|e| TrainError::Setup(e.to_string()))?;
+    match &config.model.vggt {
+        Some(VggtSizes::Sizes(sizes)) => m.vggt = sizes.clone(),
+        // A configuration built in code; loading one reads the file into its sizes.
+        Some(VggtSizes::File(path)) => {
+            m.vggt =
+                VggtConfig::from_toml_file(path).map_err(|e| TrainError::Setup(e.to_string()))?
+        }
+        None => {}
     }
     m.point_source = match config.model.point_source.as_str() {
         "sensor_depth" => PointSource::SensorDepth,
@@ -708,10 +714,22 @@ mod tests {
             VggtConfig::from_toml_file(small_vggt.as_ref()).unwrap()
         );
         assert_ne!(m.vggt, VggtConfig::tiny());
-        let c =
+        // The run folder's config.toml carries the sizes, not the path: it loads without the file.
+        let saved = c.to_toml();
+        assert!(!saved.contains("vggt-small.toml"), "{saved}");
+        let reloaded = TrainConfig::from_toml_str(&saved, "config.toml", &[]).unwrap();
+        assert_eq!(reloaded, c);
+        assert_eq!(model_config(&reloaded).unwrap().vggt, m.vggt);
+        let e =
             TrainConfig::from_toml_str(MINIMAL, "test", &["model.vggt=\"no/such.toml\"".into()])
-                .unwrap();
-        let e = model_config(&c).unwrap_err().to_string();
-        assert!(e.contains("no/such.toml"), "{e}");
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("no/such.toml") && e.contains("model.vggt"), "{e}");
+        let bad = saved.replace("num_heads = 4\n", "num_heads = 0\n");
+        assert_ne!(bad, saved, "the small VGGT has 4 heads: {saved}");
+        let e = TrainConfig::from_toml_str(&bad, "config.toml", &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("model.vggt"), "{e}");
     }
 }
