@@ -724,7 +724,10 @@ mod tests {
             TrainConfig::from_toml_str(MINIMAL, "test", &["model.vggt=\"no/such.toml\"".into()])
                 .unwrap_err()
                 .to_string();
-        assert!(e.contains("no/such.toml") && e.contains("model.vggt"), "{e}");
+        assert!(
+            e.contains("no/such.toml") && e.contains("model.vggt"),
+            "{e}"
+        );
         let bad = saved.replace("num_heads = 4\n", "num_heads = 0\n");
         assert_ne!(bad, saved, "the small VGGT has 4 heads: {saved}");
         let e = TrainConfig::from_toml_str(&bad, "config.toml", &[])
