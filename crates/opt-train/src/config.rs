@@ -165,6 +165,19 @@ pub enum VggtSizes {
     Sizes(opt_model::vggt::VggtConfig),
 }
 
+impl VggtSizes {
+    /// The sizes, read from the file for [`VggtSizes::File`] (a configuration loaded with
+    /// [`TrainConfig::from_toml_str`] holds [`VggtSizes::Sizes`] already).
+    pub fn resolve(
+        &self,
+    ) -> Result<opt_model::vggt::VggtConfig, opt_model::vggt::ModelConfigError> {
+        match self {
+            Self::File(path) => opt_model::vggt::VggtConfig::from_toml_file(path),
+            Self::Sizes(sizes) => Ok(sizes.clone()),
+        }
+    }
+}
+
 fn default_point_source() -> String {
     "point_map".into()
 }
@@ -524,13 +537,11 @@ impl TrainConfig {
                     origin: origin.to_string(),
                     message: e.to_string(),
                 })?;
-        if let Some(VggtSizes::File(path)) = &config.model.vggt {
-            let sizes = opt_model::vggt::VggtConfig::from_toml_file(path).map_err(|e| {
-                ConfigError::Invalid {
-                    origin: origin.to_string(),
-                    key: "model.vggt".into(),
-                    message: e.to_string(),
-                }
+        if let Some(file @ VggtSizes::File(_)) = &config.model.vggt {
+            let sizes = file.resolve().map_err(|e| ConfigError::Invalid {
+                origin: origin.to_string(),
+                key: "model.vggt".into(),
+                message: e.to_string(),
             })?;
             config.model.vggt = Some(VggtSizes::Sizes(sizes));
         }

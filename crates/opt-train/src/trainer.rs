@@ -17,7 +17,6 @@ use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
 use opt_model::opt_pose::{GeometricEncoderKind, OptPose, OptPoseConfig, PointSource};
 use opt_model::sonata::PointLookup;
-use opt_model::vggt::VggtConfig;
 
 use crate::checkpoint::{
     LoopState, list_checkpoints, load_weights, read_checkpoint, run_files, save_checkpoint,
@@ -25,7 +24,7 @@ use crate::checkpoint::{
 };
 use crate::clipping::ClipGroups;
 use crate::collective::{Collective, SingleProcess};
-use crate::config::{TrainConfig, VggtSizes};
+use crate::config::TrainConfig;
 use crate::data::{BatchLoader, RunData, batch_views};
 use crate::error::{TrainError, io_err};
 use crate::schedule::WarmupCosine;
@@ -40,14 +39,10 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
         "small" => OptPoseConfig::small(),
         _ => OptPoseConfig::tiny(),
     };
-    match &config.model.vggt {
-        Some(VggtSizes::Sizes(sizes)) => m.vggt = sizes.clone(),
-        // A configuration built in code; loading one reads the file into its sizes.
-        Some(VggtSizes::File(path)) => {
-            m.vggt =
-                VggtConfig::from_toml_file(path).map_err(|e| TrainError::Setup(e.to_string()))?
-        }
-        None => {}
+    if let Some(sizes) = &config.model.vggt {
+        m.vggt = sizes
+            .resolve()
+            .map_err(|e| TrainError::Setup(e.to_string()))?;
     }
     m.point_source = match config.model.point_source.as_str() {
         "sensor_depth" => PointSource::SensorDepth,
@@ -450,8 +445,9 @@ impl<'a> Trainer<'a> {
         )?;
         // The batch's view count (the groups hold the most a batch can have); what is logged is
         // the count the batch has after that.
+        let draw = batch_views(self.config, state_step);
         for item in &mut local {
-            item.keep_views(batch_views(self.config, state_step));
+            item.keep_views(draw);
         }
         let views = local.first().map_or(0, |item| item.views.len());
         let seed =
@@ -680,6 +676,7 @@ impl<'a> Trainer<'a> {
 mod tests {
     use super::*;
     use crate::config::tests::MINIMAL;
+    use opt_model::vggt::VggtConfig;
 
     #[test]
     fn model_keys_reach_the_model_config() {
