@@ -85,8 +85,8 @@ pub fn select_training_device(name: Option<&str>) -> Result<Device> {
         .or_else(|| compiled_backends().first().map(|n| n.to_string()));
     if chosen.as_deref() == Some("ndarray") {
         bail!(
-            "backend 'ndarray' cannot train OPT-Pose: Burn 0.22.1's ndarray backend has no backward \
-             pass for bilinear interpolation (the DPT heads); train with --device flex (or a GPU backend)"
+            "backend 'ndarray' is not a training backend here (deprecated in Burn 0.22, and no \
+             training test runs on it); train with --device flex (or a GPU backend)"
         );
     }
     Ok(device)

@@ -9,9 +9,57 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 use safetensors::{Dtype, SafeTensors};
+
+/// The backend a test runs on: `$OPT_DEVICE` (`flex`, the default; `wgpu`, `vulkan`, `cuda` when
+/// the test build has the feature of that name). An unknown or absent backend fails the test.
+pub fn backend() -> &'static str {
+    static NAME: OnceLock<String> = OnceLock::new();
+    NAME.get_or_init(|| {
+        let name = std::env::var("OPT_DEVICE").unwrap_or_else(|_| "flex".into());
+        let name = name.to_ascii_lowercase();
+        let compiled = ["flex", "wgpu", "vulkan", "cuda"];
+        assert!(
+            compiled.contains(&name.as_str()),
+            "OPT_DEVICE={name}: the tests run on one of {compiled:?}"
+        );
+        name
+    })
+}
+
+/// The device of [`backend`], without autodiff.
+#[allow(unreachable_code)]
+pub fn device() -> Device {
+    match backend() {
+        #[cfg(feature = "wgpu")]
+        "wgpu" => return Device::wgpu(Default::default()),
+        #[cfg(feature = "vulkan")]
+        "vulkan" => return Device::vulkan(Default::default()),
+        #[cfg(feature = "cuda")]
+        "cuda" => return Device::cuda(0),
+        "flex" => return Device::flex(),
+        other => panic!(
+            "OPT_DEVICE={other}: this test build lacks that backend (build the tests with \
+             `--features {other}`)"
+        ),
+    }
+}
+
+/// How much looser than on flex a comparison with the reference may be on [`backend`].
+///
+/// Flex sums in the reference's order closely enough that the tests' own tolerances hold. The
+/// CubeCL backends tile reductions and matrix products differently and evaluate `exp`/`erf`
+/// with the device's own approximations, so the f32 round-off of a deep forward is about an
+/// order of magnitude larger (measured on the software Vulkan device: docs/architecture.md).
+pub fn tolerance_factor() -> f32 {
+    match backend() {
+        "flex" => 1.0,
+        _ => 20.0,
+    }
+}
 
 /// The fixture root: `$OPT_FIXTURES` or `<repository>/fixtures`.
 pub fn root() -> PathBuf {
@@ -279,7 +327,9 @@ pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 }
 
 /// Asserts `|got − want| ≤ atol + rtol·|want|` elementwise, naming the case and the worst entry.
+/// Both tolerances are scaled by [`tolerance_factor`] for the backend under test.
 pub fn assert_close(what: &str, got: &[f32], want: &[f32], atol: f32, rtol: f32) {
+    let (atol, rtol) = (atol * tolerance_factor(), rtol * tolerance_factor());
     assert_eq!(
         got.len(),
         want.len(),

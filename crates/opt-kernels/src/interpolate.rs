@@ -3,10 +3,17 @@
 //!
 //! Burn's flex kernel recomputes both source coordinates in f64 for every output pixel; the DPT
 //! heads resize full-resolution maps several times per forward.
+//!
+//! On every other backend the resize is two matrix products with the interpolation weights
+//! (`x · Rx`, then `· Ry` along the other axis): Burn 0.22's CubeCL backends have no backward for
+//! bilinear interpolation (`interpolate_backward` fails with "Bilinear interpolation backward is
+//! not supported by JIT backend") and ndarray has none either, while a matrix product
+//! differentiates everywhere. The weights are PyTorch's, so the values equal the kernel's up to
+//! f32 rounding.
 
-use burn::tensor::Tensor;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Tensor, TensorData};
 use burn_autodiff::Autodiff;
 use burn_autodiff::checkpoint::base::Checkpointer;
 use burn_autodiff::checkpoint::strategy::{
@@ -37,13 +44,43 @@ pub fn bilinear(x: Tensor<4>, [out_h, out_w]: [usize; 2], align_corners: bool) -
         (Route::FlexAutodiffBalanced, true) => {
             autodiff::<BalancedCheckpointing>(x, [out_h, out_w], align_corners)
         }
-        _ => interpolate(
+        (_, true) => by_matrices(x, [out_h, out_w], align_corners),
+        (_, false) => interpolate(
             x,
             InterpolateOptions::new(InterpolateMode::Bilinear)
                 .with_align_corners(align_corners)
                 .with_output_size([out_h, out_w]),
         ),
     }
+}
+
+/// The resize as two matrix products, differentiable on every backend: `[B, C, H, W]` →
+/// `[B, C, out_h, out_w]`.
+fn by_matrices(x: Tensor<4>, [out_h, out_w]: [usize; 2], align_corners: bool) -> Tensor<4> {
+    let [b, c, h, w] = x.dims();
+    let device = x.device();
+    let dtype = x.dtype();
+    let rx = weights(w, out_w, align_corners, &device).cast(dtype);
+    let ry = weights(h, out_h, align_corners, &device).cast(dtype);
+    let rows = x.reshape([b * c * h, w]).matmul(rx);
+    let cols = rows
+        .reshape([b * c, h, out_w])
+        .swap_dims(1, 2)
+        .reshape([b * c * out_w, h])
+        .matmul(ry);
+    cols.reshape([b * c, out_w, out_h])
+        .swap_dims(1, 2)
+        .reshape([b, c, out_h, out_w])
+}
+
+/// The `[input, output]` matrix whose column `o` holds the two taps of output coordinate `o`.
+fn weights(input: usize, output: usize, align_corners: bool, device: &Device) -> Tensor<2> {
+    let mut m = vec![0.0f32; input * output];
+    for (o, (low, high, a)) in taps(input, output, align_corners).into_iter().enumerate() {
+        m[low * output + o] += 1.0 - a;
+        m[high * output + o] += a;
+    }
+    Tensor::from_data(TensorData::new(m, [input, output]), device)
 }
 
 /// For each output coordinate: the two source indices and the weight of the second.
@@ -174,6 +211,61 @@ mod tests {
                 .with_align_corners(align)
                 .with_output_size(size),
         )
+    }
+
+    /// The other backends' path: the same values and gradients as the flex kernel.
+    #[test]
+    fn matrix_products_match_the_kernel() {
+        let device = Device::flex().autodiff();
+        for (size, out, align) in [
+            ([5, 7], [10, 14], true),
+            ([5, 7], [11, 3], false),
+            ([8, 8], [4, 4], false),
+            ([1, 6], [3, 9], true),
+            ([4, 1], [7, 1], false),
+        ] {
+            let x0 = Tensor::<4>::random(
+                [2, 3, size[0], size[1]],
+                Distribution::Normal(0.0, 1.0),
+                &Device::flex(),
+            );
+            let w = Tensor::<4>::random(
+                [2, 3, out[0], out[1]],
+                Distribution::Normal(0.0, 1.0),
+                &device,
+            );
+            let run = |matrices: bool| {
+                let x = Tensor::<4>::from_data(x0.to_data(), &device).require_grad();
+                let y = if matrices {
+                    by_matrices(x.clone(), out, align)
+                } else {
+                    bilinear(x.clone(), out, align)
+                };
+                let values = y.to_data().try_to_vec::<f32>().unwrap();
+                let grads = (y * w.clone()).sum().backward();
+                let g = x
+                    .grad(&grads)
+                    .unwrap()
+                    .to_data()
+                    .try_to_vec::<f32>()
+                    .unwrap();
+                (values, g)
+            };
+            let (kernel, matrix) = (run(false), run(true));
+            for (what, a, b) in [
+                ("values", &kernel.0, &matrix.0),
+                ("grads", &kernel.1, &matrix.1),
+            ] {
+                let d = a
+                    .iter()
+                    .zip(b)
+                    .fold(0.0f32, |m, (p, q)| m.max((p - q).abs()));
+                assert!(
+                    d < 1e-5,
+                    "{size:?}->{out:?} align {align}: {what} differ by {d}"
+                );
+            }
+        }
     }
 
     #[test]

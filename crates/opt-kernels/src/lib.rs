@@ -13,6 +13,8 @@
 //! - [`interpolate::bilinear`]: separable bilinear resizing, with its backward;
 //! - [`conv2d`]: NCHW im2col convolution for inference (Burn's under autodiff);
 //! - [`rope::rope_2d`]: VGGT's 2-D rotary embedding as one op;
+//! - [`reduce`]: means and sums that avoid a CubeCL reduction bug on strided views;
+//! - [`host`]: where random values are drawn (one seed, one model on every backend);
 //! - [`self_attention::self_attention`]: a block's attention core from the fused `qkv` to the
 //!   merged heads (q/k norms and RoPE included), one op.
 
@@ -23,9 +25,11 @@ mod matmul;
 pub mod attention;
 pub mod conv;
 pub mod gelu;
+pub mod host;
 pub mod interpolate;
 pub mod layer_norm;
 pub mod linear;
+pub mod reduce;
 pub mod rope;
 pub mod self_attention;
 

@@ -4,6 +4,7 @@ use burn::config::Config;
 use burn::tensor::Tensor;
 
 use crate::sanitize::check_and_fix_inf_nan;
+use opt_kernels::reduce::Reductions;
 
 /// Elementwise regression penalty.
 #[derive(Config, Debug, Copy, PartialEq, Eq)]
@@ -42,8 +43,8 @@ pub struct AbsoluteScaleLoss {
 fn penalty<const D: usize>(pred: Tensor<D>, target: Tensor<D>, kind: RegressionKind) -> Tensor<1> {
     let diff = pred - target;
     match kind {
-        RegressionKind::L1 => diff.abs().mean(),
-        RegressionKind::L2 => diff.square().mean(),
+        RegressionKind::L1 => diff.abs().mean_all(),
+        RegressionKind::L2 => diff.square().mean_all(),
     }
 }
 

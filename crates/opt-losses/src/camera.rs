@@ -7,6 +7,7 @@ use opt_geometry::batched::pose_encoding_from_cameras;
 
 use crate::absolute_scale::RegressionKind;
 use crate::sanitize::check_and_fix_inf_nan;
+use opt_kernels::reduce::Reductions;
 
 /// Weights of [`camera_loss`] (VGGT defaults; the HouseCat6D config scales the result by 5.0
 /// in the combined objective).
@@ -64,12 +65,14 @@ fn stage_terms(pred: Tensor<3>, gt: Tensor<3>, kind: RegressionKind) -> [Tensor<
         let d = part(&pred, start, len) - part(&gt, start, len);
         match kind {
             RegressionKind::L1 => d.abs(),
-            RegressionKind::L2 => d.square().sum_dim(2).sqrt(),
+            RegressionKind::L2 => d.square().sum_over(2).sqrt(),
         }
     };
-    let t = check_and_fix_inf_nan(diff(0, 3)).clamp_max(100.0).mean();
-    let r = check_and_fix_inf_nan(diff(3, 4)).mean();
-    let f = check_and_fix_inf_nan(diff(7, 2)).mean();
+    let t = check_and_fix_inf_nan(diff(0, 3))
+        .clamp_max(100.0)
+        .mean_all();
+    let r = check_and_fix_inf_nan(diff(3, 4)).mean_all();
+    let f = check_and_fix_inf_nan(diff(7, 2)).mean_all();
     [t, r, f]
 }
 
@@ -114,7 +117,7 @@ pub fn camera_loss(
                 config.kind,
             ),
             None => {
-                let zero = (pred.clone() * 0.0).mean();
+                let zero = (pred.clone() * 0.0).mean_all();
                 [zero.clone(), zero.clone(), zero]
             }
         };

@@ -6,6 +6,7 @@ use burn::tensor::{Int, Tensor, TensorData};
 
 use crate::sanitize::check_and_fix_inf_nan;
 use crate::util::{bool_mask, index_tensor, logsumexp_rows};
+use opt_kernels::reduce::Reductions;
 
 /// How the positives of a row are reduced.
 #[derive(Config, Debug, Copy, PartialEq, Eq)]
@@ -91,7 +92,7 @@ pub fn supervised_infonce(
     if valid.is_empty() {
         return Tensor::zeros([1], &device);
     }
-    let z = z.clone() / z.square().sum_dim(1).sqrt().clamp_min(1e-12);
+    let z = z.clone() / z.square().sum_over(1).sqrt().clamp_min(1e-12);
     let logits = z.clone().matmul(z.transpose()) / config.temperature;
     let logits = logits.clone() - logits.max_dim(1);
     let not_pos_flags: Vec<bool> = positives.iter().map(|p| !p).collect();
@@ -121,7 +122,7 @@ pub fn supervised_infonce(
         pos_logits.select(0, rows.clone()),
         Some(not_pos.select(0, rows.clone())),
     );
-    (numerator - denominator.select(0, rows)).mean().neg()
+    (numerator - denominator.select(0, rows)).mean_all().neg()
 }
 
 /// Settings of the InfoNCE block of the combined objective (HouseCat6D: weight 1.0, τ 0.1,
@@ -203,8 +204,8 @@ pub fn instance_variance_loss(z: Tensor<2>, seq_ids: &[i64]) -> Tensor<1> {
     let mut count = 0usize;
     for rows in groups.values().filter(|r| r.len() > 1) {
         let zi = z.clone().select(0, index_tensor(rows, &device));
-        let mu = zi.clone().mean_dim(0).expand([rows.len(), d]);
-        let term = (zi - mu).square().sum_dim(1).mean();
+        let mu = zi.clone().mean_over(0).expand([rows.len(), d]);
+        let term = (zi - mu).square().sum_over(1).mean_all();
         total = Some(match total {
             None => term,
             Some(t) => t + term,
@@ -218,7 +219,7 @@ pub fn instance_variance_loss(z: Tensor<2>, seq_ids: &[i64]) -> Tensor<1> {
 }
 
 fn l2_normalise(z: Tensor<2>) -> Tensor<2> {
-    let norm = z.clone().square().sum_dim(1).sqrt().clamp_min(1e-12);
+    let norm = z.clone().square().sum_over(1).sqrt().clamp_min(1e-12);
     z / norm
 }
 

@@ -3,6 +3,7 @@
 
 use burn::config::Config;
 use burn::tensor::{Tensor, TensorData};
+use opt_kernels::reduce::Reductions;
 
 /// Diversity penalty shape.
 #[derive(Config, Debug, Copy, PartialEq, Eq)]
@@ -59,7 +60,7 @@ fn distances(
     let nb = b.dims()[1];
     let sq = (a.unsqueeze_dim::<4>(2) - b.unsqueeze_dim::<4>(1))
         .square()
-        .sum_dim(3)
+        .sum_over(3)
         .reshape([n, na, nb]);
     let sq = match keep {
         Some(keep) => sq.mask_fill(keep.clone().bool_not(), 1.0),
@@ -98,8 +99,8 @@ pub fn keypoint_losses(
             // Diagonal entries become thr, contributing 1 − thr/thr = 0.
             let clamped = d.mask_fill(keep.bool_not(), thr).clamp_max(thr);
             ((clamped / thr).neg() + 1.0)
-                .sum_dim(2)
-                .sum_dim(1)
+                .sum_over(2)
+                .sum_over(1)
                 .reshape([b * s])
                 / pairs
         }
@@ -115,13 +116,13 @@ pub fn keypoint_losses(
                 .collect();
             let scale = factors.iter().sum::<f64>() / factors.len().max(1) as f64;
             ((d / (-thr * scale)).exp() * off)
-                .sum_dim(2)
-                .sum_dim(1)
+                .sum_over(2)
+                .sum_over(1)
                 .reshape([b * s])
                 / pairs
         }
     }
-    .mean();
+    .mean_all();
     let near = distances(points.reshape([b * s, k, 3]), kpt, None)
         .min_dim(1)
         .reshape([b * s, m]);
@@ -132,7 +133,7 @@ pub fn keypoint_losses(
         .square()
         .mul_scalar(0.5 / t)
         .mask_where(small.bool_not(), near - t / 2.0)
-        .mean();
+        .mean_all();
     let total = (diversity.clone() * config.diversity_weight
         + coverage.clone() * config.coverage_weight)
         * config.keypoint_weight;

@@ -15,6 +15,7 @@ use opt_geometry::SymmetryCodes;
 use crate::pose::codes_per_row;
 use crate::sanitize::check_and_fix_inf_nan;
 use crate::util::index_tensor;
+use opt_kernels::reduce::Reductions;
 
 /// Settings of [`nocs_loss`] (HouseCat6D: β 0.1, symmetry-aware; the objective weighs it 2.0).
 #[derive(Config, Debug)]
@@ -44,7 +45,7 @@ fn smooth_l1_sum<const D: usize>(a: Tensor<D>, b: Tensor<D>, beta: f64) -> Tenso
     let higher = diff.clone() - beta / 2.0;
     let less = diff.clone().square() / (2.0 * beta);
     less.mask_where(diff.greater_elem(beta), higher)
-        .sum_dim(D - 1)
+        .sum_over(D - 1)
 }
 
 /// `sqrt(Σ_{axes} p² + 1e-8)` over the chosen coordinates of `[..., 3]` (last dim kept).
@@ -93,9 +94,9 @@ pub fn nocs_loss(
         Some(codes) if config.symmetry_aware => codes_per_row(codes, rows, s),
         _ => {
             let per_point = smooth_l1_sum(pred, gt, beta).reshape([rows, m]);
-            let per_sample = per_point.clone().mean_dim(1).reshape([rows]);
+            let per_sample = per_point.clone().mean_over(1).reshape([rows]);
             return NocsLoss {
-                reg: per_point.mean(),
+                reg: per_point.mean_all(),
                 per_sample,
             };
         }
@@ -124,7 +125,7 @@ pub fn nocs_loss(
             })
             .collect();
         let per_point = Tensor::cat(candidates, 2).min_dim(2).reshape([n, m]);
-        parts.push(per_point.mean_dim(1).reshape([n]));
+        parts.push(per_point.mean_over(1).reshape([n]));
         order.extend(members);
     }
     let mut inverse = vec![0usize; rows];
@@ -133,7 +134,7 @@ pub fn nocs_loss(
     }
     let per_sample = Tensor::cat(parts, 0).select(0, index_tensor(&inverse, &device));
     NocsLoss {
-        reg: per_sample.clone().mean(),
+        reg: per_sample.clone().mean_all(),
         per_sample,
     }
 }
@@ -151,7 +152,7 @@ pub fn analytical_nocs_ground_truth(
     let [b, s, m, _] = keypoints.dims();
     let rotation = abs_extrinsics.clone().narrow(3, 0, 3);
     let translation = abs_extrinsics.narrow(3, 3, 1).reshape([b, s, 1, 3]);
-    let norm = sizes.square().sum_dim(2).sqrt().reshape([b, s, 1, 1]);
+    let norm = sizes.square().sum_over(2).sqrt().reshape([b, s, 1, 1]);
     let metric = keypoints * avg_scale.reshape([b, 1, 1, 1]);
     let centred = (metric - translation.expand([b, s, m, 3])) / (norm + 1e-8);
     centred.matmul(rotation)

@@ -3,6 +3,7 @@
 //! the mean distance of the valid points.
 
 use burn::tensor::{Bool, Tensor};
+use opt_kernels::reduce::Reductions;
 
 /// Normalised ground truth of [`normalize_vggt_ground_truth`].
 #[derive(Debug, Clone)]
@@ -66,14 +67,14 @@ pub fn normalize_vggt_ground_truth(
     let norms = world
         .clone()
         .square()
-        .sum_dim(4)
+        .sum_over(4)
         .sqrt()
         .reshape([b, s, h, w]);
     let total = (norms * mask.clone())
         .reshape([b, s * h * w])
-        .sum_dim(1)
+        .sum_over(1)
         .reshape([b]);
-    let count = mask.reshape([b, s * h * w]).sum_dim(1).reshape([b]);
+    let count = mask.reshape([b, s * h * w]).sum_over(1).reshape([b]);
     let scale = (total / (count + 1e-3)).clamp(1e-6, 1e6);
     let per_point = || scale.clone().reshape([b, 1, 1, 1, 1]);
     let new_translation = new_translation / scale.clone().reshape([b, 1, 1, 1]);

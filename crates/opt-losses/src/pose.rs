@@ -15,6 +15,7 @@ use opt_geometry::SymmetryCodes;
 
 use crate::sanitize::check_and_fix_inf_nan;
 use crate::util::{index_tensor, logsumexp_rows, norm_last};
+use opt_kernels::reduce::Reductions;
 
 /// How a rotation difference becomes a distance.
 #[derive(Config, Debug, Copy, PartialEq, Eq)]
@@ -94,7 +95,7 @@ fn trace4(a: Tensor<4>) -> Tensor<2> {
     let eye = Tensor::<2>::eye(3, &device)
         .reshape([1, 1, 3, 3])
         .expand([n, k, 3, 3]);
-    (a * eye).sum_dim(3).sum_dim(2).reshape([n, k])
+    (a * eye).sum_over(3).sum_over(2).reshape([n, k])
 }
 
 /// Entry `(i, j)` of `[N, K, 3, 3]` → `[N, K]`.
@@ -229,7 +230,7 @@ pub fn symmetry_aware_rotation_loss(
         kind,
         soft_min_temperature,
     )
-    .mean()
+    .mean_all()
 }
 
 /// The absolute pose loss of `rotation` `[B, S, 3, 3]`, `translation` and `size` `[B, S, 3]`
@@ -272,14 +273,14 @@ pub fn pose_loss(
             config.rotation_distance,
             config.soft_min_temperature,
         )
-        .mean(),
+        .mean_all(),
         None => match config.rotation_distance {
             RotationDistance::Geodesic => {
                 let diff = rotation.swap_dims(2, 3).matmul(gt_r);
-                trace_to_distance(trace4(diff), RotationDistance::Geodesic).mean()
+                trace_to_distance(trace4(diff), RotationDistance::Geodesic).mean_all()
             }
             RotationDistance::Frobenius => {
-                norm_last((rotation - gt_r).reshape([b, frames, 9])).mean()
+                norm_last((rotation - gt_r).reshape([b, frames, 9])).mean_all()
             }
         },
     };
@@ -290,8 +291,8 @@ pub fn pose_loss(
         }
         None => (translation, size),
     };
-    let loss_t = norm_last(translation - gt_t).mean();
-    let loss_s = norm_last(size - sizes).mean();
+    let loss_t = norm_last(translation - gt_t).mean_all();
+    let loss_s = norm_last(size - sizes).mean_all();
     let total = loss_r.clone() * config.rotation_weight
         + loss_t.clone() * config.translation_weight
         + loss_s.clone() * config.size_weight;

@@ -6,6 +6,7 @@ use burn::tensor::Tensor;
 
 use crate::sanitize::check_and_fix_inf_nan;
 use crate::util::norm_last;
+use opt_kernels::reduce::Reductions;
 
 /// Weights of [`reconstruction_loss`] (HouseCat6D: 10.0 and 1.0).
 #[derive(Config, Debug)]
@@ -38,9 +39,9 @@ pub fn chamfer_distance(a: Tensor<3>, b: Tensor<3>) -> Tensor<1> {
     let p = b.dims()[1];
     let diff = a.unsqueeze_dim::<4>(2) - b.unsqueeze_dim::<4>(1); // [N, K, P, 3]
     let d = norm_last(diff).reshape([n, k, p]);
-    let a_to_b = d.clone().min_dim(2).reshape([n, k]).mean_dim(1);
-    let b_to_a = d.min_dim(1).reshape([n, p]).mean_dim(1);
-    ((a_to_b + b_to_a) * 0.5).mean()
+    let a_to_b = d.clone().min_dim(2).reshape([n, k]).mean_over(1);
+    let b_to_a = d.min_dim(1).reshape([n, p]).mean_over(1);
+    ((a_to_b + b_to_a) * 0.5).mean_all()
 }
 
 /// Reconstruction loss (each term guarded by `check_and_fix_inf_nan`): `recon_model` `[B, S, 3, P]` (channel-first, as the head emits it),
@@ -56,7 +57,7 @@ pub fn reconstruction_loss(
     let k = points.dims()[2];
     let recon = recon_model.swap_dims(2, 3).reshape([b * s, p, 3]);
     let chamfer = check_and_fix_inf_nan(chamfer_distance(points.reshape([b * s, k, 3]), recon));
-    let delta = check_and_fix_inf_nan(norm_last(recon_delta).mean());
+    let delta = check_and_fix_inf_nan(norm_last(recon_delta).mean_all());
     let total = chamfer.clone() * config.weight + delta.clone() * config.delta_weight;
     ReconstructionLoss {
         total,

@@ -11,6 +11,7 @@ use burn::tensor::{Bool, Device, Tensor};
 
 use crate::sanitize::{LOSS_HARD_MAX, check_and_fix_inf_nan};
 use crate::util::{connected_zero, float_mask, host_flags, index_tensor, norm_last};
+use opt_kernels::reduce::Reductions;
 
 /// The spatial term of [`regression_loss`], as the reference's `gradient_loss_fn` string selects
 /// it (`"normal"` wins over `"grad"`; `"conf"` anywhere adds the confidence weighting).
@@ -214,7 +215,7 @@ pub fn regression_loss(
         } else {
             x
         };
-        check_and_fix_inf_nan(x).mean()
+        check_and_fix_inf_nan(x).mean_all()
     };
     RegressionLoss {
         conf: reduce(aleatoric),
@@ -501,18 +502,18 @@ fn normal_loss(
     let total = 4 * n * h * w;
     let p = pred_n.reshape([total, 3]).select(0, index.clone());
     let g = gt_n.reshape([total, 3]).select(0, index.clone());
-    let dot = (p * g).sum_dim(1).reshape([keep.len()]);
+    let dot = (p * g).sum_over(1).reshape([keep.len()]);
     let dot = dot.clamp(-1.0 + 1e-8, 1.0 - 1e-8);
     let loss = check_and_fix_inf_nan(dot.neg() + 1.0);
     match conf {
-        None => loss.mean(),
+        None => loss.mean_all(),
         Some(conf) => {
             let conf = conf
                 .unsqueeze_dim::<4>(0)
                 .expand([4, n, h, w])
                 .reshape([total])
                 .select(0, index);
-            (loss * conf.clone() * config.gamma - conf.log() * config.alpha).mean()
+            (loss * conf.clone() * config.gamma - conf.log() * config.alpha).mean_all()
         }
     }
 }

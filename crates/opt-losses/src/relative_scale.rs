@@ -8,6 +8,7 @@ use burn::config::Config;
 use burn::tensor::Tensor;
 
 use crate::sanitize::check_and_fix_inf_nan;
+use opt_kernels::reduce::Reductions;
 
 /// Settings of [`relative_scale_loss`] (reference defaults; the objective weighs it 1.0).
 #[derive(Config, Debug)]
@@ -55,9 +56,9 @@ pub fn relative_scale_loss(
     } else {
         diff
     } * valid.clone();
-    let counts = valid.sum_dim(1).clamp_min(1.0);
-    let per_sequence = per_frame.sum_dim(1) / counts;
-    check_and_fix_inf_nan(per_sequence.mean())
+    let counts = valid.sum_over(1).clamp_min(1.0);
+    let per_sequence = per_frame.sum_over(1) / counts;
+    check_and_fix_inf_nan(per_sequence.mean_all())
 }
 
 #[cfg(test)]

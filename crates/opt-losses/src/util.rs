@@ -2,6 +2,7 @@
 //! numerically stable logsumexp.
 
 use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+use opt_kernels::reduce::Reductions;
 
 /// Host copy of a boolean tensor in row-major order.
 pub(crate) fn host_flags<const D: usize>(mask: Tensor<D, Bool>) -> Vec<bool> {
@@ -51,19 +52,19 @@ pub(crate) fn logsumexp_rows(x: Tensor<2>, drop: Option<Tensor<2, Bool>>) -> Ten
         None => x,
     };
     let m = x.clone().max_dim(1).detach();
-    ((x - m.clone()).exp().sum_dim(1).log() + m).reshape([n])
+    ((x - m.clone()).exp().sum_over(1).log() + m).reshape([n])
 }
 
 /// A scalar `[1]` zero that stays connected to `anchor` (zero gradient), like the reference's
-/// `(x * 0).mean()`.
+/// `(x * 0).mean_all()`.
 pub(crate) fn connected_zero<const D: usize>(anchor: &Tensor<D>) -> Tensor<1> {
-    (anchor.clone() * 0.0).mean()
+    (anchor.clone() * 0.0).mean_all()
 }
 
 /// Euclidean norm over the last dimension (kept, size 1) with torch's gradient at zero: where
 /// the vector is exactly zero the norm is 0 and passes no gradient (instead of `0·∞ = NaN`).
 pub(crate) fn norm_last<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let squared = x.square().sum_dim(D - 1);
+    let squared = x.square().sum_over(D - 1);
     let zero = squared.clone().equal_elem(0.0);
     squared
         .mask_fill(zero.clone(), 1.0)

@@ -1,7 +1,7 @@
 //! `absolute_scale_loss` against every `absolute_scale_loss_*` case of fixtures/opt-losses:
 //! outputs and gradients of the total and of each term w.r.t. every input.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_losses::{AbsoluteScaleLoss, AbsoluteScaleLossConfig, RegressionKind, absolute_scale_loss};
 
@@ -20,7 +20,7 @@ fn absolute_scale_loss_matches_every_case() {
             .with_t_weight(args["t_weight"].as_f64().expect("t_weight"))
             .with_s_weight(args["s_weight"].as_f64().expect("s_weight"))
             .with_kind(kind);
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let run = || {
             let t: Tensor<3> = io.tensor("in.abs_translation", &device).require_grad();
             let s: Tensor<3> = io.tensor("in.abs_size", &device).require_grad();

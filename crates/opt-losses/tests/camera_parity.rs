@@ -1,7 +1,7 @@
 //! `camera_loss` against every `vggt_camera_loss*` case of fixtures/opt-losses: the valid-batch
 //! rule, the GT encoding, every term and the gradients of each w.r.t. every input.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, Values, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_geometry::ImageSize;
 use opt_losses::{CameraLossConfig, RegressionKind, camera_loss, valid_camera_batches};
@@ -32,7 +32,7 @@ fn camera_loss_matches_every_case() {
             .with_weight_rot(num(defaults, "weight_rot"))
             .with_weight_focal(num(defaults, "weight_focal"))
             .with_kind(kind);
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let masks = io.bool_tensor::<4>("in.point_masks", &device);
         let valid = valid_camera_batches(masks);
         let want_valid = match &io.tensors["out.valid_batch_mask"].values {
@@ -69,8 +69,8 @@ fn camera_loss_matches_every_case() {
             );
         }
         let gt = opt_geometry::batched::pose_encoding_from_cameras(
-            io.tensor("in.extrinsics", &Device::flex()),
-            io.tensor("in.intrinsics", &Device::flex()),
+            io.tensor("in.extrinsics", &opt_fixtures::device()),
+            io.tensor("in.intrinsics", &opt_fixtures::device()),
             image,
         );
         assert_close(

@@ -2,7 +2,7 @@
 //! fixtures/opt-losses, and `infonce_block` (the MultitaskLoss InfoNCE block with its
 //! instance-consistency term and statistics) against every `infonce_multitask*` case.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{
     Case, TensorFile, Values, assert_close, assert_grad_close, cases_with_prefix, values,
 };
@@ -60,7 +60,7 @@ fn infonce_matches_every_case() {
             "{name}: valid rows"
         );
 
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let z = Tensor::<2>::from_data(
             burn::tensor::TensorData::new(io.f32("in.z_obj"), [n, d]),
             &device,
@@ -110,7 +110,7 @@ fn infonce_block_matches_every_multitask_case() {
         let mut names = Vec::new();
         flatten(&args["category_name"], &mut names);
         let ids = io.has("in.seq_id").then(|| io.i64("in.seq_id"));
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let run = || {
             let z: Tensor<3> = io.tensor("in.z_obj", &device).require_grad();
             let terms = infonce_block(z.clone(), ids.as_deref(), Some(&names), None, &config);
@@ -199,7 +199,7 @@ fn infonce_block_matches_every_multitask_case() {
         let combined = (weighted_sum / anchors_total as f64) as f32;
         let single = io.f32("out.loss_infonce")[0];
         assert!(
-            (combined - single).abs() < 1e-5,
+            (combined - single).abs() < 1e-5 * opt_fixtures::tolerance_factor(),
             "{name}: gathered {combined} vs single {single}"
         );
     }

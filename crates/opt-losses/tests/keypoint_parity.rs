@@ -1,7 +1,7 @@
 //! `keypoint_losses` against every `keypoint_losses*` case of fixtures/opt-losses (the `stat_*`
 //! diagnostics are not reproduced).
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_losses::{DiversityKind, KeypointLossConfig, keypoint_losses};
 
@@ -25,7 +25,7 @@ fn keypoint_losses_match_every_case() {
             .with_diversity_threshold(f("diversity_threshold"))
             .with_diversity_kind(kind)
             .with_coverage_smooth_threshold(f("cd_smooth_threshold"));
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let run = || {
             let kpt: Tensor<4> = io.tensor("in.pred_kpt_3d", &device).require_grad();
             let pts: Tensor<4> = io.tensor("in.pts_3d_cam", &device).require_grad();

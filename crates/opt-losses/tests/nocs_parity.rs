@@ -1,7 +1,7 @@
 //! `nocs_loss` (with the three ground-truth modes) against every `nocs_*` case of
 //! fixtures/opt-losses: the loss, the per-sample diagnostic and the gradients w.r.t. every input.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_geometry::SymmetryCodes;
 use opt_losses::{
@@ -24,7 +24,7 @@ fn nocs_loss_matches_every_case() {
                 .collect()
         });
         let mode = args["gt_mode"].as_str().expect("gt_mode").to_string();
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         // The differentiable inputs of this mode, by fixture key.
         let float_inputs: Vec<String> = meta["tensors"]
             .as_object()

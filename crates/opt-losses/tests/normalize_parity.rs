@@ -1,6 +1,5 @@
 //! `normalize_vggt_ground_truth` against every `vggt_normalize_gt*` case of fixtures/opt-losses.
 
-use burn::tensor::Device;
 use opt_fixtures::{Case, assert_close, cases_with_prefix, values};
 use opt_losses::normalize_vggt_ground_truth;
 
@@ -15,7 +14,7 @@ fn normalisation_matches_every_case() {
             tol["atol"].as_f64().unwrap() as f32,
             tol["rtol"].as_f64().unwrap() as f32,
         );
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let out = normalize_vggt_ground_truth(
             io.tensor("in.extrinsics", &device),
             io.tensor("in.cam_points", &device),

@@ -2,7 +2,7 @@
 //! the reference's weighted head totals; on a degenerate batch (no valid pixel, no positive
 //! pair, zero weights) every term is finite and every gradient is finite.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, assert_close, cases_with_prefix, values};
 use opt_geometry::SymmetryCodes;
 use opt_losses::{
@@ -20,7 +20,7 @@ fn case(name: &str) -> Case {
 
 #[test]
 fn objective_sums_the_reference_head_totals() {
-    let device = Device::flex();
+    let device = opt_fixtures::device();
     let config = ObjectiveConfig::new();
     let mut objective = Objective::new();
     let mut expected = 0.0f32;
@@ -126,7 +126,7 @@ fn objective_sums_the_reference_head_totals() {
 
 #[test]
 fn degenerate_batch_is_finite_and_says_so() {
-    let device = Device::flex().autodiff();
+    let device = opt_fixtures::device().autodiff();
     let (b, s, h, w) = (1, 2, 8, 8);
     let pred_depth = Tensor::<5>::ones([b, s, h, w, 1], &device).require_grad();
     let conf = Tensor::<4>::ones([b, s, h, w], &device).require_grad();

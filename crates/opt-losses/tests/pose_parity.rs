@@ -2,7 +2,7 @@
 //! `pose_loss_*` case of fixtures/opt-losses: values, per-sample distances and gradients (the
 //! soft-min clamp, hard-min branch choice and frame-0 supervision included).
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, TensorFile, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_geometry::SymmetryCodes;
 use opt_losses::{
@@ -37,7 +37,7 @@ fn symmetric_rotation_loss_matches_every_case() {
         let kind = distance_kind(&name, args["loss_type"].as_str().expect("loss_type"));
         let tau = args["soft_min_temperature"].as_f64().expect("tau");
         let codes = codes(&io, &name);
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let r_pred: Tensor<4> = io.tensor("in.R_pred", &device).require_grad();
         let r_gt: Tensor<4> = io.tensor("in.R_gt", &device).require_grad();
         let loss = symmetry_aware_rotation_loss(r_pred.clone(), r_gt.clone(), &codes, kind, tau);
@@ -102,7 +102,7 @@ fn pose_loss_matches_every_case() {
             )
             .with_multi_view_aggregation(kw["multi_view_pose_aggregation"].as_bool().expect("mv"));
         let codes = io.has("in.sym_codes").then(|| codes(&io, &name));
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         // Runs the loss; with `pick`, back-propagates that term and returns each input's gradient.
         let run = |pick: Option<usize>| {
             let rotation: Tensor<4> = io.tensor("in.rotation", &device).require_grad();

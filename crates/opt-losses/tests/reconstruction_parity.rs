@@ -1,6 +1,6 @@
 //! `reconstruction_loss` against every `reconstruction_loss*` case of fixtures/opt-losses.
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_losses::{ReconstructionLossConfig, reconstruction_loss};
 
@@ -11,7 +11,7 @@ fn reconstruction_loss_matches_every_case() {
         let config = ReconstructionLossConfig::new()
             .with_weight(kwargs["weight"].as_f64().expect("weight"))
             .with_delta_weight(kwargs["delta_weight"].as_f64().expect("delta_weight"));
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let run = || {
             let model: Tensor<4> = io.tensor("in.recon_model", &device).require_grad();
             let delta: Tensor<4> = io.tensor("in.recon_delta", &device).require_grad();

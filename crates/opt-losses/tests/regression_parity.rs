@@ -2,7 +2,7 @@
 //! fixtures/opt-losses: each term, the head total and the gradients of each w.r.t. every input
 //! (quantile filter with Python rounding, multi-scale gradient and normal terms included).
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_losses::{GradientLoss, RegressionLoss, RegressionLossConfig, depth_loss, point_loss};
 
@@ -53,7 +53,7 @@ fn run_head(head: Head, prefix: &str) {
     for case in cases {
         let (config, weight) = config_of(&case, head);
         let Case { name, io, .. } = &case;
-        let device = Device::flex().autodiff();
+        let device = opt_fixtures::device().autodiff();
         let [pred_key, conf_key, gt_key] = head.inputs();
         let run = || {
             let pred: Tensor<5> = io.tensor(&format!("in.{pred_key}"), &device).require_grad();

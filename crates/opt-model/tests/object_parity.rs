@@ -4,7 +4,7 @@
 //! every `out.*` / `debug.*` tensor within the case's tolerance.
 
 use burn::store::ModuleSnapshot;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{Case, assert_close, cases_with_prefix, folder, values};
 use opt_model::checkpoint::{LoadMode, import_checkpoint};
 use opt_model::object::*;
@@ -68,7 +68,7 @@ fn check<const D: usize>(case: &Case, key: &str, got: Tensor<D>) {
 fn keypoint_detector_matches_the_reference() {
     for case in cases_with_prefix("opt-heads", "keypoint_detector") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut det = KeypointDetectorConfig::new(usize_of(c, "kpt_num"), usize_of(c, "query_dim"))
             .init(&device);
         load(&mut det, &case);
@@ -90,7 +90,7 @@ fn keypoint_detector_matches_the_reference() {
 fn visual_geo_fusion_matches_the_reference() {
     for case in cases_with_prefix("opt-heads", "visual_geo_fusion") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut fusion =
             VisualGeoFusionConfig::new(usizes(c, "K_list"), usize_of(c, "d_model")).init(&device);
         load(&mut fusion, &case);
@@ -126,7 +126,7 @@ fn visual_geo_fusion_matches_the_reference() {
 fn cross_frame_attention_matches_the_reference() {
     for case in cases_with_prefix("opt-heads", "cross_frame_attn") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut attn = CrossFrameAttentionConfig::new(usize_of(c, "dim"))
             .with_num_heads(usize_of(c, "num_heads"))
             .with_num_layers(usize_of(c, "num_layers"))
@@ -146,7 +146,7 @@ fn cross_frame_attention_matches_the_reference() {
 fn object_embedding_matches_the_reference() {
     for case in cases_with_prefix("opt-heads", "obj_encoder") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut head = ObjectEmbeddingHeadConfig::new(usize_of(c, "dim"))
             .with_num_heads(usize_of(c, "num_heads"))
             .init(&device);
@@ -174,7 +174,7 @@ fn object_embedding_matches_the_reference() {
 fn nocs_predictor_matches_the_reference() {
     for case in cases_with_prefix("opt-heads", "nocs_predictor") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut head = NocsPredictorConfig::new(usize_of(c, "features"), usize_of(c, "d_obj"))
             .with_bins(usize_of(c, "bins_num"))
             .with_hidden(usize_of(c, "hidden"))
@@ -207,7 +207,7 @@ fn nocs_predictor_matches_the_reference() {
 fn pose_head_matches_the_reference_in_every_mode() {
     for case in cases_with_prefix("opt-heads", "pose_head") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let config = |mv: bool| {
             PoseHeadConfig::new(usize_of(c, "features"), usize_of(c, "d_obj"))
                 .with_pts_hidden(usize_of(c, "pts_hidden"))
@@ -257,7 +257,7 @@ fn pose_head_matches_the_reference_in_every_mode() {
 fn reconstructor_matches_the_reference() {
     for case in cases_with_prefix("opt-heads", "reconstructor") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut head = ReconstructorConfig::new(usize_of(c, "ndim"))
             .with_pts_per_kpt(usize_of(c, "pts_per_kpt"))
             .with_pos_enc_hidden(usizes(c, "pos_enc_hidden"))
@@ -277,7 +277,7 @@ fn reconstructor_matches_the_reference() {
 fn rel_scale_head_matches_the_reference() {
     for case in cases_with_prefix("opt-heads", "rel_scale_head") {
         let c = &case.meta["constructor"];
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut head = RelScaleHeadConfig::new(usize_of(c, "z_obj_dim"), usize_of(c, "visual_dim"))
             .with_meta_dim(usize_of(c, "meta_dim"))
             .with_hidden_dim(usize_of(c, "hidden_dim"))
@@ -380,7 +380,7 @@ fn pointnet2_ops_match_the_cuda_semantics() {
         );
 
         // The gathers: group_points and three_interpolate on the stored indices and weights.
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let fps_xyz: Tensor<3> = io.tensor("fps.xyz", &device);
         let fps_idx = io.int_tensor::<2>("fps.idx", &device);
         let [bf, mf] = fps_idx.dims();
@@ -435,7 +435,7 @@ fn pointnet2_msg_matches_the_reference() {
                 })
                 .collect()
         };
-        let device = Device::flex();
+        let device = opt_fixtures::device();
         let mut net = PointNet2MsgConfig::new(radii, usize_of(c, "dim_in"))
             .with_npoints(usizes(c, "npoints"))
             .with_nsamples(usizes(c, "nsamples"))

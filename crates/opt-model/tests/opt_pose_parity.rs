@@ -569,7 +569,7 @@ fn run_case(dir: &Path) {
     let meta = json(&dir.join("config.json"));
     let io = TensorFile::open(&dir.join("io.safetensors"));
     let weights = TensorFile::open(&dir.join("weights.safetensors"));
-    let device = Device::flex();
+    let device = opt_fixtures::device();
     let config = config_of(&meta, &weights);
     let mut model: OptPose = config.init(&device);
     model

@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{TensorFile, assert_close, json, values};
 use opt_model::checkpoint::LoadMode;
 use opt_model::sonata::{
@@ -127,7 +127,7 @@ fn run_case(dir: &Path) {
     let case = dir.file_name().unwrap().to_string_lossy().to_string();
     let meta = json(&dir.join("config.json"));
     let io = TensorFile::open(&dir.join("io.safetensors"));
-    let device = Device::flex();
+    let device = opt_fixtures::device();
     let config = config_of(&meta, io.f64("input.grid_size")[0]);
     let mut model: Sonata = config.init(&device);
     let report = model

@@ -4,7 +4,7 @@
 //! `pose_enc.{i}`, the decoded cameras, depth, point map and their confidences — must be within
 //! 1e-4 (relative to max(1, max|ref|) for outputs in pixels or scene units).
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Tensor;
 use opt_fixtures::{TensorFile, folder, max_rel_diff, values};
 use opt_model::checkpoint::{CheckpointError, LoadMode};
 use opt_model::vggt::VggtConfig;
@@ -13,7 +13,7 @@ use opt_model::vggt::VggtConfig;
 fn vggt_tiny_matches_the_reference() {
     let dir = folder("vggt-tiny");
     let config = VggtConfig::from_toml_file(&dir.join("config.toml")).unwrap();
-    let device = Device::flex();
+    let device = opt_fixtures::device();
     let mut model = config.init(&device);
     let report = model
         .load_reference(&dir.join("weights.safetensors"), LoadMode::Strict)
@@ -51,7 +51,7 @@ fn vggt_tiny_matches_the_reference() {
         worst = worst.max(diff);
     }
     assert!(
-        worst <= 1e-4,
+        worst <= 1e-4 * opt_fixtures::tolerance_factor(),
         "VGGT outputs differ from the reference by {worst:.3e} (> 1e-4)"
     );
 }
@@ -62,7 +62,7 @@ fn a_checkpoint_of_another_size_is_refused_with_every_key_listed() {
     let mut config = VggtConfig::from_toml_file(&dir.join("config.toml")).unwrap();
     config.depth += 1; // one more frame/global block than the file has
     config.dpt_layer_idx = [0, 1, 0, 1];
-    let mut model = config.init(&Device::flex());
+    let mut model = config.init(&opt_fixtures::device());
     let strict = model.load_reference(&dir.join("weights.safetensors"), LoadMode::Strict);
     let Err(CheckpointError::Mismatch {
         missing,
@@ -112,7 +112,7 @@ fn a_checkpoint_of_another_size_is_refused_with_every_key_listed() {
 fn saved_weights_have_the_reference_keys_layouts_and_values() {
     let dir = folder("vggt-tiny");
     let config = VggtConfig::from_toml_file(&dir.join("config.toml")).unwrap();
-    let device = Device::flex();
+    let device = opt_fixtures::device();
     let mut model = config.init(&device);
     model
         .load_reference(&dir.join("weights.safetensors"), LoadMode::Strict)

@@ -144,7 +144,7 @@ pub fn step_gradients(
         let mut objectives = Vec::with_capacity(shards.len());
         for (shard, index) in shards.into_iter().zip(plan.local.clone()) {
             let batch = OptPoseBatcher.batch(shard, device);
-            device.seed(seed.wrapping_add(index as u64));
+            opt_kernels::host::seed(device, seed.wrapping_add(index as u64));
             let out = model.forward_geometry(&model_input(&batch));
             let share = plan.sizes[index] as f32 / total_items as f32;
             objectives.push((geometry_objective(&out, &batch, config), share));
@@ -156,7 +156,7 @@ pub fn step_gradients(
     for (shard, index) in shards.into_iter().zip(plan.local.clone()) {
         let batch = OptPoseBatcher.batch(shard, device);
         let shard_seed = seed.wrapping_add(index as u64);
-        device.seed(shard_seed);
+        opt_kernels::host::seed(device, shard_seed);
         let out = model.forward(model_input(&batch), ForwardMode::Train { seed: shard_seed });
         runs.push((batch, out));
     }

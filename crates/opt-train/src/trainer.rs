@@ -99,20 +99,6 @@ pub fn optimizer_groups(
     Ok((heads, rest))
 }
 
-/// Draws the value of every lazily initialised parameter, in the model's order.
-fn materialise_parameters(model: &OptPose) {
-    struct Touch;
-    impl burn::module::ModuleVisitor for Touch {
-        fn visit_float<const D: usize>(
-            &mut self,
-            param: &burn::module::Param<burn::tensor::Tensor<D>>,
-        ) {
-            drop(param.val());
-        }
-    }
-    model.visit(&mut Touch);
-}
-
 /// What a run did.
 #[derive(Debug, Clone)]
 pub struct TrainSummary {
@@ -224,10 +210,14 @@ impl<'a> Trainer<'a> {
         let mcfg = model_config(config)?;
         let point_source = mcfg.point_source;
         let multi_view = mcfg.pose.multi_view_aggregation;
-        // Initial weights depend on the seed only (the same on every rank); each step re-seeds
-        // the device, so a resumed run draws what the uninterrupted one would have.
-        device.seed(config.run.seed);
-        let mut model = mcfg.init(device);
+        // Initial weights depend on the seed only: drawn on the host (the same on every rank and
+        // every backend), then placed on the device. Burn initialises a parameter lazily, at its
+        // first use, so `place` draws every value still unset in the model's order, whatever a
+        // rank runs first. Each step re-seeds, so a resumed run draws what the uninterrupted one
+        // would have.
+        let host = opt_kernels::host::device_for(device);
+        opt_kernels::host::seed(device, config.run.seed);
+        let mut model = mcfg.init(&host);
         if let Some(init) = &config.model.init {
             if init.is_dir() || init.extension().and_then(|e| e.to_str()) == Some("bpk") {
                 load_weights(&mut model, init)?;
@@ -240,9 +230,10 @@ impl<'a> Trainer<'a> {
         if !config.model.reinit.is_empty() {
             let names: Vec<&str> = config.model.reinit.iter().map(String::as_str).collect();
             model = model
-                .reinit(&names, mcfg.init(device))
+                .reinit(&names, mcfg.init(&host))
                 .map_err(TrainError::Setup)?;
         }
+        let mut model = opt_kernels::host::place(model, device);
         // Resumed weights keep the parameter ids they were saved with (burn-store restores
         // them), and the optimizer state is keyed by those ids: load before the groups are
         // formed. The newest checkpoint that reads back whole; an unreadable one (a damaged
@@ -269,11 +260,6 @@ impl<'a> Trainer<'a> {
         }
         let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
         model = model.freeze(&names).map_err(TrainError::Setup)?;
-        // Burn initialises a parameter lazily, at its first use, from the device RNG as it is
-        // then: draw every initial value now, in the model's order, from the RNG seeded above,
-        // so that every rank starts from the same weights whatever it runs first (rank 0
-        // validates before the first step, the others do not). Loaded values stay.
-        materialise_parameters(&model);
         let (head_ids, backbone_ids) = optimizer_groups(&model, &config.optim.head_patterns)?;
         let clip_modules: Vec<(String, f64)> = config
             .optim

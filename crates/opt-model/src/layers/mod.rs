@@ -3,6 +3,7 @@
 mod attention;
 mod block;
 mod conv;
+mod dropout;
 mod interpolate;
 mod layer_norm;
 mod layer_scale;
@@ -13,6 +14,7 @@ mod rope;
 pub use attention::{Attention, AttentionConfig};
 pub use block::{Block, BlockConfig};
 pub use conv::conv2d;
+pub use dropout::dropout;
 pub use interpolate::resize_bicubic_aa;
 pub use layer_norm::{LayerNorm, LayerNormConfig};
 pub use layer_scale::{LayerScale, LayerScaleConfig};

@@ -10,6 +10,8 @@ use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
+use crate::layers::dropout;
+
 use super::pointnet2::{PointNet2Msg, PointNet2MsgConfig};
 use super::pose_head::LinearPair;
 
@@ -66,7 +68,7 @@ impl PointMlp {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let x = relu(self.l_1.forward(self.l_0.forward(x)));
         let x = relu(self.l_4.forward(self.l_3.forward(x)));
-        self.l_7.forward(self.dropout.forward(x))
+        self.l_7.forward(dropout(&self.dropout, x))
     }
 }
 

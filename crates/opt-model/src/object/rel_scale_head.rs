@@ -2,7 +2,7 @@
 //! RelScaleHead`): from `z_obj`, global and mask-pooled visual descriptors and crop metadata, a
 //! per-frame `log ŝ` (anchor + delta) and a confidence.
 
-use crate::layers::{LayerNorm, LayerNormConfig};
+use crate::layers::{LayerNorm, LayerNormConfig, dropout};
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
@@ -50,8 +50,7 @@ impl Projection {
 
     /// `[N, i] → [N, o]`.
     pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
-        self.dropout
-            .forward(gelu(self.l_1.forward(self.l_0.forward(x))))
+        dropout(&self.dropout, gelu(self.l_1.forward(self.l_0.forward(x))))
     }
 }
 
@@ -144,14 +143,11 @@ impl RelScaleHead {
             .anchor_fuse
             .forward(Tensor::cat(vec![z.clone(), m.clone()], 1));
         let d = &self.delta_fuse;
-        let delta = d.dropout.forward(gelu(
-            d.l_4.forward(
-                d.dropout.forward(gelu(
-                    d.l_1
-                        .forward(d.l_0.forward(Tensor::cat(vec![v, r, z, m], 1))),
-                )),
-            ),
-        ));
+        let hidden = gelu(
+            d.l_1
+                .forward(d.l_0.forward(Tensor::cat(vec![v, r, z, m], 1))),
+        );
+        let delta = dropout(&d.dropout, gelu(d.l_4.forward(dropout(&d.dropout, hidden))));
         let log_scale = self.anchor_head.forward(anchor) + self.scale_head.forward(delta.clone());
         let confidence = sigmoid(self.confidence_head.forward(delta));
         (log_scale.reshape([b, s]), confidence.reshape([b, s]))

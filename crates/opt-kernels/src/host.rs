@@ -1,0 +1,97 @@
+//! The host: where every random value of a run is drawn, so that one seed gives one model, one
+//! dropout mask and so one run on every backend.
+//!
+//! Burn draws `Tensor::random` from the RNG of the tensor's own backend, and each backend has its
+//! own generator: the same seed gives other initial weights on wgpu than on flex. Drawing on the
+//! host's flex device and moving the values makes the device a detail: a wgpu run starts from
+//! the very weights a flex run starts from, and a flex run draws exactly what it always drew.
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+
+/// The host device with `device`'s autodiff context, where a model for `device` is built.
+pub fn device_for(device: &Device) -> Device {
+    Device::flex().with_autodiff_context_from(device)
+}
+
+/// Seeds the host's RNG and `device`'s own (for anything a backend draws by itself).
+pub fn seed(device: &Device, seed: u64) {
+    Device::flex().seed(seed);
+    device.seed(seed);
+}
+
+/// Draws every parameter a module still holds lazily, in the module's order, from the host RNG
+/// as it is now (Burn initialises a parameter at its first use).
+pub fn materialise<M: Module>(module: &M) {
+    struct Touch;
+    impl ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            drop(param.val());
+        }
+    }
+    module.visit(&mut Touch);
+}
+
+/// A module built on [`device_for`]`(device)` moved to `device`, every lazy parameter drawn
+/// first; trainable parameters stay trainable (leaves of `device`'s graph), frozen ones frozen.
+pub fn place<M: Module>(module: M, device: &Device) -> M {
+    materialise(&module);
+    if device.is_autodiff() {
+        module.fork(device)
+    } else {
+        module.to_device(device)
+    }
+}
+
+/// A tensor of `shape` drawn from `distribution` on the host, on `device`.
+pub fn random<const D: usize>(
+    shape: [usize; D],
+    distribution: Distribution,
+    device: &Device,
+) -> Tensor<D> {
+    let drawn: TensorData = Tensor::<D>::random(shape, distribution, &Device::flex()).into_data();
+    Tensor::from_data(drawn, device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::{Linear, LinearConfig};
+
+    fn values(layer: &Linear) -> Vec<f32> {
+        layer.weight.val().to_data().try_to_vec::<f32>().unwrap()
+    }
+
+    /// A layer built through the host is the layer a flex run builds from the same seed, and a
+    /// trainable leaf on an autodiff device.
+    #[test]
+    fn placed_weights_are_the_seeded_flex_weights() {
+        let device = Device::flex().autodiff();
+        device.seed(7);
+        let direct = LinearConfig::new(6, 5).init(&device);
+        let direct = values(&direct);
+
+        seed(&device, 7);
+        let placed = place(LinearConfig::new(6, 5).init(&device_for(&device)), &device);
+        assert_eq!(values(&placed), direct);
+        assert!(placed.weight.val().is_require_grad());
+        let x = Tensor::<2>::ones([2, 6], &device);
+        let grads = placed.forward(x).sum().backward();
+        assert!(
+            placed.weight.grad(&grads).is_some(),
+            "the placed weight is a leaf"
+        );
+    }
+
+    #[test]
+    fn random_draws_on_the_host() {
+        seed(&Device::flex(), 3);
+        let a = random([4, 3], Distribution::Default, &Device::flex().autodiff());
+        Device::flex().seed(3);
+        let b = Tensor::<2>::random([4, 3], Distribution::Default, &Device::flex());
+        assert_eq!(
+            a.to_data().try_to_vec::<f32>(),
+            b.to_data().try_to_vec::<f32>()
+        );
+    }
+}

@@ -1,0 +1,77 @@
+//! The kernels' routes on the backend under test (`OPT_DEVICE`, flex by default; CI runs this on
+//! wgpu too): what every other backend runs instead of a flex kernel gives the flex kernel's
+//! values and gradients, and the reductions avoid burn-cubecl's strided-view bug.
+
+use burn::tensor::{Device, Distribution, Tensor};
+use opt_kernels::{interpolate, reduce};
+
+fn host<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.to_data().try_to_vec::<f32>().unwrap()
+}
+
+fn worst(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .fold(0.0f32, |m, (p, q)| m.max((p - q).abs()))
+}
+
+/// A `[1, 2, 3, 128]` view of `[2, 128, 3]` values (swapped, then unsqueezed: strides only).
+fn strided_view(device: &Device) -> Tensor<4> {
+    Device::flex().seed(3);
+    let x = Tensor::<3>::random([2, 128, 3], Distribution::Normal(0.0, 1.0), &Device::flex());
+    Tensor::<3>::from_data(x.into_data(), device)
+        .swap_dims(1, 2)
+        .unsqueeze_dim::<4>(0)
+}
+
+#[test]
+fn reductions_of_a_strided_view_are_right() {
+    let device = opt_fixtures::device();
+    let view = strided_view(&device);
+    let values = host(&view);
+    let want = values.iter().sum::<f32>() / values.len() as f32;
+    let got = reduce::mean(view.clone()).into_scalar::<f32>();
+    assert!((got - want).abs() < 1e-6, "mean {got} against {want}");
+    assert_eq!(host(&reduce::mean_dim(view.clone(), 0)), values);
+    assert_eq!(host(&reduce::sum_dim(view.clone(), 0)), values);
+    let rows: Vec<f32> = values.chunks(128).map(|c| c.iter().sum::<f32>()).collect();
+    assert!(worst(&host(&reduce::sum_dim(view.clone(), 3)), &rows) < 1e-4);
+    let means: Vec<f32> = rows.iter().map(|s| s / 128.0).collect();
+    assert!(worst(&host(&reduce::mean_dim(view, 3)), &means) < 1e-6);
+}
+
+#[test]
+fn bilinear_resizing_gives_the_flex_kernels_values_and_gradients() {
+    let device = opt_fixtures::device().autodiff();
+    let flex = Device::flex().autodiff();
+    let tolerance = 1e-5 * opt_fixtures::tolerance_factor();
+    for (size, out, align) in [([5, 7], [10, 14], true), ([7, 5], [3, 11], false)] {
+        Device::flex().seed(1);
+        let x0 = Tensor::<4>::random(
+            [2, 3, size[0], size[1]],
+            Distribution::Default,
+            &Device::flex(),
+        );
+        let w0 = Tensor::<4>::random(
+            [2, 3, out[0], out[1]],
+            Distribution::Default,
+            &Device::flex(),
+        );
+        let run = |d: &Device| {
+            let x = Tensor::<4>::from_data(x0.to_data(), d).require_grad();
+            let w = Tensor::<4>::from_data(w0.to_data(), d);
+            let y = interpolate::bilinear(x.clone(), out, align);
+            let values = host(&y);
+            let grads = (y * w).sum().backward();
+            (values, host(&x.grad(&grads).unwrap()))
+        };
+        let (got, want) = (run(&device), run(&flex));
+        let (dv, dg) = (worst(&got.0, &want.0), worst(&got.1, &want.1));
+        assert!(
+            dv <= tolerance && dg <= tolerance,
+            "{size:?} -> {out:?} (align {align}) on {}: values {dv:.2e}, gradients {dg:.2e}",
+            opt_fixtures::backend()
+        );
+    }
+}

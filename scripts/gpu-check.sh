@@ -1,0 +1,110 @@
+#!/usr/bin/env bash
+# The check for a GPU machine: the GPU backend beside flex on the same machine, in one table.
+#
+#   scripts/gpu-check.sh prepare      # here: build `opt` and the parity tests with --features wgpu
+#                                     # into target/gpu-check/ (a machine without network cannot
+#                                     # fetch crates, so the binaries travel there)
+#   scripts/gpu-check.sh run          # there (or here, on the software Vulkan device): the table
+#
+# `run` does, each step timed: `opt devices`; the parity tests on the GPU (OPT_DEVICE=$DEVICE);
+# `opt bench block`, `vggt` and `model` on the GPU and on flex; $STEPS quickstart steps on the
+# GPU (the objective's first and last logged values, s/step); and prints one Markdown table
+# (docs/benchmarks.md, "GPU check"). It stops each step at its share of $BUDGET_S seconds.
+#
+# Environment: DEVICE (wgpu; vulkan or cuda where built in), STEPS (300), BUDGET_S (540),
+# OUT (target/gpu-check/out), and the benchmarks' arguments BLOCK_ARGS, VGGT_ARGS (VGGT-1B at
+# 518² by default), MODEL_ARGS — smaller on the software device, whose shaders run on the CPU.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+
+dir=target/gpu-check
+device=${DEVICE:-wgpu}
+steps=${STEPS:-300}
+budget=${BUDGET_S:-540}
+out=${OUT:-$dir/out}
+parity_tests=(vggt_parity sonata_parity opt_pose_parity object_parity camera_parity pose_parity)
+
+prepare() {
+  mkdir -p "$dir/tests"
+  cargo build --release --locked --features wgpu --bin opt || exit 1
+  cp "${CARGO_TARGET_DIR:-target}/release/opt" "$dir/opt"
+  local listing
+  listing=$(cargo test --release --locked --workspace --features wgpu --no-run \
+    --message-format=json "${parity_tests[@]/#/--test=}" 2>/dev/null) || exit 1
+  for t in "${parity_tests[@]}"; do
+    exe=$(grep -o "\"executable\":\"[^\"]*/$t-[0-9a-f]*\"" <<<"$listing" | head -1 | cut -d'"' -f4)
+    [ -n "$exe" ] && cp "$exe" "$dir/tests/$t"
+  done
+  du -sh "$dir"
+}
+
+# `timed NAME SECONDS CMD...`: runs CMD with a time limit, logs to $out/NAME.log, prints the
+# seconds it took and whether it passed.
+timed() {
+  local name=$1 limit=$2
+  shift 2
+  local start rc
+  start=$(date +%s.%N)
+  timeout "$limit" "$@" >"$out/$name.log" 2>&1
+  rc=$?
+  local took
+  took=$(awk -v a="$start" -v b="$(date +%s.%N)" 'BEGIN { printf "%.1f", b - a }')
+  case $rc in
+    0) echo "ok|$took" ;;
+    124) echo "timed out|$took" ;;
+    *) echo "failed ($rc)|$took" ;;
+  esac
+}
+
+# The figure a bench line reports (its first "NAME ... X ms" style number), from a log.
+figure() { grep -m1 -E "$2" "$out/$1.log" | sed -E 's/^[[:space:]]+//' | cut -c1-90; }
+
+run() {
+  local opt=${OPT_BIN:-$dir/opt}
+  [ -x "$opt" ] || { echo "no $opt: run '$0 prepare' first (or set OPT_BIN)" >&2; exit 1; }
+  mkdir -p "$out"
+  local share=$((budget / 10))
+  rows=()
+  r=$(timed devices 60 "$opt" devices)
+  rows+=("| \`opt devices\` | ${r%%|*} | ${r##*|} | $(grep -c . "$out/devices.log") lines: $(tr '\n' ' ' <"$out/devices.log" | cut -c1-80) |")
+  for t in "${parity_tests[@]}"; do
+    if [ -x "$dir/tests/$t" ]; then
+      r=$(OPT_DEVICE=$device OPT_FIXTURES=$(pwd)/fixtures timed "$t" "$share" "$dir/tests/$t")
+      rows+=("| parity \`$t\` on $device | ${r%%|*} | ${r##*|} | $(grep -m1 -E '^test result' "$out/$t.log") |")
+    fi
+  done
+  for b in "block ${BLOCK_ARGS:-}" "vggt ${VGGT_ARGS:-}" "model ${MODEL_ARGS:-}"; do
+    name=${b%% *}
+    for d in "$device" flex; do
+      # shellcheck disable=SC2086
+      r=$(timed "bench-$name-$d" "$share" "$opt" --device "$d" bench $b)
+      rows+=("| \`opt bench $name\` on $d | ${r%%|*} | ${r##*|} | $(figure "bench-$name-$d" 'ms|s/step|GFLOP') |")
+    done
+  done
+  local run_dir=$out/quickstart
+  rm -rf "$run_dir"
+  r=$(timed "train-$device" $((budget * 3 / 10)) "$opt" --device "$device" train \
+    --config configs/quickstart.toml --set "run.output_dir=\"$run_dir\"" \
+    --set "run.steps=$steps" --set run.eval_every=0 --set run.checkpoint_every=0 \
+    --set data.eval_samples=4)
+  local first last
+  first=$(grep -m1 -o '"objective":[0-9.e+-]*' "$run_dir/metrics.jsonl" 2>/dev/null | cut -d: -f2)
+  last=$(grep -o '"objective":[0-9.e+-]*' "$run_dir/metrics.jsonl" 2>/dev/null | tail -1 | cut -d: -f2)
+  rows+=("| $steps quickstart steps on $device | ${r%%|*} | ${r##*|} | objective ${first:-?} → ${last:-?} |")
+
+  echo
+  echo "GPU check, $(date -u +%Y-%m-%d), device $device: $(grep -m1 -i -E 'wgpu|cuda|vulkan' "$out/devices.log" | cut -c1-60)"
+  echo "CPU: $(lscpu | grep -m1 'Model name' | sed 's/.*: *//'), $(nproc) threads"
+  echo
+  echo "| step | result | seconds | figure |"
+  echo "|---|---|---|---|"
+  printf '%s\n' "${rows[@]}"
+  echo
+  echo "logs: $out"
+}
+
+case "${1:-run}" in
+  prepare) prepare ;;
+  run) run ;;
+  *) echo "usage: $0 prepare|run" >&2; exit 2 ;;
+esac
