@@ -291,7 +291,11 @@ impl Report<'_> {
 
     fn check_bool<const D: usize>(&mut self, key: &str, got: Tensor<D, burn::tensor::Bool>) {
         self.checked.insert(key.to_string());
-        let got: Vec<bool> = got.into_data().try_to_vec::<bool>().unwrap();
+        let got: Vec<bool> = got
+            .into_data()
+            .convert::<bool>()
+            .try_to_vec::<bool>()
+            .unwrap();
         let Values::Bool(want) = &self.io.tensors[key].values else {
             panic!("{key} is not bool")
         };
@@ -576,11 +580,12 @@ fn run_case(dir: &Path) {
         .load_reference(&dir.join("weights.safetensors"), LoadMode::Strict)
         .unwrap_or_else(|e| panic!("{case}: {e}"));
     let tol = &meta["tolerance"];
+    let factor = opt_fixtures::tolerance_factor();
     let mut report = Report {
         io: &io,
         case: case.clone(),
-        atol: tol["atol"].as_f64().unwrap() as f32,
-        rtol: tol["rtol"].as_f64().unwrap() as f32,
+        atol: tol["atol"].as_f64().unwrap() as f32 * factor,
+        rtol: tol["rtol"].as_f64().unwrap() as f32 * factor,
         checked: BTreeSet::new(),
         failures: Vec::new(),
     };
