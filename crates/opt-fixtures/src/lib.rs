@@ -31,16 +31,15 @@ pub fn backend() -> &'static str {
 }
 
 /// The device of [`backend`], without autodiff.
-#[allow(unreachable_code)]
 pub fn device() -> Device {
     match backend() {
         #[cfg(feature = "wgpu")]
-        "wgpu" => return Device::wgpu(Default::default()),
+        "wgpu" => Device::wgpu(Default::default()),
         #[cfg(feature = "vulkan")]
-        "vulkan" => return Device::vulkan(Default::default()),
+        "vulkan" => Device::vulkan(Default::default()),
         #[cfg(feature = "cuda")]
-        "cuda" => return Device::cuda(0),
-        "flex" => return Device::flex(),
+        "cuda" => Device::cuda(0),
+        "flex" => Device::flex(),
         other => panic!(
             "OPT_DEVICE={other}: this test build lacks that backend (build the tests with \
              `--features {other}`)"

@@ -8,12 +8,13 @@
 use burn::tensor::{Int, Tensor};
 
 use crate::camera::ImageSize;
+use opt_kernels::reduce::Reductions;
 
 /// Norm floor of the 6D normalisation (AG-Pose / OPT-Pose `normalize_vector`).
 const SIX_D_EPS: f32 = 1e-8;
 
 fn normalize_last(v: Tensor<2>) -> Tensor<2> {
-    let norm = v.clone().square().sum_dim(1).sqrt().clamp_min(SIX_D_EPS);
+    let norm = v.clone().square().sum_over(1).sqrt().clamp_min(SIX_D_EPS);
     v / norm
 }
 
@@ -44,7 +45,7 @@ pub fn quaternion_to_matrix(q: Tensor<2>) -> Tensor<3> {
     let [n, _] = q.dims();
     let c = |k: usize| q.clone().narrow(1, k, 1);
     let (i, j, k, r) = (c(0), c(1), c(2), c(3));
-    let two_s = q.clone().square().sum_dim(1).recip().mul_scalar(2.0);
+    let two_s = q.clone().square().sum_over(1).recip().mul_scalar(2.0);
     let one = || Tensor::ones_like(&two_s);
     let entries = vec![
         one() - two_s.clone() * (j.clone() * j.clone() + k.clone() * k.clone()),
@@ -138,7 +139,7 @@ pub fn matrix_to_quaternion(rotation: Tensor<3>) -> Tensor<2> {
 /// rotations use a Frobenius form instead.
 pub fn geodesic_angle(r1: Tensor<3>, r2: Tensor<3>) -> Tensor<1> {
     let [n, _, _] = r1.dims();
-    let trace = (r1 * r2).reshape([n, 9]).sum_dim(1).reshape([n]);
+    let trace = (r1 * r2).reshape([n, 9]).sum_over(1).reshape([n]);
     ((trace - 1.0) / 2.0).clamp(-1.0, 1.0).acos()
 }
 
@@ -261,9 +262,9 @@ pub fn normals_from_camera_points(points: Tensor<5>) -> Tensor<5> {
     let d_ver = points.clone() - right;
     let d_hor = points.clone() - down;
     let n = d_hor.cross(d_ver, 4);
-    let n = n.clone() / n.square().sum_dim(4).sqrt().clamp_min(eps);
-    let view_dir = points.clone().neg() / points.square().sum_dim(4).sqrt().clamp_min(eps);
-    let flip = (n.clone() * view_dir).sum_dim(4).lower_elem(0.0).float();
+    let n = n.clone() / n.square().sum_over(4).sqrt().clamp_min(eps);
+    let view_dir = points.clone().neg() / points.square().sum_over(4).sqrt().clamp_min(eps);
+    let flip = (n.clone() * view_dir).sum_over(4).lower_elem(0.0).float();
     n * (flip.mul_scalar(-2.0) + 1.0)
 }
 

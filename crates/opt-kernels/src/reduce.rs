@@ -43,6 +43,15 @@ pub fn sum_dim<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
     }
 }
 
+/// The maximum over `dim`, kept with length one.
+pub fn max_dim<const D: usize>(x: Tensor<D>, dim: usize) -> Tensor<D> {
+    if x.dims()[dim] == 1 {
+        x
+    } else {
+        x.max_dim(dim)
+    }
+}
+
 /// The helpers as methods, for reductions at the end of a chain of tensor ops.
 pub trait Reductions<const D: usize> {
     /// [`mean`].
@@ -51,6 +60,8 @@ pub trait Reductions<const D: usize> {
     fn mean_over(self, dim: usize) -> Tensor<D>;
     /// [`sum_dim`].
     fn sum_over(self, dim: usize) -> Tensor<D>;
+    /// [`max_dim`].
+    fn max_over(self, dim: usize) -> Tensor<D>;
 }
 
 impl<const D: usize> Reductions<D> for Tensor<D> {
@@ -64,5 +75,9 @@ impl<const D: usize> Reductions<D> for Tensor<D> {
 
     fn sum_over(self, dim: usize) -> Tensor<D> {
         sum_dim(self, dim)
+    }
+
+    fn max_over(self, dim: usize) -> Tensor<D> {
+        max_dim(self, dim)
     }
 }

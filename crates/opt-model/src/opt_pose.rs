@@ -53,6 +53,7 @@ use crate::vggt::{
     Aggregator, CameraHead, DptActivation, DptHead, TRACK_HEAD_PREFIX, VggtConfig,
     reference_renames,
 };
+use opt_kernels::reduce::Reductions;
 
 /// Everything that sizes an [`OptPose`]. The defaults of the sub-configs are the reference's
 /// widths; [`OptPoseConfig::paper`] is the paper's model, [`OptPoseConfig::tiny`] a small one for
@@ -1110,10 +1111,10 @@ impl OptPose {
         let center_pm = match self.point_source {
             PointSource::PointMap => branch_points
                 .clone()
-                .mean_dim(2)
-                .mean_dim(1)
+                .mean_over(2)
+                .mean_over(1)
                 .expand([b, s, 1, 3]),
-            PointSource::SensorDepth => branch_points.clone().mean_dim(2),
+            PointSource::SensorDepth => branch_points.clone().mean_over(2),
         };
         let bs = b * s;
         let pts = (branch_points.clone() - center_pm.clone().expand([b, s, k, 3]))
@@ -1282,7 +1283,7 @@ impl OptPose {
                 invalid.clone().reshape([b, s, 1, 1]).expand([b, s, k, 3]),
                 0.0,
             );
-            let centre = sensor_pts.clone().mean_dim(2); // [B, S, 1, 3]
+            let centre = sensor_pts.clone().mean_over(2); // [B, S, 1, 3]
             let centred =
                 (sensor_pts.clone() - centre.clone().expand([b, s, k, 3])).reshape([bs, k, 3]);
             let rgb = rgb_local.clone().detach().swap_dims(1, 2);
@@ -1343,8 +1344,8 @@ impl OptPose {
                 // broadcast to its frames; 1 where there is none.
                 let usable = valid.clone().bool_and(derived.clone().is_finite());
                 let weight = usable.clone().float();
-                let sum = derived.mask_fill(usable.bool_not(), 0.0).sum_dim(1);
-                let count = weight.sum_dim(1);
+                let sum = derived.mask_fill(usable.bool_not(), 0.0).sum_over(1);
+                let count = weight.sum_over(1);
                 let mean =
                     (sum / count.clone().clamp_min(1.0)).mask_fill(count.equal_elem(0.0), 1.0);
                 derived = mean.expand([b, s]);
@@ -1358,7 +1359,7 @@ impl OptPose {
         let mut rel_trace = None;
         if let Some(head) = &self.rel_scale_head {
             let vis = visual_feats.clone().detach();
-            let global = vis.clone().mean_dim(4).mean_dim(3).reshape([b, s, c_vis]);
+            let global = vis.clone().mean_over(4).mean_over(3).reshape([b, s, c_vis]);
             let roi = match &input.masks {
                 Some(masks) => masked_average_pool(vis, masks.clone()),
                 None => global.clone(),
@@ -1640,12 +1641,12 @@ fn masked_average_pool(features: Tensor<5>, masks: Tensor<4>) -> Tensor<3> {
     .clamp(0.0, 1.0)
     .unsqueeze_dim::<5>(2);
     let sum = (features.clone() * mask.clone().expand([b, s, c, h, w]))
-        .sum_dim(4)
-        .sum_dim(3)
+        .sum_over(4)
+        .sum_over(3)
         .reshape([b, s, c]);
-    let count = mask.sum_dim(4).sum_dim(3).reshape([b, s, 1]);
+    let count = mask.sum_over(4).sum_over(3).reshape([b, s, 1]);
     let pooled = sum / count.clone().clamp_min(1e-6).expand([b, s, c]);
-    let global = features.mean_dim(4).mean_dim(3).reshape([b, s, c]);
+    let global = features.mean_over(4).mean_over(3).reshape([b, s, c]);
     let has = count.greater_elem(1e-6).expand([b, s, c]);
     global.mask_where(has, pooled)
 }
@@ -1662,7 +1663,7 @@ fn rel_scale_metadata(
     let device = pose_enc.device();
     let crop = crop_boxes.unwrap_or_else(|| Tensor::zeros([b, s, 4], &device));
     let ratio = match masks {
-        Some(m) => m.mean_dim(3).mean_dim(2).reshape([b, s, 1]),
+        Some(m) => m.mean_over(3).mean_over(2).reshape([b, s, 1]),
         None => Tensor::zeros([b, s, 1], &device),
     };
     Tensor::cat(vec![crop, ratio, pose_enc.narrow(2, 7, 2)], 2)
@@ -1753,7 +1754,7 @@ impl OptPoseOutput {
     pub fn test_script_poses(&self) -> Option<(Tensor<4>, Tensor<3>)> {
         let (t, size) = (self.abs_translation.clone()?, self.abs_size.clone()?);
         let [b, s, _] = t.dims();
-        let norm = size.clone().square().sum_dim(2).sqrt(); // [B, S, 1]
+        let norm = size.clone().square().sum_over(2).sqrt(); // [B, S, 1]
         let rs =
             self.pose.rotation.clone() * norm.clone().reshape([b, s, 1, 1]).expand([b, s, 3, 3]);
         let top = Tensor::cat(vec![rs, t.reshape([b, s, 3, 1])], 3);

@@ -14,6 +14,7 @@ use crate::layers::dropout;
 
 use super::pointnet2::{PointNet2Msg, PointNet2MsgConfig};
 use super::pose_head::LinearPair;
+use opt_kernels::reduce::Reductions;
 
 /// Configuration of an [`AbsoluteScaleHead`] (OPT: z 256, visual 128, AG-Pose radii).
 #[derive(Config, Debug)]
@@ -132,9 +133,9 @@ impl AbsoluteScaleHead {
         let zc = z.dims()[1];
         let fused = Tensor::cat(vec![x, z.reshape([bs, zc, 1]).expand([bs, zc, k])], 1);
         let t = (self.t_mlp.forward(fused.clone()) + points.swap_dims(1, 2))
-            .mean_dim(2)
+            .mean_over(2)
             .reshape([bs, 3]);
-        let s = self.s_mlp.forward(fused).mean_dim(2).reshape([bs, 3]);
+        let s = self.s_mlp.forward(fused).mean_over(2).reshape([bs, 3]);
         (t, s)
     }
 }
@@ -150,7 +151,7 @@ pub fn scale_from_absolute(
     norm_size: Tensor<3>,
 ) -> Tensor<2> {
     let [b, s, _] = abs_translation.dims();
-    let norm = |x: Tensor<3>| x.square().sum_dim(2).sqrt().reshape([b, s]);
+    let norm = |x: Tensor<3>| x.square().sum_over(2).sqrt().reshape([b, s]);
     let st = norm(abs_translation) / (norm(norm_translation) + 1e-6);
     let ss = norm(abs_size) / (norm(norm_size) + 1e-6);
     ((st.clamp_min(1e-6).log() + ss.clamp_min(1e-6).log()) / 2.0).exp()

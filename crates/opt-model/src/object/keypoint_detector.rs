@@ -11,6 +11,7 @@ use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Device, Distribution, Tensor};
 
 use super::mha::{MultiheadAttention, MultiheadAttentionConfig};
+use opt_kernels::reduce::Reductions;
 
 /// Configuration of a [`KeypointDetector`] (OPT: M 128, width 256 = 128 visual + 128
 /// geometric channels, 4 heads).
@@ -119,8 +120,8 @@ impl KeypointDetector {
                 .ffn_2
                 .forward(relu(self.ffn_0.forward(self.norm3.forward(q))));
 
-        let q_norm = q.clone().square().sum_dim(2).sqrt(); // [BS, M, 1]
-        let f_norm = fused.clone().square().sum_dim(2).sqrt().swap_dims(1, 2); // [BS, 1, K]
+        let q_norm = q.clone().square().sum_over(2).sqrt(); // [BS, M, 1]
+        let f_norm = fused.clone().square().sum_over(2).sqrt().swap_dims(1, 2); // [BS, 1, K]
         let k = fused.dims()[1];
         let cosine = q.clone().matmul(fused.clone().swap_dims(1, 2))
             / (q_norm.expand([bs, m, k]) * f_norm.expand([bs, m, k]) + 1e-7);

@@ -10,6 +10,7 @@ use burn::tensor::activation::{relu, sigmoid};
 use burn::tensor::{Device, Distribution, Tensor};
 
 use super::mha::{MultiheadAttention, MultiheadAttentionConfig};
+use opt_kernels::reduce::Reductions;
 
 /// Configuration of an [`ObjectEmbeddingHead`] (OPT: width 256, 4 heads).
 #[derive(Config, Debug)]
@@ -70,7 +71,7 @@ impl ObjectEmbeddingHeadConfig {
 
 /// L2 normalisation over the last dimension with torch's `F.normalize` floor (1e-12).
 pub fn l2_normalize<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let norm = x.clone().square().sum_dim(D - 1).sqrt().clamp_min(1e-12);
+    let norm = x.clone().square().sum_over(D - 1).sqrt().clamp_min(1e-12);
     x / norm
 }
 
@@ -78,7 +79,7 @@ impl ObjectEmbeddingHead {
     /// `[BS, M, D]` keypoint features → `[BS, D]` unit-norm embeddings.
     pub fn forward(&self, kpt_features: Tensor<3>) -> Tensor<2> {
         let [bs, _, d] = kpt_features.dims();
-        let mean = kpt_features.clone().mean_dim(1).reshape([bs, d]);
+        let mean = kpt_features.clone().mean_over(1).reshape([bs, d]);
         let q = self
             .obj_query_norm
             .forward(self.obj_init_token.val().expand([bs, 1, d]));
@@ -109,7 +110,7 @@ pub fn pool_over_views(z: Tensor<2>, batch: usize, frames: usize, causal: bool) 
         frames
     };
     z.narrow(1, 0, used)
-        .mean_dim(1)
+        .mean_over(1)
         .expand([batch, frames, d])
         .reshape([bs, d])
 }

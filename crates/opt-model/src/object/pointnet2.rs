@@ -13,6 +13,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
+use opt_kernels::reduce::Reductions;
 
 /// Most threads of the reference's FPS kernel block (`TOTAL_THREADS` in `cuda_utils.h`).
 const FPS_MAX_THREADS: usize = 512;
@@ -423,7 +424,7 @@ impl PointNet2Msg {
                 let c = feats_t.dims()[2];
                 let gf = gather_rows(feats_t.clone(), &idx, np * ns).reshape([b, np, ns, c]);
                 let grouped = Tensor::cat(vec![gx, gf], 3).permute([0, 3, 1, 2]); // [B, 3+C, np, ns]
-                let out = mlp.forward(grouped).max_dim(3); // [B, C', np, 1]
+                let out = mlp.forward(grouped).max_over(3); // [B, C', np, 1]
                 let [_, co, _, _] = out.dims();
                 scale_out.push(out.reshape([b, co, np]));
                 balls.push(idx);

@@ -10,6 +10,7 @@ use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 use opt_geometry::batched::rotation_6d_to_matrix;
+use opt_kernels::reduce::Reductions;
 
 /// Configuration of a [`PoseHead`] (defaults: the reference's hard-coded widths).
 #[derive(Config, Debug)]
@@ -275,11 +276,11 @@ impl PoseHead {
                 .expand([n, local, l]);
             x = gamma * x + beta;
         }
-        let global = x.clone().mean_dim(2).expand([n, local, l]);
+        let global = x.clone().mean_over(2).expand([n, local, l]);
         let pooled = self
             .pose_mlp2
             .forward(Tensor::cat(vec![x, global], 1))
-            .mean_dim(2);
+            .mean_over(2);
         let g = pooled.dims()[1];
         let mut v = pooled.reshape([n, g]);
         if let Some(z) = &z {
@@ -311,7 +312,7 @@ impl PoseHead {
             };
             translation = translation + centre;
         }
-        let scale = size.clone().abs().mean_dim(2).clamp_min(self.eps);
+        let scale = size.clone().abs().mean_over(2).clamp_min(self.eps);
         let device = rotation.device();
         let top = Tensor::cat(
             vec![

@@ -7,6 +7,7 @@ use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
+use opt_kernels::reduce::Reductions;
 
 /// Configuration of a [`Reconstructor`] (OPT: 8 points per keypoint, width 256).
 #[derive(Config, Debug)]
@@ -99,7 +100,7 @@ impl Reconstructor {
         let pos = self.pos_enc.forward(kpt_3d.clone());
         let f = self.mlp_2.forward(relu(self.mlp_0.forward(kpt_feature)));
         let c = f.dims()[1];
-        let global = (pos + f.clone()).mean_dim(2).expand([b, c, m]);
+        let global = (pos + f.clone()).mean_over(2).expand([b, c, m]);
         let delta = self
             .shape_decoder
             .forward(Tensor::cat(vec![global, f], 1))

@@ -9,6 +9,7 @@ use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, softmax};
 use burn::tensor::{Device, Int, Tensor};
+use opt_kernels::reduce::Reductions;
 
 /// Configuration of a [`VisualGeoFusion`] (OPT: k = 8, 16, 32; width 256).
 #[derive(Config, Debug)]
@@ -137,7 +138,7 @@ pub fn knn_indices(keypoints: Tensor<3>, points: Tensor<3>, k: usize) -> Tensor<
     let n = points.dims()[1];
     let d = (keypoints.detach().unsqueeze_dim::<4>(2) - points.detach().unsqueeze_dim::<4>(1))
         .square()
-        .sum_dim(3)
+        .sum_over(3)
         .reshape([b, m, n]);
     d.argsort(2).narrow(2, 0, k.min(n))
 }
@@ -182,8 +183,8 @@ impl VisualGeoFusionBlock {
                 .forward(Tensor::cat(vec![knn_feature, pos], 3)),
         )); // [B, M, k, D]
         let x = x.swap_dims(1, 2).unsqueeze_dim::<4>(2).expand([b, m, k, d]);
-        let dot = (x.clone() * knn_feature.clone()).sum_dim(3);
-        let norms = x.square().sum_dim(3).sqrt() * knn_feature.clone().square().sum_dim(3).sqrt();
+        let dot = (x.clone() * knn_feature.clone()).sum_over(3);
+        let norms = x.square().sum_over(3).sqrt() * knn_feature.clone().square().sum_over(3).sqrt();
         let sim = dot / norms.clamp_min(1e-8); // [B, M, k, 1]
         let weights = softmax(sim.reshape([b, m, k]) / self.tau, 2);
         let gathered = weights
@@ -200,9 +201,9 @@ impl VisualGeoFusionBlock {
             + self
                 .fc_delta_l
                 .forward(pairwise)
-                .mean_dim(2)
+                .mean_over(2)
                 .reshape([b, m, d]);
-        let global = kf.clone().mean_dim(1).expand([b, m, d]);
+        let global = kf.clone().mean_over(1).expand([b, m, d]);
         let fused_in = Tensor::cat(
             vec![
                 kf.swap_dims(1, 2),

@@ -10,6 +10,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::structure::Pooled;
 use crate::layers::{LayerNorm, LayerNormConfig, linear};
+use opt_kernels::reduce::Reductions;
 
 /// Configuration of a [`GridPooling`].
 #[derive(Config, Debug)]
@@ -56,7 +57,7 @@ impl GridPooling {
         let reduced = projected
             .select(0, index)
             .reshape([clusters, width, c])
-            .max_dim(1)
+            .max_over(1)
             .reshape([clusters, c]);
         let out = opt_kernels::gelu(self.norm.forward(reduced.clone()));
         (reduced, out)

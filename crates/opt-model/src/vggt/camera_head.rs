@@ -6,6 +6,7 @@ use burn::tensor::activation::{relu, silu};
 use burn::tensor::{Device, Tensor};
 
 use crate::layers::{Block, BlockConfig, Mlp, MlpConfig};
+use opt_kernels::reduce::Reductions;
 
 /// Size of VGGT's camera encoding `[t(3), q_xyzw(4), fov_h, fov_w]`.
 pub const POSE_ENCODING_DIM: usize = 9;
@@ -52,9 +53,9 @@ pub struct CameraHead {
 
 /// LayerNorm without affine parameters over the last axis (biased variance, as PyTorch).
 fn layer_norm_plain(x: Tensor<3>, eps: f64) -> Tensor<3> {
-    let mean = x.clone().mean_dim(2);
+    let mean = x.clone().mean_over(2);
     let centred = x - mean;
-    let var = centred.clone().square().mean_dim(2);
+    let var = centred.clone().square().mean_over(2);
     centred / (var + eps).sqrt()
 }
 
