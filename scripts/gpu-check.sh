@@ -35,6 +35,8 @@ prepare() {
     exe=$(grep -o "\"executable\":\"[^\"]*/$t-[0-9a-f]*\"" <<<"$listing" | head -1 | cut -d'"' -f4)
     [ -n "$exe" ] && cp "$exe" "$dir/tests/$t"
   done
+  # The binaries travel to the GPU machine (64 MiB in all): without their debug sections.
+  strip "$dir/opt" "$dir"/tests/* 2>/dev/null || true
   du -sh "$dir"
 }
 

@@ -535,6 +535,7 @@ fn an_mpi_launch_of_a_build_without_mpi_is_refused() {
     // alone into the same run folder.
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_opt"))
         .env("OMPI_COMM_WORLD_SIZE", "2")
+        .env("OPT_DEVICE", "flex")
         .args(["train", "--config", "configs/quickstart.toml"])
         .output()
         .unwrap();

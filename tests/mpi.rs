@@ -29,7 +29,7 @@ fn mpirun(np: usize, args: &[String]) -> Command {
     let mut c = Command::new("mpirun");
     c.args(["--allow-run-as-root", "--oversubscribe", "-np"])
         .arg(np.to_string())
-        .args(["-x", "RAYON_NUM_THREADS=1"])
+        .args(["-x", "RAYON_NUM_THREADS=1", "-x", "OPT_DEVICE=flex"])
         .arg(env!("CARGO_BIN_EXE_opt"))
         .args(args)
         // Containers often forbid the cross-process memory attach of the shared-memory path.

@@ -4,11 +4,12 @@
 
 use std::process::{Command, Output};
 
-/// Runs the `opt` binary with `args`, with no device or backtrace settings inherited.
+/// Runs the `opt` binary with `args` on flex (a build with `wgpu` would default to it; a test
+/// that wants another backend says `--device`), with no backtrace setting inherited.
 pub fn opt(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_opt"))
         .args(args)
-        .env_remove("OPT_DEVICE")
+        .env("OPT_DEVICE", "flex")
         .env_remove("RUST_BACKTRACE")
         .output()
         .expect("run opt")
