@@ -5,6 +5,7 @@
 #                                     # into target/gpu-check/ (a machine without network cannot
 #                                     # fetch crates, so the binaries travel there)
 #   scripts/gpu-check.sh run          # there (or here, on the software Vulkan device): the table
+#                                     # (carry target/gpu-check.tar.xz to the GPU machine)
 #
 # `run` does, each step timed: `opt devices`; the parity tests on the GPU (OPT_DEVICE=$DEVICE);
 # `opt bench block`, `vggt` and `model` on the GPU and on flex; $STEPS quickstart steps on the
@@ -35,9 +36,11 @@ prepare() {
     exe=$(grep -o "\"executable\":\"[^\"]*/$t-[0-9a-f]*\"" <<<"$listing" | head -1 | cut -d'"' -f4)
     [ -n "$exe" ] && cp "$exe" "$dir/tests/$t"
   done
-  # The binaries travel to the GPU machine (64 MiB in all): without their debug sections.
+  # The binaries travel to the GPU machine (64 MiB in all): without their debug sections, in
+  # one xz archive that `run` unpacks.
   strip "$dir/opt" "$dir"/tests/* 2>/dev/null || true
-  du -sh "$dir"
+  tar -C "$dir" -cJf target/gpu-check.tar.xz opt tests
+  du -sh "$dir" target/gpu-check.tar.xz
 }
 
 # `timed NAME SECONDS CMD...`: runs CMD with a time limit, logs to $out/NAME.log, prints the
@@ -58,17 +61,23 @@ timed() {
   esac
 }
 
-# The figure a bench line reports (its first "NAME ... X ms" style number), from a log.
-figure() { grep -m1 -E "$2" "$out/$1.log" | sed -E 's/^[[:space:]]+//' | cut -c1-90; }
+# A log's summary: its last line, without the device's long name.
+figure() {
+  grep -v '^[[:space:]]*$' "$out/$1.log" | tail -1 | sed -E 's/Device<[^>]*>+//; s/^[[:space:]]+//' \
+    | cut -c1-110
+}
 
 run() {
+  if [ ! -x "$dir/opt" ] && [ -f target/gpu-check.tar.xz ]; then
+    mkdir -p "$dir" && tar -C "$dir" -xJf target/gpu-check.tar.xz
+  fi
   local opt=${OPT_BIN:-$dir/opt}
   [ -x "$opt" ] || { echo "no $opt: run '$0 prepare' first (or set OPT_BIN)" >&2; exit 1; }
   mkdir -p "$out"
   local share=$((budget / 10))
   rows=()
   r=$(timed devices 60 "$opt" devices)
-  rows+=("| \`opt devices\` | ${r%%|*} | ${r##*|} | $(grep -c . "$out/devices.log") lines: $(tr '\n' ' ' <"$out/devices.log" | cut -c1-80) |")
+  rows+=("| \`opt devices\` | ${r%%|*} | ${r##*|} | $(head -1 "$out/devices.log") |")
   for t in "${parity_tests[@]}"; do
     if [ -x "$dir/tests/$t" ]; then
       r=$(OPT_DEVICE=$device OPT_FIXTURES=$(pwd)/fixtures timed "$t" "$share" "$dir/tests/$t")
@@ -80,7 +89,7 @@ run() {
     for d in "$device" flex; do
       # shellcheck disable=SC2086
       r=$(timed "bench-$name-$d" "$share" "$opt" --device "$d" bench $b)
-      rows+=("| \`opt bench $name\` on $d | ${r%%|*} | ${r##*|} | $(figure "bench-$name-$d" 'ms|s/step|GFLOP') |")
+      rows+=("| \`opt bench $name\` on $d | ${r%%|*} | ${r##*|} | $(figure "bench-$name-$d") |")
     done
   done
   local run_dir=$out/quickstart
@@ -95,7 +104,9 @@ run() {
   rows+=("| $steps quickstart steps on $device | ${r%%|*} | ${r##*|} | objective ${first:-?} → ${last:-?} |")
 
   echo
-  echo "GPU check, $(date -u +%Y-%m-%d), device $device: $(grep -m1 -i -E 'wgpu|cuda|vulkan' "$out/devices.log" | cut -c1-60)"
+  local adapter
+  adapter=$(vulkaninfo --summary 2>/dev/null | grep -m1 deviceName | sed 's/.*= //')
+  echo "GPU check, $(date -u +%Y-%m-%d), device $device${adapter:+ ($adapter)}"
   echo "CPU: $(lscpu | grep -m1 'Model name' | sed 's/.*: *//'), $(nproc) threads"
   echo
   echo "| step | result | seconds | figure |"
