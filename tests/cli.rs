@@ -923,47 +923,10 @@ fn relative_eval_on_synthetic_and_bop(ckpt: &std::path::Path, dir: &std::path::P
 }
 
 fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path::Path) {
-    let data = dir.join("synth");
-    let data_s = data.display().to_string();
-    run_opt(
-        &[
-            "synth",
-            "--out",
-            data_s.as_str(),
-            "--scenes",
-            "1",
-            "--views",
-            "2",
-        ]
-        .map(String::from),
-    );
-    let scene = data.join("train/scene_0");
-    let gt: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(scene.join("0000_gt.json")).unwrap())
-            .unwrap();
-    let k = &gt["intrinsics"];
-    let intrinsics = format!("{},{},{},{}", k["fx"], k["fy"], k["cx"], k["cy"]);
-    let file = |f: usize, kind: &str| {
-        scene
-            .join(format!("{f:04}_{kind}.png"))
-            .display()
-            .to_string()
-    };
+    let (scene, intrinsics) = common::synthetic_scene(dir);
+    let file = |f: usize, kind: &str| common::scene_file(&scene, f, kind);
     let out = dir.join("infer");
-    let mut args: Vec<String> = ["infer", "--checkpoint"].map(String::from).to_vec();
-    args.push(ckpt.display().to_string());
-    args.push("--images".into());
-    args.extend([file(0, "color"), file(1, "color")]);
-    args.push("--depth".into());
-    args.extend([file(0, "depth"), file(1, "depth")]);
-    args.push("--mask".into());
-    args.extend([file(0, "mask"), file(1, "mask")]);
-    args.extend([
-        "--instance".into(),
-        "1".into(),
-        "--out".into(),
-        out.display().to_string(),
-    ]);
+    let args = common::infer_args(ckpt, &scene, &out);
     let mut with_k = args.clone();
     with_k.extend(["--intrinsics".into(), intrinsics, "--ply".into()]);
     run_opt(&with_k);

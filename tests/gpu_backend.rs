@@ -10,12 +10,12 @@ use std::path::{Path, PathBuf};
 
 use common::{logged_objectives, opt, tiny_run};
 
-/// How far a wgpu step's objective may be from flex's, relative: step 1 differs only by f32
-/// round-off (other summation orders, the device's `exp`/`erf`); later steps also by AdamW's
-/// first updates, `lr · sign(g)` for every gradient, which amplify round-off in gradients near
-/// zero.
-const FIRST_STEP_RTOL: f64 = 1e-3;
-const LATER_STEP_RTOL: f64 = 5e-2;
+/// How far a wgpu step's objective may be from flex's, relative. Measured on llvmpipe: 3.5e-7
+/// at step 1, 7e-7 at step 2, 2e-7 between the two step-3 resumes across backends (f32 round-off:
+/// other summation orders, the device's `exp`/`erf`). AdamW's first updates, `lr · sign(g)`,
+/// could amplify round-off in gradients near zero, so later steps get ten times the room.
+const FIRST_STEP_RTOL: f64 = 1e-5;
+const LATER_STEP_RTOL: f64 = 1e-4;
 
 fn run_ok(args: &[String]) -> String {
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
@@ -122,49 +122,14 @@ fn wgpu_trains_as_flex_does_and_checkpoints_cross_backends() {
     assert!(stdout.contains("mean"), "{stdout}");
     assert!(json.is_file());
 
-    let data = dir.path().join("synth");
-    run_ok(
-        &[
-            "synth",
-            "--out",
-            &data.display().to_string(),
-            "--scenes",
-            "1",
-            "--views",
-            "2",
-        ]
-        .map(String::from),
-    );
-    let scene = data.join("train/scene_0");
-    let gt: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(scene.join("0000_gt.json")).unwrap())
-            .unwrap();
-    let k = &gt["intrinsics"];
-    let intrinsics = format!("{},{},{},{}", k["fx"], k["fy"], k["cx"], k["cy"]);
-    let file = |f: usize, kind: &str| {
-        scene
-            .join(format!("{f:04}_{kind}.png"))
-            .display()
-            .to_string()
-    };
+    let (scene, intrinsics) = common::synthetic_scene(dir.path());
     let out = dir.path().join("infer");
-    let mut args: Vec<String> = ["infer", "--device", "wgpu", "--checkpoint"]
-        .map(String::from)
-        .to_vec();
-    args.push(checkpoint(&on_wgpu, 3).display().to_string());
-    args.push("--images".into());
-    args.extend([file(0, "color"), file(1, "color")]);
-    args.push("--depth".into());
-    args.extend([file(0, "depth"), file(1, "depth")]);
-    args.push("--mask".into());
-    args.extend([file(0, "mask"), file(1, "mask")]);
+    let mut args = common::infer_args(&checkpoint(&on_wgpu, 3), &scene, &out);
     args.extend([
+        "--device".into(),
+        "wgpu".into(),
         "--intrinsics".into(),
         intrinsics,
-        "--instance".into(),
-        "1".into(),
-        "--out".into(),
-        out.display().to_string(),
     ]);
     run_ok(&args);
     let result: serde_json::Value =

@@ -63,3 +63,56 @@ pub fn logged_objectives(run: &std::path::Path) -> Vec<(u64, f64)> {
         .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
         .collect()
 }
+
+/// One synthetic two-view scene written by `opt synth` under `dir/synth`: the scene's folder and
+/// its intrinsics as `--intrinsics` takes them (`FX,FY,CX,CY`).
+pub fn synthetic_scene(dir: &std::path::Path) -> (std::path::PathBuf, String) {
+    let data = dir.join("synth");
+    let data_s = data.display().to_string();
+    let out = opt(&["synth", "--out", &data_s, "--scenes", "1", "--views", "2"]);
+    assert!(
+        out.status.success(),
+        "opt synth failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let scene = data.join("train/scene_0");
+    let gt: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(scene.join("0000_gt.json")).unwrap())
+            .unwrap();
+    let k = &gt["intrinsics"];
+    let intrinsics = format!("{},{},{},{}", k["fx"], k["fy"], k["cx"], k["cy"]);
+    (scene, intrinsics)
+}
+
+/// Frame `f`'s file of `kind` (`color`, `depth`, `mask`) in a synthetic scene.
+pub fn scene_file(scene: &std::path::Path, f: usize, kind: &str) -> String {
+    scene
+        .join(format!("{f:04}_{kind}.png"))
+        .display()
+        .to_string()
+}
+
+/// `opt infer` on frames 0 and 1 of a synthetic scene (colour, depth, mask of instance 1) from
+/// `ckpt` into `out`.
+pub fn infer_args(
+    ckpt: &std::path::Path,
+    scene: &std::path::Path,
+    out: &std::path::Path,
+) -> Vec<String> {
+    let file = |f: usize, kind: &str| scene_file(scene, f, kind);
+    let mut args: Vec<String> = ["infer", "--checkpoint"].map(String::from).to_vec();
+    args.push(ckpt.display().to_string());
+    args.push("--images".into());
+    args.extend([file(0, "color"), file(1, "color")]);
+    args.push("--depth".into());
+    args.extend([file(0, "depth"), file(1, "depth")]);
+    args.push("--mask".into());
+    args.extend([file(0, "mask"), file(1, "mask")]);
+    args.extend([
+        "--instance".into(),
+        "1".into(),
+        "--out".into(),
+        out.display().to_string(),
+    ]);
+    args
+}
