@@ -1,7 +1,7 @@
 //! End-to-end checks of the `opt` binary.
 
 mod common;
-use common::{opt, tiny_run};
+use common::{opt, run_opt, tiny_run};
 
 #[test]
 fn devices_lists_the_compiled_backends() {
@@ -286,17 +286,6 @@ fn data_check_counts_a_fixture_dataset_and_names_bad_files() {
     assert!(stdout.contains("1 frames loaded"), "{stdout}");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "{stderr}");
-}
-
-fn run_opt(args: &[String]) -> std::process::Output {
-    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-    let out = opt(&refs);
-    assert!(
-        out.status.success(),
-        "opt {args:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out
 }
 
 fn metric_steps(run: &std::path::Path) -> Vec<(u64, f64)> {

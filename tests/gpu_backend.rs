@@ -8,7 +8,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{logged_objectives, opt, tiny_run};
+use common::{logged_objectives, run_opt, tiny_run};
 
 /// How far a wgpu step's objective may be from flex's, relative. Measured on llvmpipe: 3.5e-7
 /// at step 1, 7e-7 at step 2, 2e-7 between the two step-3 resumes across backends (f32 round-off:
@@ -18,14 +18,7 @@ const FIRST_STEP_RTOL: f64 = 1e-5;
 const LATER_STEP_RTOL: f64 = 1e-4;
 
 fn run_ok(args: &[String]) -> String {
-    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
-    let out = opt(&refs);
-    assert!(
-        out.status.success(),
-        "opt {args:?} failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    String::from_utf8_lossy(&run_opt(args).stdout).into_owned()
 }
 
 fn train(run: &Path, device: &str, steps: usize) {

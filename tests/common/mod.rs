@@ -15,6 +15,18 @@ pub fn opt(args: &[&str]) -> Output {
         .expect("run opt")
 }
 
+/// Runs `opt` as [`opt`] does and fails the test, with its stderr, unless it succeeds.
+pub fn run_opt(args: &[String]) -> Output {
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    assert!(
+        out.status.success(),
+        "opt {args:?} failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 /// `--set` overrides that shrink the quickstart to seconds.
 pub fn tiny_run(out: &std::path::Path, steps: usize) -> Vec<String> {
     [
