@@ -58,7 +58,7 @@ enum Command {
     Eval(commands::eval::EvalArgs),
     /// Run a checkpoint on views of one object: poses, cameras, relative poses, overlays.
     Infer(commands::infer::InferArgs),
-    /// Evaluate result files of any method with a standard protocol (EVAL.md).
+    /// Evaluate result files of any method with a standard protocol (docs/evaluation.md).
     Metrics(commands::metrics::MetricsArgs),
     /// Redraw the PNG curves of a run from its metrics.jsonl.
     Plots(commands::plots::PlotsArgs),

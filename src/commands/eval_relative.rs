@@ -1,5 +1,5 @@
 //! `opt eval --relative`: the relative pose of an object between an anchor and a query view,
-//! with Oryon's pair protocol (EVAL.md): pairs from a list or drawn by the dataset's rule, the
+//! with Oryon's pair protocol (docs/evaluation.md): pairs from a list or drawn by the dataset's rule, the
 //! model's two-step Umeyama relative pose, the query estimate `pred_rel · gt_anchor`, and the
 //! BOP metrics (AR, VSD, MSSD, MSPD), ADD(S)-0.1d and pose recalls per object and over pairs.
 

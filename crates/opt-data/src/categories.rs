@@ -1,5 +1,5 @@
 //! Category tables of the category-level benchmarks, with the symmetries their evaluation and
-//! losses use (shared/EVAL.md, DESIGN.md §5).
+//! losses use (docs/evaluation.md, docs/design.md §5).
 
 /// How a category's canonical frame may rotate without changing the object.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,4 +1,4 @@
-//! Object-centric crops with a virtual crop camera (DESIGN.md §7): a square window around the
+//! Object-centric crops with a virtual crop camera (docs/design.md §7): a square window around the
 //! object's visible box, enlarged by a padding factor, warped to the model size; the crop's
 //! intrinsics are the original camera seen through that window, so back-projecting the cropped
 //! depth with them gives the same camera-frame points.

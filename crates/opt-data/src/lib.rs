@@ -1,5 +1,5 @@
 //! Data for OPT-Pose: the real dataset formats, the synthetic scene generator, object-centric
-//! crops, pixel sampling and batching (DESIGN.md §7).
+//! crops, pixel sampling and batching (docs/design.md §7).
 //!
 //! Present so far: [`categories`], the category tables and their symmetries — the single
 //! source of truth that loaders, losses configuration and evaluation import. Loaders and the

@@ -1,5 +1,5 @@
 //! The common record every dataset loader produces: one frame's images, camera and objects
-//! (DESIGN.md §7), in one set of units and conventions (metres; `X_cam = R·X_obj + t`; NOCS =
+//! (docs/design.md §7), in one set of units and conventions (metres; `X_cam = R·X_obj + t`; NOCS =
 //! `X_obj / nocs_scale`).
 
 use std::path::PathBuf;

@@ -1,5 +1,5 @@
 //! Relative-pose metrics of the BOP toolkit (`pose_error.py`, `misc.py`, `visibility.py`) as
-//! the relative-pose protocol uses them (EVAL.md; Oryon `utils/evaluator.py`): MSSD, MSPD and
+//! the relative-pose protocol uses them (docs/evaluation.md; Oryon `utils/evaluator.py`): MSSD, MSPD and
 //! VSD with their recall grids and AR, and ADD(-S)-0.1d. Units as BOP: millimetres and pixels.
 
 use nalgebra::{Matrix3, Rotation3, Unit, Vector3};
@@ -307,7 +307,7 @@ pub fn recall_fractions() -> Vec<f64> {
     (0..10).map(|i| 0.05 + 0.05 * i as f64).collect()
 }
 
-/// Per-pair recalls of the relative-pose protocol (EVAL.md): MSSD over {0.05…0.5}·diameter,
+/// Per-pair recalls of the relative-pose protocol (docs/evaluation.md): MSSD over {0.05…0.5}·diameter,
 /// MSPD over {5…50} px × 640 / width, VSD errors (τ ∈ {0.05…0.5}) against {0.05…0.5}, all
 /// strict; AR their mean; ADD(-S) ≤ 0.1·d (ADD-S for symmetric objects).
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,4 +1,4 @@
-//! The evaluation protocols of `shared/EVAL.md`, exactly as the reference code computes them,
+//! The evaluation protocols of docs/evaluation.md, exactly as the reference code computes them,
 //! and the inference paths.
 //!
 //! Present so far: [`average_precision`] (the VOC all-point AP of the NOCS evaluation),

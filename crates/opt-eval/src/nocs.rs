@@ -1,4 +1,4 @@
-//! The NOCS / CAMERA25 / REAL275 mAP protocol and its HouseCat6D variant (EVAL.md; NOCS
+//! The NOCS / CAMERA25 / REAL275 mAP protocol and its HouseCat6D variant (docs/evaluation.md; NOCS
 //! `utils.py` `compute_mAP`, `compute_3d_matches`, `compute_RT_overlaps`,
 //! `compute_match_from_degree_cm`), reproduced with its quirks: the legacy IoU's per-corner
 //! min/max, strict IoU matching after a `<` early stop, pose matching restricted to the IoU-0.1
@@ -125,7 +125,7 @@ impl Protocol {
     }
 
     /// REAL275 scale-agnostic (LaPose `evaluate.py` with its CASS-derived `eval_utils_cass.py`,
-    /// EVAL.md): on [`normalise_scale`]d results, NIoU25/50/75 and 5°0.2d, 5°0.5d, 10°0.2d,
+    /// docs/evaluation.md): on [`normalise_scale`]d results, NIoU25/50/75 and 5°0.2d, 5°0.5d, 10°0.2d,
     /// 10°0.5d, 0.2d, 0.5d, 5°, 10° — shifts in units of the object diagonal (20 ≙ 0.2·d),
     /// one-sided thresholds as 360° or an unbounded shift (LaPose appends 360° and 100000); the
     /// pose recall counts every GT of the class (`pose_over_all_gts`).
@@ -163,7 +163,7 @@ impl Protocol {
     }
 }
 
-/// The scale-agnostic form of results (LaPose `evaluate.py`, EVAL.md): each whole sRT divided by
+/// The scale-agnostic form of results (LaPose `evaluate.py`, docs/evaluation.md): each whole sRT divided by
 /// its own s = ∛det(sR) (so R and t/s remain), and the predicted box sizes L2-normalised (LaPose's
 /// inference does it); the GT sizes stay as given — NOCS's are unit-diagonal already, and
 /// LaPose's evaluation does not touch them.

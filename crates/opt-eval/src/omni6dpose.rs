@@ -1,4 +1,4 @@
-//! The Omni6DPose protocol (EVAL.md; cutoop `eval_utils.DetectMatch.calibrate_rotation` /
+//! The Omni6DPose protocol (docs/evaluation.md; cutoop `eval_utils.DetectMatch.calibrate_rotation` /
 //! `criterion` / `metrics`, `rotation.py`, `iou/`): on matched GT–prediction pairs, the predicted
 //! rotation is first replaced by the member of the object's symmetry group closest to the GT
 //! (continuous symmetries stepped in 100 splits, "any" solved exactly), then per class:

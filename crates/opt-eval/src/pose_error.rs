@@ -1,4 +1,4 @@
-//! Per-object pose errors as the NOCS evaluation computes them (EVAL.md, NOCS `utils.py`
+//! Per-object pose errors as the NOCS evaluation computes them (docs/evaluation.md, NOCS `utils.py`
 //! `compute_RT_degree_cm_symmetry`) and the degree/centimetre accuracies built on them.
 
 use nalgebra::{Matrix3, Vector3};

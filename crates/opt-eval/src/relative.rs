@@ -1,4 +1,4 @@
-//! The relative-pose protocol (EVAL.md; Oryon `scripts/data/make_*_test.py`,
+//! The relative-pose protocol (docs/evaluation.md; Oryon `scripts/data/make_*_test.py`,
 //! `utils/evaluator.py`): anchor/query pairs of one object instance, their pair lists, the
 //! ground-truth overlap test that admits a pair, and the per-pair scores and their means.
 //!

@@ -1,4 +1,4 @@
-//! The paper's post-hoc relative pose between two views of an unseen object (DESIGN.md §4).
+//! The paper's post-hoc relative pose between two views of an unseen object (docs/design.md §4).
 //!
 //! VGGT predicts, for the anchor (frame 0) and the query frame, a point map in the anchor
 //! camera's frame up to an unknown scale, and a depth map of each frame in its own camera

@@ -33,7 +33,7 @@ pub fn rotation_defect(r: &Matrix3<f64>) -> Option<String> {
         .then(|| format!("not a rotation matrix (|RᵀR − I| = {off:.3}, det = {det:.3})"))
 }
 
-/// Rotation from the 6D representation `[a(3), b(3)]` (DESIGN.md §3).
+/// Rotation from the 6D representation `[a(3), b(3)]` (docs/conventions.md).
 ///
 /// Fails when `b` is (nearly) zero or `a` is (nearly) parallel to `b`, where the
 /// representation does not determine a rotation.

@@ -2,7 +2,7 @@
 //!
 //! - [`Se3`]: `x ↦ R x + t` (camera extrinsics, relative poses).
 //! - [`Sim3`]: `x ↦ s R x + t` (a pose with isotropic scale; VGGT point-map calibration).
-//! - [`Sa3`]: `C ↦ R diag(size) C + t`, the category-level object pose of DESIGN.md §3 that maps
+//! - [`Sa3`]: `C ↦ R diag(size) C + t`, the category-level object pose of docs/conventions.md that maps
 //!   NOCS coordinates `C ∈ [−0.5, 0.5]³` to camera metres.
 //!
 //! SE(3) and Sim(3) are groups: they compose and invert. SA(3) is not closed under

@@ -1,7 +1,7 @@
-//! The training losses of OPT-Pose (DESIGN.md §5) as functions of Burn tensors, device-agnostic
+//! The training losses of OPT-Pose (docs/design.md §5) as functions of Burn tensors, device-agnostic
 //! and differentiable, each matching the reference `training/loss.py` including its quirks.
 //!
-//! Every term of DESIGN.md §5: [`camera`], [`regression`] (depth and point maps), [`nocs`],
+//! Every term of docs/design.md §5: [`camera`], [`regression`] (depth and point maps), [`nocs`],
 //! [`keypoint`], [`reconstruction`], [`pose`], [`infonce`], [`absolute_scale`],
 //! [`relative_scale`], combined by [`objective`] under the reference's key names; plus
 //! [`normalize`] (VGGT's ground-truth normalisation) and the shared [`sanitize`] guard. Formulas

@@ -17,7 +17,7 @@ use crate::pose::PoseLoss;
 use crate::reconstruction::ReconstructionLoss;
 use crate::regression::RegressionLoss;
 
-/// Head multipliers of the objective (HouseCat6D config, DESIGN.md §5).
+/// Head multipliers of the objective (HouseCat6D config, docs/design.md §5).
 #[derive(Config, Debug)]
 pub struct ObjectiveConfig {
     /// Camera loss.

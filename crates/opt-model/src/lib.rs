@@ -1,6 +1,6 @@
 //! The OPT-Pose model on Burn.
 //!
-//! This crate holds every module of the network (DESIGN.md §4). Library code takes a `&Device`
+//! This crate holds every module of the network (docs/design.md §4). Library code takes a `&Device`
 //! and never names a backend.
 //!
 //! Present so far: [`layers`], the transformer building blocks of VGGT's aggregator and camera

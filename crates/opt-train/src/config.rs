@@ -296,7 +296,7 @@ fn default_eval_samples() -> usize {
     16
 }
 
-/// Optimizer groups (DESIGN.md §6: heads 5e-4 / 1e-2, the rest 5e-7 / 0.05).
+/// Optimizer groups (docs/design.md §6: heads 5e-4 / 1e-2, the rest 5e-7 / 0.05).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OptimSection {
@@ -383,7 +383,7 @@ impl Default for OptimSection {
     }
 }
 
-/// Loss multipliers (DESIGN.md §5; 0 disables a term).
+/// Loss multipliers (docs/design.md §5; 0 disables a term).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossSection {

@@ -1,4 +1,4 @@
-//! The training framework of OPT-Pose (DESIGN.md §6): configuration, optimizer parameter groups,
+//! The training framework of OPT-Pose (docs/design.md §6): configuration, optimizer parameter groups,
 //! learning-rate schedule, per-module gradient clipping, checkpoints and the loop.
 //!
 //! [`config`] reads the TOML run configuration, [`data`] builds the run's samples, [`objective`]

@@ -1,5 +1,5 @@
 //! The paper's objective on a batch: the model input of a batch and the weighted sum of the
-//! geometry, object and contrastive terms (DESIGN.md §5).
+//! geometry, object and contrastive terms (docs/design.md §5).
 
 use opt_data::pipeline::OptPoseBatch;
 use opt_geometry::ImageSize;

@@ -63,7 +63,7 @@ impl WarmupCosine {
     }
 
     /// The paper's schedule for one parameter group: 5 % warm-up from `peak/100`, cosine to
-    /// `peak/100` (DESIGN.md §6; the HouseCat6D config uses 1e-6 → 1e-4 → 1e-6).
+    /// `peak/100` (docs/design.md §6; the HouseCat6D config uses 1e-6 → 1e-4 → 1e-6).
     pub fn paper(peak_lr: f64, total_steps: usize) -> Result<Self, ScheduleError> {
         Self::new(peak_lr / 100.0, peak_lr, peak_lr / 100.0, 0.05, total_steps)
     }

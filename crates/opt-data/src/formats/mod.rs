@@ -1,4 +1,4 @@
-//! Readers of the real dataset formats (DESIGN.md §7), each producing
+//! Readers of the real dataset formats (docs/design.md §7), each producing
 //! [`crate::record::FrameRecord`]s and failing with a [`DataError`] that names the file.
 
 pub mod bop;

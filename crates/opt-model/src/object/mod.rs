@@ -1,4 +1,4 @@
-//! The object branch of OPT-Pose (DESIGN.md §4): everything between the VGGT backbone and the
+//! The object branch of OPT-Pose (docs/design.md §4): everything between the VGGT backbone and the
 //! poses — keypoint detection on the sampled points, visual–geometric fusion, cross-frame
 //! attention, the object embedding, NOCS, pose/size, reconstruction and scale heads — with the
 //! reference PyTorch parameter names (`opt/models/vggt.py`, `opt/heads/*`).
