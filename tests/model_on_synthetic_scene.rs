@@ -115,8 +115,8 @@ fn forward_backward_on_a_synthetic_two_view_scene() {
     let mut objective = Objective::new();
     objective.depth(
         depth_loss(
-            out.depth.clone(),
-            out.depth_conf.clone(),
+            out.geometry.depth.clone(),
+            out.geometry.depth_conf.clone(),
             norm.depths.clone(),
             valid,
             &RegressionLossConfig::new(),
@@ -125,31 +125,36 @@ fn forward_backward_on_a_synthetic_two_view_scene() {
     );
     objective.nocs(
         nocs_loss(
-            out.nocs.clone(),
-            out.kpt_nocs_gt.clone().expect("dense NOCS given"),
+            out.object.nocs.clone(),
+            out.object.kpt_nocs_gt.clone().expect("dense NOCS given"),
             Some(&symmetry),
             &NocsLossConfig::new(),
         ),
         &cfg,
     );
-    let points_c = out.points_pm.clone() - out.center_pm.clone().expand(out.points_pm.dims());
+    let points_c = out.points.points_pm.clone()
+        - out
+            .points
+            .center_pm
+            .clone()
+            .expand(out.points.points_pm.dims());
     objective.keypoints(keypoint_losses(
-        out.keypoints_centred.clone(),
+        out.object.keypoints_centred.clone(),
         points_c,
         Tensor::<3>::from_data(TensorData::new(sizes.clone(), [b, s, 3]), &device),
         &KeypointLossConfig::new(),
     ));
     objective.reconstruction(reconstruction_loss(
-        out.recon_model.clone(),
-        out.recon_delta.clone(),
-        out.points_pm.clone(),
+        out.object.reconstruction.model.clone(),
+        out.object.reconstruction.delta.clone(),
+        out.points.points_pm.clone(),
         &ReconstructionLossConfig::new(),
     ));
     objective.pose(
         pose_loss(
-            out.pose.rotation.clone(),
-            out.pose.translation.clone(),
-            out.pose.size.clone(),
+            out.object.pose.rotation.clone(),
+            out.object.pose.translation.clone(),
+            out.object.pose.size.clone(),
             t(abs_ext, vec![b, s, 3, 4]),
             Tensor::<3>::from_data(TensorData::new(sizes, [b, s, 3]), &device),
             Some(norm.scale.clone()),
@@ -174,6 +179,6 @@ fn forward_backward_on_a_synthetic_two_view_scene() {
         .expect("the pose head gets a gradient");
     let g = g.abs().sum().into_scalar::<f32>();
     assert!(g.is_finite() && g > 0.0, "pose head gradient {g}");
-    let choose: Tensor<3, Int> = out.choose;
+    let choose: Tensor<3, Int> = out.points.choose;
     assert_eq!(choose.dims(), [b, s, 64]);
 }

@@ -58,10 +58,10 @@ fn a_loaded_batch_runs_through_the_model() {
     input.nocs_map = batch.nocs.clone();
     input.crop_boxes = Some(batch.crop_boxes.clone());
     let out = model.forward(input, ForwardMode::Train { seed: 0 });
-    assert_eq!(out.choose.dims(), [2, 2, 48]);
+    assert_eq!(out.points.choose.dims(), [2, 2, 48]);
     let loss = nocs_loss(
-        out.nocs.clone(),
-        out.kpt_nocs_gt.clone().unwrap(),
+        out.object.nocs.clone(),
+        out.object.kpt_nocs_gt.clone().unwrap(),
         Some(&batch.symmetry),
         &NocsLossConfig::new(),
     );

@@ -77,8 +77,9 @@ fn the_true_point_map_gives_the_true_relative_pose() {
             }
         }
     }
-    out.world_points = Tensor::from_data(TensorData::new(points, [b, s, h, w, 3]), &device);
-    out.world_points_conf = Tensor::ones([b, s, h, w], &device);
+    out.geometry.world_points =
+        Tensor::from_data(TensorData::new(points, [b, s, h, w, 3]), &device);
+    out.geometry.world_points_conf = Tensor::ones([b, s, h, w], &device);
     let poses = out.relative_poses_rgbd(
         batch.depth.clone(),
         batch.intrinsics.clone(),

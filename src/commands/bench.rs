@@ -618,10 +618,10 @@ fn model(args: ModelBenchArgs, device: &Device) -> Result<()> {
                 ForwardMode::Eval { seed: 0 }
             };
             let out = model.forward(input, mode);
-            let loss = out.nocs.mean()
-                + out.pose.translation.mean()
-                + out.recon_model.mean()
-                + out.depth.mean();
+            let loss = out.object.nocs.mean()
+                + out.object.pose.translation.mean()
+                + out.object.reconstruction.model.mean()
+                + out.geometry.depth.mean();
             if backward {
                 let grads = loss.backward();
                 let g = model

@@ -333,8 +333,8 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
     }
     let out = model.forward(input, ForwardMode::Eval { seed: 0 });
     let poses = predicted_sa3(&out, mcfg.point_source);
-    let crop_k = host(out.intrinsics.clone());
-    let extrinsics = host(out.extrinsics.clone());
+    let crop_k = host(out.geometry.intrinsics.clone());
+    let extrinsics = host(out.geometry.extrinsics.clone());
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
@@ -342,7 +342,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
     let side = config.data.image_size;
     let points = args
         .ply
-        .then(|| host(out.world_points.clone().flatten::<4>(0, 1)));
+        .then(|| host(out.geometry.world_points.clone().flatten::<4>(0, 1)));
     for (i, view) in views.iter().enumerate() {
         // The crop camera is the source camera scaled and shifted: back to source pixels.
         let [x0, y0, window] = view.crop.window;

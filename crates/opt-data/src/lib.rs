@@ -1,9 +1,13 @@
 //! Data for OPT-Pose: the real dataset formats, the synthetic scene generator, object-centric
 //! crops, pixel sampling and batching (docs/design.md §7).
 //!
-//! Present so far: [`categories`], the category tables and their symmetries — the single
-//! source of truth that loaders, losses configuration and evaluation import. Loaders and the
-//! synthetic generator are added by their issues.
+//! [`categories`] holds the category tables and their symmetries (the one source that loaders,
+//! losses and evaluation import); [`record`] the frame record every reader produces; [`formats`]
+//! the readers of NOCS, HouseCat6D, Omni6DPose, BOP and PLY/OBJ models, over [`pickle`] (a
+//! pickle reader that executes nothing); [`synth`] the synthetic scene generator; [`crop`] the
+//! object crops with their virtual camera; [`pipeline`] the frame sources, multi-view grouping,
+//! the dataset, the prefetching loader and the batcher; [`vggt_input`] images as VGGT reads them
+//! (docs/datasets.md).
 
 pub mod categories;
 pub mod crop;

@@ -1,7 +1,7 @@
 //! The evaluation protocols of docs/evaluation.md, exactly as the reference code computes them,
 //! and the inference paths.
 //!
-//! Present so far: [`average_precision`] (the VOC all-point AP of the NOCS evaluation),
+//! [`average_precision`] (the VOC all-point AP of the NOCS evaluation),
 //! [`pose_error`] (NOCS rotation/translation errors and degree–centimetre accuracies, used by
 //! training validation), [`nocs`] (the NOCS / REAL275 / CAMERA25 mAP protocol and its HouseCat6D
 //! variant, legacy and corrected IoU), [`omni6dpose`] (cutoop's calibrated rotation, exact

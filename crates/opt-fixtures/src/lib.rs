@@ -60,12 +60,25 @@ pub fn tolerance_factor() -> f32 {
     }
 }
 
-/// The fixture root: `$OPT_FIXTURES` or `<repository>/fixtures`.
+/// The fixture root: `$OPT_FIXTURES`, or the `fixtures/` of the repository the test runs in.
+///
+/// The repository is found at run time, from the package folder cargo runs the test in
+/// (`CARGO_MANIFEST_DIR` of the test's package, else the working directory) upwards: a path
+/// compiled into this crate would name whichever checkout built it first when several checkouts
+/// share one target directory.
 pub fn root() -> PathBuf {
-    match std::env::var_os("OPT_FIXTURES") {
-        Some(dir) => PathBuf::from(dir),
-        None => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures"),
+    if let Some(dir) = std::env::var_os("OPT_FIXTURES") {
+        return PathBuf::from(dir);
     }
+    let start = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .or_else(|| std::env::current_dir().ok());
+    start
+        .iter()
+        .flat_map(|dir| dir.ancestors())
+        .map(|dir| dir.join("fixtures"))
+        .find(|dir| dir.join("README.md").is_file())
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fixtures"))
 }
 
 /// A folder under the root, which must exist.

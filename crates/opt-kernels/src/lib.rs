@@ -1,4 +1,5 @@
-//! Fused CPU kernels with their own backward for Burn's flex backend.
+//! Fused CPU kernels with their own backward for Burn's flex backend, and the routes around
+//! what the CubeCL backends lack (docs/architecture.md#backends).
 //!
 //! Each op takes and returns ordinary `Tensor`s. When every input lives on flex (float32), with
 //! or without autodiff, it runs a kernel of this crate — under autodiff registered as one graph

@@ -137,6 +137,70 @@ impl ModuleAdapter for VectorAsScalarAdapter {
     }
 }
 
+/// Writes `module` as a `.safetensors` state dict under the reference key names and PyTorch
+/// layouts: linear weights `[out, in]`, the reference's 0-d parameters 0-d, our paths turned
+/// into reference keys by `renames` (`(regex, replacement)`, applied in order). Written to a
+/// temporary file, then renamed into place.
+pub fn export_reference<M: ModuleSnapshot>(
+    module: &M,
+    path: &Path,
+    renames: &[(String, String)],
+) -> Result<(), CheckpointError> {
+    use burn::store::{BurnToPyTorchAdapter, SafetensorsStore};
+    let tmp = path.with_extension("safetensors.tmp");
+    let mut store = SafetensorsStore::from_file(&tmp)
+        .with_to_adapter(BurnToPyTorchAdapter.chain(VectorAsScalarAdapter))
+        .skip_enum_variants(true)
+        .overwrite(true);
+    for (from, to) in renames {
+        store = store.with_key_remapping(from.as_str(), to.as_str());
+    }
+    module
+        .save_into(&mut store)
+        .map_err(|e| CheckpointError::Read {
+            path: tmp.clone(),
+            message: format!("cannot write: {e}"),
+        })?;
+    std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Read {
+        path: path.to_path_buf(),
+        message: format!("cannot move {} into place: {e}", tmp.display()),
+    })
+}
+
+/// Every tensor [`export_reference`] writes for `module` with `renames`: reference name and
+/// PyTorch shape, sorted by name.
+pub fn reference_shapes<M: ModuleSnapshot>(
+    module: &M,
+    renames: &[(String, String)],
+) -> Vec<(String, Vec<usize>)> {
+    use burn::store::BurnToPyTorchAdapter;
+    let renames: Vec<(regex::Regex, &str)> = renames
+        .iter()
+        .map(|(from, to)| {
+            (
+                regex::Regex::new(from).expect("a valid pattern"),
+                to.as_str(),
+            )
+        })
+        .collect();
+    let mut out: Vec<(String, Vec<usize>)> = module
+        .collect(
+            None,
+            Some(Box::new(BurnToPyTorchAdapter.chain(VectorAsScalarAdapter))),
+            true,
+        )
+        .into_iter()
+        .map(|t| {
+            let name = renames.iter().fold(t.name.clone(), |k, (re, to)| {
+                re.replace_all(&k, *to).into_owned()
+            });
+            (name, t.shape.to_vec())
+        })
+        .collect();
+    out.sort();
+    out
+}
+
 /// Imports a reference checkpoint into `module`.
 ///
 /// `renames` are `(regex, replacement)` pairs applied to the file's keys in order;

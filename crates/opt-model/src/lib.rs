@@ -3,9 +3,12 @@
 //! This crate holds every module of the network (docs/design.md §4). Library code takes a `&Device`
 //! and never names a backend.
 //!
-//! Present so far: [`layers`], the transformer building blocks of VGGT's aggregator and camera
-//! head (`Block` = pre-norm attention with optional per-head q/k LayerNorm and LayerScale, plus
-//! an MLP), with the reference PyTorch parameter names.
+//! [`layers`] are the building blocks (VGGT's `Block` with q/k norm, LayerScale and 2-D RoPE,
+//! LayerNorm, convolutions, dropout); [`vggt`] the backbone (DINOv2 patch embedding, the
+//! aggregator, camera and DPT heads, [`vggt::Vggt`]); [`sonata`] the paper's point encoder;
+//! [`object`] every module of the object branch; [`opt_pose`] the whole model, read top to bottom
+//! in the paper's stages; [`checkpoint`] the import and export of reference state dicts. Parameter
+//! names are the reference's (docs/architecture.md).
 
 pub mod checkpoint;
 pub mod layers;

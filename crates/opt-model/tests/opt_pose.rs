@@ -47,29 +47,39 @@ fn tiny_model_outputs_have_the_documented_shapes() {
     let m = model.num_keypoints();
     for (s, rgbd) in [(1, false), (2, true), (3, false)] {
         let out = model.forward(batch(1, s, &device, rgbd), ForwardMode::Eval { seed: 1 });
-        assert_eq!(out.depth.dims(), [1, s, H, W, 1]);
-        assert_eq!(out.world_points.dims(), [1, s, H, W, 3]);
-        assert_eq!(out.choose.dims(), [1, s, K]);
-        assert_eq!(out.heat_map.dims(), [1, s, m, K]);
-        assert_eq!(out.keypoints.dims(), [1, s, m, 3]);
-        assert_eq!(out.nocs.dims(), [1, s, m, 3]);
-        assert_eq!(out.z_obj.dims(), [1, s, config.feature_dim]);
-        assert_eq!(out.pose.rotation.dims(), [1, s, 3, 3]);
+        assert_eq!(out.geometry.depth.dims(), [1, s, H, W, 1]);
+        assert_eq!(out.geometry.world_points.dims(), [1, s, H, W, 3]);
+        assert_eq!(out.points.choose.dims(), [1, s, K]);
+        assert_eq!(out.object.heat_map.dims(), [1, s, m, K]);
+        assert_eq!(out.object.keypoints.dims(), [1, s, m, 3]);
+        assert_eq!(out.object.nocs.dims(), [1, s, m, 3]);
+        assert_eq!(out.object.z_obj.dims(), [1, s, config.feature_dim]);
+        assert_eq!(out.object.pose.rotation.dims(), [1, s, 3, 3]);
         assert_eq!(
-            out.recon_model.dims(),
+            out.object.reconstruction.model.dims(),
             [1, s, 3, m * config.reconstructor.pts_per_kpt]
         );
         assert_eq!(
-            out.abs_translation.is_some(),
+            out.absolute_scale.is_some(),
             rgbd,
             "absolute scale only with depth"
         );
-        assert_eq!(out.derived_scale.is_some(), rgbd);
-        assert!(out.log_scale_rgb.is_some());
-        let nocs = out.nocs.clone().into_data().try_to_vec::<f32>().unwrap();
+        assert_eq!(
+            out.absolute_scale.as_ref().map(|a| a.derived_scale.dims()),
+            rgbd.then_some([1, s])
+        );
+        assert!(out.relative_scale.is_some());
+        let nocs = out
+            .object
+            .nocs
+            .clone()
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap();
         assert!(nocs.iter().all(|v| v.is_finite() && v.abs() <= 0.5));
         // Every sampled pixel lies in the mask.
         let choose = out
+            .points
             .choose
             .clone()
             .into_data()
@@ -98,9 +108,15 @@ fn small_preset_validates_and_runs() {
     assert!(config.feature_dim > OptPoseConfig::tiny().feature_dim);
     let model = config.init(&device);
     let out = model.forward(batch(2, 2, &device, true), ForwardMode::Train { seed: 3 });
-    assert_eq!(out.nocs.dims(), [2, 2, config.num_keypoints, 3]);
-    assert_eq!(out.z_obj.dims(), [2, 2, config.feature_dim]);
-    let r = out.pose.rotation.into_data().try_to_vec::<f32>().unwrap();
+    assert_eq!(out.object.nocs.dims(), [2, 2, config.num_keypoints, 3]);
+    assert_eq!(out.object.z_obj.dims(), [2, 2, config.feature_dim]);
+    let r = out
+        .object
+        .pose
+        .rotation
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
     assert!(r.iter().all(|v| v.is_finite()));
 }
 
@@ -112,14 +128,20 @@ fn multi_view_pools_one_pose_and_single_view_does_not() {
     let mv = config
         .init(&device)
         .forward(input.clone(), ForwardMode::Eval { seed: 2 });
-    let t = mv.pose.translation.into_data().try_to_vec::<f32>().unwrap();
+    let t = mv
+        .object
+        .pose
+        .translation
+        .into_data()
+        .try_to_vec::<f32>()
+        .unwrap();
     assert_eq!(&t[0..3], &t[3..6], "one pose repeated over the views");
     config.pose.multi_view_aggregation = false;
     config.cross_frame_z_obj = false;
     let sv = config
         .init(&device)
         .forward(input, ForwardMode::Eval { seed: 2 });
-    let r = sv.pose.r6.dims();
+    let r = sv.object.pose.r6.dims();
     assert_eq!(r, [2, 6], "one pose per frame");
 }
 
@@ -199,7 +221,8 @@ fn gradients_reach_every_trainable_parameter_and_no_frozen_one() {
         assert!(survey.seen.len() > 100);
         missing.clear();
         for (path, trainable, nonzero) in &survey.seen {
-            let frozen = path.starts_with("aggregator") || path.starts_with("depth_head");
+            let frozen =
+                path.starts_with("vggt.aggregator.") || path.starts_with("vggt.depth_head.");
             if frozen {
                 assert!(
                     !trainable && !nonzero,
@@ -228,7 +251,7 @@ fn augmentation_only_in_training_and_eval_is_deterministic() {
     let input = batch(1, 2, &device, false);
     let a = model.forward(input.clone(), ForwardMode::Eval { seed: 5 });
     let b = model.forward(input.clone(), ForwardMode::Eval { seed: 5 });
-    let d = (a.pose.translation.clone() - b.pose.translation.clone())
+    let d = (a.object.pose.translation.clone() - b.object.pose.translation.clone())
         .abs()
         .max()
         .into_scalar::<f32>();
@@ -236,7 +259,13 @@ fn augmentation_only_in_training_and_eval_is_deterministic() {
     // Training with augmentation changes the pose head's input; the undone pose stays close to
     // the un-augmented one only approximately, but its rotation is still a rotation.
     let t = model.forward(input, ForwardMode::Train { seed: 5 });
-    let r = t.pose.rotation.clone().narrow(1, 0, 1).reshape([3, 3]);
+    let r = t
+        .object
+        .pose
+        .rotation
+        .clone()
+        .narrow(1, 0, 1)
+        .reshape([3, 3]);
     let rtr = r.clone().transpose().matmul(r);
     let err = (rtr - Tensor::<2>::eye(3, &device))
         .abs()
@@ -256,16 +285,11 @@ fn frames_without_a_finite_sensor_point_are_invalid_at_evaluation() {
         let inf = Tensor::<4>::full([1, 1, H, W], f32::INFINITY, &device);
         input.sensor_depth = Some(depth.slice_assign([0..1, bad..bad + 1, 0..H, 0..W], inf));
         let out = model.forward(input, ForwardMode::Eval { seed: 2 });
-        let valid: Vec<bool> = out
-            .abs_valid
-            .clone()
-            .unwrap()
-            .into_data()
-            .try_to_vec::<bool>()
-            .unwrap();
+        let abs = out.absolute_scale.as_ref().unwrap();
+        let valid: Vec<bool> = abs.valid.clone().into_data().try_to_vec::<bool>().unwrap();
         let want: Vec<bool> = (0..3).map(|f| f != bad).collect();
         assert_eq!(valid, want);
-        let t = host(out.abs_translation.clone().unwrap());
+        let t = host(abs.translation.clone());
         for f in 0..3 {
             let row = &t[f * 3..f * 3 + 3];
             assert_eq!(
@@ -276,10 +300,9 @@ fn frames_without_a_finite_sensor_point_are_invalid_at_evaluation() {
             assert!(f == bad || row.iter().all(|v| v.is_finite()));
         }
         // Multi-view: the scale comes from frame 0; without it there is none (1).
-        let scale = out
+        let scale = abs
             .derived_scale
             .clone()
-            .unwrap()
             .into_data()
             .try_to_vec::<f32>()
             .unwrap();
@@ -293,4 +316,42 @@ fn frames_without_a_finite_sensor_point_are_invalid_at_evaluation() {
             assert_ne!(scale[0], 1.0);
         }
     }
+}
+
+/// The NOCS head's visual extractor reads its own aggregator layers with its own widths (the
+/// reference's `nocs_kwargs`), not the depth head's; a layer beyond the aggregator is refused.
+#[test]
+fn the_visual_extractor_has_its_own_layers_and_widths() {
+    let device = Device::flex();
+    let mut config = OptPoseConfig::tiny();
+    assert_ne!(config.vggt.dpt_layer_idx, [1, 1, 0, 1]);
+    config.visual_layer_idx = Some([1, 1, 0, 1]);
+    config.visual_out_channels = Some([8, 16, 24, 32]);
+    let model = config.init(&device);
+    let shapes = model.reference_state_dict_shapes();
+    for (i, width) in [8, 16, 24, 32].into_iter().enumerate() {
+        let key = format!("nocs_head.visual_extractor.projects.{i}.weight");
+        let shape = &shapes.iter().find(|(k, _)| *k == key).expect(&key).1;
+        assert_eq!(shape[0], width, "{key}");
+    }
+    let out = model.forward(batch(1, 2, &device, true), ForwardMode::Eval { seed: 1 });
+    assert_eq!(out.features.visual_feats.dims()[2], config.visual_features);
+    assert!(
+        out.object
+            .nocs
+            .into_data()
+            .iter::<f32>()
+            .all(f32::is_finite)
+    );
+    // The depth head keeps its own widths.
+    let depth = &shapes
+        .iter()
+        .find(|(k, _)| k == "depth_head.projects.0.weight")
+        .expect("depth head")
+        .1;
+    assert_eq!(depth[0], config.vggt.dpt_out_channels[0]);
+
+    config.visual_layer_idx = Some([0, 1, 2, 1]);
+    let err = config.validate().unwrap_err();
+    assert!(err.contains("visual_layer_idx"), "{err}");
 }

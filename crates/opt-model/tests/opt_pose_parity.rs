@@ -16,9 +16,9 @@ use opt_model::object::{
 };
 use opt_model::opt_pose::{
     ForwardMode, GeometricEncoderKind, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput,
-    POINTNET_RADII, PointSource, SonataPins,
+    POINTNET_RADII, PointSource,
 };
-use opt_model::sonata::{PointLookup, SerializationOrder, SonataConfig};
+use opt_model::sonata::{PointLookup, SerializationOrder, SonataChoices, SonataConfig};
 use opt_model::vggt::VggtConfig;
 
 fn uint(v: &serde_json::Value, key: &str) -> usize {
@@ -104,8 +104,6 @@ fn config_of(meta: &serde_json::Value, weights: &TensorFile) -> OptPoseConfig {
         dpt_out_channels: uint4(dpt, "out_channels"),
         dpt_layer_idx: uint4(dpt, "intermediate_layer_idx"),
     };
-    assert_eq!(uint4(nocs, "out_channels"), vggt.dpt_out_channels);
-    assert_eq!(uint4(nocs, "intermediate_layer_idx"), vggt.dpt_layer_idx);
     let pose = &c["pose_head_kwargs"];
     let recon = &c["recon_kwargs"];
     let abs = &c["abs_scale_kwargs"];
@@ -134,6 +132,8 @@ fn config_of(meta: &serde_json::Value, weights: &TensorFile) -> OptPoseConfig {
     config.num_keypoints = uint(c, "kpt_num");
     config.feature_dim = d;
     config.visual_features = uint(nocs, "features");
+    config.visual_out_channels = Some(uint4(nocs, "out_channels"));
+    config.visual_layer_idx = Some(uint4(nocs, "intermediate_layer_idx"));
     config.geometric_encoder = GeometricEncoderKind::Sonata;
     config.sonata = sonata;
     config.sonata_point_lookup = PointLookup::Reference;
@@ -197,10 +197,10 @@ fn uint8_as_float<const D: usize>(io: &TensorFile, key: &str, device: &Device) -
     Tensor::from_data(TensorData::new(v, stored.shape.clone()), device)
 }
 
-fn pins(io: &TensorFile, prefix: &str) -> SonataPins {
+fn pins(io: &TensorFile, prefix: &str) -> SonataChoices {
     let perm = io.i64(&format!("{prefix}pin.sonata.order_perm"));
     let n = io.shape(&format!("{prefix}pin.sonata.order_perm"))[1];
-    SonataPins {
+    SonataChoices {
         picks: io
             .i64(&format!("{prefix}pin.sonata.gridsample_select"))
             .iter()
@@ -320,80 +320,89 @@ impl Report<'_> {
 
 fn check_outputs(r: &mut Report<'_>, p: &str, out: &OptPoseOutput) {
     let key = |k: &str| format!("{p}{k}");
-    for (i, enc) in out.pose_enc.iter().enumerate() {
+    for (i, enc) in out.geometry.pose_enc.iter().enumerate() {
         r.check(&key(&format!("out.pose_enc_list.{i}")), enc.clone());
     }
-    r.check(&key("out.pose_enc"), out.pose_enc_projection.clone());
+    r.check(
+        &key("out.pose_enc"),
+        out.geometry.pose_enc_projection.clone(),
+    );
     if r.io.has(&key("out.intrinsics_enc_gt")) {
         r.check(
             &key("out.intrinsics_enc_gt"),
-            out.pose_enc_projection.clone().narrow(2, 7, 2),
+            out.geometry.pose_enc_projection.clone().narrow(2, 7, 2),
         );
     }
-    r.check(&key("out.depth"), out.depth.clone());
-    r.check(&key("out.depth_conf"), out.depth_conf.clone());
-    r.check(&key("out.world_points"), out.world_points.clone());
-    r.check(&key("out.world_points_conf"), out.world_points_conf.clone());
-    r.check(&key("out.color"), out.colors.clone());
-    r.check(&key("out.normal"), out.normals.clone());
-    r.check(&key("out.pts_3d_cam"), out.points_cam.clone());
-    r.check(&key("out.pts_3d_pm"), out.points_pm.clone());
+    r.check(&key("out.depth"), out.geometry.depth.clone());
+    r.check(&key("out.depth_conf"), out.geometry.depth_conf.clone());
+    r.check(&key("out.world_points"), out.geometry.world_points.clone());
+    r.check(
+        &key("out.world_points_conf"),
+        out.geometry.world_points_conf.clone(),
+    );
+    r.check(&key("out.color"), out.points.colors.clone());
+    r.check(&key("out.normal"), out.points.normals.clone());
+    r.check(&key("out.pts_3d_cam"), out.points.points_cam.clone());
+    r.check(&key("out.pts_3d_pm"), out.points.points_pm.clone());
     // The predicted-depth points' centre per frame (returned by the reference, unused).
-    let [b, s, k, _] = out.points_cam.dims();
-    let center = out.points_cam.clone().mean_dim(2);
+    let [b, s, k, _] = out.points.points_cam.dims();
+    let center = out.points.points_cam.clone().mean_dim(2);
     r.check(&key("out.center"), center.clone());
     r.check(
         &key("out.pts_3d_cam_c"),
-        out.points_cam.clone() - center.expand([b, s, k, 3]),
+        out.points.points_cam.clone() - center.expand([b, s, k, 3]),
     );
-    r.check(&key("out.center_pm"), out.center_pm.clone());
+    r.check(&key("out.center_pm"), out.points.center_pm.clone());
     r.check(
         &key("out.pts_3d_pm_c"),
-        out.points_pm.clone() - out.center_pm.clone().expand([b, s, k, 3]),
+        out.points.points_pm.clone() - out.points.center_pm.clone().expand([b, s, k, 3]),
     );
-    r.check(&key("out.visual_feats"), out.visual_feats.clone());
-    r.check(&key("out.heat_map"), out.heat_map.clone());
-    r.check(&key("out.pred_kpt_3d"), out.keypoints.clone());
-    r.check(&key("out.z_obj"), out.z_obj.clone());
-    r.check(&key("out.nocs"), out.nocs.clone());
-    if let Some(gt) = &out.kpt_nocs_gt {
+    r.check(&key("out.visual_feats"), out.features.visual_feats.clone());
+    r.check(&key("out.heat_map"), out.object.heat_map.clone());
+    r.check(&key("out.pred_kpt_3d"), out.object.keypoints.clone());
+    r.check(&key("out.z_obj"), out.object.z_obj.clone());
+    r.check(&key("out.nocs"), out.object.nocs.clone());
+    if let Some(gt) = &out.object.kpt_nocs_gt {
         r.check(&key("out.kpt_nocs_gt"), gt.clone());
     }
-    r.check(&key("out.abs_pose.rotation"), out.pose.rotation.clone());
+    r.check(
+        &key("out.abs_pose.rotation"),
+        out.object.pose.rotation.clone(),
+    );
     r.check(
         &key("out.abs_pose.translation"),
-        out.pose.translation.clone(),
+        out.object.pose.translation.clone(),
     );
-    r.check(&key("out.abs_pose.size"), out.pose.size.clone());
-    r.check(&key("out.abs_pose.scale"), out.pose.scale.clone());
+    r.check(&key("out.abs_pose.size"), out.object.pose.size.clone());
+    r.check(&key("out.abs_pose.scale"), out.object.pose.scale.clone());
     r.check(
         &key("out.abs_pose.transform_4x4"),
-        out.pose.transform.clone(),
+        out.object.pose.transform.clone(),
     );
-    r.check(&key("out.recon_model"), out.recon_model.clone());
-    r.check(&key("out.recon_delta"), out.recon_delta.clone());
-    if let Some(t) = &out.abs_translation {
-        r.check(&key("out.abs_translation"), t.clone());
-    }
-    if let Some(sz) = &out.abs_size {
-        r.check(&key("out.abs_size"), sz.clone());
-    }
-    if let Some(v) = &out.abs_valid {
-        r.check_bool(&key("out.abs_valid_mask"), v.clone());
+    r.check(
+        &key("out.recon_model"),
+        out.object.reconstruction.model.clone(),
+    );
+    r.check(
+        &key("out.recon_delta"),
+        out.object.reconstruction.delta.clone(),
+    );
+    if let Some(abs) = &out.absolute_scale {
+        r.check(&key("out.abs_translation"), abs.translation.clone());
+        r.check(&key("out.abs_size"), abs.size.clone());
+        r.check_bool(&key("out.abs_valid_mask"), abs.valid.clone());
     }
     if let Some((rts, scales)) = out.test_script_poses() {
         r.check(&key("post.pred_RTs"), rts);
         r.check(&key("post.pred_scales"), scales);
     }
-    if let Some(d) = &out.derived_scale {
-        r.check(&key("out.derived_scale"), d.clone());
+    if let Some(abs) = &out.absolute_scale {
+        r.check(&key("out.derived_scale"), abs.derived_scale.clone());
     }
-    if let Some(l) = &out.log_scale_rgb {
-        r.check(&key("out.log_avg_scale_per_frame"), l.clone());
-        r.check(&key("out.avg_scale_rgb"), l.clone().exp());
-    }
-    if let Some(c) = &out.scale_confidence {
-        r.check(&key("out.avg_scale_rgb_confidence"), c.clone());
+    if let Some(rel) = &out.relative_scale {
+        r.check(&key("out.log_avg_scale_per_frame"), rel.log_scale.clone());
+        r.check(&key("out.avg_scale_rgb"), rel.log_scale.clone().exp());
+        r.check(&key("out.avg_scale_rgb_confidence"), rel.confidence.clone());
     }
 }
 
@@ -408,10 +417,11 @@ fn as_i64(v: &[usize]) -> Vec<i64> {
 /// The stored intermediates (`mid.*`), where this port has them.
 fn check_intermediates(r: &mut Report<'_>, p: &str, model: &OptPose, out: &OptPoseOutput) {
     let key = |k: &str| format!("{p}{k}");
-    let t = out.trace.as_ref().expect("a recorded forward");
-    let [b, s, k, _] = out.points_pm.dims();
+    let [b, s, k, _] = out.points.points_pm.dims();
     let bs = b * s;
-    for (i, tok) in t.tokens.iter().enumerate() {
+    let (points, features, object) = (&out.points, &out.features, &out.object);
+    let [_, _, m, d] = object.keypoint_features.dims();
+    for (i, tok) in out.geometry.aggregated_tokens.iter().enumerate() {
         let name = key(&format!("mid.agg.tokens.{i}"));
         if r.io.has(&name) {
             r.check(&name, tok.clone());
@@ -419,28 +429,35 @@ fn check_intermediates(r: &mut Report<'_>, p: &str, model: &OptPose, out: &OptPo
     }
     let has = |r: &Report<'_>, k: &str| r.io.has(k);
     if has(r, &key("mid.cam_pts_dense")) {
-        r.check(&key("mid.cam_pts_dense"), t.cam_pts_dense.clone());
-        r.check(&key("mid.normals_dense"), t.normals_dense.clone());
-        r.check(&key("mid.rgb_local"), t.rgb_local.clone());
-        r.check(&key("mid.pts_local"), t.pts_local.clone());
+        r.check(
+            &key("mid.cam_pts_dense"),
+            points.camera_points_dense.clone(),
+        );
+        r.check(&key("mid.normals_dense"), points.normals_dense.clone());
+        r.check(&key("mid.rgb_local"), features.rgb_local.clone());
+        r.check(&key("mid.pts_local"), features.pts_local.clone());
     }
-    let c_geo = t.geometric.dims()[1];
+    let c_geo = features.geometric.dims()[1];
     r.check(
         &key("mid.sonata_feat"),
-        t.geometric
+        features
+            .geometric
             .clone()
             .swap_dims(1, 2)
             .reshape([b, s, k, c_geo]),
     );
-    let sonata = t.sonata.as_ref().expect("a Sonata model");
+    let sonata = features.sonata.as_ref().expect("a Sonata model");
     r.ints(
         &key("mid.sonata.collated.inverse"),
         as_i64(&sonata.sampled.inverse_local),
     );
     if has(r, &key("mid.kpt.feature_xframe")) {
-        r.check(&key("mid.kpt.feature_xframe"), t.feature_xframe.clone());
+        r.check(
+            &key("mid.kpt.feature_xframe"),
+            object.keypoint_features.clone().reshape([bs, m, d]),
+        );
     }
-    if let Some(abs) = &t.abs_head {
+    if let Some(abs) = &out.absolute_scale {
         r.check(&key("mid.abs.pts_3d_sensor"), abs.sensor_points.clone());
     }
     if !p.is_empty() {
@@ -452,14 +469,14 @@ fn check_intermediates(r: &mut Report<'_>, p: &str, model: &OptPose, out: &OptPo
             .point_features(PointLookup::PerFrame)
             .reshape([b, s, k, c_geo]),
     );
-    r.check("mid.sonata.in_coord_raw", t.branch_points.clone());
+    r.check("mid.sonata.in_coord_raw", points.centred.clone());
     r.check(
         "mid.sonata.in_color_raw",
-        out.colors.clone().reshape([bs, k, 3]),
+        out.points.colors.clone().reshape([bs, k, 3]),
     );
     r.check(
         "mid.sonata.in_normal_raw",
-        out.normals.clone().reshape([bs, k, 3]),
+        out.points.normals.clone().reshape([bs, k, 3]),
     );
     let sm = &sonata.sampled;
     r.values("mid.sonata.center_shift", flat3(&sm.shift));
@@ -496,36 +513,36 @@ fn check_intermediates(r: &mut Report<'_>, p: &str, model: &OptPose, out: &OptPo
         }
     }
     r.check("mid.sonata.upcast_voxel", sonata.voxel_features.clone());
-    r.check("mid.kpt.query_refined", t.keypoints.queries.clone());
-    r.check("mid.kpt.feature_initial", t.keypoints.features.clone());
-    r.check("mid.kpt.kpt_3d_flat", t.keypoints.positions.clone());
-    r.check("mid.kpt.fused_local", t.keypoints.fused.clone());
-    r.check("mid.kpt.pts_3d_reshaped", t.branch_points.clone());
-    for (i, f) in t.fusion_blocks.iter().enumerate() {
+    r.check("mid.kpt.query_refined", object.detected.queries.clone());
+    r.check("mid.kpt.feature_initial", object.detected.features.clone());
+    r.check("mid.kpt.kpt_3d_flat", object.detected.positions.clone());
+    r.check("mid.kpt.fused_local", object.detected.fused.clone());
+    r.check("mid.kpt.pts_3d_reshaped", points.centred.clone());
+    for (i, f) in object.fusion_blocks.iter().enumerate() {
         r.check(&format!("mid.fusion.block{i}_out"), f.clone());
     }
     r.check(
         "mid.kpt.feature_fused",
-        t.fusion_blocks.last().expect("fusion blocks").clone(),
+        object.fusion_blocks.last().expect("fusion blocks").clone(),
     );
-    r.check("mid.z_obj_per_frame", t.z_obj_per_frame.clone());
-    r.check("mid.nocs.z_obj_in", t.z_obj.clone());
-    r.check("mid.nocs.logits", t.nocs_logits.clone());
-    if let Some((z, global, roi, meta)) = &t.rel_head {
-        r.check("mid.rel.z_obj", z.clone());
-        r.check("mid.rel.visual_global", global.clone());
-        r.check("mid.rel.visual_roi", roi.clone());
-        r.check("mid.rel.meta", meta.clone());
+    r.check("mid.z_obj_per_frame", object.z_obj_per_frame.clone());
+    r.check("mid.nocs.z_obj_in", object.z_obj.clone().reshape([bs, d]));
+    r.check("mid.nocs.logits", object.nocs_logits.clone());
+    if let Some(rel) = &out.relative_scale {
+        r.check("mid.rel.z_obj", rel.z_obj.clone());
+        r.check("mid.rel.visual_global", rel.visual_global.clone());
+        r.check("mid.rel.visual_roi", rel.visual_roi.clone());
+        r.check("mid.rel.meta", rel.metadata.clone());
     }
-    if let Some(abs) = &t.abs_head {
+    if let Some(abs) = &out.absolute_scale {
         r.check("mid.abs.pts_centered", abs.centred.clone());
-        r.check("mid.abs.rgb_features", abs.rgb.clone());
+        r.check("mid.abs.rgb_features", abs.visual.clone());
         r.check("mid.abs.z_obj", abs.z_obj.clone());
-        r.check("mid.abs.head_t", abs.head_t.clone());
-        r.check("mid.abs.head_s", abs.head_s.clone());
+        r.check("mid.abs.head_t", abs.head_translation.clone());
+        r.check("mid.abs.head_s", abs.head_size.clone());
         // The head's PointNet++ on these inputs: its input, output and every selection.
         let input = Tensor::cat(
-            vec![abs.centred.clone(), abs.centred.clone(), abs.rgb.clone()],
+            vec![abs.centred.clone(), abs.centred.clone(), abs.visual.clone()],
             2,
         );
         r.check("mid.abs.pn2_input", input.clone());
@@ -550,21 +567,28 @@ fn check_intermediates(r: &mut Report<'_>, p: &str, model: &OptPose, out: &OptPo
             r.ints(&format!("mid.abs.pn2.fp{i}.three_nn_idx"), as_i64(nn));
         }
     }
-    r.check("mid.pose.r6", out.pose.r6.clone());
+    r.check("mid.pose.r6", out.object.pose.r6.clone());
     let frame0 = |x: Tensor<3>| {
         let c = x.dims()[2];
         x.narrow(1, 0, 1).reshape([b, c])
     };
     r.check(
         "mid.pose.t_raw",
-        frame0(out.pose.translation.clone()) - frame0(out.center_pm.clone().reshape([b, s, 3])),
+        frame0(out.object.pose.translation.clone())
+            - frame0(out.points.center_pm.clone().reshape([b, s, 3])),
     );
-    r.check("mid.pose.s_vec", frame0(out.pose.size.clone()));
-    r.check("mid.recon.kpt_3d_in", t.recon_inputs.0.clone());
-    r.check("mid.recon.kpt_feature_in", t.recon_inputs.1.clone());
+    r.check("mid.pose.s_vec", frame0(out.object.pose.size.clone()));
+    r.check(
+        "mid.recon.kpt_3d_in",
+        object.reconstruction.keypoints_in.clone(),
+    );
+    r.check(
+        "mid.recon.kpt_feature_in",
+        object.reconstruction.features_in.clone(),
+    );
     r.check(
         "mid.recon.model_before_center",
-        t.recon_before_center.clone(),
+        object.reconstruction.centred.clone(),
     );
 }
 
@@ -600,8 +624,7 @@ fn run_case(dir: &Path) {
     };
     // Call A: the evaluation script's.
     let mut input = base_input();
-    input.sonata_pins = Some(pins(&io, ""));
-    input.record = true;
+    input.sonata_choices = Some(pins(&io, ""));
     let out = model.forward(input, ForwardMode::Eval { seed: 0 });
     check_outputs(&mut report, "", &out);
     check_intermediates(&mut report, "", &model, &out);
@@ -611,8 +634,7 @@ fn run_case(dir: &Path) {
     let mut input = base_input();
     input.masks = Some(uint8_as_float::<4>(&io, "in.masks", &device));
     input.crop_boxes = Some(float::<3>(&io, "in.crop_boxes", &device));
-    input.sonata_pins = Some(pins(&io, "b."));
-    input.record = true;
+    input.sonata_choices = Some(pins(&io, "b."));
     let out = model.forward(input, ForwardMode::Eval { seed: 0 });
     check_outputs(&mut report, "b.", &out);
     check_intermediates(&mut report, "b.", &model, &out);

@@ -127,9 +127,9 @@ pub fn load_weights(model: &mut OptPose, path: &Path) -> Result<(), TrainError> 
              checkpoints/step_*, or a .bpk file)",
         ));
     }
-    let result = model
-        .load_from(&mut BurnpackStore::from_file(&file))
-        .map_err(|e| io_err(&file, e))?;
+    let (from, to) = opt_model::opt_pose::NEST_VGGT_KEYS;
+    let mut store = BurnpackStore::from_file(&file).with_remap_pattern(from, to);
+    let result = model.load_from(&mut store).map_err(|e| io_err(&file, e))?;
     if !result.errors.is_empty() {
         return Err(io_err(
             &file,

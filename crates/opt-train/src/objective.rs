@@ -11,7 +11,8 @@ use opt_losses::{
     absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
     point_loss, pose_loss, reconstruction_loss, relative_scale_loss, valid_camera_batches,
 };
-use opt_model::opt_pose::{GeometryOutput, OptPoseInput, OptPoseOutput, PointSource};
+use opt_model::opt_pose::{OptPoseInput, OptPoseOutput, PointSource};
+use opt_model::vggt::VggtOutput;
 
 use crate::config::TrainConfig;
 
@@ -43,12 +44,18 @@ pub fn objective(
 ///
 /// [`OptPose::forward_geometry`]: opt_model::opt_pose::OptPose::forward_geometry
 pub fn geometry_objective(
-    out: &GeometryOutput,
+    geometry: &VggtOutput,
     batch: &OptPoseBatch,
     config: &TrainConfig,
 ) -> Objective {
     let mut objective = Objective::new();
-    geometry_terms(&mut objective, out, batch, config, &multipliers(config));
+    geometry_terms(
+        &mut objective,
+        geometry,
+        batch,
+        config,
+        &multipliers(config),
+    );
     objective
 }
 
@@ -69,7 +76,7 @@ fn multipliers(config: &TrainConfig) -> ObjectiveConfig {
 /// and relative-scale terms read its scale).
 fn geometry_terms(
     objective: &mut Objective,
-    out: &GeometryOutput,
+    geometry: &VggtOutput,
     batch: &OptPoseBatch,
     config: &TrainConfig,
     mult: &ObjectiveConfig,
@@ -88,7 +95,7 @@ fn geometry_terms(
         let valid_b = valid_camera_batches(valid.clone());
         objective.camera(
             camera_loss(
-                &out.pose_enc,
+                &geometry.pose_enc,
                 &valid_b,
                 norm.extrinsics.clone(),
                 batch.intrinsics.clone(),
@@ -101,8 +108,8 @@ fn geometry_terms(
     if w.depth > 0.0 {
         objective.depth(
             depth_loss(
-                out.depth.clone(),
-                out.depth_conf.clone(),
+                geometry.depth.clone(),
+                geometry.depth_conf.clone(),
                 norm.depths.clone(),
                 loss_pixels.clone(),
                 &RegressionLossConfig::new(),
@@ -113,8 +120,8 @@ fn geometry_terms(
     if w.point > 0.0 {
         objective.point(
             point_loss(
-                out.world_points.clone(),
-                out.world_points_conf.clone(),
+                geometry.world_points.clone(),
+                geometry.world_points_conf.clone(),
                 norm.world_points.clone(),
                 loss_pixels,
                 &RegressionLossConfig::new().with_gradient(GradientLoss::Grad),
@@ -138,13 +145,13 @@ pub fn objective_with(
     let w = &config.loss;
     let mult = multipliers(config);
     let mut objective = Objective::new();
-    let norm = geometry_terms(&mut objective, &out.geometry(), batch, config, &mult);
+    let norm = geometry_terms(&mut objective, &out.geometry, batch, config, &mult);
     if w.nocs > 0.0
-        && let Some(gt) = &out.kpt_nocs_gt
+        && let Some(gt) = &out.object.kpt_nocs_gt
     {
         objective.nocs(
             nocs_loss(
-                out.nocs.clone(),
+                out.object.nocs.clone(),
                 gt.clone(),
                 Some(&batch.symmetry),
                 &NocsLossConfig::new(),
@@ -152,11 +159,15 @@ pub fn objective_with(
             &mult,
         );
     }
-    let points_c =
-        out.branch_points.clone() - out.center_pm.clone().expand(out.branch_points.dims());
+    let points_c = out.points.branch_points.clone()
+        - out
+            .points
+            .center_pm
+            .clone()
+            .expand(out.points.branch_points.dims());
     if w.keypoint > 0.0 {
         objective.keypoints(keypoint_losses(
-            out.keypoints_centred.clone(),
+            out.object.keypoints_centred.clone(),
             points_c,
             batch.sizes.clone(),
             &KeypointLossConfig::new().with_keypoint_weight(w.keypoint),
@@ -164,9 +175,9 @@ pub fn objective_with(
     }
     if w.reconstruction > 0.0 {
         objective.reconstruction(reconstruction_loss(
-            out.recon_model.clone(),
-            out.recon_delta.clone(),
-            out.branch_points.clone(),
+            out.object.reconstruction.model.clone(),
+            out.object.reconstruction.delta.clone(),
+            out.points.branch_points.clone(),
             &ReconstructionLossConfig::new().with_weight(w.reconstruction),
         ));
     }
@@ -174,9 +185,9 @@ pub fn objective_with(
         let scale = (point_source == PointSource::PointMap).then(|| norm.scale.clone());
         objective.pose(
             pose_loss(
-                out.pose.rotation.clone(),
-                out.pose.translation.clone(),
-                out.pose.size.clone(),
+                out.object.pose.rotation.clone(),
+                out.object.pose.translation.clone(),
+                out.object.pose.size.clone(),
                 batch.abs_extrinsics.clone(),
                 batch.sizes.clone(),
                 scale,
@@ -194,7 +205,7 @@ pub fn objective_with(
     }
     if w.infonce > 0.0 {
         objective.infonce(infonce_block(
-            out.z_obj.clone(),
+            out.object.z_obj.clone(),
             Some(&batch.seq_ids),
             Some(&batch.categories),
             gathered,
@@ -202,13 +213,13 @@ pub fn objective_with(
         ));
     }
     if w.absolute_scale > 0.0
-        && let (Some(t_abs), Some(s_abs)) = (&out.abs_translation, &out.abs_size)
+        && let Some(abs) = &out.absolute_scale
     {
         let gt_pose = batch.abs_extrinsics.clone();
         objective.absolute_scale(
             absolute_scale_loss(
-                t_abs.clone(),
-                s_abs.clone(),
+                abs.translation.clone(),
+                abs.size.clone(),
                 gt_pose,
                 batch.sizes.clone(),
                 &AbsoluteScaleLossConfig::new(),
@@ -217,11 +228,11 @@ pub fn objective_with(
         );
     }
     if w.relative_scale > 0.0
-        && let Some(log_s) = &out.log_scale_rgb
+        && let Some(rel) = &out.relative_scale
     {
         objective.relative_scale(
             relative_scale_loss(
-                log_s.clone(),
+                rel.log_scale.clone(),
                 norm.scale.clone(),
                 &RelativeScaleLossConfig::new(),
             ),

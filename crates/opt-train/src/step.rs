@@ -163,8 +163,8 @@ pub fn step_gradients(
     let latents: Vec<Tensor<2>> = runs
         .iter()
         .map(|(_, out)| {
-            let [b, s, d] = out.z_obj.dims();
-            out.z_obj.clone().reshape([b * s, d])
+            let [b, s, d] = out.object.z_obj.dims();
+            out.object.z_obj.clone().reshape([b * s, d])
         })
         .collect();
     // Every shard's rows, in shard order: this rank's as live tensors, the others' as values.

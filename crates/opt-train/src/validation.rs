@@ -29,10 +29,10 @@ pub fn predicted_sa3(out: &OptPoseOutput, point_source: PointSource) -> Vec<opt_
     };
     match point_source {
         PointSource::SensorDepth => {
-            let [b, s, _, _] = out.pose.rotation.dims();
-            let r = host(out.pose.rotation.clone().flatten::<3>(2, 3));
-            let t = host(out.pose.translation.clone());
-            let z = host(out.pose.size.clone());
+            let [b, s, _, _] = out.object.pose.rotation.dims();
+            let r = host(out.object.pose.rotation.clone().flatten::<3>(2, 3));
+            let t = host(out.object.pose.translation.clone());
+            let z = host(out.object.pose.size.clone());
             (0..b * s)
                 .map(|i| opt_geometry::Sa3 {
                     rotation: Matrix3::from_fn(|a, c| r[i * 9 + a * 3 + c]),
@@ -113,7 +113,7 @@ pub fn evaluate(
         } else {
             let out = model.forward(input, ForwardMode::Eval { seed: 0 });
             pose_accuracy(&out, &batch, point_source, acc);
-            out.geometry()
+            out.geometry
         };
         let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(&batch);
         let [b, s, h, w, _] = out.depth.dims();

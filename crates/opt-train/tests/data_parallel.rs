@@ -82,8 +82,8 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
     let z: Vec<Tensor<2>> = runs
         .iter()
         .map(|(_, o)| {
-            let [b, s, d] = o.z_obj.dims();
-            o.z_obj.clone().reshape([b * s, d])
+            let [b, s, d] = o.object.z_obj.dims();
+            o.object.z_obj.clone().reshape([b * s, d])
         })
         .collect();
     let seq_ids: Vec<i64> = runs.iter().flat_map(|(b, _)| b.seq_ids.clone()).collect();

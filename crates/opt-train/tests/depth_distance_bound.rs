@@ -1,4 +1,4 @@
-//! What the geometry stage's depth AbsRel can reach on object-centred crops (docs/training.md,
+//! What the geometry stage's depth AbsRel can reach on object-centred crops (docs/experiments.md,
 //! "The geometry stage's depth"): every crop is resized so the object fills it, which hides how
 //! far each view's camera stands, and VGGT's normalisation (one scale per sample) keeps those
 //! distances in the depth it is scored against. The "equal-distance" predictor has every view's

@@ -226,8 +226,13 @@ impl NocsPredictor {
     /// # Panics
     /// If FiLM is on and `z_obj` is `None`.
     pub fn forward(&self, kpt_features: Tensor<3>, z_obj: Option<Tensor<2>>) -> Tensor<3> {
-        let [bs, m, _] = kpt_features.dims();
-        let logits = self.logits(kpt_features, z_obj);
+        self.nocs_from_logits(self.logits(kpt_features, z_obj))
+    }
+
+    /// Keypoint NOCS `[BS, M, 3]` from the logits `[BS, 3·bins, M]` of [`NocsPredictor::logits`]:
+    /// per axis the softmax over the bins, then the expectation over the bin centres.
+    pub fn nocs_from_logits(&self, logits: Tensor<3>) -> Tensor<3> {
+        let [bs, _, m] = logits.dims();
         let probs = softmax(logits.reshape([bs, 3, self.bins, m]), 2).permute([0, 3, 1, 2]);
         let centres = self
             .bins_center

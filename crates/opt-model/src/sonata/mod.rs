@@ -26,8 +26,8 @@ pub use block::{Block, BlockConfig, BlockTrace, Cpe};
 pub use embedding::{Embedding, EmbeddingConfig, Stem};
 pub use grid_sample::{FrameCloud, GRID_SIZE, GridSampled, INPUT_CHANNELS, VoxelPick, fnv_hash};
 pub use model::{
-    EncoderStage, OrderShuffle, PointLookup, Sonata, SonataConfig, SonataOutput, StageOutput,
-    sonata_renames, sonata_renames_to_reference, to_reference_key,
+    EncoderStage, OrderShuffle, PointLookup, Sonata, SonataChoices, SonataConfig, SonataOutput,
+    StageOutput, sonata_renames, sonata_renames_to_reference, to_reference_key,
 };
 pub use pooling::{GridPooling, GridPoolingConfig};
 pub use serialization::{Serialization, SerializationOrder};

@@ -299,6 +299,27 @@ fn int_tensor(v: &[usize], device: &Device) -> Tensor<1, Int> {
     )
 }
 
+/// Sonata's random choices given instead of drawn (a reference run's, to reproduce it): the
+/// GridSample pick of every voxel (frame-local point index, frames concatenated, voxels in
+/// ascending hash order) and the order permutation of every stage.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SonataChoices {
+    /// [`VoxelPick::Given`]'s picks.
+    pub picks: Vec<usize>,
+    /// [`OrderShuffle::Given`]'s permutations.
+    pub order_perms: Vec<Vec<usize>>,
+}
+
+impl SonataChoices {
+    /// The choices as the encoder's pick and shuffle.
+    pub fn as_given(&self) -> (VoxelPick<'_>, OrderShuffle<'_>) {
+        (
+            VoxelPick::Given(&self.picks),
+            OrderShuffle::Given(&self.order_perms),
+        )
+    }
+}
+
 impl Sonata {
     /// Number of stages.
     pub fn stages(&self) -> usize {

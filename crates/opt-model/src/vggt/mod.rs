@@ -39,11 +39,13 @@ pub fn reference_renames() -> Vec<(String, String)> {
         .collect()
 }
 
-/// This crate's parameter path → the reference key.
-pub fn to_reference_key(path: &str) -> String {
+/// The `(regex, replacement)` renames that turn this crate's paths into reference keys, for
+/// [`crate::checkpoint::export_reference`].
+pub fn renames_to_reference() -> Vec<(String, String)> {
     REFERENCE_KEY_NAMES
         .iter()
-        .fold(path.to_string(), |k, (r, c)| k.replace(c, r))
+        .map(|(r, c)| (regex_escape(c), (*r).to_string()))
+        .collect()
 }
 
 fn regex_escape(s: &str) -> String {

@@ -1,16 +1,16 @@
+use std::path::Path;
+
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 use opt_geometry::{ImageSize, batched::cameras_from_pose_encoding};
 
-use std::path::Path;
-
-use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
-
 use super::{
-    Aggregator, CameraHead, DptActivation, DptHead, REFERENCE_KEY_NAMES, VggtConfig,
-    reference_renames, to_reference_key,
+    Aggregator, CameraHead, DptActivation, DptHead, VggtConfig, reference_renames,
+    renames_to_reference,
 };
-use crate::checkpoint::{CheckpointError, LoadMode, LoadReport, import_checkpoint};
+use crate::checkpoint::{
+    CheckpointError, LoadMode, LoadReport, export_reference, import_checkpoint, reference_shapes,
+};
 
 /// Key prefix of the released checkpoint's track head, which this model does not include.
 pub const TRACK_HEAD_PREFIX: &str = "track_head.";
@@ -40,6 +40,9 @@ pub struct VggtOutput {
     pub patch_start_idx: usize,
     /// Camera encodings of every refinement iteration, `[B, S, 9]`.
     pub pose_enc: Vec<Tensor<3>>,
+    /// The encoding the cameras are decoded from `[B, S, 9]`: the last iteration's, with the
+    /// field of view of known intrinsics when they were given.
+    pub pose_enc_projection: Tensor<3>,
     /// Depth `[B, S, H, W, 1]` (units of the normalised scene).
     pub depth: Tensor<5>,
     /// Depth confidence `[B, S, H, W]`.
@@ -57,8 +60,21 @@ pub struct VggtOutput {
 impl Vggt {
     /// Builds a randomly initialised model.
     pub fn new(config: &VggtConfig, device: &Device) -> Self {
+        Self::build(config, false, device)
+    }
+
+    /// As [`Vggt::new`], with OPT's mask token in the aggregator (background pixels replaced
+    /// before the patch embedding, [`Vggt::forward_masked`]).
+    pub fn with_mask_token(config: &VggtConfig, device: &Device) -> Self {
+        Self::build(config, true, device)
+    }
+
+    fn build(config: &VggtConfig, use_mask_token: bool, device: &Device) -> Self {
         Self {
-            aggregator: config.aggregator().init(device),
+            aggregator: config
+                .aggregator()
+                .with_use_mask_token(use_mask_token)
+                .init(device),
             camera_head: config.camera_head().init(device),
             depth_head: config.dpt_head(2, DptActivation::Exp).init(device),
             point_head: config.dpt_head(4, DptActivation::InvLog).init(device),
@@ -91,62 +107,57 @@ impl Vggt {
     /// layouts (loadable by `safetensors.torch.load_file` + `VGGT.load_state_dict`, and by
     /// [`Vggt::load_reference`]). Written to a temporary file first, then renamed.
     pub fn save_reference(&self, path: &Path) -> Result<(), CheckpointError> {
-        let tmp = path.with_extension("safetensors.tmp");
-        let mut store = SafetensorsStore::from_file(&tmp)
-            .with_to_adapter(BurnToPyTorchAdapter)
-            .skip_enum_variants(true)
-            .overwrite(true);
-        for (reference, ours) in REFERENCE_KEY_NAMES {
-            store = store.with_key_remapping(ours.replace('.', "\\."), *reference);
-        }
-        self.save_into(&mut store)
-            .map_err(|e| CheckpointError::Read {
-                path: tmp.clone(),
-                message: format!("cannot write: {e}"),
-            })?;
-        std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Read {
-            path: path.to_path_buf(),
-            message: format!("cannot move {} into place: {e}", tmp.display()),
-        })
+        export_reference(self, path, &renames_to_reference())
     }
 
     /// Every parameter under its reference key with its PyTorch shape (linear weights
     /// `[out, in]`), sorted by key: the state dict this model reads and writes.
     pub fn reference_state_dict_shapes(&self) -> Vec<(String, Vec<usize>)> {
-        let mut out: Vec<(String, Vec<usize>)> = self
-            .collect(None, Some(Box::new(BurnToPyTorchAdapter)), true)
-            .into_iter()
-            .map(|t| (to_reference_key(&t.name), t.shape.to_vec()))
-            .collect();
-        out.sort();
-        out
+        reference_shapes(self, &renames_to_reference())
     }
 
     /// Images `[B, S, 3, H, W]` in [0, 1] (H, W multiples of the patch size) → every output.
     pub fn forward(&self, images: Tensor<5>) -> VggtOutput {
+        self.forward_masked(images, None, None)
+    }
+
+    /// As [`Vggt::forward`], with object masks `[B, S, H, W]` for the mask token (when the
+    /// aggregator has one) and known intrinsics `[B, S, 3, 3]` whose field of view replaces the
+    /// predicted one for the decoded cameras (the reference's `use_gt_intrinsics`).
+    pub fn forward_masked(
+        &self,
+        images: Tensor<5>,
+        masks: Option<Tensor<4>>,
+        known_intrinsics: Option<Tensor<4>>,
+    ) -> VggtOutput {
         let [_, _, _, h, w] = images.dims();
-        let aggregated_tokens = self.aggregator.forward(images);
+        let image = ImageSize::new(h, w);
+        let aggregated_tokens = self.aggregator.forward_masked(images, masks);
         let patch_start_idx = self.aggregator.patch_start_idx();
         let last = aggregated_tokens
             .last()
             .cloned()
             .expect("the aggregator has at least one layer");
         let pose_enc = self.camera_head.forward(last, self.camera_iterations);
+        let mut projection = pose_enc
+            .last()
+            .cloned()
+            .expect("at least one camera iteration");
+        if let Some(k) = known_intrinsics {
+            projection = replace_fov(projection, k, image);
+        }
+        let (extrinsics, intrinsics) = cameras_from_pose_encoding(projection.clone(), image);
         let (depth, depth_conf) =
             self.depth_head
                 .forward(&aggregated_tokens, (h, w), patch_start_idx);
         let (world_points, world_points_conf) =
             self.point_head
                 .forward(&aggregated_tokens, (h, w), patch_start_idx);
-        let final_pose = pose_enc
-            .last()
-            .cloned()
-            .expect("at least one camera iteration");
-        let (extrinsics, intrinsics) = cameras_from_pose_encoding(final_pose, ImageSize::new(h, w));
         VggtOutput {
             aggregated_tokens,
             patch_start_idx,
             pose_enc,
+            pose_enc_projection: projection,
             depth,
             depth_conf,
             world_points,
@@ -155,4 +166,16 @@ impl Vggt {
             intrinsics,
         }
     }
+}
+
+/// Replaces the field of view of an encoding `[B, S, 9]` by that of known intrinsics
+/// `[B, S, 3, 3]`.
+fn replace_fov(enc: Tensor<3>, intrinsics: Tensor<4>, image: ImageSize) -> Tensor<3> {
+    let [b, s, _] = enc.dims();
+    let k = intrinsics.reshape([b, s, 9]);
+    let fx = k.clone().narrow(2, 0, 1);
+    let fy = k.narrow(2, 4, 1);
+    let fov_h = ((fy * 2.0).recip() * image.height as f64).atan() * 2.0;
+    let fov_w = ((fx * 2.0).recip() * image.width as f64).atan() * 2.0;
+    Tensor::cat(vec![enc.narrow(2, 0, 7), fov_h, fov_w], 2)
 }

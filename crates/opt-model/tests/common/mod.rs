@@ -37,25 +37,22 @@ pub fn batch(b: usize, s: usize, device: &Device, rgbd: bool) -> OptPoseInput {
 /// A scalar touching every output, so every used parameter gets a gradient (`mean_all`: Burn's
 /// `mean` is wrong for strided views on CubeCL, `opt_kernels::reduce`).
 pub fn everything(out: &OptPoseOutput) -> Tensor<1> {
-    let mut total = out.nocs.clone().mean_all()
-        + out.pose.rotation.clone().mean_all()
-        + out.pose.translation.clone().mean_all()
-        + out.pose.size.clone().mean_all()
-        + out.recon_model.clone().mean_all()
-        + out.z_obj.clone().mean_all()
-        + out.depth.clone().mean_all()
-        + out.depth_conf.clone().mean_all()
-        + out.world_points.clone().mean_all()
-        + out.world_points_conf.clone().mean_all()
-        + out.pose_enc.last().unwrap().clone().mean_all();
-    for t in [&out.abs_translation, &out.abs_size].into_iter().flatten() {
-        total = total + t.clone().mean_all();
+    let mut total = out.object.nocs.clone().mean_all()
+        + out.object.pose.rotation.clone().mean_all()
+        + out.object.pose.translation.clone().mean_all()
+        + out.object.pose.size.clone().mean_all()
+        + out.object.reconstruction.model.clone().mean_all()
+        + out.object.z_obj.clone().mean_all()
+        + out.geometry.depth.clone().mean_all()
+        + out.geometry.depth_conf.clone().mean_all()
+        + out.geometry.world_points.clone().mean_all()
+        + out.geometry.world_points_conf.clone().mean_all()
+        + out.geometry.pose_enc.last().unwrap().clone().mean_all();
+    if let Some(abs) = &out.absolute_scale {
+        total = total + abs.translation.clone().mean_all() + abs.size.clone().mean_all();
     }
-    for t in [&out.log_scale_rgb, &out.scale_confidence]
-        .into_iter()
-        .flatten()
-    {
-        total = total + t.clone().mean_all();
+    if let Some(rel) = &out.relative_scale {
+        total = total + rel.log_scale.clone().mean_all() + rel.confidence.clone().mean_all();
     }
     total
 }
