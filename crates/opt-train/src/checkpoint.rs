@@ -292,4 +292,67 @@ mod tests {
         let empty = tempfile::tempdir().unwrap();
         assert_eq!(weights_file(empty.path()), empty.path().join("model.bpk"));
     }
+
+    /// Writes every tensor under its path with the `vggt.` prefix dropped: the earlier layout.
+    #[derive(Clone)]
+    struct EarlierLayout;
+
+    impl burn::store::ModuleAdapter for EarlierLayout {
+        fn adapt(
+            &self,
+            tensor: burn::store::burn_pack::Tensor,
+            _ctx: burn::store::ModuleContext<'_>,
+        ) -> burn::store::burn_pack::Tensor {
+            let Some(name) = tensor.name.strip_prefix("vggt.").map(str::to_string) else {
+                return tensor;
+            };
+            let (dtype, shape) = (tensor.dtype, tensor.shape.clone());
+            burn::store::bridge::map_data(tensor, name, dtype, shape, |d| d)
+        }
+
+        fn clone_box(&self) -> Box<dyn burn::store::ModuleAdapter> {
+            Box::new(self.clone())
+        }
+    }
+
+    /// A `model.bpk` of the earlier layout (VGGT's modules at the top, `aggregator.*`) loads
+    /// into today's model, whose VGGT lives under `vggt`.
+    #[test]
+    fn weights_of_the_earlier_layout_load() {
+        use burn::store::ModuleStore;
+        use burn::tensor::Device;
+        let device = Device::flex();
+        let config = opt_model::opt_pose::OptPoseConfig::tiny();
+        let saved = config.init(&device);
+        opt_kernels::host::materialise(&saved);
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("model.bpk");
+        saved
+            .save_into(
+                &mut BurnpackStore::from_file(&file)
+                    .with_to_adapter(EarlierLayout)
+                    .overwrite(true),
+            )
+            .unwrap();
+        let names: Vec<String> = BurnpackStore::from_file(&file)
+            .get_all_tensors()
+            .unwrap()
+            .keys()
+            .cloned()
+            .collect();
+        assert!(names.iter().any(|n| n.starts_with("aggregator.")));
+        assert!(!names.iter().any(|n| n.starts_with("vggt.")));
+        let mut loaded = config.init(&device);
+        load_weights(&mut loaded, &file).unwrap();
+        let token = |m: &OptPose| {
+            m.vggt
+                .aggregator
+                .camera_token
+                .val()
+                .into_data()
+                .try_to_vec::<f32>()
+                .unwrap()
+        };
+        assert_eq!(token(&loaded), token(&saved));
+    }
 }
