@@ -213,6 +213,18 @@ pub fn cameras_from_pose_encoding(encoding: Tensor<3>, image: ImageSize) -> (Ten
     (extrinsics, intrinsics)
 }
 
+/// The 4×4 homogeneous matrices `[[A, t], [0 0 0 1]]` `[B, S, 4, 4]` of linear parts `A`
+/// `[B, S, 3, 3]` (for an SA(3) pose `R·s`) and translations `t` `[B, S, 3]`.
+pub fn homogeneous(linear: Tensor<4>, translation: Tensor<3>) -> Tensor<4> {
+    let [b, s, _, _] = linear.dims();
+    let device = linear.device();
+    let top = Tensor::cat(vec![linear, translation.unsqueeze_dim::<4>(3)], 3);
+    let bottom = Tensor::<1>::from_floats([0.0, 0.0, 0.0, 1.0], &device)
+        .reshape([1, 1, 1, 4])
+        .expand([b, s, 1, 4]);
+    Tensor::cat(vec![top, bottom], 2)
+}
+
 /// Back-projects depth maps `[B, S, H, W]` with intrinsics `[B, S, 3, 3]` to camera-frame
 /// points `[B, S, H, W, 3]`: `x = (u − cx) z / fx`, `y = (v − cy) z / fy` (VGGT's
 /// `depth_to_cam_coords_points`, OPT-Pose's `depth_to_cam_points_dense`).

@@ -351,6 +351,25 @@ fn the_visual_extractor_has_its_own_layers_and_widths() {
         .1;
     assert_eq!(depth[0], config.vggt.dpt_out_channels[0]);
 
+    // Other layers, the same weights (copied from one model): other features.
+    let input = batch(1, 2, &device, true);
+    let reference = OptPoseConfig::tiny().init(&device);
+    opt_kernels::host::materialise(&reference);
+    let visual = |layers: [usize; 4]| {
+        let mut c = OptPoseConfig::tiny();
+        c.visual_layer_idx = Some(layers);
+        let model = c.init(&device).load_record(reference.clone().into_record());
+        let out = model.forward(input.clone(), ForwardMode::Eval { seed: 1 });
+        out.features
+            .visual_feats
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+    };
+    let depth_layers = OptPoseConfig::tiny().vggt.dpt_layer_idx;
+    assert_eq!(visual(depth_layers), visual(depth_layers));
+    assert_ne!(visual(depth_layers), visual([1, 1, 1, 1]));
+
     config.visual_layer_idx = Some([0, 1, 2, 1]);
     let err = config.validate().unwrap_err();
     assert!(err.contains("visual_layer_idx"), "{err}");

@@ -11,15 +11,17 @@ use std::collections::{HashMap, HashSet};
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::Tensor;
+use opt_model::opt_pose::reference_module_path;
 
-/// Every float parameter of `model` with its dotted module path (`pose_head.rot_mlp.0.weight`'s
-/// module part), in visiting order.
-pub(crate) fn param_paths<M: Module>(model: &M) -> Vec<(ParamId, String)> {
-    struct Paths {
+/// Every float parameter of `model`: id, dotted module path as the reference names it
+/// ([`reference_module_path`]: `aggregator.…`, not `vggt.aggregator.…`) and shape, in visiting
+/// order.
+fn parameters<M: Module>(model: &M) -> Vec<(ParamId, String, Vec<usize>)> {
+    struct Parameters {
         path: Vec<String>,
-        out: Vec<(ParamId, String)>,
+        out: Vec<(ParamId, String, Vec<usize>)>,
     }
-    impl ModuleVisitor for Paths {
+    impl ModuleVisitor for Parameters {
         fn enter_module(&mut self, name: &str, _container: &str) {
             self.path.push(name.to_string());
         }
@@ -27,10 +29,12 @@ pub(crate) fn param_paths<M: Module>(model: &M) -> Vec<(ParamId, String)> {
             self.path.pop();
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.out.push((param.id, self.path.join(".")));
+            let path = self.path.join(".");
+            let path = reference_module_path(&path).to_string();
+            self.out.push((param.id, path, param.lazy_shape().to_vec()));
         }
     }
-    let mut v = Paths {
+    let mut v = Parameters {
         path: Vec::new(),
         out: Vec::new(),
     };
@@ -38,32 +42,21 @@ pub(crate) fn param_paths<M: Module>(model: &M) -> Vec<(ParamId, String)> {
     v.out
 }
 
+/// Every float parameter of `model` with its module path (`pose_head.rot_mlp.0.weight`'s
+/// module part, as the reference names it), in visiting order.
+pub(crate) fn param_paths<M: Module>(model: &M) -> Vec<(ParamId, String)> {
+    parameters(model)
+        .into_iter()
+        .map(|(id, path, _)| (id, path))
+        .collect()
+}
+
 /// Module path and shape of every float parameter of `model`, by parameter id.
 pub(crate) fn param_shapes<M: Module>(model: &M) -> HashMap<u64, (String, Vec<usize>)> {
-    struct Shapes {
-        path: Vec<String>,
-        out: HashMap<u64, (String, Vec<usize>)>,
-    }
-    impl ModuleVisitor for Shapes {
-        fn enter_module(&mut self, name: &str, _container: &str) {
-            self.path.push(name.to_string());
-        }
-        fn exit_module(&mut self, _name: &str, _container: &str) {
-            self.path.pop();
-        }
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.out.insert(
-                param.id.val(),
-                (self.path.join("."), param.val().dims().to_vec()),
-            );
-        }
-    }
-    let mut v = Shapes {
-        path: Vec::new(),
-        out: HashMap::new(),
-    };
-    model.visit(&mut v);
-    v.out
+    parameters(model)
+        .into_iter()
+        .map(|(id, path, shape)| (id.val(), (path, shape)))
+        .collect()
 }
 
 /// The clipping groups of a model, in the order they are applied: the configured patterns,
@@ -281,5 +274,24 @@ mod tests {
         assert!((first.hypot(second) - 0.5 * max).abs() < 1e-3 * max);
         assert!(first < second, "first was scaled twice");
         assert!(ClipGroups::new(&model, &[("(".to_string(), 1.0)], 1.0).is_err());
+    }
+
+    /// OPT-Pose's clipping groups are its top-level modules as the reference names them: VGGT's
+    /// four modules each on their own (not one `vggt` group), patterns matched against
+    /// `aggregator.…` paths.
+    #[test]
+    fn opt_pose_groups_have_the_reference_module_names() {
+        let model = opt_model::opt_pose::OptPoseConfig::tiny().init(&Device::flex());
+        let groups = ClipGroups::new(&model, &[("^camera_head".into(), 0.5)], 1.0).unwrap();
+        let names = groups.names();
+        assert_eq!(names[0], "^camera_head");
+        assert!(!groups.members[0].is_empty(), "the pattern matched nothing");
+        for module in ["aggregator", "depth_head", "point_head", "nocs_head"] {
+            assert!(names.iter().any(|n| n == module), "{module}: {names:?}");
+        }
+        assert!(
+            !names.iter().any(|n| n == "vggt" || n == "camera_head"),
+            "{names:?}"
+        );
     }
 }

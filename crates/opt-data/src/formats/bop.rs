@@ -11,6 +11,7 @@ use nalgebra::{Matrix3, Matrix4, Vector3};
 use opt_geometry::{AxisSymmetry, Intrinsics, SymmetryCodes};
 use serde_json::Value;
 
+use super::FrameSource;
 use super::error::{DataError, check_objects, inconsistent, io, parse};
 use super::image_io::{read_gray16, read_mask8, read_rgb8};
 use crate::record::{FrameRecord, ObjectRecord};
@@ -401,5 +402,52 @@ impl BopScene {
             intrinsics,
             objects,
         })
+    }
+}
+
+/// Several BOP scenes as one source.
+#[derive(Debug, Clone)]
+pub struct BopScenes(pub Vec<BopScene>);
+
+impl BopScenes {
+    fn locate(&self, mut i: usize) -> (usize, u32) {
+        for (s, scene) in self.0.iter().enumerate() {
+            if i < scene.frames().len() {
+                return (s, scene.frames()[i]);
+            }
+            i -= scene.frames().len();
+        }
+        panic!("frame index out of range")
+    }
+}
+
+impl FrameSource for BopScenes {
+    fn name(&self) -> String {
+        "bop".into()
+    }
+    fn len(&self) -> usize {
+        self.0.iter().map(|s| s.frames().len()).sum()
+    }
+    fn scene(&self, i: usize) -> String {
+        self.locate(i).0.to_string()
+    }
+    fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
+        let (s, im) = self.locate(i);
+        self.0[s].load(im)
+    }
+    fn frame_key(&self, i: usize) -> Result<(String, String), DataError> {
+        let (s, im) = self.locate(i);
+        Ok((self.0[s].scene_id(), im.to_string()))
+    }
+    fn object_model(
+        &self,
+        i: usize,
+        key: &str,
+    ) -> Result<Option<crate::formats::ObjectModel>, DataError> {
+        let (s, _) = self.locate(i);
+        match key.strip_prefix("obj_").and_then(|id| id.parse().ok()) {
+            Some(id) => self.0[s].object_model(id).map(Some),
+            None => Ok(None),
+        }
     }
 }

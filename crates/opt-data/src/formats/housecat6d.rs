@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Vector3};
 use opt_geometry::Intrinsics;
 
+use super::FrameSource;
 use super::error::{DataError, check_objects, id_u32, id_u32_of_float, inconsistent, io, parse};
 use super::image_io::{read_gray16, read_mask8, read_rgb8};
 use crate::categories::HOUSECAT6D;
@@ -260,4 +261,19 @@ fn read_label(path: &Path, meta: &[(u32, u32, String)]) -> Result<Vec<ObjectReco
             })
         })
         .collect()
+}
+
+impl FrameSource for HouseCat6dDataset {
+    fn name(&self) -> String {
+        "housecat6d".into()
+    }
+    fn len(&self) -> usize {
+        self.frames().len()
+    }
+    fn scene(&self, i: usize) -> String {
+        self.frames()[i].scene.clone()
+    }
+    fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
+        HouseCat6dDataset::load(self, &self.frames()[i])
+    }
 }

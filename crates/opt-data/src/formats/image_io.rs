@@ -65,3 +65,23 @@ pub fn read_gray16(path: &Path) -> Result<(usize, usize, Vec<u16>), DataError> {
         }),
     }
 }
+
+/// A `*_coord.png`'s RGB pixels as NOCS coordinates (`x = R/255 − ½`, `y = G/255 − ½`,
+/// `z = ½ − B/255`, the NOCS and Omni6DPose convention); `[0, 0, 0]` where `instances` is 0
+/// (background).
+pub fn decode_coord(rgb: &[u8], instances: &[u32]) -> Vec<[f32; 3]> {
+    rgb.chunks(3)
+        .zip(instances)
+        .map(|(p, instance)| {
+            if *instance == 0 {
+                [0.0; 3]
+            } else {
+                [
+                    p[0] as f32 / 255.0 - 0.5,
+                    p[1] as f32 / 255.0 - 0.5,
+                    0.5 - p[2] as f32 / 255.0,
+                ]
+            }
+        })
+        .collect()
+}

@@ -9,12 +9,14 @@ pub mod nocs;
 pub mod obj;
 pub mod omni6dpose;
 pub mod ply;
+mod source;
 
-pub use bop::{BopScene, ModelInfo, ObjectModel, read_models_info};
+pub use bop::{BopScene, BopScenes, ModelInfo, ObjectModel, read_models_info};
 pub use error::DataError;
 pub use housecat6d::{HouseCat6dDataset, HouseCatFrameId};
-pub use image_io::{read_gray16, read_mask8, read_rgb8};
+pub use image_io::{decode_coord, read_gray16, read_mask8, read_rgb8};
 pub use nocs::{NocsDataset, NocsFrameId, NocsSource};
 pub use obj::{model_file, read_mesh, read_obj};
 pub use omni6dpose::{Omni6dPoseDataset, OmniSubset, bbox_of};
 pub use ply::{Mesh, read_ply};
+pub use source::{ConcatSource, FrameSource};

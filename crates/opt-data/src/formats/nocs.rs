@@ -15,8 +15,9 @@ use std::path::{Path, PathBuf};
 use nalgebra::{Matrix3, Vector3};
 use opt_geometry::Intrinsics;
 
+use super::FrameSource;
 use super::error::{DataError, check_objects, id_u32, inconsistent, io, parse};
-use super::image_io::{read_mask8, read_rgb8};
+use super::image_io::{decode_coord, read_mask8, read_rgb8};
 use crate::categories::NOCS;
 use crate::pickle::{ArrayData, PickleValue, read_pickle};
 use crate::record::{FrameRecord, ObjectRecord};
@@ -223,22 +224,7 @@ impl NocsDataset {
         let nocs = if coord_path.is_file() {
             let (cw, ch, c) = read_rgb8(&coord_path)?;
             check(&coord_path, cw, ch)?;
-            Some(
-                c.chunks(3)
-                    .zip(&instances)
-                    .map(|(p, inst)| {
-                        if *inst == 0 {
-                            [0.0; 3]
-                        } else {
-                            [
-                                p[0] as f32 / 255.0 - 0.5,
-                                p[1] as f32 / 255.0 - 0.5,
-                                0.5 - p[2] as f32 / 255.0,
-                            ]
-                        }
-                    })
-                    .collect(),
-            )
+            Some(decode_coord(&c, &instances))
         } else {
             None
         };
@@ -757,4 +743,58 @@ fn from_gt_json(
         ));
     }
     Ok((objects, intrinsics))
+}
+
+impl FrameSource for NocsDataset {
+    fn name(&self) -> String {
+        "nocs".into()
+    }
+    fn len(&self) -> usize {
+        self.frames().len()
+    }
+    fn scene(&self, i: usize) -> String {
+        self.frames()[i].scene.clone()
+    }
+    fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
+        NocsDataset::load(self, &self.frames()[i])
+    }
+    fn frame_key(&self, i: usize) -> Result<(String, String), DataError> {
+        let f = &self.frames()[i];
+        Ok((f.scene.clone(), f.frame.clone()))
+    }
+    /// The model's NOCS-space mesh (`obj_models`) times the object's NOCS scale, in mm;
+    /// continuous symmetry about y for the classes symmetric about it (not the mug: the model
+    /// has its handle).
+    fn object_model(
+        &self,
+        i: usize,
+        key: &str,
+    ) -> Result<Option<crate::formats::ObjectModel>, DataError> {
+        let Some(path) = self.model_mesh_path(key) else {
+            return Ok(None);
+        };
+        let frame = FrameSource::load(self, i)?;
+        let Some(object) = frame.objects.iter().find(|o| o.instance_key == key) else {
+            return Ok(None);
+        };
+        let mesh = crate::formats::read_obj(&path)?;
+        let mm = object.nocs_scale * 1000.0;
+        let vertices: Vec<_> = mesh.vertices.iter().map(|p| p * mm).collect();
+        let mut info = crate::formats::ModelInfo::of_vertices(&vertices);
+        if crate::categories::NOCS
+            .by_name(&object.class_name)
+            .is_some_and(|c| c.symmetry == crate::categories::Symmetry::ContinuousY)
+        {
+            info.symmetries_continuous
+                .push((nalgebra::Vector3::y(), nalgebra::Vector3::zeros()));
+        }
+        Ok(Some(crate::formats::ObjectModel {
+            vertices,
+            faces: mesh.faces,
+            info,
+        }))
+    }
+    fn instances(&self, i: usize) -> Result<Vec<(String, u32)>, DataError> {
+        self.meta_instances(&self.frames()[i])
+    }
 }

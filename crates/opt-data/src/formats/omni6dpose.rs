@@ -17,8 +17,9 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use opt_geometry::{AxisSymmetry, Intrinsics, SymmetryCodes};
 use serde_json::Value;
 
+use super::FrameSource;
 use super::error::{DataError, check_objects, id_u32, inconsistent, io, parse};
-use super::image_io::read_rgb8;
+use super::image_io::{decode_coord, read_rgb8};
 use crate::record::{FrameRecord, ObjectRecord};
 use opt_geometry::ROTATION_TOLERANCE;
 
@@ -231,22 +232,7 @@ impl Omni6dPoseDataset {
         let nocs = if coord_path.is_file() {
             let (cw, ch, c) = read_rgb8(&coord_path)?;
             check(&coord_path, cw, ch)?;
-            Some(
-                c.chunks(3)
-                    .zip(&instances)
-                    .map(|(p, i)| {
-                        if *i == 0 {
-                            [0.0; 3]
-                        } else {
-                            [
-                                p[0] as f32 / 255.0 - 0.5,
-                                p[1] as f32 / 255.0 - 0.5,
-                                0.5 - p[2] as f32 / 255.0,
-                            ]
-                        }
-                    })
-                    .collect(),
-            )
+            Some(decode_coord(&c, &instances))
         } else {
             None
         };
@@ -378,4 +364,22 @@ pub fn bbox_of(instances: &[u32], width: usize, id: u32) -> Option<[u32; 4]> {
         });
     }
     b
+}
+
+impl FrameSource for Omni6dPoseDataset {
+    fn name(&self) -> String {
+        "omni6dpose".into()
+    }
+    fn len(&self) -> usize {
+        self.frames().len()
+    }
+    fn scene(&self, i: usize) -> String {
+        self.frames()[i]
+            .parent()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default()
+    }
+    fn load(&self, i: usize) -> Result<FrameRecord, DataError> {
+        Omni6dPoseDataset::load(self, &self.frames()[i].clone())
+    }
 }

@@ -6,6 +6,7 @@ mod families;
 mod mesh;
 mod raster;
 mod scene;
+mod source;
 mod writer;
 
 pub use families::{Family, Material, ObjectModel, Pattern, sample_model};
@@ -16,4 +17,5 @@ pub use raster::{
 pub use scene::{
     Frame, MultiViewSample, ObjectAnnotation, SensorEffects, SynthConfig, generate_sample,
 };
+pub use source::{SyntheticSource, synthetic_frame_record};
 pub use writer::{WriteError, encode_coord, write_nocs_scene};

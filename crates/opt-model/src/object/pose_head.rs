@@ -9,7 +9,7 @@ use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
-use opt_geometry::batched::rotation_6d_to_matrix;
+use opt_geometry::batched::{homogeneous, rotation_6d_to_matrix};
 use opt_kernels::reduce::Reductions;
 
 /// Configuration of a [`PoseHead`] (defaults: the reference's hard-coded widths).
@@ -164,6 +164,28 @@ pub struct ObjectPose {
     pub r6: Tensor<2>,
 }
 
+impl ObjectPose {
+    /// The pose of its parts, with its 4×4 `transform` `[[scale·R, t], [0 0 0 1]]`.
+    pub fn new(
+        rotation: Tensor<4>,
+        translation: Tensor<3>,
+        size: Tensor<3>,
+        scale: Tensor<3>,
+        r6: Tensor<2>,
+    ) -> Self {
+        let [b, s, _, _] = rotation.dims();
+        let linear = rotation.clone() * scale.clone().unsqueeze_dim::<4>(3).expand([b, s, 3, 3]);
+        Self {
+            transform: homogeneous(linear, translation.clone()),
+            rotation,
+            translation,
+            size,
+            scale,
+            r6,
+        }
+    }
+}
+
 /// Sets the last layer of a FiLM projection to the identity transform (γ = 1, β = 0).
 fn identity_film(layer: Linear, channels: usize, device: &Device) -> Linear {
     let [i, o] = layer.weight.dims();
@@ -313,27 +335,7 @@ impl PoseHead {
             translation = translation + centre;
         }
         let scale = size.clone().abs().mean_over(2).clamp_min(self.eps);
-        let device = rotation.device();
-        let top = Tensor::cat(
-            vec![
-                rotation.clone() * scale.clone().unsqueeze_dim::<4>(3).expand([b, s, 3, 3]),
-                translation.clone().unsqueeze_dim::<4>(3),
-            ],
-            3,
-        );
-        let bottom = Tensor::<4>::from_data(
-            TensorData::new(vec![0f32, 0., 0., 1.], [1, 1, 1, 4]),
-            &device,
-        )
-        .expand([b, s, 1, 4]);
-        ObjectPose {
-            transform: Tensor::cat(vec![top, bottom], 2),
-            rotation,
-            translation,
-            size,
-            scale,
-            r6,
-        }
+        ObjectPose::new(rotation, translation, size, scale, r6)
     }
 }
 

@@ -120,27 +120,7 @@ impl Augmentation {
             a.translation.clone().reshape([b, s, 3]) + t * a.scale.clone().expand([b, s, 3]);
         let size = pose.size * a.scale.clone().expand([b, s, 3]);
         let scale = pose.scale * a.scale.clone();
-        let device = rotation.device();
-        let top = Tensor::cat(
-            vec![
-                rotation.clone() * scale.clone().unsqueeze_dim::<4>(3).expand([b, s, 3, 3]),
-                translation.clone().unsqueeze_dim::<4>(3),
-            ],
-            3,
-        );
-        let bottom = Tensor::<4>::from_data(
-            TensorData::new(vec![0f32, 0., 0., 1.], [1, 1, 1, 4]),
-            &device,
-        )
-        .expand([b, s, 1, 4]);
-        ObjectPose {
-            transform: Tensor::cat(vec![top, bottom], 2),
-            rotation,
-            translation,
-            size,
-            scale,
-            r6: pose.r6,
-        }
+        ObjectPose::new(rotation, translation, size, scale, pose.r6)
     }
 
     /// Points `[N, n, 3]` of the augmented frame (N = B·S) mapped back: `p·δRᵀ·δs + δt`.

@@ -54,7 +54,9 @@ pub use io::{
     AbsoluteScale, BranchPoints, ForwardMode, ObjectPrediction, OptPoseInput, OptPoseOutput,
     PointFeatures, Reconstruction, RelativeScale,
 };
-pub use weights::{DEFAULT_FROZEN, FREEZABLE, NEST_VGGT_KEYS, SONATA_PREFIX};
+pub use weights::{
+    DEFAULT_FROZEN, FREEZABLE, NEST_VGGT_KEYS, SONATA_PREFIX, reference_module_path,
+};
 
 /// The reference's `NOCSHead`: the visual extractor and the NOCS predictor.
 #[derive(Module, Debug)]

@@ -4,7 +4,7 @@
 
 use burn::tensor::Tensor;
 use nalgebra::{Matrix3, Vector3};
-use opt_geometry::batched::depth_to_camera_points;
+use opt_geometry::batched::{depth_to_camera_points, homogeneous};
 use opt_geometry::{
     GeometryError, RelativePose, RelativeRansac, Sa3, ViewCorrespondences, two_step_relative_pose,
     two_step_relative_pose_ransac,
@@ -89,13 +89,7 @@ impl OptPoseOutput {
         let norm = size.clone().square().sum_over(2).sqrt(); // [B, S, 1]
         let rs = self.object.pose.rotation.clone()
             * norm.clone().reshape([b, s, 1, 1]).expand([b, s, 3, 3]);
-        let top = Tensor::cat(vec![rs, t.reshape([b, s, 3, 1])], 3);
-        let device = size.device();
-        let bottom = Tensor::<1>::from_floats([0.0, 0.0, 0.0, 1.0], &device)
-            .reshape([1, 1, 1, 4])
-            .expand([b, s, 1, 4]);
-        let rts = Tensor::cat(vec![top, bottom], 2);
-        Some((rts, size / norm.expand([b, s, 3])))
+        Some((homogeneous(rs, t), size / norm.expand([b, s, 3])))
     }
 
     /// The metric scale per sample: the derived scale (RGB-D) or `exp(log ŝ)` of frame 0 (RGB),

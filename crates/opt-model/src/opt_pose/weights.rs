@@ -57,6 +57,23 @@ const UNNEST_VGGT_KEYS: (&str, &str) = (
     "${1}.",
 );
 
+/// A parameter's module path as the reference names it: VGGT's modules without the `vggt.`
+/// prefix (`vggt.aggregator.x` → `aggregator.x`), every other path as it is. What the
+/// configuration's module patterns (optimizer groups, per-module clipping) and the clipping
+/// groups' names refer to, as in the reference's `module_name in name`.
+pub fn reference_module_path(path: &str) -> &str {
+    match path.strip_prefix("vggt.") {
+        Some(rest)
+            if ["aggregator.", "camera_head.", "depth_head.", "point_head."]
+                .iter()
+                .any(|m| rest.starts_with(m)) =>
+        {
+            rest
+        }
+        _ => path,
+    }
+}
+
 impl OptPose {
     /// Imports a reference OPT-Pose checkpoint (`.safetensors` or `.pt` with the reference key
     /// names). VGGT-only checkpoints load their part; the track head is ignored (reported), and

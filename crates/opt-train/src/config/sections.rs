@@ -1,0 +1,445 @@
+//! The sections of a training configuration, each with its defaults.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+/// Run control.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run folder (checkpoints, metrics, the resolved config).
+    pub output_dir: PathBuf,
+    /// Seed of data order, augmentation, pixels and the keypoint augmentation.
+    #[serde(default)]
+    pub seed: u64,
+    /// Optimizer steps (give this or `epochs`).
+    #[serde(default)]
+    pub steps: usize,
+    /// Passes over the training samples (give this or `steps`).
+    #[serde(default)]
+    pub epochs: usize,
+    /// Floating-point precision of training: `f32` (the only one available, see
+    /// docs/training.md).
+    #[serde(default = "default_precision")]
+    pub precision: String,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Log every N steps (metrics.jsonl).
+    #[serde(default = "default_log_every")]
+    pub log_every: usize,
+    /// Validate every N steps (0 = only at the end).
+    #[serde(default)]
+    pub eval_every: usize,
+    /// Checkpoint every N steps (0 = only at the end).
+    #[serde(default)]
+    pub checkpoint_every: usize,
+    /// Checkpoints kept (older ones are deleted).
+    #[serde(default = "default_keep_last")]
+    pub keep_last: usize,
+    /// Stop after this many consecutive non-finite losses (each such step is skipped).
+    #[serde(default = "default_max_bad_steps")]
+    pub max_bad_steps: usize,
+    /// The pieces the global batch is split into for the loss — the reference's DDP, one per
+    /// GPU: each shard's loss is over its own samples (loss normalisation, BatchNorm
+    /// statistics) and its InfoNCE sees the other shards' latents as constants. A multiple of
+    /// the number of ranks; default (absent): one per rank. Fixing it makes a run's numbers
+    /// independent of how many ranks compute it (docs/training.md).
+    #[serde(default)]
+    pub shards: Option<usize>,
+    /// Multi-process runs: a rank that waits longer than this for the others in a collective
+    /// (a rank died or hangs) stops the job with an error. Covers rank 0's validation.
+    #[serde(default = "default_collective_timeout_s")]
+    pub collective_timeout_s: f64,
+    /// What the run trains: `full` (the whole model on the paper's objective) or `geometry`
+    /// (the geometry pretraining stage: VGGT alone — aggregator, camera, depth and point-map
+    /// heads — on the camera, depth and point-map terms; the object branch does not run).
+    #[serde(default = "default_stage")]
+    pub stage: String,
+    /// Multi-process runs: compare a hash of the parameters across ranks every N steps
+    /// (0 = never); a rank whose replica diverged stops the run, named.
+    #[serde(default = "default_check_replicas_every")]
+    pub check_replicas_every: usize,
+}
+
+fn default_stage() -> String {
+    "full".into()
+}
+fn default_collective_timeout_s() -> f64 {
+    1800.0
+}
+fn default_check_replicas_every() -> usize {
+    100
+}
+
+fn default_precision() -> String {
+    "f32".into()
+}
+fn default_log_every() -> usize {
+    10
+}
+fn default_keep_last() -> usize {
+    3
+}
+fn default_max_bad_steps() -> usize {
+    5
+}
+
+/// Model choice.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// `tiny` (tests and the CPU quickstart), `small` (the tiny VGGT with a wider object branch)
+    /// or `paper` (VGGT-1B and the reference heads).
+    pub preset: String,
+    /// `point_map` (the paper) or `sensor_depth` (AG-Pose: sensor points, per-frame metric poses).
+    #[serde(default = "default_point_source")]
+    pub point_source: String,
+    /// One pooled pose per sample (the paper); must be false with `sensor_depth`.
+    #[serde(default)]
+    pub multi_view_pose: Option<bool>,
+    /// Keypoints M (preset default when absent).
+    #[serde(default)]
+    pub num_keypoints: Option<usize>,
+    /// The geometric point encoder: `sonata` (the paper's) or `pointnet2` (AG-Pose's); the
+    /// preset's when absent (paper: sonata, tiny: pointnet2).
+    #[serde(default)]
+    pub geometric_encoder: Option<String>,
+    /// How Sonata's features reach the points of frames ≥ 1: `reference` (OPT-Pose's
+    /// arithmetic, what the official checkpoints were trained with) or `per_frame` (correct);
+    /// the preset's when absent (paper: reference, tiny: per_frame).
+    #[serde(default)]
+    pub sonata_point_lookup: Option<String>,
+    /// The reference's keypoint augmentation in training (the pose head reads perturbed
+    /// keypoint positions: ±20° per axis, ±2 cm, ×[0.8, 1.2]); on when absent.
+    #[serde(default)]
+    pub keypoint_augmentation: Option<bool>,
+    /// Modules to freeze (see `opt_model::opt_pose::FREEZABLE`).
+    #[serde(default)]
+    pub freeze: Vec<String>,
+    /// Initial weights: an opt-pose checkpoint folder, a run folder (its last checkpoint), a
+    /// `.bpk`, or a reference `.safetensors`/`.pt`.
+    #[serde(default)]
+    pub init: Option<PathBuf>,
+    /// Heads re-initialised after loading `init` (fine-tuning on a new dataset).
+    #[serde(default)]
+    pub reinit: Vec<String>,
+    /// The VGGT backbone's sizes instead of the preset's (a wider or deeper backbone to
+    /// pretrain from scratch): the path of a model-config TOML (`configs/models/vggt-1b.toml`'s
+    /// format), read when the configuration is loaded, or the sizes themselves — what the run
+    /// folder's config.toml records, so a run and its checkpoints do not depend on that file.
+    #[serde(default)]
+    pub vggt: Option<VggtSizes>,
+}
+
+/// `model.vggt`: a model-config file, or the sizes read from it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum VggtSizes {
+    /// A model-config TOML (paths relative to the working directory, as every path here).
+    File(PathBuf),
+    /// The sizes.
+    Sizes(opt_model::vggt::VggtConfig),
+}
+
+impl VggtSizes {
+    /// The sizes, read from the file for [`VggtSizes::File`] (a configuration loaded with
+    /// [`TrainConfig::from_toml_str`] holds [`VggtSizes::Sizes`] already).
+    pub fn resolve(
+        &self,
+    ) -> Result<opt_model::vggt::VggtConfig, opt_model::vggt::ModelConfigError> {
+        match self {
+            Self::File(path) => opt_model::vggt::VggtConfig::from_toml_file(path),
+            Self::Sizes(sizes) => Ok(sizes.clone()),
+        }
+    }
+}
+
+fn default_point_source() -> String {
+    "point_map".into()
+}
+
+/// Synthetic scenes generated on the fly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SyntheticSection {
+    /// Training scenes.
+    pub train_scenes: usize,
+    /// Held-out validation scenes (other seeds).
+    pub val_scenes: usize,
+    /// Rendered width.
+    #[serde(default = "default_width")]
+    pub width: usize,
+    /// Rendered height.
+    #[serde(default = "default_height")]
+    pub height: usize,
+    /// Distractor objects per scene.
+    #[serde(default)]
+    pub distractors: usize,
+    /// Object families to draw from (NOCS class names); all six when empty.
+    #[serde(default)]
+    pub families: Vec<String>,
+    /// How often the *training* scenes draw each family, relative to the others (one weight per
+    /// entry of `families`, or per class in the order bottle, bowl, camera, can, laptop, mug when
+    /// `families` is empty); empty: uniform. The validation scenes stay uniform.
+    #[serde(default)]
+    pub train_family_weights: Vec<f64>,
+    /// Largest turn of a view about the object from view 0's, in azimuth (degrees, 0–180), for
+    /// the training and validation scenes alike; absent: independent azimuths (pairs turn ~100°).
+    #[serde(default)]
+    pub view_turn_deg: Option<f64>,
+}
+
+fn default_width() -> usize {
+    160
+}
+fn default_height() -> usize {
+    120
+}
+
+/// A dataset on disk.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourceSection {
+    /// `nocs-real`, `nocs-camera`, `synthetic`, `housecat6d`, `rope`, `sope`, `bop`.
+    pub format: String,
+    /// Root folder.
+    pub root: PathBuf,
+    /// Split.
+    #[serde(default = "default_split")]
+    pub split: String,
+    /// Validation split (held out); none = no validation from this source.
+    #[serde(default)]
+    pub val_split: Option<String>,
+    /// Mixing weight (samples are drawn in proportion); 0 = a validation-only source.
+    #[serde(default = "default_weight")]
+    pub weight: f64,
+    /// Omni6DPose object metadata.
+    #[serde(default)]
+    pub object_meta: Option<PathBuf>,
+}
+
+fn default_split() -> String {
+    "train".into()
+}
+fn default_weight() -> f64 {
+    1.0
+}
+
+/// Data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// Views per sample S (validation and evaluation always use this many).
+    pub views: usize,
+    /// Training only, `[min, max]`: each batch draws its view count uniformly from
+    /// `min..=max` (the reference's 2–4 views per sample), the same for every sample of the
+    /// batch and on every rank (a function of the run's seed and the step, so a resumed run
+    /// draws the same). The training groups hold `max` frames and a batch keeps the first S.
+    /// Unset: every batch has `views`.
+    #[serde(default)]
+    pub train_views: Option<[usize; 2]>,
+    /// Pixels per view K.
+    pub points: usize,
+    /// Crop side (a multiple of the patch size, 14).
+    pub image_size: usize,
+    /// Loader threads.
+    #[serde(default = "default_workers")]
+    pub workers: usize,
+    /// Colour jitter and depth noise.
+    #[serde(default = "default_true")]
+    pub augment: bool,
+    /// Skip bad samples (counted) instead of stopping.
+    #[serde(default = "default_true")]
+    pub skip_bad: bool,
+    /// Synthetic scenes.
+    #[serde(default)]
+    pub synthetic: Option<SyntheticSection>,
+    /// Datasets on disk.
+    #[serde(default)]
+    pub sources: Vec<SourceSection>,
+    /// Validation samples per evaluation.
+    #[serde(default = "default_eval_samples")]
+    pub eval_samples: usize,
+}
+
+fn default_workers() -> usize {
+    2
+}
+fn default_true() -> bool {
+    true
+}
+fn default_eval_samples() -> usize {
+    16
+}
+
+/// Optimizer groups (docs/design.md §6: heads 5e-4 / 1e-2, the rest 5e-7 / 0.05).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimSection {
+    /// Module-path patterns (regular expressions) of the head group.
+    #[serde(default = "default_head_patterns")]
+    pub head_patterns: Vec<String>,
+    /// Peak learning rate of the heads.
+    #[serde(default = "default_heads_lr")]
+    pub heads_lr: f64,
+    /// Weight decay of the heads.
+    #[serde(default = "default_heads_wd")]
+    pub heads_weight_decay: f64,
+    /// Peak learning rate of the rest (the backbone).
+    #[serde(default = "default_backbone_lr")]
+    pub backbone_lr: f64,
+    /// Weight decay of the rest.
+    #[serde(default = "default_backbone_wd")]
+    pub backbone_weight_decay: f64,
+    /// Warm-up fraction of the steps (linear from peak/100), then cosine to peak/100.
+    #[serde(default = "default_warmup")]
+    pub warmup: f64,
+    /// Gradient clipping: maximal joint norm of the gradients of each top-level module
+    /// (`aggregator`, `camera_head`, ...) not matched by `clip` (0 = off).
+    #[serde(default = "default_clip")]
+    pub clip_norm: f64,
+    /// Clipping groups with their own maximal norm, `[[optim.clip]] pattern = "^camera_head"
+    /// max_norm = 0.5` (the reference clips camera and point at 0.5, NOCS and pose at 2.0).
+    #[serde(default)]
+    pub clip: Vec<ClipSection>,
+}
+
+/// One gradient-clipping group.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClipSection {
+    /// Module-path pattern (regular expression) of the group.
+    pub pattern: String,
+    /// Maximal joint norm of the group's gradients (0 = off).
+    pub max_norm: f64,
+}
+
+fn default_head_patterns() -> Vec<String> {
+    [
+        "^nocs_head",
+        "^pose_head",
+        "^visual_geo_fusion",
+        "^keypoint_detector",
+        "^obj_encoder",
+        "^cross_frame_attn",
+        "^reconstructor",
+        "^visual_projector",
+        "^pts_projector",
+        "^geometric_encoder",
+        "^sonata_backbone",
+        "^absolute_scale_head",
+        "^rel_scale_head",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect()
+}
+fn default_heads_lr() -> f64 {
+    5e-4
+}
+fn default_heads_wd() -> f64 {
+    1e-2
+}
+fn default_backbone_lr() -> f64 {
+    5e-7
+}
+fn default_backbone_wd() -> f64 {
+    0.05
+}
+fn default_warmup() -> f64 {
+    0.05
+}
+fn default_clip() -> f64 {
+    1.0
+}
+
+impl Default for OptimSection {
+    fn default() -> Self {
+        toml::from_str("").expect("every field has a default")
+    }
+}
+
+/// Loss multipliers (docs/design.md §5; 0 disables a term).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LossSection {
+    /// Camera.
+    #[serde(default = "w5")]
+    pub camera: f64,
+    /// Depth.
+    #[serde(default = "w1")]
+    pub depth: f64,
+    /// Point map.
+    #[serde(default = "w1")]
+    pub point: f64,
+    /// NOCS.
+    #[serde(default = "w2")]
+    pub nocs: f64,
+    /// Keypoint regularisers (× (5·diversity + 2·coverage)).
+    #[serde(default = "w04")]
+    pub keypoint: f64,
+    /// Reconstruction Chamfer.
+    #[serde(default = "w10")]
+    pub reconstruction: f64,
+    /// Pose.
+    #[serde(default = "w1")]
+    pub pose: f64,
+    /// InfoNCE.
+    #[serde(default = "w1")]
+    pub infonce: f64,
+    /// Absolute scale (RGB-D).
+    #[serde(default = "w1")]
+    pub absolute_scale: f64,
+    /// Relative log-scale (RGB).
+    #[serde(default = "w1")]
+    pub relative_scale: f64,
+    /// Soft-min temperature of the symmetry-aware rotation loss. The reference's 0.05 (its
+    /// default; the HouseCat6D config does not set it) gives symmetric objects a constant
+    /// rotation term with no gradient (docs/training.md); 0 takes the hard minimum.
+    #[serde(default = "default_tau")]
+    pub pose_soft_min_temperature: f64,
+    /// The pixels the depth and point-map losses read: `crop` (every crop pixel with sensor
+    /// depth, the reference's `depth > 0`) or `object` (only the object mask's). The ground
+    /// truth is normalised over the crop either way.
+    #[serde(default = "default_geometry_pixels")]
+    pub geometry_pixels: String,
+    /// The pose term's rotation distance: `frobenius` (‖R̂ − R‖_F, the reference's HouseCat6D
+    /// config; its gradient vanishes at a 180° error) or `geodesic` (the angle).
+    #[serde(default = "default_rotation_distance")]
+    pub rotation_distance: String,
+}
+
+fn default_rotation_distance() -> String {
+    "frobenius".into()
+}
+
+fn default_geometry_pixels() -> String {
+    "crop".into()
+}
+
+fn default_tau() -> f64 {
+    0.05
+}
+
+fn w1() -> f64 {
+    1.0
+}
+fn w2() -> f64 {
+    2.0
+}
+fn w5() -> f64 {
+    5.0
+}
+fn w04() -> f64 {
+    0.4
+}
+fn w10() -> f64 {
+    10.0
+}
+
+impl Default for LossSection {
+    fn default() -> Self {
+        toml::from_str("").expect("every field has a default")
+    }
+}
