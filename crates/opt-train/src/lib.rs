@@ -17,6 +17,7 @@ pub mod geometry_metrics;
 #[cfg(feature = "mpi")]
 pub mod mpi_collective;
 pub mod objective;
+pub mod plan;
 pub mod plots;
 pub mod schedule;
 pub mod step;
@@ -31,6 +32,7 @@ pub use config::{ConfigError, TrainConfig, VggtSizes, apply_overrides};
 pub use data::{RunData, epoch_order, run_data, validation_sources};
 pub use error::TrainError;
 pub use objective::{model_input, objective, objective_with};
+pub use plan::RunPlan;
 pub use schedule::{ScheduleError, WarmupCosine};
 pub use trainer::{TrainSummary, Trainer, model_config, optimizer_groups, train};
 pub use validation::{evaluate, pose_accuracy, predicted_poses, predicted_sa3};

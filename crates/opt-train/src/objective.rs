@@ -15,6 +15,7 @@ use opt_model::opt_pose::{OptPoseInput, OptPoseOutput, PointSource};
 use opt_model::vggt::VggtOutput;
 
 use crate::config::TrainConfig;
+use crate::plan::RunPlan;
 
 /// The model input of a batch.
 pub fn model_input(batch: &OptPoseBatch) -> OptPoseInput {
@@ -29,14 +30,8 @@ pub fn model_input(batch: &OptPoseBatch) -> OptPoseInput {
 }
 
 /// The paper's objective on one batch.
-pub fn objective(
-    out: &OptPoseOutput,
-    batch: &OptPoseBatch,
-    config: &TrainConfig,
-    point_source: PointSource,
-    multi_view: bool,
-) -> Objective {
-    objective_with(out, batch, config, point_source, multi_view, None)
+pub fn objective(out: &OptPoseOutput, batch: &OptPoseBatch, plan: &RunPlan) -> Objective {
+    objective_with(out, batch, plan, None)
 }
 
 /// The geometry pretraining stage's objective (`run.stage = "geometry"`): VGGT's camera, depth
@@ -137,11 +132,10 @@ fn geometry_terms(
 pub fn objective_with(
     out: &OptPoseOutput,
     batch: &OptPoseBatch,
-    config: &TrainConfig,
-    point_source: PointSource,
-    multi_view: bool,
+    plan: &RunPlan,
     gathered: Option<GatheredLatents>,
 ) -> Objective {
+    let config = plan.config;
     let w = &config.loss;
     let mult = multipliers(config);
     let mut objective = Objective::new();
@@ -182,7 +176,7 @@ pub fn objective_with(
         ));
     }
     if w.pose > 0.0 {
-        let scale = (point_source == PointSource::PointMap).then(|| norm.scale.clone());
+        let scale = (plan.point_source() == PointSource::PointMap).then(|| norm.scale.clone());
         objective.pose(
             pose_loss(
                 out.object.pose.rotation.clone(),
@@ -198,7 +192,7 @@ pub fn objective_with(
                         _ => RotationDistance::Frobenius,
                     })
                     .with_soft_min_temperature(w.pose_soft_min_temperature)
-                    .with_multi_view_aggregation(multi_view),
+                    .with_multi_view_aggregation(plan.multi_view()),
             ),
             &mult,
         );

@@ -20,14 +20,15 @@ use burn::data::dataloader::batcher::Batcher;
 use burn::module::{Module, ModuleVisitor, Param, ParamId};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
+use opt_data::pipeline::OptPoseBatch;
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
 use opt_losses::{GatheredLatents, Objective};
-use opt_model::opt_pose::{ForwardMode, OptPose, PointSource};
+use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput};
 use serde::{Deserialize, Serialize};
 
 use crate::collective::{Collective, CollectiveError};
-use crate::config::TrainConfig;
 use crate::objective::{geometry_objective, model_input, objective_with};
+use crate::plan::RunPlan;
 
 /// Floats per all-reduce bucket (25 MiB, DDP's default bucket size).
 pub const BUCKET_FLOATS: usize = 25 * 1024 * 1024 / 4;
@@ -116,22 +117,31 @@ fn host(t: Tensor<2>) -> Vec<f32> {
         .expect("f32 tensor")
 }
 
+/// What every step of a run shares: the plan, this rank's shards, the device, the optimizer
+/// groups (head and backbone parameter ids) and the ranks' collective.
+pub struct StepContext<'a> {
+    /// The run's configuration and model.
+    pub run: &'a RunPlan<'a>,
+    /// This rank's shards of a step's global batch.
+    pub shards: &'a ShardPlan,
+    /// The training (autodiff) device.
+    pub device: &'a Device,
+    /// Parameter ids of the head and the backbone groups.
+    pub groups: (&'a [ParamId], &'a [ParamId]),
+    /// The ranks.
+    pub collective: &'a dyn Collective,
+}
+
 /// Forward, objective and backward of this rank's shards of a step's global batch (`items`
 /// are this rank's, [`ShardPlan::items`]), then the gradients summed over every rank. `None`
 /// when an objective of any shard is not finite (every rank skips the step).
-#[allow(clippy::too_many_arguments)]
 pub fn step_gradients(
     model: &OptPose,
     items: Vec<MultiViewItem>,
-    plan: &ShardPlan,
-    device: &Device,
     seed: u64,
-    config: &TrainConfig,
-    point_source: PointSource,
-    multi_view: bool,
-    groups: (&[ParamId], &[ParamId]),
-    collective: &dyn Collective,
+    ctx: &StepContext<'_>,
 ) -> Result<Option<StepGradients>, CollectiveError> {
+    let (plan, device, config) = (ctx.shards, ctx.device, ctx.run.config);
     let total_items: usize = plan.sizes.iter().sum();
     let mut rest = items;
     let mut shards = Vec::with_capacity(plan.local.len());
@@ -149,7 +159,7 @@ pub fn step_gradients(
             let share = plan.sizes[index] as f32 / total_items as f32;
             objectives.push((geometry_objective(&out, &batch, config), share));
         }
-        return reduce_step(model, objectives, device, groups, collective);
+        return reduce_step(model, objectives, ctx);
     }
     // Forward every shard first: each shard's InfoNCE needs every shard's latents.
     let mut runs = Vec::with_capacity(shards.len());
@@ -160,102 +170,143 @@ pub fn step_gradients(
         let out = model.forward(model_input(&batch), ForwardMode::Train { seed: shard_seed });
         runs.push((batch, out));
     }
-    let latents: Vec<Tensor<2>> = runs
+    let gathered = gather_latents(&runs, ctx)?;
+    let mut objectives = Vec::with_capacity(runs.len());
+    for (i, (shard, (batch, out))) in plan.local.clone().zip(runs.iter()).enumerate() {
+        let latents = gathered.as_ref().map(|g| g.for_shard(i));
+        let objective = objective_with(out, batch, ctx.run, latents);
+        let share = plan.sizes[shard] as f32 / total_items as f32;
+        objectives.push((objective, share));
+    }
+    reduce_step(model, objectives, ctx)
+}
+
+/// Every shard's object latents of a step, in shard order: this rank's as live tensors, the
+/// other ranks' (all-gathered) as values, with the instance and category of each row.
+struct StepLatents {
+    /// Every shard's rows; `None` where the shard is this rank's.
+    all_rows: Vec<Option<Tensor<2>>>,
+    /// This rank's shards' rows (live).
+    local: Vec<Tensor<2>>,
+    /// Index in `all_rows` of this rank's first shard.
+    local_first: usize,
+    seq_ids: Vec<i64>,
+    categories: Vec<String>,
+}
+
+impl StepLatents {
+    /// The latents local shard `i`'s InfoNCE contrasts: its own rows live, every other shard's
+    /// detached.
+    fn for_shard(&self, i: usize) -> GatheredLatents {
+        let parts: Vec<Tensor<2>> = self
+            .all_rows
+            .iter()
+            .enumerate()
+            .map(|(j, z)| match z {
+                Some(z) => z.clone(),
+                None if j - self.local_first == i => self.local[i].clone(),
+                None => self.local[j - self.local_first].clone().detach(),
+            })
+            .collect();
+        let before: usize = parts[..self.local_first + i]
+            .iter()
+            .map(|z| z.dims()[0])
+            .sum();
+        let rows = self.local[i].dims()[0];
+        GatheredLatents {
+            z: Tensor::cat(parts, 0),
+            local: before..before + rows,
+            seq_ids: Some(self.seq_ids.clone()),
+            categories: Some(self.categories.clone()),
+        }
+    }
+}
+
+/// The step's latents over every shard; `None` with a single shard (its batch alone).
+fn gather_latents(
+    runs: &[(OptPoseBatch, OptPoseOutput)],
+    ctx: &StepContext<'_>,
+) -> Result<Option<StepLatents>, CollectiveError> {
+    if ctx.shards.sizes.len() <= 1 {
+        return Ok(None);
+    }
+    let (collective, device) = (ctx.collective, ctx.device);
+    let local: Vec<Tensor<2>> = runs
         .iter()
         .map(|(_, out)| {
             let [b, s, d] = out.object.z_obj.dims();
             out.object.z_obj.clone().reshape([b * s, d])
         })
         .collect();
-    // Every shard's rows, in shard order: this rank's as live tensors, the others' as values.
-    let multi = plan.sizes.len() > 1;
-    let mut all_rows: Vec<Option<Tensor<2>>> = Vec::new();
-    let mut seq_ids: Vec<i64> = Vec::new();
-    let mut categories: Vec<String> = Vec::new();
-    let mut local_first = 0;
-    if multi && collective.world_size() == 1 {
+    let seq_ids: Vec<i64> = runs.iter().flat_map(|(b, _)| b.seq_ids.clone()).collect();
+    let categories: Vec<String> = runs
+        .iter()
+        .flat_map(|(b, _)| b.categories.clone())
+        .collect();
+    if collective.world_size() == 1 {
         // Every shard is here: its rows are the live tensors, nothing to exchange.
-        all_rows.extend(latents.iter().map(|_| None));
-        seq_ids = runs.iter().flat_map(|(b, _)| b.seq_ids.clone()).collect();
-        categories = runs
+        return Ok(Some(StepLatents {
+            all_rows: local.iter().map(|_| None).collect(),
+            local,
+            local_first: 0,
+            seq_ids,
+            categories,
+        }));
+    }
+    let width = local.first().map_or(0, |z| z.dims()[1]);
+    let mine = SharedLatents {
+        shards: local
             .iter()
-            .flat_map(|(b, _)| b.categories.clone())
-            .collect();
-    } else if multi {
-        let width = latents.first().map_or(0, |z| z.dims()[1]);
-        let mine = SharedLatents {
-            shards: latents
-                .iter()
-                .map(|z| {
-                    let values = host(z.clone().detach());
-                    (z.dims()[0], values.into_iter().map(f32::to_bits).collect())
-                })
-                .collect(),
-            width,
-            seq_ids: runs.iter().flat_map(|(b, _)| b.seq_ids.clone()).collect(),
-            categories: runs
-                .iter()
-                .flat_map(|(b, _)| b.categories.clone())
-                .collect(),
-        };
-        const OP: &str = "all-gather of the object latents";
-        let bytes = serde_json::to_vec(&mine).expect("latents serialise");
-        let gathered = collective.all_gather_bytes(OP, &bytes)?;
-        for (rank, bytes) in gathered.iter().enumerate() {
-            let theirs: SharedLatents = serde_json::from_slice(bytes)
-                .map_err(|e| mismatch(collective, OP, format!("rank {rank} sent {e}")))?;
-            if theirs.width != width {
-                return Err(mismatch(
-                    collective,
-                    OP,
-                    format!(
-                        "rank {rank}'s latents are {} wide, this rank's {width}",
-                        theirs.width
-                    ),
-                ));
-            }
-            if rank == collective.rank() {
-                local_first = all_rows.len();
-                all_rows.extend(latents.iter().map(|_| None));
-            } else {
-                all_rows.extend(theirs.shards.into_iter().map(|(rows, values)| {
+            .map(|z| {
+                let values = host(z.clone().detach());
+                (z.dims()[0], values.into_iter().map(f32::to_bits).collect())
+            })
+            .collect(),
+        width,
+        seq_ids,
+        categories,
+    };
+    const OP: &str = "all-gather of the object latents";
+    let bytes = serde_json::to_vec(&mine).expect("latents serialise");
+    let gathered = collective.all_gather_bytes(OP, &bytes)?;
+    let mut latents = StepLatents {
+        all_rows: Vec::new(),
+        local,
+        local_first: 0,
+        seq_ids: Vec::new(),
+        categories: Vec::new(),
+    };
+    for (rank, bytes) in gathered.iter().enumerate() {
+        let theirs: SharedLatents = serde_json::from_slice(bytes)
+            .map_err(|e| mismatch(collective, OP, format!("rank {rank} sent {e}")))?;
+        if theirs.width != width {
+            return Err(mismatch(
+                collective,
+                OP,
+                format!(
+                    "rank {rank}'s latents are {} wide, this rank's {width}",
+                    theirs.width
+                ),
+            ));
+        }
+        if rank == collective.rank() {
+            latents.local_first = latents.all_rows.len();
+            latents.all_rows.extend(latents.local.iter().map(|_| None));
+        } else {
+            latents
+                .all_rows
+                .extend(theirs.shards.into_iter().map(|(rows, values)| {
                     let values: Vec<f32> = values.into_iter().map(f32::from_bits).collect();
                     Some(Tensor::<2>::from_data(
                         TensorData::new(values, [rows, width]),
                         device,
                     ))
                 }));
-            }
-            seq_ids.extend(theirs.seq_ids);
-            categories.extend(theirs.categories);
         }
+        latents.seq_ids.extend(theirs.seq_ids);
+        latents.categories.extend(theirs.categories);
     }
-    let mut objectives = Vec::with_capacity(runs.len());
-    for (i, (shard, (batch, out))) in plan.local.clone().zip(runs.iter()).enumerate() {
-        let gathered = multi.then(|| {
-            let parts: Vec<Tensor<2>> = all_rows
-                .iter()
-                .enumerate()
-                .map(|(j, z)| match z {
-                    Some(z) => z.clone(),
-                    None if j - local_first == i => latents[i].clone(),
-                    None => latents[j - local_first].clone().detach(),
-                })
-                .collect();
-            let before: usize = parts[..local_first + i].iter().map(|z| z.dims()[0]).sum();
-            let rows = latents[i].dims()[0];
-            GatheredLatents {
-                z: Tensor::cat(parts, 0),
-                local: before..before + rows,
-                seq_ids: Some(seq_ids.clone()),
-                categories: Some(categories.clone()),
-            }
-        });
-        let objective = objective_with(out, batch, config, point_source, multi_view, gathered);
-        let share = plan.sizes[shard] as f32 / total_items as f32;
-        objectives.push((objective, share));
-    }
-    reduce_step(model, objectives, device, groups, collective)
+    Ok(Some(latents))
 }
 
 /// The step after the shards' objectives: every rank learns whether all are finite and the
@@ -264,10 +315,10 @@ pub fn step_gradients(
 fn reduce_step(
     model: &OptPose,
     objectives: Vec<(Objective, f32)>,
-    device: &Device,
-    (head_ids, backbone_ids): (&[ParamId], &[ParamId]),
-    collective: &dyn Collective,
+    ctx: &StepContext<'_>,
 ) -> Result<Option<StepGradients>, CollectiveError> {
+    let (device, collective) = (ctx.device, ctx.collective);
+    let (head_ids, backbone_ids) = ctx.groups;
     // Every rank learns whether every shard is finite, and the batch's logged terms.
     let mine = {
         let finite = objectives.iter().all(|(o, _)| o.is_finite());

@@ -27,8 +27,9 @@ use crate::collective::{Collective, SingleProcess};
 use crate::config::TrainConfig;
 use crate::data::{BatchLoader, RunData, batch_views};
 use crate::error::{TrainError, io_err};
+use crate::plan::RunPlan;
 use crate::schedule::WarmupCosine;
-use crate::step::{ShardPlan, StepGradients, parameter_hash, step_gradients};
+use crate::step::{ShardPlan, StepContext, StepGradients, parameter_hash, step_gradients};
 use crate::tensorboard::{EventWriter, scalars_of_line};
 use crate::validation::evaluate;
 
@@ -123,7 +124,36 @@ struct RunLog<'a> {
     on_log: &'a mut dyn FnMut(&serde_json::Value),
 }
 
-impl RunLog<'_> {
+impl<'a> RunLog<'a> {
+    /// Opens the run folder's logs (rank 0): writes the resolved configuration — once the run
+    /// has started, so a resume that fails does not rewrite it, and atomically — and appends to
+    /// metrics.jsonl, cut back to `resumed_at` when resuming.
+    fn open(
+        config: &TrainConfig,
+        resumed_at: Option<usize>,
+        on_log: &'a mut dyn FnMut(&serde_json::Value),
+    ) -> Result<Self, TrainError> {
+        let run_dir = &config.run.output_dir;
+        std::fs::create_dir_all(run_dir).map_err(|e| io_err(run_dir, e))?;
+        write_atomically(&run_dir.join("config.toml"), config.to_toml().as_bytes())?;
+        let metrics_path = run_dir.join("metrics.jsonl");
+        if let Some(step) = resumed_at {
+            trim_metrics(&metrics_path, step)?;
+        }
+        let metrics = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)
+            .map_err(|e| io_err(&metrics_path, e))?;
+        let events = EventWriter::create(run_dir).map_err(|e| io_err(run_dir, e))?;
+        Ok(RunLog {
+            metrics,
+            metrics_path,
+            events,
+            on_log,
+        })
+    }
+
     fn write(&mut self, line: serde_json::Value) -> Result<(), TrainError> {
         // One write of the whole line: a kill leaves at most a torn last line (which readers
         // skip), never a fragment merged into the next record.
@@ -154,8 +184,7 @@ pub struct Trainer<'a> {
     head_ids: Vec<ParamId>,
     backbone_ids: Vec<ParamId>,
     clip_groups: ClipGroups,
-    point_source: PointSource,
-    multi_view: bool,
+    run: RunPlan<'a>,
     plan: ShardPlan,
     loader: BatchLoader,
     state: LoopState,
@@ -180,6 +209,103 @@ pub fn train(
     Trainer::new(config, device, resume, data, &SingleProcess, on_log)?.run()
 }
 
+/// Refuses a run folder that already holds a run (checkpoints, metrics, events, plots).
+fn refuse_a_used_folder(run_dir: &std::path::Path) -> Result<(), TrainError> {
+    match run_files(run_dir).first() {
+        Some(found) => Err(io_err(
+            run_dir,
+            format!(
+                "already holds a run ({} exists): resume it with --resume, start over with \
+                 --overwrite, or choose another run.output_dir",
+                found.display()
+            ),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// The model a run starts from, on `device`: initial weights, `model.init`, `model.reinit`.
+///
+/// Initial weights depend on the seed only: drawn on the host (the same on every rank and every
+/// backend), then placed on the device. Burn initialises a parameter lazily, at its first use,
+/// so `place` draws every value still unset in the model's order, whatever a rank runs first.
+/// Each step re-seeds, so a resumed run draws what the uninterrupted one would have.
+fn initial_model(
+    config: &TrainConfig,
+    mcfg: &OptPoseConfig,
+    device: &Device,
+) -> Result<OptPose, TrainError> {
+    let host = opt_kernels::host::device_for(device);
+    opt_kernels::host::seed(device, config.run.seed);
+    let mut model = mcfg.init(&host);
+    if let Some(init) = &config.model.init {
+        if init.is_dir() || init.extension().and_then(|e| e.to_str()) == Some("bpk") {
+            load_weights(&mut model, init)?;
+        } else {
+            model
+                .load_reference(init, opt_model::checkpoint::LoadMode::Lenient)
+                .map_err(|e| TrainError::Setup(e.to_string()))?;
+        }
+    }
+    if !config.model.reinit.is_empty() {
+        let names: Vec<&str> = config.model.reinit.iter().map(String::as_str).collect();
+        model = model
+            .reinit(&names, mcfg.init(&host))
+            .map_err(TrainError::Setup)?;
+    }
+    Ok(opt_kernels::host::place(model, device))
+}
+
+/// A checkpoint read back: both optimizer records, the loop state and its folder.
+type Resumed = (OptimizerRecord, OptimizerRecord, LoopState, PathBuf);
+
+/// Reads the newest checkpoint of `run_dir` that reads back whole into `model`; an unreadable one
+/// (a damaged disk, a tampered file) falls back to the one before, and its error is returned
+/// beside it for the log. An error when there are checkpoints and none reads.
+fn newest_readable_checkpoint(
+    model: &mut OptPose,
+    run_dir: &std::path::Path,
+    weights: &[f64],
+    seed: u64,
+) -> Result<(Option<Resumed>, Vec<String>), TrainError> {
+    let mut unreadable = Vec::new();
+    for ckpt in list_checkpoints(run_dir).into_iter().rev() {
+        match read_checkpoint(model, &ckpt, weights, seed) {
+            Ok((h, b, s)) => return Ok((Some((h, b, s, ckpt)), unreadable)),
+            Err(e) => unreadable.push(e.to_string()),
+        }
+    }
+    if unreadable.is_empty() {
+        return Ok((None, unreadable));
+    }
+    Err(TrainError::Setup(format!(
+        "no checkpoint of {} can be resumed: {}",
+        run_dir.display(),
+        unreadable.join("; ")
+    )))
+}
+
+/// The shards of a step: the configuration's, else the resumed run's where this world size can
+/// compute them (so a resume on another number of ranks computes the same steps), else one per
+/// rank; an error unless they are a multiple of the ranks and at most the batch.
+fn shard_count(config: &TrainConfig, state: &LoopState, world: usize) -> Result<usize, TrainError> {
+    let batch = config.run.batch_size;
+    let shards = match config.run.shards {
+        Some(s) => s,
+        None if state.shards > 0 && state.shards.is_multiple_of(world) && state.shards <= batch => {
+            state.shards
+        }
+        None => world,
+    };
+    if !shards.is_multiple_of(world) || shards > batch {
+        return Err(TrainError::Setup(format!(
+            "run.shards = {shards} with {world} ranks and run.batch_size = {batch}: the shards \
+             must be a multiple of the ranks and at most the batch (one sample each)"
+        )));
+    }
+    Ok(shards)
+}
+
 impl<'a> Trainer<'a> {
     /// Builds the model (initial weights, `model.init`, `model.reinit`, frozen modules), the
     /// optimizers and the data order; with `resume`, from the run folder's newest checkpoint
@@ -195,69 +321,21 @@ impl<'a> Trainer<'a> {
         let (rank, world) = (collective.rank(), collective.world_size());
         collective.set_timeout(config.run.collective_timeout_s);
         let run_dir = config.run.output_dir.clone();
-        if !resume && let Some(found) = run_files(&run_dir).first() {
-            return Err(io_err(
-                &run_dir,
-                format!(
-                    "already holds a run ({} exists): resume it with --resume, start over with \
-                     --overwrite, or choose another run.output_dir",
-                    found.display()
-                ),
-            ));
+        if !resume {
+            refuse_a_used_folder(&run_dir)?;
         }
         // Every rank has looked at the folder before rank 0 writes to it.
         collective.all_gather_bytes("barrier before the run folder is written", &[])?;
-        let mcfg = model_config(config)?;
-        let point_source = mcfg.point_source;
-        let multi_view = mcfg.pose.multi_view_aggregation;
-        // Initial weights depend on the seed only: drawn on the host (the same on every rank and
-        // every backend), then placed on the device. Burn initialises a parameter lazily, at its
-        // first use, so `place` draws every value still unset in the model's order, whatever a
-        // rank runs first. Each step re-seeds, so a resumed run draws what the uninterrupted one
-        // would have.
-        let host = opt_kernels::host::device_for(device);
-        opt_kernels::host::seed(device, config.run.seed);
-        let mut model = mcfg.init(&host);
-        if let Some(init) = &config.model.init {
-            if init.is_dir() || init.extension().and_then(|e| e.to_str()) == Some("bpk") {
-                load_weights(&mut model, init)?;
-            } else {
-                model
-                    .load_reference(init, opt_model::checkpoint::LoadMode::Lenient)
-                    .map_err(|e| TrainError::Setup(e.to_string()))?;
-            }
-        }
-        if !config.model.reinit.is_empty() {
-            let names: Vec<&str> = config.model.reinit.iter().map(String::as_str).collect();
-            model = model
-                .reinit(&names, mcfg.init(&host))
-                .map_err(TrainError::Setup)?;
-        }
-        let mut model = opt_kernels::host::place(model, device);
+        let run = RunPlan::new(config)?;
+        let mut model = initial_model(config, &run.model, device)?;
         // Resumed weights keep the parameter ids they were saved with (burn-store restores
         // them), and the optimizer state is keyed by those ids: load before the groups are
-        // formed. The newest checkpoint that reads back whole; an unreadable one (a damaged
-        // disk, a tampered file) falls back to the one before, and the run says so.
-        let mut resumed: Option<(OptimizerRecord, OptimizerRecord, LoopState, PathBuf)> = None;
-        let mut unreadable = Vec::new();
-        if resume {
-            for ckpt in list_checkpoints(&run_dir).into_iter().rev() {
-                match read_checkpoint(&mut model, &ckpt, &data.weights, config.run.seed) {
-                    Ok((h, b, s)) => {
-                        resumed = Some((h, b, s, ckpt));
-                        break;
-                    }
-                    Err(e) => unreadable.push(e.to_string()),
-                }
-            }
-            if resumed.is_none() && !unreadable.is_empty() {
-                return Err(TrainError::Setup(format!(
-                    "no checkpoint of {} can be resumed: {}",
-                    run_dir.display(),
-                    unreadable.join("; ")
-                )));
-            }
-        }
+        // formed.
+        let (resumed, unreadable) = if resume {
+            newest_readable_checkpoint(&mut model, &run_dir, &data.weights, config.run.seed)?
+        } else {
+            (None, Vec::new())
+        };
         let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
         model = model.freeze(&names).map_err(TrainError::Setup)?;
         let (head_ids, backbone_ids) = optimizer_groups(&model, &config.optim.head_patterns)?;
@@ -290,26 +368,7 @@ impl<'a> Trainer<'a> {
             state = loop_state;
             resumed_from = Some(ckpt);
         }
-        // The shards: the configuration's, else the resumed run's where this world size can
-        // compute them (so a resume on another number of ranks computes the same steps), else
-        // one per rank.
-        let shards = match config.run.shards {
-            Some(s) => s,
-            None if state.shards > 0
-                && state.shards.is_multiple_of(world)
-                && state.shards <= config.run.batch_size =>
-            {
-                state.shards
-            }
-            None => world,
-        };
-        if !shards.is_multiple_of(world) || shards > config.run.batch_size {
-            return Err(TrainError::Setup(format!(
-                "run.shards = {shards} with {world} ranks and run.batch_size = {}: the shards \
-                 must be a multiple of the ranks and at most the batch (one sample each)",
-                config.run.batch_size
-            )));
-        }
+        let shards = shard_count(config, &state, world)?;
         let resumed_shape = (state.ranks, state.shards);
         state.ranks = world;
         state.shards = shards;
@@ -323,29 +382,9 @@ impl<'a> Trainer<'a> {
             sched(config.optim.heads_lr)?,
             sched(config.optim.backbone_lr)?,
         );
-        let log = if rank == 0 {
-            std::fs::create_dir_all(&run_dir).map_err(|e| io_err(&run_dir, e))?;
-            // The resolved configuration, once the run has started (a resume that fails must
-            // not rewrite it), and atomically.
-            write_atomically(&run_dir.join("config.toml"), config.to_toml().as_bytes())?;
-            let metrics_path = run_dir.join("metrics.jsonl");
-            if resume {
-                trim_metrics(&metrics_path, state.step)?;
-            }
-            let metrics = std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(&metrics_path)
-                .map_err(|e| io_err(&metrics_path, e))?;
-            let events = EventWriter::create(&run_dir).map_err(|e| io_err(&run_dir, e))?;
-            Some(RunLog {
-                metrics,
-                metrics_path,
-                events,
-                on_log,
-            })
-        } else {
-            None
+        let log = match rank {
+            0 => Some(RunLog::open(config, resume.then_some(state.step), on_log)?),
+            _ => None,
         };
         let loader = BatchLoader::new(&data, config, &state, plan.items());
         let mut trainer = Self {
@@ -361,8 +400,7 @@ impl<'a> Trainer<'a> {
             head_ids,
             backbone_ids,
             clip_groups,
-            point_source,
-            multi_view,
+            run,
             plan,
             loader,
             state,
@@ -438,18 +476,14 @@ impl<'a> Trainer<'a> {
         let views = local.first().map_or(0, |item| item.views.len());
         let seed =
             self.config.run.seed ^ (self.state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
-        let step = step_gradients(
-            &self.model,
-            local,
-            &self.plan,
-            &self.device,
-            seed,
-            self.config,
-            self.point_source,
-            self.multi_view,
-            (&self.head_ids, &self.backbone_ids),
-            self.collective,
-        )?;
+        let ctx = StepContext {
+            run: &self.run,
+            shards: &self.plan,
+            device: &self.device,
+            groups: (&self.head_ids, &self.backbone_ids),
+            collective: self.collective,
+        };
+        let step = step_gradients(&self.model, local, seed, &ctx)?;
         let (lr_h, lr_b) = (
             self.heads_lr.lr(self.state.step),
             self.backbone_lr.lr(self.state.step),
@@ -576,7 +610,7 @@ impl<'a> Trainer<'a> {
             &self.model.clone().valid(),
             val,
             self.config.run.batch_size,
-            self.point_source,
+            self.run.point_source(),
             self.config.run.stage == "geometry",
             &self.device,
         )?;

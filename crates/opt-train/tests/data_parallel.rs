@@ -9,9 +9,9 @@ use burn::tensor::{Device, Tensor};
 use opt_data::pipeline::OptPoseBatcher;
 use opt_losses::GatheredLatents;
 use opt_model::opt_pose::ForwardMode;
-use opt_train::step::{ShardPlan, shard_sizes, step_gradients};
+use opt_train::step::{ShardPlan, StepContext, shard_sizes, step_gradients};
 use opt_train::{
-    SingleProcess, model_config, model_input, objective_with, optimizer_groups, run_data, train,
+    RunPlan, SingleProcess, model_input, objective_with, optimizer_groups, run_data, train,
 };
 
 use burn::data::dataloader::batcher::Batcher;
@@ -40,26 +40,21 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
     let items = synthetic_items(3, 5);
     assert_eq!(items.len(), 3);
     let device = Device::flex().autodiff();
-    let mcfg = model_config(&cfg).unwrap();
-    let model = mcfg.init(&device);
+    let run = RunPlan::new(&cfg).unwrap();
+    let model = run.model.init(&device);
     let (heads, backbone) = optimizer_groups(&model, &cfg.optim.head_patterns).unwrap();
-    let (ps, mv) = (mcfg.point_source, mcfg.pose.multi_view_aggregation);
     let seed = 17;
     let plan = ShardPlan::new(3, 2, 0, 1);
-    let dp = step_gradients(
-        &model,
-        items.clone(),
-        &plan,
-        &device,
-        seed,
-        &cfg,
-        ps,
-        mv,
-        (&heads, &backbone),
-        &SingleProcess,
-    )
-    .unwrap()
-    .expect("finite");
+    let ctx = StepContext {
+        run: &run,
+        shards: &plan,
+        device: &device,
+        groups: (&heads, &backbone),
+        collective: &SingleProcess,
+    };
+    let dp = step_gradients(&model, items.clone(), seed, &ctx)
+        .unwrap()
+        .expect("finite");
 
     // The same objective in one graph and one backward pass.
     let sizes = shard_sizes(3, 2);
@@ -110,7 +105,7 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
             seq_ids: Some(seq_ids.clone()),
             categories: Some(cats.clone()),
         };
-        let obj = objective_with(out, batch, &cfg, ps, mv, Some(gathered));
+        let obj = objective_with(out, batch, &run, Some(gathered));
         let term = obj.total().unwrap() * (sizes[i] as f32 / 3.0);
         total = Some(match total {
             Some(t) => t + term,

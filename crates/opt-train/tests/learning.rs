@@ -10,7 +10,7 @@ use burn::tensor::Device;
 use opt_data::pipeline::OptPoseBatcher;
 use opt_eval::PoseAccuracy;
 use opt_model::opt_pose::ForwardMode;
-use opt_train::{model_config, model_input, objective, pose_accuracy};
+use opt_train::{RunPlan, model_input, objective, pose_accuracy};
 
 mod common;
 use common::{config, synthetic_items};
@@ -25,7 +25,8 @@ fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
     let items = synthetic_items(2, 11);
     let device = Device::flex().autodiff();
     let batch = OptPoseBatcher.batch(items, &device);
-    let mcfg = model_config(&cfg).unwrap();
+    let plan = RunPlan::new(&cfg).unwrap();
+    let mcfg = plan.model.clone();
     device.seed(SEED);
     // The backbone and the dense heads stay frozen as in the paper's recipe: the one learning
     // rate of this loop (the heads' 2e-3) makes a randomly initialised aggregator diverge.
@@ -44,13 +45,7 @@ fn a_few_dozen_steps_reduce_the_pose_error_on_a_fixed_batch() {
     let mut losses = Vec::new();
     for step in 0..40 {
         let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: step });
-        let obj = objective(
-            &out,
-            &batch,
-            &cfg,
-            mcfg.point_source,
-            mcfg.pose.multi_view_aggregation,
-        );
+        let obj = objective(&out, &batch, &plan);
         let bad: Vec<_> = obj
             .scalars()
             .into_iter()

@@ -9,7 +9,7 @@ use burn::optim::{AdamWConfig, GradientsParams};
 use burn::tensor::Device;
 use opt_data::pipeline::OptPoseBatcher;
 use opt_model::opt_pose::{ForwardMode, GeometricEncoderKind};
-use opt_train::{model_config, model_input, objective};
+use opt_train::{RunPlan, model_input, objective};
 
 mod common;
 use common::{config, synthetic_items};
@@ -21,7 +21,8 @@ fn a_sonata_model_trains_and_its_loss_falls() {
     let items = synthetic_items(2, 11);
     let device = Device::flex().autodiff();
     let batch = OptPoseBatcher.batch(items, &device);
-    let mcfg = model_config(&cfg).unwrap();
+    let plan = RunPlan::new(&cfg).unwrap();
+    let mcfg = plan.model.clone();
     assert_eq!(mcfg.geometric_encoder, GeometricEncoderKind::Sonata);
     device.seed(5);
     // Sonata trains here (from scratch); the backbone and dense heads stay frozen.
@@ -34,13 +35,7 @@ fn a_sonata_model_trains_and_its_loss_falls() {
     let mut losses = Vec::new();
     for step in 0..30 {
         let out = model.forward(model_input(&batch), ForwardMode::Train { seed: step });
-        let obj = objective(
-            &out,
-            &batch,
-            &cfg,
-            mcfg.point_source,
-            mcfg.pose.multi_view_aggregation,
-        );
+        let obj = objective(&out, &batch, &plan);
         let total = obj.total().unwrap();
         let value = total.clone().into_scalar::<f32>();
         assert!(value.is_finite(), "step {step}: loss {value}");

@@ -7,7 +7,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::families::{Family, ObjectModel, sample_model};
-use super::raster::{Backdrop, Light, RenderObject, TablePlane, render};
+use super::raster::{Backdrop, Light, RenderObject, RenderOutput, TablePlane, render};
 use crate::categories::Symmetry;
 
 /// Sensor imperfections applied after rendering (all off by default: exact ground truth).
@@ -225,47 +225,11 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
         config.distractors < 250,
         "at most 249 distractors fit the 8-bit instance mask"
     );
+    // Every draw comes from this one stream, in a fixed order: the scene is a function of the
+    // seed (the sensor effects draw from their own stream, `apply_sensor`).
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let family = if config.family_weights.len() == config.families.len() {
-        let total: f64 = config.family_weights.iter().sum();
-        let mut x = rng.random::<f64>() * total;
-        let at = config
-            .family_weights
-            .iter()
-            .position(|w| {
-                x -= w;
-                x <= 0.0
-            })
-            .unwrap_or(config.families.len() - 1);
-        config.families[at]
-    } else {
-        config.families[rng.random_range(0..config.families.len())]
-    };
-    let target = sample_model(family, &mut rng);
-    let up = Vector3::new(0.0, 1.0, 0.0);
-    // Canonical y is up; NOCS y points up as well, while world y is up: the object's canonical
-    // frame maps to world by a yaw about y. Its bottom touches the table.
-    let half_height = target.extent.y * target.scale / 2.0;
-    let table_y = -half_height;
-    let mut models = vec![target];
-    let mut world_poses = vec![Sim3::new(
-        rotation_about_y(rng.random_range(0.0..std::f64::consts::TAU)),
-        Vector3::zeros(),
-        models[0].scale,
-    )];
-    for _ in 0..config.distractors {
-        let m = sample_model(Family::Box, &mut rng);
-        let ring = models[0].scale * rng.random_range(0.7..1.4) + m.scale * 0.5;
-        let a = rng.random_range(0.0..std::f64::consts::TAU);
-        let y = table_y + m.extent.y * m.scale / 2.0;
-        world_poses.push(Sim3::new(
-            rotation_about_y(rng.random_range(0.0..std::f64::consts::TAU)),
-            Vector3::new(ring * a.cos(), y, ring * a.sin()),
-            m.scale,
-        ));
-        models.push(m);
-    }
-
+    let family = draw_family(config, &mut rng);
+    let (models, world_poses, table_y) = place_objects(config, family, &mut rng);
     let shared_fov = rng.random_range(config.fov_deg.0..=config.fov_deg.1);
     let table_colours = [grey(&mut rng, 0.3, 0.6), grey(&mut rng, 0.3, 0.6)];
     let table_cell = rng.random_range(0.03..0.12);
@@ -276,72 +240,14 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
     let mut views = Vec::with_capacity(config.views);
     let mut first_azimuth = None;
     for view in 0..config.views {
-        let fov = if config.per_view_intrinsics {
-            rng.random_range(config.fov_deg.0..=config.fov_deg.1)
-        } else {
-            shared_fov
-        };
-        let (h, w) = (config.size.height as f64, config.size.width as f64);
-        let fx = (w / 2.0) / (fov.to_radians() / 2.0).tan();
-        let fy = fx
-            * if config.per_view_intrinsics {
-                rng.random_range(0.97..1.03)
-            } else {
-                1.0
-            };
-        let cx = w / 2.0
-            + if config.per_view_intrinsics {
-                rng.random_range(-0.02..0.02) * w
-            } else {
-                0.0
-            };
-        let cy = h / 2.0
-            + if config.per_view_intrinsics {
-                rng.random_range(-0.02..0.02) * h
-            } else {
-                0.0
-            };
-        let intrinsics = Intrinsics::new(fx, fy, cx, cy).expect("generated intrinsics are valid");
-        let elevation = rng
-            .random_range(config.elevation_deg.0..=config.elevation_deg.1)
-            .to_radians();
-        let azimuth = match (config.view_turn_deg, first_azimuth) {
-            (Some(turn), Some(first)) if turn > 0.0 => {
-                first + rng.random_range(-turn..=turn).to_radians()
-            }
-            (Some(_), Some(first)) => first,
-            _ => rng.random_range(0.0..std::f64::consts::TAU),
-        };
-        first_azimuth.get_or_insert(azimuth);
-        let distance =
-            models[0].scale * rng.random_range(config.distance_factor.0..=config.distance_factor.1);
-        let eye = distance
-            * Vector3::new(
-                elevation.cos() * azimuth.cos(),
-                elevation.sin(),
-                elevation.cos() * azimuth.sin(),
-            );
-        let jitter = models[0].scale
-            * 0.05
-            * Vector3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-                rng.random_range(-1.0..1.0),
-            );
-        let camera_from_world = look_at(eye, jitter, up);
-        let light_dir = (camera_from_world.rotation
-            * Vector3::new(
-                rng.random_range(-1.0..1.0),
-                rng.random_range(0.3..1.0),
-                rng.random_range(-1.0..1.0),
-            ))
-        .normalize();
-        let light = Light {
-            direction: light_dir,
-            ambient: rng.random_range(0.25..0.45),
-            diffuse: rng.random_range(0.5..0.8),
-        };
-
+        let camera = draw_camera(
+            config,
+            shared_fov,
+            models[0].scale,
+            &mut first_azimuth,
+            &mut rng,
+        );
+        let camera_from_world = camera.camera_from_world;
         let camera_poses: Vec<Sim3> = world_poses
             .iter()
             .map(|p| camera_from_world.to_sim3() * *p)
@@ -357,6 +263,7 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
             })
             .collect();
         let table = config.table.then(|| {
+            let up = Vector3::y();
             let normal = camera_from_world.rotation * up;
             let origin = camera_from_world.apply(&Vector3::new(0.0, table_y, 0.0));
             TablePlane {
@@ -374,109 +281,24 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
         });
         let out = render(
             &objects,
-            &intrinsics,
+            &camera.intrinsics,
             config.size,
-            &light,
+            &camera.light,
             table.as_ref(),
             &backdrop,
         );
-
-        let mut depth = out.depth;
-        let mut rgb_f = out.rgb;
-        let sensor = config.sensor;
-        // Sensor effects draw from their own stream, so the scene is the same with or without.
-        let mut noise = ChaCha8Rng::seed_from_u64(
-            seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
-                .wrapping_add(view as u64 + 1),
+        let annotations = annotate(&models, &camera_poses, &out, config.size.width);
+        let (depth, rgb) = apply_sensor(
+            &config.sensor,
+            seed,
+            view,
+            out.depth,
+            out.rgb,
+            &out.view_cosine,
         );
-        for (z, cosine) in depth.iter_mut().zip(&out.view_cosine) {
-            if *z > 0.0 {
-                if sensor.grazing_cosine > 0.0 && (*cosine as f64) < sensor.grazing_cosine {
-                    *z = 0.0;
-                } else if sensor.depth_noise_at_1m > 0.0 {
-                    let d = *z as f64;
-                    *z = (d + sensor.depth_noise_at_1m * d * d * normal_sample(&mut noise)).max(0.0)
-                        as f32;
-                }
-            }
-        }
-        if sensor.colour_jitter > 0.0 {
-            let gain =
-                1.0 + noise.random_range(-sensor.colour_jitter..=sensor.colour_jitter) as f32;
-            let bias =
-                noise.random_range(-sensor.colour_jitter..=sensor.colour_jitter) as f32 * 0.2;
-            for c in &mut rgb_f {
-                *c = c.map(|v| v * gain + bias);
-            }
-        }
-        let rgb = rgb_f
-            .iter()
-            .map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
-            .collect();
-
-        let width = config.size.width;
-        // One pass over the mask gathers every object's visible pixels, handle pixels and box.
-        #[derive(Clone, Copy)]
-        struct Stats {
-            count: usize,
-            handle: usize,
-            bbox: [u32; 4],
-        }
-        let mut stats = vec![
-            Stats {
-                count: 0,
-                handle: 0,
-                bbox: [u32::MAX, u32::MAX, 0, 0]
-            };
-            models.len()
-        ];
-        for (i, &m) in out.instance.iter().enumerate() {
-            let Some(st) = (m as usize).checked_sub(1).and_then(|k| stats.get_mut(k)) else {
-                continue;
-            };
-            st.count += 1;
-            if models[m as usize - 1].handle_part == Some(out.part[i]) {
-                st.handle += 1;
-            }
-            let (u, v) = ((i % width) as u32, (i / width) as u32);
-            st.bbox = [
-                st.bbox[0].min(v),
-                st.bbox[1].min(u),
-                st.bbox[2].max(v + 1),
-                st.bbox[3].max(u + 1),
-            ];
-        }
-        let annotations = models
-            .iter()
-            .zip(&camera_poses)
-            .zip(&stats)
-            .enumerate()
-            .map(|(k, ((model, pose), st))| {
-                let handle_visible =
-                    model.handle_part.is_none() || st.handle >= (st.count / 100).max(4);
-                let symmetric = match model.family.symmetry() {
-                    Symmetry::ContinuousY => true,
-                    Symmetry::ContinuousYUnlessHandleVisible => !handle_visible,
-                    Symmetry::None => false,
-                };
-                ObjectAnnotation {
-                    instance_id: (k + 1) as u8,
-                    family: model.family,
-                    category_id: model.family.category_id(),
-                    model_name: model.name.clone(),
-                    pose: *pose,
-                    nocs_extent: model.extent,
-                    symmetric,
-                    handle_visible,
-                    visible_pixels: st.count,
-                    silhouette_pixels: out.silhouette_pixels[k],
-                    bbox: (st.count > 0).then_some(st.bbox),
-                }
-            })
-            .collect();
         views.push(Frame {
             size: config.size,
-            intrinsics,
+            intrinsics: camera.intrinsics,
             camera_from_world,
             rgb,
             depth,
@@ -490,4 +312,255 @@ pub fn generate_sample(config: &SynthConfig, seed: u64) -> MultiViewSample {
         world_poses,
         views,
     }
+}
+
+/// The target's family: by `config.family_weights` when it has one weight per family, else
+/// uniform.
+fn draw_family(config: &SynthConfig, rng: &mut ChaCha8Rng) -> Family {
+    if config.family_weights.len() == config.families.len() {
+        let total: f64 = config.family_weights.iter().sum();
+        let mut x = rng.random::<f64>() * total;
+        let at = config
+            .family_weights
+            .iter()
+            .position(|w| {
+                x -= w;
+                x <= 0.0
+            })
+            .unwrap_or(config.families.len() - 1);
+        config.families[at]
+    } else {
+        config.families[rng.random_range(0..config.families.len())]
+    }
+}
+
+/// The target (model 0, at the world origin with a random yaw, its bottom on the table) and
+/// the distractor boxes around it: models, world poses and the table's height.
+fn place_objects(
+    config: &SynthConfig,
+    family: Family,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<ObjectModel>, Vec<Sim3>, f64) {
+    let target = sample_model(family, rng);
+    // Canonical y is up; NOCS y points up as well, while world y is up: the object's canonical
+    // frame maps to world by a yaw about y. Its bottom touches the table.
+    let half_height = target.extent.y * target.scale / 2.0;
+    let table_y = -half_height;
+    let mut models = vec![target];
+    let mut world_poses = vec![Sim3::new(
+        rotation_about_y(rng.random_range(0.0..std::f64::consts::TAU)),
+        Vector3::zeros(),
+        models[0].scale,
+    )];
+    for _ in 0..config.distractors {
+        let m = sample_model(Family::Box, rng);
+        let ring = models[0].scale * rng.random_range(0.7..1.4) + m.scale * 0.5;
+        let a = rng.random_range(0.0..std::f64::consts::TAU);
+        let y = table_y + m.extent.y * m.scale / 2.0;
+        world_poses.push(Sim3::new(
+            rotation_about_y(rng.random_range(0.0..std::f64::consts::TAU)),
+            Vector3::new(ring * a.cos(), y, ring * a.sin()),
+            m.scale,
+        ));
+        models.push(m);
+    }
+    (models, world_poses, table_y)
+}
+
+/// One view's camera and light.
+struct ViewCamera {
+    intrinsics: Intrinsics,
+    camera_from_world: Se3,
+    light: Light,
+}
+
+/// A camera looking at the target (of scale `target_scale`): intrinsics (the shared field of
+/// view unless `per_view_intrinsics`), elevation, azimuth (within `view_turn_deg` of the first
+/// view's when set), distance and a light fixed to it.
+fn draw_camera(
+    config: &SynthConfig,
+    shared_fov: f64,
+    target_scale: f64,
+    first_azimuth: &mut Option<f64>,
+    rng: &mut ChaCha8Rng,
+) -> ViewCamera {
+    let per_view = config.per_view_intrinsics;
+    let fov = if per_view {
+        rng.random_range(config.fov_deg.0..=config.fov_deg.1)
+    } else {
+        shared_fov
+    };
+    let (h, w) = (config.size.height as f64, config.size.width as f64);
+    let fx = (w / 2.0) / (fov.to_radians() / 2.0).tan();
+    let fy = fx
+        * if per_view {
+            rng.random_range(0.97..1.03)
+        } else {
+            1.0
+        };
+    let cx = w / 2.0
+        + if per_view {
+            rng.random_range(-0.02..0.02) * w
+        } else {
+            0.0
+        };
+    let cy = h / 2.0
+        + if per_view {
+            rng.random_range(-0.02..0.02) * h
+        } else {
+            0.0
+        };
+    let intrinsics = Intrinsics::new(fx, fy, cx, cy).expect("generated intrinsics are valid");
+    let elevation = rng
+        .random_range(config.elevation_deg.0..=config.elevation_deg.1)
+        .to_radians();
+    let azimuth = match (config.view_turn_deg, *first_azimuth) {
+        (Some(turn), Some(first)) if turn > 0.0 => {
+            first + rng.random_range(-turn..=turn).to_radians()
+        }
+        (Some(_), Some(first)) => first,
+        _ => rng.random_range(0.0..std::f64::consts::TAU),
+    };
+    first_azimuth.get_or_insert(azimuth);
+    let distance =
+        target_scale * rng.random_range(config.distance_factor.0..=config.distance_factor.1);
+    let eye = distance
+        * Vector3::new(
+            elevation.cos() * azimuth.cos(),
+            elevation.sin(),
+            elevation.cos() * azimuth.sin(),
+        );
+    let jitter = target_scale
+        * 0.05
+        * Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+    let camera_from_world = look_at(eye, jitter, Vector3::y());
+    let direction = (camera_from_world.rotation
+        * Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(0.3..1.0),
+            rng.random_range(-1.0..1.0),
+        ))
+    .normalize();
+    let light = Light {
+        direction,
+        ambient: rng.random_range(0.25..0.45),
+        diffuse: rng.random_range(0.5..0.8),
+    };
+    ViewCamera {
+        intrinsics,
+        camera_from_world,
+        light,
+    }
+}
+
+/// The sensor effects on a rendered view (depth holes at grazing angles, depth noise, colour
+/// jitter), drawn from a stream of their own so the scene is the same with or without them;
+/// returns the depth and the 8-bit colours.
+fn apply_sensor(
+    sensor: &SensorEffects,
+    seed: u64,
+    view: usize,
+    mut depth: Vec<f32>,
+    mut rgb: Vec<[f32; 3]>,
+    view_cosine: &[f32],
+) -> (Vec<f32>, Vec<[u8; 3]>) {
+    let mut noise = ChaCha8Rng::seed_from_u64(
+        seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(view as u64 + 1),
+    );
+    for (z, cosine) in depth.iter_mut().zip(view_cosine) {
+        if *z > 0.0 {
+            if sensor.grazing_cosine > 0.0 && (*cosine as f64) < sensor.grazing_cosine {
+                *z = 0.0;
+            } else if sensor.depth_noise_at_1m > 0.0 {
+                let d = *z as f64;
+                *z = (d + sensor.depth_noise_at_1m * d * d * normal_sample(&mut noise)).max(0.0)
+                    as f32;
+            }
+        }
+    }
+    if sensor.colour_jitter > 0.0 {
+        let gain = 1.0 + noise.random_range(-sensor.colour_jitter..=sensor.colour_jitter) as f32;
+        let bias = noise.random_range(-sensor.colour_jitter..=sensor.colour_jitter) as f32 * 0.2;
+        for c in &mut rgb {
+            *c = c.map(|v| v * gain + bias);
+        }
+    }
+    let rgb = rgb
+        .iter()
+        .map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
+        .collect();
+    (depth, rgb)
+}
+
+/// Every object's annotation in one view: pose, visible pixels, box, handle visibility and
+/// the symmetry that follows from it, from one pass over the instance mask.
+fn annotate(
+    models: &[ObjectModel],
+    camera_poses: &[Sim3],
+    out: &RenderOutput,
+    width: usize,
+) -> Vec<ObjectAnnotation> {
+    #[derive(Clone, Copy)]
+    struct Stats {
+        count: usize,
+        handle: usize,
+        bbox: [u32; 4],
+    }
+    let mut stats = vec![
+        Stats {
+            count: 0,
+            handle: 0,
+            bbox: [u32::MAX, u32::MAX, 0, 0]
+        };
+        models.len()
+    ];
+    for (i, &m) in out.instance.iter().enumerate() {
+        let Some(st) = (m as usize).checked_sub(1).and_then(|k| stats.get_mut(k)) else {
+            continue;
+        };
+        st.count += 1;
+        if models[m as usize - 1].handle_part == Some(out.part[i]) {
+            st.handle += 1;
+        }
+        let (u, v) = ((i % width) as u32, (i / width) as u32);
+        st.bbox = [
+            st.bbox[0].min(v),
+            st.bbox[1].min(u),
+            st.bbox[2].max(v + 1),
+            st.bbox[3].max(u + 1),
+        ];
+    }
+    models
+        .iter()
+        .zip(camera_poses)
+        .zip(&stats)
+        .enumerate()
+        .map(|(k, ((model, pose), st))| {
+            let handle_visible =
+                model.handle_part.is_none() || st.handle >= (st.count / 100).max(4);
+            let symmetric = match model.family.symmetry() {
+                Symmetry::ContinuousY => true,
+                Symmetry::ContinuousYUnlessHandleVisible => !handle_visible,
+                Symmetry::None => false,
+            };
+            ObjectAnnotation {
+                instance_id: (k + 1) as u8,
+                family: model.family,
+                category_id: model.family.category_id(),
+                model_name: model.name.clone(),
+                pose: *pose,
+                nocs_extent: model.extent,
+                symmetric,
+                handle_visible,
+                visible_pixels: st.count,
+                silhouette_pixels: out.silhouette_pixels[k],
+                bbox: (st.count > 0).then_some(st.bbox),
+            }
+        })
+        .collect()
 }
