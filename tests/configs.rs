@@ -15,7 +15,7 @@ fn every_shipped_config_is_valid() {
         for clip in &config.optim.clip {
             regex::Regex::new(&clip.pattern).unwrap();
         }
-        if config.model.preset == "paper" {
+        if config.model.preset == opt_train::config::ModelPreset::Paper {
             assert_eq!(model.num_keypoints, 128, "{}", path.display());
             assert_eq!(config.data.points, 1024, "{}", path.display());
             assert_eq!(config.data.image_size, 518, "{}", path.display());

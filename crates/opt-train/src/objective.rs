@@ -7,14 +7,14 @@ use opt_losses::NormalizedGroundTruth;
 use opt_losses::{
     AbsoluteScaleLossConfig, CameraLossConfig, GatheredLatents, GradientLoss, InfoNceBlockConfig,
     KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
-    ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig, RotationDistance,
-    absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
-    point_loss, pose_loss, reconstruction_loss, relative_scale_loss, valid_camera_batches,
+    ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig, absolute_scale_loss,
+    camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss, point_loss, pose_loss,
+    reconstruction_loss, relative_scale_loss, valid_camera_batches,
 };
 use opt_model::opt_pose::{OptPoseInput, OptPoseOutput, PointSource};
 use opt_model::vggt::VggtOutput;
 
-use crate::config::TrainConfig;
+use crate::config::{GeometryPixels, TrainConfig};
 use crate::plan::RunPlan;
 
 /// The model input of a batch.
@@ -80,11 +80,11 @@ fn geometry_terms(
     let [_, _, _, h, wd] = batch.images.dims();
     // VGGT's ground-truth normalisation (relative to view 0, divided by the mean point norm).
     let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(batch);
-    let loss_pixels = match w.geometry_pixels.as_str() {
-        "object" => valid
+    let loss_pixels = match w.geometry_pixels {
+        GeometryPixels::Object => valid
             .clone()
             .bool_and(batch.masks.clone().greater_elem(0.5)),
-        _ => valid.clone(),
+        GeometryPixels::Crop => valid.clone(),
     };
     if w.camera > 0.0 {
         let valid_b = valid_camera_batches(valid.clone());
@@ -187,10 +187,7 @@ pub fn objective_with(
                 scale,
                 Some(&batch.symmetry),
                 &PoseLossConfig::new()
-                    .with_rotation_distance(match w.rotation_distance.as_str() {
-                        "geodesic" => RotationDistance::Geodesic,
-                        _ => RotationDistance::Frobenius,
-                    })
+                    .with_rotation_distance(w.rotation_distance.into())
                     .with_soft_min_temperature(w.pose_soft_min_temperature)
                     .with_multi_view_aggregation(plan.multi_view()),
             ),

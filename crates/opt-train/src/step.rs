@@ -27,6 +27,7 @@ use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput};
 use serde::{Deserialize, Serialize};
 
 use crate::collective::{Collective, CollectiveError};
+use crate::config::Stage;
 use crate::objective::{geometry_objective, model_input, objective_with};
 use crate::plan::RunPlan;
 
@@ -149,7 +150,7 @@ pub fn step_gradients(
         let tail = rest.split_off(n.min(rest.len()));
         shards.push(std::mem::replace(&mut rest, tail));
     }
-    if config.run.stage == "geometry" {
+    if config.run.stage == Stage::Geometry {
         // VGGT alone: no latents to exchange.
         let mut objectives = Vec::with_capacity(shards.len());
         for (shard, index) in shards.into_iter().zip(plan.local.clone()) {

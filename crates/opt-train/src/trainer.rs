@@ -15,8 +15,7 @@ use std::time::Instant;
 use burn::module::{Module, ParamId};
 use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
-use opt_model::opt_pose::{GeometricEncoderKind, OptPose, OptPoseConfig, PointSource};
-use opt_model::sonata::PointLookup;
+use opt_model::opt_pose::{OptPose, OptPoseConfig, PointSource};
 
 use crate::checkpoint::{
     LoopState, list_checkpoints, load_weights, read_checkpoint, run_files, save_checkpoint,
@@ -24,7 +23,7 @@ use crate::checkpoint::{
 };
 use crate::clipping::ClipGroups;
 use crate::collective::{Collective, SingleProcess};
-use crate::config::TrainConfig;
+use crate::config::{Stage, TrainConfig};
 use crate::data::{BatchLoader, RunData, batch_views};
 use crate::error::{TrainError, io_err};
 use crate::plan::RunPlan;
@@ -35,20 +34,13 @@ use crate::validation::evaluate;
 
 /// The model a configuration describes.
 pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
-    let mut m = match config.model.preset.as_str() {
-        "paper" => OptPoseConfig::paper(),
-        "small" => OptPoseConfig::small(),
-        _ => OptPoseConfig::tiny(),
-    };
+    let mut m = config.model.preset.config();
     if let Some(sizes) = &config.model.vggt {
         m.vggt = sizes
             .resolve()
             .map_err(|e| TrainError::Setup(e.to_string()))?;
     }
-    m.point_source = match config.model.point_source.as_str() {
-        "sensor_depth" => PointSource::SensorDepth,
-        _ => PointSource::PointMap,
-    };
+    m.point_source = config.model.point_source;
     m.pose.multi_view_aggregation = config
         .model
         .multi_view_pose
@@ -59,15 +51,11 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
     if let Some(k) = config.model.num_keypoints {
         m.num_keypoints = k;
     }
-    match config.model.geometric_encoder.as_deref() {
-        Some("sonata") => m.geometric_encoder = GeometricEncoderKind::Sonata,
-        Some("pointnet2") => m.geometric_encoder = GeometricEncoderKind::Pointnet2,
-        _ => {}
+    if let Some(kind) = config.model.geometric_encoder {
+        m.geometric_encoder = kind;
     }
-    match config.model.sonata_point_lookup.as_deref() {
-        Some("reference") => m.sonata_point_lookup = PointLookup::Reference,
-        Some("per_frame") => m.sonata_point_lookup = PointLookup::PerFrame,
-        _ => {}
+    if let Some(lookup) = config.model.sonata_point_lookup {
+        m.sonata_point_lookup = lookup;
     }
     if m.point_source == PointSource::SensorDepth {
         // Per-frame metric poses: the embedding stays per frame as well.
@@ -611,7 +599,7 @@ impl<'a> Trainer<'a> {
             val,
             self.config.run.batch_size,
             self.run.point_source(),
-            self.config.run.stage == "geometry",
+            self.config.run.stage == Stage::Geometry,
             &self.device,
         )?;
         let mut summary = if acc.is_empty() {

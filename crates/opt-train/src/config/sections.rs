@@ -2,7 +2,89 @@
 
 use std::path::PathBuf;
 
+use opt_losses::RotationDistance;
+use opt_model::opt_pose::{GeometricEncoderKind, OptPoseConfig, PointSource};
+use opt_model::sonata::PointLookup;
 use serde::{Deserialize, Serialize};
+
+/// What a run trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// The whole model (the paper's training).
+    #[default]
+    Full,
+    /// The geometry pretraining stage: VGGT alone (aggregator, camera, depth and point-map
+    /// heads) on its own terms.
+    Geometry,
+}
+
+/// Floating-point precision of training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Precision {
+    /// 32-bit floats: the only precision available (validation refuses the others).
+    #[default]
+    F32,
+    /// bfloat16 (not available: needs f32 master weights and autocast).
+    Bf16,
+    /// float16 (not available: needs f32 master weights and loss scaling).
+    F16,
+}
+
+/// The model preset a run starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelPreset {
+    /// [`OptPoseConfig::tiny`]: tests and the CPU quickstart.
+    Tiny,
+    /// [`OptPoseConfig::small`]: the tiny VGGT with a wider object branch.
+    Small,
+    /// [`OptPoseConfig::paper`]: VGGT-1B, Sonata base and the reference heads.
+    Paper,
+}
+
+impl ModelPreset {
+    /// The preset's model configuration.
+    pub fn config(self) -> OptPoseConfig {
+        match self {
+            ModelPreset::Tiny => OptPoseConfig::tiny(),
+            ModelPreset::Small => OptPoseConfig::small(),
+            ModelPreset::Paper => OptPoseConfig::paper(),
+        }
+    }
+}
+
+/// The pixels VGGT's depth and point-map terms are computed on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GeometryPixels {
+    /// Every valid pixel of the crop (the reference).
+    #[default]
+    Crop,
+    /// The object's pixels only.
+    Object,
+}
+
+/// The rotation distance of the pose term, as the configuration names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RotationDistanceKind {
+    /// `‖R̂ − R‖_F` (the reference).
+    #[default]
+    Frobenius,
+    /// The geodesic angle.
+    Geodesic,
+}
+
+impl From<RotationDistanceKind> for RotationDistance {
+    fn from(kind: RotationDistanceKind) -> Self {
+        match kind {
+            RotationDistanceKind::Frobenius => RotationDistance::Frobenius,
+            RotationDistanceKind::Geodesic => RotationDistance::Geodesic,
+        }
+    }
+}
 
 /// Run control.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -21,8 +103,8 @@ pub struct RunConfig {
     pub epochs: usize,
     /// Floating-point precision of training: `f32` (the only one available, see
     /// docs/training.md).
-    #[serde(default = "default_precision")]
-    pub precision: String,
+    #[serde(default)]
+    pub precision: Precision,
     /// Samples per step.
     pub batch_size: usize,
     /// Log every N steps (metrics.jsonl).
@@ -54,17 +136,14 @@ pub struct RunConfig {
     /// What the run trains: `full` (the whole model on the paper's objective) or `geometry`
     /// (the geometry pretraining stage: VGGT alone — aggregator, camera, depth and point-map
     /// heads — on the camera, depth and point-map terms; the object branch does not run).
-    #[serde(default = "default_stage")]
-    pub stage: String,
+    #[serde(default)]
+    pub stage: Stage,
     /// Multi-process runs: compare a hash of the parameters across ranks every N steps
     /// (0 = never); a rank whose replica diverged stops the run, named.
     #[serde(default = "default_check_replicas_every")]
     pub check_replicas_every: usize,
 }
 
-fn default_stage() -> String {
-    "full".into()
-}
 fn default_collective_timeout_s() -> f64 {
     1800.0
 }
@@ -72,9 +151,6 @@ fn default_check_replicas_every() -> usize {
     100
 }
 
-fn default_precision() -> String {
-    "f32".into()
-}
 fn default_log_every() -> usize {
     10
 }
@@ -91,10 +167,10 @@ fn default_max_bad_steps() -> usize {
 pub struct ModelSection {
     /// `tiny` (tests and the CPU quickstart), `small` (the tiny VGGT with a wider object branch)
     /// or `paper` (VGGT-1B and the reference heads).
-    pub preset: String,
+    pub preset: ModelPreset,
     /// `point_map` (the paper) or `sensor_depth` (AG-Pose: sensor points, per-frame metric poses).
-    #[serde(default = "default_point_source")]
-    pub point_source: String,
+    #[serde(default)]
+    pub point_source: PointSource,
     /// One pooled pose per sample (the paper); must be false with `sensor_depth`.
     #[serde(default)]
     pub multi_view_pose: Option<bool>,
@@ -104,12 +180,12 @@ pub struct ModelSection {
     /// The geometric point encoder: `sonata` (the paper's) or `pointnet2` (AG-Pose's); the
     /// preset's when absent (paper: sonata, tiny: pointnet2).
     #[serde(default)]
-    pub geometric_encoder: Option<String>,
+    pub geometric_encoder: Option<GeometricEncoderKind>,
     /// How Sonata's features reach the points of frames ≥ 1: `reference` (OPT-Pose's
     /// arithmetic, what the official checkpoints were trained with) or `per_frame` (correct);
     /// the preset's when absent (paper: reference, tiny: per_frame).
     #[serde(default)]
-    pub sonata_point_lookup: Option<String>,
+    pub sonata_point_lookup: Option<PointLookup>,
     /// The reference's keypoint augmentation in training (the pose head reads perturbed
     /// keypoint positions: ±20° per axis, ±2 cm, ×[0.8, 1.2]); on when absent.
     #[serde(default)]
@@ -153,10 +229,6 @@ impl VggtSizes {
             Self::Sizes(sizes) => Ok(sizes.clone()),
         }
     }
-}
-
-fn default_point_source() -> String {
-    "point_map".into()
 }
 
 /// Synthetic scenes generated on the fly.
@@ -402,20 +474,12 @@ pub struct LossSection {
     /// The pixels the depth and point-map losses read: `crop` (every crop pixel with sensor
     /// depth, the reference's `depth > 0`) or `object` (only the object mask's). The ground
     /// truth is normalised over the crop either way.
-    #[serde(default = "default_geometry_pixels")]
-    pub geometry_pixels: String,
+    #[serde(default)]
+    pub geometry_pixels: GeometryPixels,
     /// The pose term's rotation distance: `frobenius` (‖R̂ − R‖_F, the reference's HouseCat6D
     /// config; its gradient vanishes at a 180° error) or `geodesic` (the angle).
-    #[serde(default = "default_rotation_distance")]
-    pub rotation_distance: String,
-}
-
-fn default_rotation_distance() -> String {
-    "frobenius".into()
-}
-
-fn default_geometry_pixels() -> String {
-    "crop".into()
+    #[serde(default)]
+    pub rotation_distance: RotationDistanceKind,
 }
 
 fn default_tau() -> f64 {

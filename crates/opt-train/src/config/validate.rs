@@ -1,7 +1,9 @@
 //! The range checks of a configuration, one function per section, each error naming its key.
 
+use opt_model::opt_pose::PointSource;
+
 use super::{
-    ConfigError, DataSection, LossSection, ModelSection, OptimSection, RunConfig, TrainConfig,
+    ConfigError, DataSection, ModelSection, OptimSection, Precision, RunConfig, TrainConfig,
     VggtSizes,
 };
 
@@ -22,7 +24,6 @@ impl TrainConfig {
             .and_then(|()| check_model(&self.model))
             .and_then(|()| check_data(&self.data))
             .and_then(|()| check_optim(&self.optim))
-            .and_then(|()| check_loss(&self.loss))
             .and_then(|()| check_floats(self))
             .map_err(|(key, message)| ConfigError::Invalid {
                 origin: origin.to_string(),
@@ -39,7 +40,7 @@ fn check_run(run: &RunConfig) -> Check {
             "give exactly one of run.steps and run.epochs (at least 1)",
         );
     }
-    if run.precision != "f32" {
+    if run.precision != Precision::F32 {
         return bad(
             "run.precision",
             "only \"f32\" is available: Burn 0.22 has no mixed-precision autocast, and \
@@ -58,9 +59,6 @@ fn check_run(run: &RunConfig) -> Check {
             "must be between 1 and run.batch_size (every shard holds at least one sample)",
         );
     }
-    if !matches!(run.stage.as_str(), "full" | "geometry") {
-        return bad("run.stage", "must be 'full' or 'geometry'");
-    }
     if run.collective_timeout_s.is_nan() || run.collective_timeout_s <= 0.0 {
         return bad("run.collective_timeout_s", "must be > 0 seconds");
     }
@@ -73,29 +71,7 @@ fn check_model(model: &ModelSection) -> Check {
     {
         return bad("model.vggt", message);
     }
-    if !matches!(model.preset.as_str(), "tiny" | "small" | "paper") {
-        return bad("model.preset", "must be 'tiny', 'small' or 'paper'");
-    }
-    if !matches!(model.point_source.as_str(), "point_map" | "sensor_depth") {
-        return bad(
-            "model.point_source",
-            "must be 'point_map' or 'sensor_depth'",
-        );
-    }
-    if let Some(g) = &model.geometric_encoder
-        && !matches!(g.as_str(), "sonata" | "pointnet2")
-    {
-        return bad("model.geometric_encoder", "must be 'sonata' or 'pointnet2'");
-    }
-    if let Some(l) = &model.sonata_point_lookup
-        && !matches!(l.as_str(), "reference" | "per_frame")
-    {
-        return bad(
-            "model.sonata_point_lookup",
-            "must be 'reference' or 'per_frame'",
-        );
-    }
-    if model.point_source == "sensor_depth" && model.multi_view_pose == Some(true) {
+    if model.point_source == PointSource::SensorDepth && model.multi_view_pose == Some(true) {
         return bad(
             "model.multi_view_pose",
             "must be false with point_source = 'sensor_depth' (per-frame points)",
@@ -247,19 +223,6 @@ fn check_optim(optim: &OptimSection) -> Check {
                 format!("'{p}' is not a regular expression"),
             );
         }
-    }
-    Ok(())
-}
-
-fn check_loss(loss: &LossSection) -> Check {
-    if !matches!(loss.rotation_distance.as_str(), "frobenius" | "geodesic") {
-        return bad(
-            "loss.rotation_distance",
-            "must be 'frobenius' or 'geodesic'",
-        );
-    }
-    if !matches!(loss.geometry_pixels.as_str(), "crop" | "object") {
-        return bad("loss.geometry_pixels", "must be 'crop' or 'object'");
     }
     Ok(())
 }
