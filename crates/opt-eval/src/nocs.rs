@@ -6,7 +6,7 @@
 //! all-point AP.
 
 use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
-use opt_data::categories::CategoryTable;
+use opt_data::categories::{Category, CategoryTable, Symmetry};
 
 use crate::average_precision::voc_average_precision;
 use crate::pose_error::{rotation_error_deg, translation_error_cm};
@@ -393,7 +393,6 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
 /// Runs the protocol over every image.
 pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVariant) -> MapReport {
     let categories = &protocol.categories;
-    let n_classes = categories.categories.len();
     let mut iou_list = protocol.iou_thresholds.clone();
     let pose_iou_index = match iou_list
         .iter()
@@ -405,7 +404,7 @@ pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVarian
             iou_list.len() - 1
         }
     };
-    let mut acc: Vec<ClassMatches> = (0..n_classes)
+    let mut acc: Vec<ClassMatches> = (0..categories.categories.len())
         .map(|_| ClassMatches {
             iou: vec![(Vec::new(), Vec::new(), 0); iou_list.len()],
             pose: vec![(Vec::new(), Vec::new(), 0); protocol.pose_thresholds.len()],
@@ -418,148 +417,15 @@ pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVarian
         }
         images += 1;
         for (ci, category) in categories.categories.iter().enumerate() {
-            let cls = category.id;
-            let gts: Vec<usize> = (0..r.gt_class_ids.len())
-                .filter(|&j| r.gt_class_ids[j] == cls)
-                .collect();
-            let preds: Vec<usize> = (0..r.pred_class_ids.len())
-                .filter(|&i| r.pred_class_ids[i] == cls)
-                .collect();
-            // Non-mug-like classes use handle visibility 1, as the reference sets it.
-            let handle = |j: usize| {
-                if category.symmetry
-                    == opt_data::categories::Symmetry::ContinuousYUnlessHandleVisible
-                {
-                    r.gt_handle_visibility.get(j).copied().unwrap_or(true)
-                } else {
-                    true
-                }
+            let matching = ClassMatching {
+                protocol,
+                variant,
+                iou_list: &iou_list,
+                pose_iou_index,
             };
-            // Predictions by score, descending.
-            let scores: Vec<f64> = preds.iter().map(|&i| r.pred_scores[i]).collect();
-            let preds: Vec<usize> = argsort_descending(&scores)
-                .into_iter()
-                .map(|k| preds[k])
-                .collect();
-            let overlaps: Vec<Vec<f64>> = preds
-                .iter()
-                .map(|&i| {
-                    gts.iter()
-                        .map(|&j| {
-                            symmetric_box_iou(
-                                &r.pred_rts[i],
-                                &r.pred_scales[i],
-                                &r.gt_rts[j],
-                                &r.gt_scales[j],
-                                r.pred_class_ids[i],
-                                r.gt_class_ids[j],
-                                handle(j),
-                                categories,
-                                variant,
-                            )
-                        })
-                        .collect()
-                })
-                .collect();
-            let mut iou_pred_match = Vec::with_capacity(iou_list.len());
-            let mut iou_gt_match = Vec::with_capacity(iou_list.len());
-            for (t, &thres) in iou_list.iter().enumerate() {
-                let mut gt_match: Vec<Option<usize>> = vec![None; gts.len()];
-                let mut pred_match: Vec<Option<usize>> = vec![None; preds.len()];
-                for p in 0..preds.len() {
-                    for g in argsort_descending(&overlaps[p]) {
-                        if gt_match[g].is_some() {
-                            continue;
-                        }
-                        let iou = overlaps[p][g];
-                        if iou < thres {
-                            break;
-                        }
-                        if r.pred_class_ids[preds[p]] != r.gt_class_ids[gts[g]] {
-                            continue;
-                        }
-                        if iou > thres {
-                            gt_match[g] = Some(p);
-                            pred_match[p] = Some(g);
-                            break;
-                        }
-                    }
-                }
-                let entry = &mut acc[ci].iou[t];
-                entry.0.extend(pred_match.iter().map(Option::is_some));
-                entry.1.extend(preds.iter().map(|&i| r.pred_scores[i]));
-                entry.2 += gts.len();
-                iou_pred_match.push(pred_match);
-                iou_gt_match.push(gt_match);
-            }
-            // Pose matching among the IoU-0.1 matches.
-            let kept_preds: Vec<usize> = (0..preds.len())
-                .filter(|&p| iou_pred_match[pose_iou_index][p].is_some())
-                .collect();
-            let kept_gts: Vec<usize> = (0..gts.len())
-                .filter(|&g| {
-                    protocol.pose_over_all_gts || iou_gt_match[pose_iou_index][g].is_some()
-                })
-                .collect();
-            let errors: Vec<Vec<(f64, f64)>> = kept_preds
-                .iter()
-                .map(|&p| {
-                    kept_gts
-                        .iter()
-                        .map(|&g| {
-                            let (i, j) = (preds[p], gts[g]);
-                            rt_errors(
-                                &r.pred_rts[i],
-                                &r.gt_rts[j],
-                                r.gt_class_ids[j],
-                                handle(j),
-                                categories,
-                            )
-                        })
-                        .collect()
-                })
-                .collect();
-            for (t, &(deg, cm)) in protocol.pose_thresholds.iter().enumerate() {
-                let mut gt_matched = vec![false; kept_gts.len()];
-                let mut pred_matched = vec![false; kept_preds.len()];
-                for p in 0..kept_preds.len() {
-                    let sums: Vec<f64> = errors[p].iter().map(|(d, c)| d + c).collect();
-                    let mut order: Vec<usize> = (0..sums.len()).collect();
-                    order.sort_by(|&a, &b| sums[a].total_cmp(&sums[b]));
-                    for g in order {
-                        if gt_matched[g]
-                            || r.pred_class_ids[preds[kept_preds[p]]]
-                                != r.gt_class_ids[gts[kept_gts[g]]]
-                        {
-                            continue;
-                        }
-                        let (d, c) = errors[p][g];
-                        if d > deg || c > cm {
-                            continue;
-                        }
-                        gt_matched[g] = true;
-                        pred_matched[p] = true;
-                        break;
-                    }
-                }
-                let entry = &mut acc[ci].pose[t];
-                entry.0.extend(pred_matched.iter().copied());
-                entry
-                    .1
-                    .extend(kept_preds.iter().map(|&p| r.pred_scores[preds[p]]));
-                entry.2 += kept_gts.len();
-            }
+            matching.accumulate(r, category, &mut acc[ci]);
         }
     }
-    // No GT: the reference divides by zero — NaN with predictions, but AP 0 for a class with
-    // neither GT nor predictions (its padded precision/recall arrays give Σ = 0).
-    let ap = |(matched, scores, n_gt): &(Vec<bool>, Vec<f64>, usize)| {
-        if *n_gt == 0 && matched.is_empty() {
-            0.0
-        } else {
-            voc_average_precision(matched, scores, *n_gt).unwrap_or(f64::NAN)
-        }
-    };
     MapReport {
         protocol: protocol.name,
         iou_variant: variant,
@@ -573,16 +439,200 @@ pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVarian
             .map(|a| {
                 a.iou[..protocol.iou_thresholds.len()]
                     .iter()
-                    .map(ap)
+                    .map(class_ap)
                     .collect()
             })
             .collect(),
         pose_ap: acc
             .iter()
-            .map(|a| a.pose.iter().map(ap).collect())
+            .map(|a| a.pose.iter().map(class_ap).collect())
             .collect(),
         images,
     }
+}
+
+/// A class's AP from its matches, scores and GT count. No GT: the reference divides by zero —
+/// NaN with predictions, but AP 0 for a class with neither GT nor predictions (its padded
+/// precision/recall arrays give Σ = 0).
+fn class_ap((matched, scores, n_gt): &(Vec<bool>, Vec<f64>, usize)) -> f64 {
+    if *n_gt == 0 && matched.is_empty() {
+        0.0
+    } else {
+        voc_average_precision(matched, scores, *n_gt).unwrap_or(f64::NAN)
+    }
+}
+
+/// How one image's objects of one class are matched: the protocol, the IoU variant, the IoU
+/// thresholds (the protocol's plus the pose-matching one) and which of them the pose matching
+/// keeps.
+struct ClassMatching<'a> {
+    protocol: &'a Protocol,
+    variant: IouVariant,
+    iou_list: &'a [f64],
+    pose_iou_index: usize,
+}
+
+impl ClassMatching<'_> {
+    /// Adds image `r`'s matches of `category` at every IoU and pose threshold to `acc`.
+    fn accumulate(&self, r: &ImageResult, category: &Category, acc: &mut ClassMatches) {
+        let categories = &self.protocol.categories;
+        let cls = category.id;
+        let gts: Vec<usize> = (0..r.gt_class_ids.len())
+            .filter(|&j| r.gt_class_ids[j] == cls)
+            .collect();
+        let preds: Vec<usize> = (0..r.pred_class_ids.len())
+            .filter(|&i| r.pred_class_ids[i] == cls)
+            .collect();
+        // Non-mug-like classes use handle visibility 1, as the reference sets it.
+        let handle = |j: usize| {
+            if category.symmetry == Symmetry::ContinuousYUnlessHandleVisible {
+                r.gt_handle_visibility.get(j).copied().unwrap_or(true)
+            } else {
+                true
+            }
+        };
+        // Predictions by score, descending.
+        let scores: Vec<f64> = preds.iter().map(|&i| r.pred_scores[i]).collect();
+        let preds: Vec<usize> = argsort_descending(&scores)
+            .into_iter()
+            .map(|k| preds[k])
+            .collect();
+        let same_class = |p: usize, g: usize| r.pred_class_ids[preds[p]] == r.gt_class_ids[gts[g]];
+        let overlaps: Vec<Vec<f64>> = preds
+            .iter()
+            .map(|&i| {
+                gts.iter()
+                    .map(|&j| {
+                        symmetric_box_iou(
+                            &r.pred_rts[i],
+                            &r.pred_scales[i],
+                            &r.gt_rts[j],
+                            &r.gt_scales[j],
+                            r.pred_class_ids[i],
+                            r.gt_class_ids[j],
+                            handle(j),
+                            categories,
+                            self.variant,
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        let mut pose_candidates = None;
+        for (t, &thres) in self.iou_list.iter().enumerate() {
+            let (pred_match, gt_match) = match_by_iou(&overlaps, gts.len(), thres, same_class);
+            let entry = &mut acc.iou[t];
+            entry.0.extend(pred_match.iter().map(Option::is_some));
+            entry.1.extend(preds.iter().map(|&i| r.pred_scores[i]));
+            entry.2 += gts.len();
+            if t == self.pose_iou_index {
+                pose_candidates = Some((pred_match, gt_match));
+            }
+        }
+        // Pose matching among the IoU-0.1 matches.
+        let (iou_preds, iou_gts) = pose_candidates.expect("the pose IoU threshold is listed");
+        let kept_preds: Vec<usize> = (0..preds.len())
+            .filter(|&p| iou_preds[p].is_some())
+            .collect();
+        let kept_gts: Vec<usize> = (0..gts.len())
+            .filter(|&g| self.protocol.pose_over_all_gts || iou_gts[g].is_some())
+            .collect();
+        let errors: Vec<Vec<(f64, f64)>> = kept_preds
+            .iter()
+            .map(|&p| {
+                kept_gts
+                    .iter()
+                    .map(|&g| {
+                        let (i, j) = (preds[p], gts[g]);
+                        rt_errors(
+                            &r.pred_rts[i],
+                            &r.gt_rts[j],
+                            r.gt_class_ids[j],
+                            handle(j),
+                            categories,
+                        )
+                    })
+                    .collect()
+            })
+            .collect();
+        for (t, &(deg, cm)) in self.protocol.pose_thresholds.iter().enumerate() {
+            let pred_matched = match_by_pose(&errors, deg, cm, |p, g| {
+                same_class(kept_preds[p], kept_gts[g])
+            });
+            let entry = &mut acc.pose[t];
+            entry.0.extend(pred_matched.iter().copied());
+            entry
+                .1
+                .extend(kept_preds.iter().map(|&p| r.pred_scores[preds[p]]));
+            entry.2 += kept_gts.len();
+        }
+    }
+}
+
+/// NOCS's IoU matching at one threshold: predictions in score order walk the GTs by IoU
+/// descending, skip matched ones, stop below the threshold, skip a class mismatch, and match
+/// only above it (strict). `overlaps` is predictions × `gts`. Returns each prediction's GT and
+/// each GT's prediction.
+fn match_by_iou(
+    overlaps: &[Vec<f64>],
+    gts: usize,
+    thres: f64,
+    same_class: impl Fn(usize, usize) -> bool,
+) -> (Vec<Option<usize>>, Vec<Option<usize>>) {
+    let mut gt_match: Vec<Option<usize>> = vec![None; gts];
+    let mut pred_match: Vec<Option<usize>> = vec![None; overlaps.len()];
+    for p in 0..overlaps.len() {
+        for g in argsort_descending(&overlaps[p]) {
+            if gt_match[g].is_some() {
+                continue;
+            }
+            let iou = overlaps[p][g];
+            if iou < thres {
+                break;
+            }
+            if !same_class(p, g) {
+                continue;
+            }
+            if iou > thres {
+                gt_match[g] = Some(p);
+                pred_match[p] = Some(g);
+                break;
+            }
+        }
+    }
+    (pred_match, gt_match)
+}
+
+/// NOCS's pose matching at one (degree, cm) threshold: each prediction walks the unmatched GTs
+/// of its class by degree + cm ascending and takes the first within both (inclusive). Returns
+/// which predictions matched.
+fn match_by_pose(
+    errors: &[Vec<(f64, f64)>],
+    deg: f64,
+    cm: f64,
+    same_class: impl Fn(usize, usize) -> bool,
+) -> Vec<bool> {
+    let gts = errors.first().map_or(0, Vec::len);
+    let mut gt_matched = vec![false; gts];
+    let mut pred_matched = vec![false; errors.len()];
+    for p in 0..errors.len() {
+        let sums: Vec<f64> = errors[p].iter().map(|(d, c)| d + c).collect();
+        let mut order: Vec<usize> = (0..sums.len()).collect();
+        order.sort_by(|&a, &b| sums[a].total_cmp(&sums[b]));
+        for g in order {
+            if gt_matched[g] || !same_class(p, g) {
+                continue;
+            }
+            let (d, c) = errors[p][g];
+            if d > deg || c > cm {
+                continue;
+            }
+            gt_matched[g] = true;
+            pred_matched[p] = true;
+            break;
+        }
+    }
+    pred_matched
 }
 
 #[cfg(test)]

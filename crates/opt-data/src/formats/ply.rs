@@ -73,7 +73,8 @@ enum Format {
     BinaryBig,
 }
 
-/// Reads a PLY file.
+/// Reads a PLY file (ASCII or binary, either byte order): its vertices and faces (polygons
+/// fanned into triangles).
 pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
     let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
     let header_end = bytes
@@ -89,6 +90,38 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
     let body_start = header_end + 11;
     let header = std::str::from_utf8(&bytes[..header_end])
         .map_err(|_| parse(path, 1, "header is not text"))?;
+    let (format, elements) = read_header(path, header)?;
+    check_header(path, format, &elements, bytes.len() - body_start)?;
+    let mut reader = Body {
+        bytes: &bytes[body_start..],
+        pos: 0,
+        format,
+        tokens: None,
+    };
+    if format == Format::Ascii {
+        let text =
+            std::str::from_utf8(reader.bytes).map_err(|_| parse(path, 1, "body is not text"))?;
+        reader.tokens = Some(
+            text.split_whitespace()
+                .map(str::to_string)
+                .collect::<Vec<_>>()
+                .into_iter(),
+        );
+    }
+    let mesh = read_body(path, &mut reader, &elements)?;
+    let n = mesh.vertices.len() as u32;
+    if let Some(bad) = mesh.faces.iter().flatten().find(|i| **i >= n) {
+        return Err(parse(
+            path,
+            1,
+            format!("face index {bad} out of range ({n} vertices)"),
+        ));
+    }
+    Ok(mesh)
+}
+
+/// The header's format and elements (with their properties), errors naming the line.
+fn read_header(path: &Path, header: &str) -> Result<(Format, Vec<Element>), DataError> {
     let mut format = None;
     let mut elements: Vec<Element> = Vec::new();
     for (i, line) in header.lines().enumerate() {
@@ -145,11 +178,19 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
         }
     }
     let format = format.ok_or_else(|| parse(path, 2, "no 'format' line"))?;
-    // Each element needs at least one value per property (a list at least its count): a
-    // header whose counts the body cannot hold is refused before anything is allocated.
-    let body_len = bytes.len() - body_start;
+    Ok((format, elements))
+}
+
+/// Refuses a header the body cannot hold (each element needs at least one value per property,
+/// a list at least its count) before anything is allocated, and a vertex without x, y and z.
+fn check_header(
+    path: &Path,
+    format: Format,
+    elements: &[Element],
+    body_len: usize,
+) -> Result<(), DataError> {
     let mut least = 0usize;
-    for e in &elements {
+    for e in elements {
         if e.count > 0 && e.properties.is_empty() {
             return Err(parse(
                 path,
@@ -193,27 +234,16 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
             }
         }
     }
-    let mut reader = Body {
-        bytes: &bytes[body_start..],
-        pos: 0,
-        format,
-        tokens: None,
-    };
-    if format == Format::Ascii {
-        let text =
-            std::str::from_utf8(reader.bytes).map_err(|_| parse(path, 1, "body is not text"))?;
-        reader.tokens = Some(
-            text.split_whitespace()
-                .map(str::to_string)
-                .collect::<Vec<_>>()
-                .into_iter(),
-        );
-    }
+    Ok(())
+}
+
+/// The body's vertices and faces, element by element.
+fn read_body(path: &Path, reader: &mut Body<'_>, elements: &[Element]) -> Result<Mesh, DataError> {
     let mut mesh = Mesh {
         vertices: Vec::new(),
         faces: Vec::new(),
     };
-    for element in &elements {
+    for element in elements {
         for _ in 0..element.count {
             let mut xyz = [0.0f64; 3];
             for p in &element.properties {
@@ -277,14 +307,6 @@ pub fn read_ply(path: &Path) -> Result<Mesh, DataError> {
                 mesh.vertices.push(Vector3::new(xyz[0], xyz[1], xyz[2]));
             }
         }
-    }
-    let n = mesh.vertices.len() as u32;
-    if let Some(bad) = mesh.faces.iter().flatten().find(|i| **i >= n) {
-        return Err(parse(
-            path,
-            1,
-            format!("face index {bad} out of range ({n} vertices)"),
-        ));
     }
     Ok(mesh)
 }
