@@ -12,7 +12,7 @@ use clap::Args;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
 use opt_eval::nocs::{ImageResult, Protocol};
-use opt_geometry::SymmetryCodes;
+use opt_geometry::{Sa3, SymmetryCodes};
 use opt_model::opt_pose::ForwardMode;
 use opt_train::{TrainConfig, TrainError, model_input, predicted_sa3};
 
@@ -132,34 +132,7 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
             .map_err(|e| TrainError::Setup(format!("{e:#}")))
     };
     if args.relative {
-        let sources = opt_train::validation_sources(&config, &opener)
-            .context("cannot open the held-out data")?;
-        if sources.is_empty() {
-            return Err(no_held_out_data(&args.config));
-        }
-        let model = match (&args.predictions, &args.checkpoint) {
-            (Some(_), _) => None,
-            (None, Some(ckpt)) => Some(trained_model(ckpt, &args.config, device)?.1),
-            (None, None) => bail!("give --checkpoint (or --predictions with --relative)"),
-        };
-        let opts = crate::commands::eval_relative::RelativeOptions {
-            pairs: args.pairs.clone(),
-            max_pairs: args.max_pairs,
-            pair_rule: args.pair_rule.clone(),
-            min_gap: args.min_gap,
-            min_correspondences: args.min_correspondences,
-            write_pairs: args.write_pairs.clone(),
-            json: args.json.clone(),
-            oracle: args.oracle,
-            predictions: args.predictions.clone(),
-        };
-        return crate::commands::eval_relative::run(
-            &config,
-            sources,
-            model.as_ref(),
-            &opts,
-            device,
-        );
+        return run_relative(&args, &config, &opener, device);
     }
     let data = opt_train::run_data(&config, &opener).context("cannot prepare the data")?;
     let Some(val) = data.validation() else {
@@ -169,28 +142,93 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         bail!("give --checkpoint (--predictions is for --relative)");
     };
     let (mcfg, model) = trained_model(checkpoint, &args.config, device)?;
-
-    // One result per source frame; each (frame, instance) is scored once.
-    let mut images: Vec<(PathBuf, ImageResult)> = Vec::new();
-    let mut seen: HashSet<(PathBuf, String)> = HashSet::new();
-    let mut protocol = args.protocol.clone();
-    let mut omni_pairs: Vec<opt_eval::omni6dpose::MatchedPair> = Vec::new();
-    let mut skipped = 0usize;
-    let mut add = |items: Vec<MultiViewItem>, protocol: &mut Option<String>| -> Result<()> {
+    let mut collected = Collected::new(args.protocol.clone());
+    let views = config.data.views;
+    let score = |items: Vec<MultiViewItem>, collected: &mut Collected| {
         if items.is_empty() {
-            return Ok(());
+            return;
         }
         let batch = OptPoseBatcher.batch(items.clone(), device);
         let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
-        let poses = predicted_sa3(&out, mcfg.point_source);
-        let views = config.data.views;
+        collected.add(&items, &predicted_sa3(&out, mcfg.point_source), views);
+    };
+    let mut items = Vec::new();
+    for i in 0..val.len() {
+        items.push(
+            val.get(i, 0)
+                .with_context(|| format!("validation sample {i}"))?,
+        );
+        if items.len() == config.run.batch_size {
+            score(std::mem::take(&mut items), &mut collected);
+        }
+    }
+    score(items, &mut collected);
+    collected.report(&args, &config, val.len())
+}
+
+/// `opt eval --relative`: the relative-pose protocol on the held-out data's anchor/query pairs.
+fn run_relative(
+    args: &EvalArgs,
+    config: &TrainConfig,
+    opener: &opt_train::data::SourceOpener,
+    device: &Device,
+) -> Result<()> {
+    let sources =
+        opt_train::validation_sources(config, opener).context("cannot open the held-out data")?;
+    if sources.is_empty() {
+        return Err(no_held_out_data(&args.config));
+    }
+    let model = match (&args.predictions, &args.checkpoint) {
+        (Some(_), _) => None,
+        (None, Some(ckpt)) => Some(trained_model(ckpt, &args.config, device)?.1),
+        (None, None) => bail!("give --checkpoint (or --predictions with --relative)"),
+    };
+    let opts = crate::commands::eval_relative::RelativeOptions {
+        pairs: args.pairs.clone(),
+        max_pairs: args.max_pairs,
+        pair_rule: args.pair_rule.clone(),
+        min_gap: args.min_gap,
+        min_correspondences: args.min_correspondences,
+        write_pairs: args.write_pairs.clone(),
+        json: args.json.clone(),
+        oracle: args.oracle,
+        predictions: args.predictions.clone(),
+    };
+    crate::commands::eval_relative::run(config, sources, model.as_ref(), &opts, device)
+}
+
+/// The predictions of an evaluation, gathered for the protocol: one result per source frame,
+/// each (frame, instance) scored once.
+struct Collected {
+    /// The protocol (`--protocol`, else guessed from the first object's category).
+    protocol: Option<String>,
+    images: Vec<(PathBuf, ImageResult)>,
+    seen: HashSet<(PathBuf, String)>,
+    omni_pairs: Vec<opt_eval::omni6dpose::MatchedPair>,
+    /// Objects of classes outside the protocol's table.
+    skipped: usize,
+}
+
+impl Collected {
+    fn new(protocol: Option<String>) -> Self {
+        Self {
+            protocol,
+            images: Vec::new(),
+            seen: HashSet::new(),
+            omni_pairs: Vec::new(),
+            skipped: 0,
+        }
+    }
+
+    /// A batch's items and their predicted poses (`views` per item).
+    fn add(&mut self, items: &[MultiViewItem], poses: &[Sa3], views: usize) {
         for (b, item) in items.iter().enumerate() {
             for (v, crop) in item.views.iter().enumerate() {
                 let file = item.files[v].clone();
-                if !seen.insert((file.clone(), item.instance_key.clone())) {
+                if !self.seen.insert((file.clone(), item.instance_key.clone())) {
                     continue;
                 }
-                let name = protocol.get_or_insert_with(|| {
+                let name = self.protocol.get_or_insert_with(|| {
                     if opt_data::NOCS.by_name(&item.category).is_some() {
                         "nocs".into()
                     } else if opt_data::HOUSECAT6D.by_name(&item.category).is_some() {
@@ -199,10 +237,9 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
                         "omni6dpose".into()
                     }
                 });
+                let (object, pose) = (&crop.object, &poses[b * views + v]);
                 if name == "omni6dpose" {
-                    let object = &crop.object;
-                    let pose = &poses[b * views + v];
-                    omni_pairs.push(opt_eval::omni6dpose::MatchedPair {
+                    self.omni_pairs.push(opt_eval::omni6dpose::MatchedPair {
                         class: item.category.clone(),
                         symmetry: object.symmetry,
                         gt: (object.rotation, object.translation, object.size),
@@ -217,81 +254,83 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
                     opt_data::NOCS
                 };
                 let Some(category) = table.by_name(&item.category) else {
-                    skipped += 1;
+                    self.skipped += 1;
                     continue;
                 };
-                let object = &crop.object;
-                let (gt_rt, gt_size) =
-                    nocs_srt(&object.rotation, &object.translation, &object.size);
-                let pose = &poses[b * views + v];
-                let (pred_rt, pred_size) = nocs_srt(&pose.rotation, &pose.translation, &pose.size);
-                let index = match images.iter().position(|(f, _)| *f == file) {
-                    Some(i) => i,
-                    None => {
-                        images.push((
-                            file.clone(),
-                            ImageResult {
-                                image_path: file.display().to_string(),
-                                ..ImageResult::default()
-                            },
-                        ));
-                        images.len() - 1
-                    }
-                };
-                let r = &mut images[index].1;
-                // A mug is annotated symmetric exactly when its handle is hidden.
-                let handle_visible = object.symmetry != SymmetryCodes::CONTINUOUS_Y
-                    || category.symmetry != opt_data::Symmetry::ContinuousYUnlessHandleVisible;
-                r.gt_class_ids.push(category.id);
-                r.gt_rts.push(gt_rt);
-                r.gt_scales.push(gt_size);
-                r.gt_handle_visibility.push(handle_visible);
-                // Ground-truth masks and classes: one prediction per object, score 1.
-                r.pred_class_ids.push(category.id);
-                r.pred_scores.push(1.0);
-                r.pred_rts.push(pred_rt);
-                r.pred_scales.push(pred_size);
+                self.add_nocs_object(file, category, object, pose);
             }
         }
-        Ok(())
-    };
-    let mut items = Vec::new();
-    for i in 0..val.len() {
-        items.push(
-            val.get(i, 0)
-                .with_context(|| format!("validation sample {i}"))?,
+    }
+
+    /// One object of frame `file` into its NOCS-style result: the ground truth with its handle
+    /// visibility, and the prediction (ground-truth masks and classes: score 1).
+    fn add_nocs_object(
+        &mut self,
+        file: PathBuf,
+        category: &opt_data::categories::Category,
+        object: &opt_data::record::ObjectRecord,
+        pose: &Sa3,
+    ) {
+        let (gt_rt, gt_size) = nocs_srt(&object.rotation, &object.translation, &object.size);
+        let (pred_rt, pred_size) = nocs_srt(&pose.rotation, &pose.translation, &pose.size);
+        let index = match self.images.iter().position(|(f, _)| *f == file) {
+            Some(i) => i,
+            None => {
+                self.images.push((
+                    file.clone(),
+                    ImageResult {
+                        image_path: file.display().to_string(),
+                        ..ImageResult::default()
+                    },
+                ));
+                self.images.len() - 1
+            }
+        };
+        let r = &mut self.images[index].1;
+        // A mug is annotated symmetric exactly when its handle is hidden.
+        let handle_visible = object.symmetry != SymmetryCodes::CONTINUOUS_Y
+            || category.symmetry != opt_data::Symmetry::ContinuousYUnlessHandleVisible;
+        r.gt_class_ids.push(category.id);
+        r.gt_rts.push(gt_rt);
+        r.gt_scales.push(gt_size);
+        r.gt_handle_visibility.push(handle_visible);
+        r.pred_class_ids.push(category.id);
+        r.pred_scores.push(1.0);
+        r.pred_rts.push(pred_rt);
+        r.pred_scales.push(pred_size);
+    }
+
+    /// Scores what was collected with the protocol and prints (and writes) the tables.
+    fn report(self, args: &EvalArgs, config: &TrainConfig, samples: usize) -> Result<()> {
+        if self.protocol.as_deref() == Some("omni6dpose") {
+            println!("{samples} samples of {} view(s)", config.data.views);
+            let report = opt_eval::omni6dpose::evaluate(&self.omni_pairs);
+            return print_omni(&report, args.json.as_deref());
+        }
+        let protocol = match self.protocol.as_deref() {
+            Some("housecat6d") => Protocol::housecat6d(),
+            Some("nocs") | None => Protocol::nocs(),
+            Some(other) => bail!("--protocol {other}: expected nocs, housecat6d or omni6dpose"),
+        };
+        let results: Vec<ImageResult> = self.images.into_iter().map(|(_, r)| r).collect();
+        println!(
+            "{samples} samples of {} view(s), {} frames, {} objects{}",
+            config.data.views,
+            results.len(),
+            results.iter().map(|r| r.gt_class_ids.len()).sum::<usize>(),
+            if self.skipped > 0 {
+                format!(
+                    " ({} of classes outside the protocol skipped)",
+                    self.skipped
+                )
+            } else {
+                String::new()
+            }
         );
-        if items.len() == config.run.batch_size {
-            add(std::mem::take(&mut items), &mut protocol)?;
-        }
+        let mut json = serde_json::Map::new();
+        json.insert("protocol".into(), protocol.name.into());
+        json.insert("views".into(), config.data.views.into());
+        println!();
+        report_map(&results, &protocol, args.iou, json, args.json.as_deref())
     }
-    add(items, &mut protocol)?;
-    if protocol.as_deref() == Some("omni6dpose") {
-        println!("{} samples of {} view(s)", val.len(), config.data.views);
-        let report = opt_eval::omni6dpose::evaluate(&omni_pairs);
-        return print_omni(&report, args.json.as_deref());
-    }
-    let protocol = match protocol.as_deref() {
-        Some("housecat6d") => Protocol::housecat6d(),
-        Some("nocs") | None => Protocol::nocs(),
-        Some(other) => bail!("--protocol {other}: expected nocs, housecat6d or omni6dpose"),
-    };
-    let results: Vec<ImageResult> = images.into_iter().map(|(_, r)| r).collect();
-    println!(
-        "{} samples of {} view(s), {} frames, {} objects{}",
-        val.len(),
-        config.data.views,
-        results.len(),
-        results.iter().map(|r| r.gt_class_ids.len()).sum::<usize>(),
-        if skipped > 0 {
-            format!(" ({skipped} of classes outside the protocol skipped)")
-        } else {
-            String::new()
-        }
-    );
-    let mut json = serde_json::Map::new();
-    json.insert("protocol".into(), protocol.name.into());
-    json.insert("views".into(), config.data.views.into());
-    println!();
-    report_map(&results, &protocol, args.iou, json, args.json.as_deref())
 }
