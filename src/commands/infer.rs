@@ -14,10 +14,10 @@ use image::{Rgb, RgbImage};
 use nalgebra::{Matrix3, Vector3};
 use opt_data::crop::{CropConfig, ObjectCrop, crop_object};
 use opt_data::formats::image_io::{read_gray16, read_mask8, read_rgb8};
-use opt_data::pipeline::{MultiViewItem, OptPoseBatcher, sample_pixels};
+use opt_data::pipeline::{MultiViewItem, OptPoseBatch, OptPoseBatcher, sample_pixels};
 use opt_data::{FrameRecord, ObjectRecord};
 use opt_geometry::{Intrinsics, Sa3, SymmetryCodes};
-use opt_model::opt_pose::{ForwardMode, PointSource};
+use opt_model::opt_pose::{ForwardMode, OptPoseOutput, PointSource};
 use opt_train::plots::{draw_text, line};
 use opt_train::{model_input, predicted_sa3};
 use rand::SeedableRng;
@@ -338,16 +338,60 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
 
-    let mut frames = Vec::new();
     let side = config.data.image_size;
     let points = args
         .ply
         .then(|| host(out.geometry.world_points.clone().flatten::<4>(0, 1)));
-    for (i, view) in views.iter().enumerate() {
+    let writer = FrameWriter {
+        args: &args,
+        side,
+        crop_k: &crop_k,
+        extrinsics: &extrinsics,
+        points: points.as_deref(),
+    };
+    let frames = views
+        .iter()
+        .enumerate()
+        .map(|(i, view)| writer.write(i, view, &poses[i]))
+        .collect::<Result<Vec<_>>>()?;
+    let relative = relative_poses_json(&args, &out, &batch, &poses);
+    let result = json!({
+        "checkpoint": dir.display().to_string(),
+        "point_source": format!("{:?}", mcfg.point_source),
+        "units": if mcfg.point_source == PointSource::SensorDepth || out.metric_scale().is_some() { "metres" } else { "normalised" },
+        "metric_scale": out.metric_scale().and_then(|s| s.first().copied()),
+        "frames": frames,
+        "relative_poses": relative,
+    });
+    let path = args.out.join("result.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&result)?)
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("{}", path.display());
+    Ok(())
+}
+
+/// Writes one view's results (its overlay and point cloud) and returns its JSON entry: the pose,
+/// the camera in source pixels (given or predicted intrinsics, extrinsics from frame 0) and the
+/// crop window.
+struct FrameWriter<'a> {
+    args: &'a InferArgs,
+    /// Crop side (pixels).
+    side: usize,
+    /// The model's crop intrinsics, 9 per view.
+    crop_k: &'a [f64],
+    /// The model's extrinsics, 12 per view.
+    extrinsics: &'a [f64],
+    /// The point map, 3 per pixel per view, when `--ply`.
+    points: Option<&'a [f64]>,
+}
+
+impl FrameWriter<'_> {
+    fn write(&self, i: usize, view: &View, pose: &Sa3) -> Result<serde_json::Value> {
+        let (args, side) = (self.args, self.side);
         // The crop camera is the source camera scaled and shifted: back to source pixels.
         let [x0, y0, window] = view.crop.window;
         let r = window / side as f64;
-        let kk = &crop_k[i * 9..i * 9 + 9];
+        let kk = &self.crop_k[i * 9..i * 9 + 9];
         let predicted = Intrinsics::new(kk[0] * r, kk[4] * r, kk[2] * r + x0, kk[5] * r + y0)
             .with_context(|| {
                 format!(
@@ -362,7 +406,6 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
             }
             None => (predicted, "predicted"),
         };
-        let pose = &poses[i];
         let mut overlay = view.rgb.clone();
         draw_pose(&mut overlay, pose, &k);
         draw_text(
@@ -376,7 +419,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
         overlay
             .save(&overlay_path)
             .with_context(|| format!("writing {}", overlay_path.display()))?;
-        let e = &extrinsics[i * 12..i * 12 + 12];
+        let e = &self.extrinsics[i * 12..i * 12 + 12];
         let mut frame = json!({
             "image": view.path.display().to_string(),
             "pose": {
@@ -392,7 +435,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
             "crop_window": {"x0": x0, "y0": y0, "side": window},
             "overlay": overlay_path.display().to_string(),
         });
-        if let Some(points) = &points {
+        if let Some(points) = self.points {
             let hw = side * side;
             let mut cloud = Vec::new();
             for p in 0..hw {
@@ -406,11 +449,19 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
             write_ply(&ply, &cloud)?;
             frame["point_map"] = json!(ply.display().to_string());
         }
-        frames.push(frame);
+        Ok(frame)
     }
-    // Relative pose of the object between frame 0 and frame s: with depth the paper's two-step
-    // weighted Umeyama (point map → sensor depth, RANSAC as the reference evaluates it), else
-    // the rigid part of T_s · T_0⁻¹ of the absolute poses.
+}
+
+/// The relative pose of the object between frame 0 and every frame s: with depth the paper's
+/// two-step weighted Umeyama (point map → sensor depth, RANSAC as the reference evaluates it),
+/// else the rigid part of T_s · T_0⁻¹ of the absolute poses.
+fn relative_poses_json(
+    args: &InferArgs,
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    poses: &[Sa3],
+) -> Vec<serde_json::Value> {
     let two_step = (!args.depth.is_empty()).then(|| {
         out.relative_poses_rgbd(
             batch.depth.clone(),
@@ -419,7 +470,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
             &opt_geometry::RelativeRansac::default(),
         )
     });
-    let relative: Vec<serde_json::Value> = (1..n)
+    (1..poses.len())
         .map(|s| {
             if let Some(Ok(r)) = two_step.as_ref().map(|p| &p[0][s - 1]) {
                 return json!({"from": 0, "to": s, "method": "two-step umeyama (point map, sensor depth)",
@@ -430,18 +481,5 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
             let translation = b.translation - rotation * a.translation;
             json!({"from": 0, "to": s, "method": "absolute poses", "rotation": mat3_json(&rotation), "translation": vec3_json(&translation)})
         })
-        .collect();
-    let result = json!({
-        "checkpoint": dir.display().to_string(),
-        "point_source": format!("{:?}", mcfg.point_source),
-        "units": if mcfg.point_source == PointSource::SensorDepth || out.metric_scale().is_some() { "metres" } else { "normalised" },
-        "metric_scale": out.metric_scale().and_then(|s| s.first().copied()),
-        "frames": frames,
-        "relative_poses": relative,
-    });
-    let path = args.out.join("result.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&result)?)
-        .with_context(|| format!("writing {}", path.display()))?;
-    println!("{}", path.display());
-    Ok(())
+        .collect()
 }
