@@ -73,6 +73,17 @@ enum Command {
 fn main() -> Result<()> {
     keep_freed_memory();
     let cli = Cli::parse();
+    let result = run(cli);
+    if let Err(error) = &result
+        && commands::train::stopped_by_signal(error)
+    {
+        eprintln!("{error:#}");
+        std::process::exit(opt_train::stop::EXIT_STOPPED);
+    }
+    result
+}
+
+fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Devices => {
             let backends = device::compiled_backends();

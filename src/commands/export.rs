@@ -114,6 +114,7 @@ pub fn load_model(
 pub fn checkpoint_config(dir: &Path) -> Result<TrainConfig> {
     let own = dir.join("config.toml");
     let path = if own.is_file() {
+        opt_train::checkpoint::verify_checkpoint_files(dir, &["config.toml"])?;
         own
     } else {
         dir.parent()
@@ -134,11 +135,24 @@ pub fn run(args: ExportArgs, device: &Device) -> Result<()> {
             .with_context(|| format!("exporting {}", args.out.display()))?,
         Some("bpk") => {
             let tmp = args.out.with_extension("bpk.tmp");
-            model
+            let written = model
                 .save_into(&mut BurnpackStore::from_file(&tmp).overwrite(true))
-                .with_context(|| format!("writing {}", tmp.display()))?;
-            std::fs::rename(&tmp, &args.out)
-                .with_context(|| format!("moving {} into place", tmp.display()))?;
+                .with_context(|| {
+                    format!(
+                        "cannot write {} (through {})",
+                        args.out.display(),
+                        tmp.display()
+                    )
+                })
+                .and_then(|()| {
+                    std::fs::rename(&tmp, &args.out).with_context(|| {
+                        format!("cannot move {} onto {}", tmp.display(), args.out.display())
+                    })
+                });
+            if written.is_err() {
+                let _ = std::fs::remove_file(&tmp);
+            }
+            written?;
         }
         _ => bail!(
             "{}: give a .safetensors (reference key names) or .bpk (Burn record) file name",

@@ -7,7 +7,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use opt_train::{Collective, SingleProcess, TrainConfig, TrainError, Trainer, run_data};
+use opt_train::{Collective, SingleProcess, Start, TrainConfig, TrainError, Trainer, run_data};
 
 use crate::commands::data::{Format, open_source};
 
@@ -140,8 +140,12 @@ impl World {
         }
     }
 
-    /// Ends the job after an error on this rank: the other ranks must not wait for it.
+    /// Ends the job after an error on this rank: the other ranks must not wait for it. A stop
+    /// by a signal is every rank's, agreed on: it ends normally.
     fn fail(&self, error: anyhow::Error) -> anyhow::Error {
+        if stopped_by_signal(&error) {
+            return error;
+        }
         match self {
             World::Single(_) => error,
             #[cfg(feature = "mpi")]
@@ -155,6 +159,14 @@ impl World {
             }
         }
     }
+}
+
+/// The run was stopped by a signal after writing its checkpoint (`main` exits with
+/// [`opt_train::stop::EXIT_STOPPED`]).
+pub fn stopped_by_signal(error: &anyhow::Error) -> bool {
+    error
+        .chain()
+        .any(|e| matches!(e.downcast_ref(), Some(TrainError::Stopped { .. })))
 }
 
 pub fn run(args: TrainArgs, device: Option<&str>) -> Result<()> {
@@ -250,24 +262,24 @@ fn run_stage(
 ) -> Result<Option<PathBuf>> {
     let collective = world.collective();
     let rank = collective.rank();
-    if overwrite && rank == 0 {
-        for f in opt_train::run_files(&config.run.output_dir) {
-            let removed = if f.is_dir() {
-                std::fs::remove_dir_all(&f)
-            } else {
-                std::fs::remove_file(&f)
-            };
-            removed.with_context(|| format!("--overwrite: removing {}", f.display()))?;
-        }
-    }
+    let start = match (resume, overwrite) {
+        (true, _) => Start::Resume,
+        (false, true) => Start::Overwrite,
+        (false, false) => Start::New,
+    };
+    // One process per run folder, refused before the data is read; the trainer shares the hold.
+    let _lock = match rank {
+        0 => Some(opt_train::RunLock::acquire(&config.run.output_dir)?),
+        _ => None,
+    };
+    // From here a stop signal saves a checkpoint after the current step (docs/training.md).
+    opt_train::stop::install(config.run.save_on_signal)?;
     let opener = |src: &opt_train::config::SourceSection, split: &str| {
         let format = format_of(&src.format)
             .ok_or_else(|| TrainError::Setup(format!("unknown format '{}'", src.format)))?;
         open_source(format, &src.root, split, src.object_meta.as_deref())
             .map_err(|e| TrainError::Setup(format!("{e:#}")))
     };
-    // The other ranks look at the run folder once rank 0 has cleared it.
-    collective.all_gather_bytes("barrier after --overwrite", &[])?;
     let data = run_data(&config, &opener).context("cannot prepare the data")?;
     let device = device.clone().autodiff();
     let total = config.total_steps(data.train_samples()) as u64;
@@ -358,7 +370,7 @@ fn run_stage(
             ));
         }
     };
-    let summary = Trainer::new(&config, &device, resume, data, collective, &mut on_log)
+    let summary = Trainer::new(&config, &device, start, data, collective, &mut on_log)
         .and_then(Trainer::run)
         .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
     bar.finish();

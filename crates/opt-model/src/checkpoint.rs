@@ -42,6 +42,9 @@ pub enum CheckpointError {
     /// The file is missing, unreadable, or of an unknown format.
     #[error("cannot load {path}: {message}")]
     Read { path: PathBuf, message: String },
+    /// The file (or the temporary file it is written through) cannot be written.
+    #[error("cannot write {path}: {message}")]
+    Write { path: PathBuf, message: String },
     /// A tensor exists on both sides with another shape or dtype.
     #[error("{path}: {count} tensor(s) do not fit the model:\n{details}")]
     Incompatible {
@@ -155,16 +158,22 @@ pub fn export_reference<M: ModuleSnapshot>(
     for (from, to) in renames {
         store = store.with_key_remapping(from.as_str(), to.as_str());
     }
-    module
+    let written = module
         .save_into(&mut store)
-        .map_err(|e| CheckpointError::Read {
-            path: tmp.clone(),
-            message: format!("cannot write: {e}"),
-        })?;
-    std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Read {
-        path: path.to_path_buf(),
-        message: format!("cannot move {} into place: {e}", tmp.display()),
-    })
+        .map_err(|e| CheckpointError::Write {
+            path: path.to_path_buf(),
+            message: format!("{e} (writing it through {})", tmp.display()),
+        });
+    let moved = written.and_then(|()| {
+        std::fs::rename(&tmp, path).map_err(|e| CheckpointError::Write {
+            path: path.to_path_buf(),
+            message: format!("cannot move {} into place: {e}", tmp.display()),
+        })
+    });
+    if moved.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    moved
 }
 
 /// Every tensor [`export_reference`] writes for `module` with `renames`: reference name and

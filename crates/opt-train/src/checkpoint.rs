@@ -31,7 +31,114 @@ pub struct LoopState {
     pub shards: usize,
 }
 
-/// Writes a checkpoint atomically: everything goes to a temporary folder renamed into place.
+/// The checksum manifest of a checkpoint folder, in `sha256sum`'s format (`sha256sum -c
+/// SHA256SUMS` checks it by hand), written last.
+pub const CHECKSUMS: &str = "SHA256SUMS";
+
+/// The files of a checkpoint the manifest covers.
+const CHECKPOINT_FILES: [&str; 5] = [
+    "model.bpk",
+    "optim_heads.bin",
+    "optim_backbone.bin",
+    "state.json",
+    "config.toml",
+];
+
+/// The SHA-256 of a file, as lowercase hex.
+fn sha256_of(path: &Path) -> Result<String, TrainError> {
+    use sha2::Digest;
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).map_err(|e| io_err(path, e))?;
+    let mut hasher = sha2::Sha256::new();
+    let mut buffer = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buffer).map_err(|e| io_err(path, e))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buffer[..n]);
+    }
+    Ok(hasher
+        .finalize()
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+/// Writes `dir/SHA256SUMS` over the checkpoint's files.
+fn write_checksums(dir: &Path) -> Result<(), TrainError> {
+    let mut manifest = String::new();
+    for name in CHECKPOINT_FILES {
+        manifest.push_str(&format!("{}  {name}\n", sha256_of(&dir.join(name))?));
+    }
+    let p = dir.join(CHECKSUMS);
+    std::fs::write(&p, manifest).map_err(|e| io_err(&p, e))
+}
+
+/// The checksums `dir/SHA256SUMS` records, by file name; `None` for a checkpoint written before
+/// checkpoints carried them.
+fn recorded_checksums(
+    dir: &Path,
+) -> Result<Option<std::collections::BTreeMap<String, String>>, TrainError> {
+    let p = dir.join(CHECKSUMS);
+    let text = match std::fs::read_to_string(&p) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(io_err(&p, e)),
+    };
+    let mut sums = std::collections::BTreeMap::new();
+    for (i, line) in text.lines().enumerate() {
+        let parsed = line
+            .split_once("  ")
+            .filter(|(hex, name)| {
+                hex.len() == 64 && hex.bytes().all(|b| b.is_ascii_hexdigit()) && !name.is_empty()
+            })
+            .ok_or_else(|| {
+                io_err(
+                    &p,
+                    format!(
+                        "line {}: not '<sha256>  <file>': the manifest is damaged",
+                        i + 1
+                    ),
+                )
+            })?;
+        sums.insert(parsed.1.to_string(), parsed.0.to_ascii_lowercase());
+    }
+    Ok(Some(sums))
+}
+
+/// Checks the files `names` of checkpoint folder `dir` against its SHA256SUMS: an error names
+/// the first damaged or missing file. A checkpoint without a manifest (written by an earlier
+/// version) passes unchecked.
+pub fn verify_checkpoint_files(dir: &Path, names: &[&str]) -> Result<(), TrainError> {
+    let Some(sums) = recorded_checksums(dir)? else {
+        return Ok(());
+    };
+    for name in names {
+        let file = dir.join(name);
+        let Some(recorded) = sums.get(*name) else {
+            return Err(io_err(
+                &dir.join(CHECKSUMS),
+                format!("records no checksum of {name}: the manifest is damaged"),
+            ));
+        };
+        let actual = sha256_of(&file)?;
+        if &actual != recorded {
+            return Err(io_err(
+                &file,
+                format!(
+                    "damaged: its SHA-256 is {actual}, but the checkpoint's {CHECKSUMS} records \
+                     {recorded} (the file changed after it was written: a bad disk, a partial \
+                     copy or an edit)"
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Writes a checkpoint atomically: everything goes to a temporary folder renamed into place;
+/// its SHA256SUMS is written last. A failed write removes the temporary folder.
 pub(crate) fn save_checkpoint(
     dir: &Path,
     model: &OptPose,
@@ -47,6 +154,32 @@ pub(crate) fn save_checkpoint(
     let tmp = root.join(format!(".step_{:08}.tmp", state.step));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| io_err(&tmp, e))?;
+    if let Err(e) = write_checkpoint_files(&tmp, model, heads, backbone, state, config_toml) {
+        // A full disk must not stay full of a checkpoint that will never be complete.
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    if final_dir.exists() {
+        std::fs::remove_dir_all(&final_dir).map_err(|e| io_err(&final_dir, e))?;
+    }
+    std::fs::rename(&tmp, &final_dir).map_err(|e| io_err(&final_dir, e))?;
+    let mut all = list_checkpoints(dir);
+    while all.len() > keep_last.max(1) {
+        let old = all.remove(0);
+        let _ = std::fs::remove_dir_all(&old);
+    }
+    Ok(final_dir)
+}
+
+/// The files of a checkpoint, into the temporary folder `tmp`; SHA256SUMS last.
+fn write_checkpoint_files(
+    tmp: &Path,
+    model: &OptPose,
+    heads: &ModuleOptimizer,
+    backbone: &ModuleOptimizer,
+    state: &LoopState,
+    config_toml: &str,
+) -> Result<(), TrainError> {
     // Burn's `RunningState` (BatchNorm statistics) keeps a forward's newest value pending until
     // the next forward or a `valid()`/`train()` folds it in, and a record reads the folded
     // value: fold it now, or the checkpoint would hold the statistics one update out of date.
@@ -71,16 +204,7 @@ pub(crate) fn save_checkpoint(
     .map_err(|e| io_err(&p, e))?;
     let p = tmp.join("config.toml");
     std::fs::write(&p, config_toml).map_err(|e| io_err(&p, e))?;
-    if final_dir.exists() {
-        std::fs::remove_dir_all(&final_dir).map_err(|e| io_err(&final_dir, e))?;
-    }
-    std::fs::rename(&tmp, &final_dir).map_err(|e| io_err(&final_dir, e))?;
-    let mut all = list_checkpoints(dir);
-    while all.len() > keep_last.max(1) {
-        let old = all.remove(0);
-        let _ = std::fs::remove_dir_all(&old);
-    }
-    Ok(final_dir)
+    write_checksums(tmp)
 }
 
 /// Complete checkpoints of a run, oldest first.
@@ -126,6 +250,12 @@ pub fn load_weights(model: &mut OptPose, path: &Path) -> Result<(), TrainError> 
             "no such checkpoint (expected a checkpoint folder with model.bpk, a run folder with \
              checkpoints/step_*, or a .bpk file)",
         ));
+    }
+    if let Some(dir) = file.parent()
+        && let Some(name) = file.file_name().and_then(|n| n.to_str())
+        && dir.join(CHECKSUMS).is_file()
+    {
+        verify_checkpoint_files(dir, &[name])?;
     }
     let (from, to) = opt_model::opt_pose::NEST_VGGT_KEYS;
     let mut store = BurnpackStore::from_file(&file).with_remap_pattern(from, to);
@@ -245,6 +375,7 @@ pub(crate) fn read_checkpoint(
     weights: &[f64],
     seed: u64,
 ) -> Result<(OptimizerRecord, OptimizerRecord, LoopState), TrainError> {
+    verify_checkpoint_files(ckpt, &CHECKPOINT_FILES)?;
     load_weights(model, ckpt)?;
     let shapes = crate::clipping::param_shapes(model);
     let load = |name: &str| -> Result<OptimizerRecord, TrainError> {

@@ -14,8 +14,22 @@ pub enum TrainError {
     #[error("{path}: {message}")]
     Io { path: PathBuf, message: String },
     /// Too many consecutive non-finite losses.
-    #[error("{0} consecutive steps had a non-finite loss (last at step {1}); stopping")]
+    #[error(
+        "{0} consecutive steps had a non-finite loss or gradient (last at step {1}): the run \
+         diverged, stopping without a checkpoint of it (lower optim.heads_lr / \
+         optim.backbone_lr, or resume from the last good checkpoint)"
+    )]
     Diverged(usize, usize),
+    /// A stop signal: the checkpoint of `step` is written.
+    #[error(
+        "stopped by {signal} at step {step}, its checkpoint written: continue with \
+         `opt train --resume {}`", run_dir.display()
+    )]
+    Stopped {
+        signal: String,
+        step: usize,
+        run_dir: PathBuf,
+    },
     /// A configuration that does not build a model or a dataset.
     #[error("{0}")]
     Setup(String),

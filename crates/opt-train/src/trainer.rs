@@ -27,6 +27,7 @@ use crate::config::{Stage, TrainConfig};
 use crate::data::{BatchLoader, RunData, batch_views};
 use crate::error::{TrainError, io_err};
 use crate::plan::RunPlan;
+use crate::run_lock::RunLock;
 use crate::schedule::WarmupCosine;
 use crate::step::{ShardPlan, StepContext, StepGradients, parameter_hash, step_gradients};
 use crate::tensorboard::{EventWriter, scalars_of_line};
@@ -183,18 +184,46 @@ pub struct Trainer<'a> {
     start_step: usize,
     losses: Vec<f32>,
     checkpoint: Option<PathBuf>,
+    /// Rank 0's hold on the run folder.
+    _lock: Option<RunLock>,
+    /// The run continues a checkpoint.
+    resumed: bool,
 }
 
-/// Trains per `config` on `device` (an autodiff device), in this process alone. With `resume`,
-/// continues from the run folder's last checkpoint. `on_log` receives every log line (JSON).
+/// What a run does with its folder (`run.output_dir`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Start {
+    /// A new run: refused if the folder already holds one.
+    New,
+    /// Continue from the folder's newest checkpoint that reads back whole.
+    Resume,
+    /// A new run in a folder that may hold one: its run files are deleted first.
+    Overwrite,
+}
+
+/// Trains per `config` on `device` (an autodiff device), in this process alone, starting as
+/// `start` says. `on_log` receives every log line (JSON).
 pub fn train(
     config: &TrainConfig,
     device: &Device,
-    resume: bool,
+    start: Start,
     data: RunData,
     on_log: &mut dyn FnMut(&serde_json::Value),
 ) -> Result<TrainSummary, TrainError> {
-    Trainer::new(config, device, resume, data, &SingleProcess, on_log)?.run()
+    Trainer::new(config, device, start, data, &SingleProcess, on_log)?.run()
+}
+
+/// Deletes the run files of `run_dir` (what `--overwrite` clears; the lock is held).
+fn clear_run_folder(run_dir: &std::path::Path) -> Result<(), TrainError> {
+    for f in run_files(run_dir) {
+        let removed = if f.is_dir() {
+            std::fs::remove_dir_all(&f)
+        } else {
+            std::fs::remove_file(&f)
+        };
+        removed.map_err(|e| io_err(&f, format!("cannot remove it to overwrite the run: {e}")))?;
+    }
+    Ok(())
 }
 
 /// Refuses a run folder that already holds a run (checkpoints, metrics, events, plots).
@@ -296,12 +325,13 @@ fn shard_count(config: &TrainConfig, state: &LoopState, world: usize) -> Result<
 
 impl<'a> Trainer<'a> {
     /// Builds the model (initial weights, `model.init`, `model.reinit`, frozen modules), the
-    /// optimizers and the data order; with `resume`, from the run folder's newest checkpoint
-    /// that reads back whole. Rank 0 prepares the run folder; `on_log` is called on rank 0 only.
+    /// optimizers and the data order; with [`Start::Resume`], from the run folder's newest
+    /// checkpoint that reads back whole. Rank 0 takes the run folder's lock (held until the
+    /// trainer is dropped) and prepares the folder; `on_log` is called on rank 0 only.
     pub fn new(
         config: &'a TrainConfig,
         device: &Device,
-        resume: bool,
+        start: Start,
         data: RunData,
         collective: &'a dyn Collective,
         on_log: &'a mut dyn FnMut(&serde_json::Value),
@@ -309,10 +339,20 @@ impl<'a> Trainer<'a> {
         let (rank, world) = (collective.rank(), collective.world_size());
         collective.set_timeout(config.run.collective_timeout_s);
         let run_dir = config.run.output_dir.clone();
-        if !resume {
-            refuse_a_used_folder(&run_dir)?;
-        }
-        // Every rank has looked at the folder before rank 0 writes to it.
+        let resume = start == Start::Resume;
+        let lock = match rank {
+            0 => {
+                let lock = RunLock::acquire(&run_dir)?;
+                match start {
+                    Start::New => refuse_a_used_folder(&run_dir)?,
+                    Start::Overwrite => clear_run_folder(&run_dir)?,
+                    Start::Resume => {}
+                }
+                Some(lock)
+            }
+            _ => None,
+        };
+        // Every rank looks at the folder once rank 0 holds and has prepared it.
         collective.all_gather_bytes("barrier before the run folder is written", &[])?;
         let run = RunPlan::new(config)?;
         let mut model = initial_model(config, &run.model, device)?;
@@ -362,6 +402,18 @@ impl<'a> Trainer<'a> {
         state.shards = shards;
         let plan = ShardPlan::new(config.run.batch_size, shards, rank, world);
         let steps = config.total_steps(data.train_samples());
+        if let Some(ckpt) = &resumed_from
+            && state.step > steps
+        {
+            return Err(io_err(
+                &ckpt.join("state.json"),
+                format!(
+                    "step {} is past this run's last step {steps} (run.steps / run.epochs): not \
+                     a checkpoint of this run, or raise run.steps to continue it",
+                    state.step
+                ),
+            ));
+        }
         let sched = |peak: f64| {
             WarmupCosine::new(peak / 100.0, peak, peak / 100.0, config.optim.warmup, steps)
                 .map_err(|e| TrainError::Setup(e.to_string()))
@@ -398,6 +450,8 @@ impl<'a> Trainer<'a> {
             start_step: state.step,
             losses: Vec::new(),
             checkpoint: None,
+            _lock: lock,
+            resumed: resume,
         };
         if let Some(ckpt) = resumed_from {
             let mut line = serde_json::json!({
@@ -641,12 +695,21 @@ impl<'a> Trainer<'a> {
         Ok(Some(path))
     }
 
-    /// Runs to `run.steps`: validation first, then steps with the configured validations and
-    /// checkpoints, then the last validation, the plots and the skipped-sample count.
+    /// Runs to `run.steps`: validation first (not on a resume: the run validated there
+    /// already, or did not, and its log stays the uninterrupted run's), then steps with the
+    /// configured validations and checkpoints, then the last validation, the plots and the
+    /// skipped-sample count. A stop signal ([`crate::stop`]) ends it after the current step
+    /// with a checkpoint and [`TrainError::Stopped`].
     pub fn run(mut self) -> Result<TrainSummary, TrainError> {
         let run = &self.config.run;
-        let first_eval = self.validate()?;
+        let first_eval = match self.resumed {
+            false => self.validate()?,
+            true => None,
+        };
         while self.state.step < self.steps {
+            if let Some(signal) = self.stop_requested()? {
+                return Err(self.stop(signal)?);
+            }
             self.step()?;
             let step = self.state.step;
             if run.eval_every > 0 && step.is_multiple_of(run.eval_every) && step < self.steps {
@@ -655,6 +718,7 @@ impl<'a> Trainer<'a> {
             if (run.checkpoint_every > 0 && step.is_multiple_of(run.checkpoint_every))
                 || step == self.steps
             {
+                self.refuse_a_diverged_end()?;
                 self.checkpoint()?;
             }
         }
@@ -677,6 +741,62 @@ impl<'a> Trainer<'a> {
             losses: self.losses,
             checkpoint: self.checkpoint,
         })
+    }
+
+    /// A stop signal received by any rank (every rank agrees on the step it stops at).
+    fn stop_requested(&self) -> Result<Option<i32>, TrainError> {
+        let ours = crate::stop::requested().unwrap_or(0);
+        if self.collective.world_size() == 1 {
+            return Ok((ours != 0).then_some(ours));
+        }
+        let all = self
+            .collective
+            .all_gather_bytes("all-gather of the stop requests", &ours.to_le_bytes())?;
+        Ok(all
+            .iter()
+            .map(|b| i32::from_le_bytes(b.as_slice().try_into().unwrap_or([0; 4])))
+            .find(|&s| s != 0))
+    }
+
+    /// Ends the run on `signal`: a checkpoint of the current step (unless one was just
+    /// written), a `stopped_by` record, and the error saying how to resume.
+    fn stop(&mut self, signal: i32) -> Result<TrainError, TrainError> {
+        let step = self.state.step;
+        let written = list_checkpoints(&self.config.run.output_dir)
+            .last()
+            .is_some_and(|c| c.ends_with(format!("step_{step:08}")));
+        if self.log.is_some() && !written {
+            self.checkpoint()?;
+        }
+        let checkpoint = list_checkpoints(&self.config.run.output_dir).pop();
+        let name = crate::stop::signal_name(signal);
+        // No `step` key: a resume keeps the record (it trims by step).
+        self.write_log(serde_json::json!({
+            "stopped_by": name,
+            "at_step": step,
+            "checkpoint": checkpoint.as_ref().map(|c| c.display().to_string()),
+        }))?;
+        // Rank 0 has written the checkpoint before any rank exits.
+        self.collective
+            .all_gather_bytes("barrier after the stop checkpoint", &[])?;
+        Ok(TrainError::Stopped {
+            signal: name,
+            step,
+            run_dir: self.config.run.output_dir.clone(),
+        })
+    }
+
+    /// A run that ends (or checkpoints) in a streak of skipped steps as long as half of the
+    /// steps it ran has diverged: its weights are not a model, so they are not written over
+    /// the good checkpoints (with fewer steps than `run.max_bad_steps`, the streak never
+    /// reaches that bound).
+    fn refuse_a_diverged_end(&self) -> Result<(), TrainError> {
+        let ran = self.state.step - self.start_step;
+        let streak = self.state.bad_steps;
+        if streak > 0 && streak >= ran.div_ceil(2).min(self.config.run.max_bad_steps) {
+            return Err(TrainError::Diverged(streak, self.state.step));
+        }
+        Ok(())
     }
 }
 

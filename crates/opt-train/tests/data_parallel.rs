@@ -11,7 +11,7 @@ use opt_losses::GatheredLatents;
 use opt_model::opt_pose::ForwardMode;
 use opt_train::step::{ShardPlan, StepContext, shard_sizes, step_gradients};
 use opt_train::{
-    RunPlan, SingleProcess, model_input, objective_with, optimizer_groups, run_data, train,
+    RunPlan, SingleProcess, Start, model_input, objective_with, optimizer_groups, run_data, train,
 };
 
 use burn::data::dataloader::batcher::Batcher;
@@ -166,7 +166,7 @@ fn the_loop_trains_over_two_shards() {
     );
     let device = Device::flex().autodiff();
     let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    let summary = train(&cfg, &device, false, data, &mut |_| {}).unwrap();
+    let summary = train(&cfg, &device, Start::New, data, &mut |_| {}).unwrap();
     assert_eq!(summary.losses.len(), 3);
     assert!(summary.losses.iter().all(|l| l.is_finite()));
     let ckpt = summary.checkpoint.expect("a checkpoint");

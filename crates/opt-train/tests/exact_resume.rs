@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use burn::store::{BurnpackStore, ModuleStore};
 use burn::tensor::Device;
-use opt_train::{run_data, train};
+use opt_train::{Start, run_data, train};
 
 mod common;
 use common::config;
@@ -35,7 +35,7 @@ fn a_killed_run_resumes_exactly() {
     let whole = tempfile::tempdir().unwrap();
     let cfg = config(whole.path(), &overrides);
     let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    train(&cfg, &device, false, data, &mut |_| {}).unwrap();
+    train(&cfg, &device, Start::New, data, &mut |_| {}).unwrap();
     let uninterrupted = logged_objectives(whole.path());
     assert_eq!(uninterrupted.len(), 6);
 
@@ -43,12 +43,12 @@ fn a_killed_run_resumes_exactly() {
     let killed = tempfile::tempdir().unwrap();
     let cfg = config(killed.path(), &overrides);
     let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    train(&cfg, &device, false, data, &mut |_| {}).unwrap();
+    train(&cfg, &device, Start::New, data, &mut |_| {}).unwrap();
     std::fs::remove_dir_all(killed.path().join("checkpoints/step_00000006")).unwrap();
     // The killed run's metrics still hold steps 4..6: resume drops them before running them
     // again.
     let data = run_data(&cfg, &|_, _| unreachable!()).unwrap();
-    let resumed = train(&cfg, &device, true, data, &mut |_| {}).unwrap();
+    let resumed = train(&cfg, &device, Start::Resume, data, &mut |_| {}).unwrap();
     assert_eq!(resumed.losses.len(), 3, "steps 4..6 ran again");
     assert_eq!(
         logged_objectives(killed.path()),

@@ -1,7 +1,7 @@
 //! The run loop writes metrics and a resumable checkpoint, and a resumed run continues.
 
 use burn::tensor::Device;
-use opt_train::{run_data, train};
+use opt_train::{Start, run_data, train};
 
 mod common;
 use common::config;
@@ -13,7 +13,10 @@ fn the_loop_logs_checkpoints_and_resumes() {
     let cfg = config(dir.path(), &[]);
     let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
     let mut lines = Vec::new();
-    let summary = train(&cfg, &device, false, data, &mut |l| lines.push(l.clone())).unwrap();
+    let summary = train(&cfg, &device, Start::New, data, &mut |l| {
+        lines.push(l.clone())
+    })
+    .unwrap();
     assert_eq!(summary.steps, 6);
     assert!(summary.first_eval.is_some() && summary.last_eval.is_some());
     let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
@@ -32,7 +35,7 @@ fn the_loop_logs_checkpoints_and_resumes() {
     // Resume with more steps: continues from step 6.
     let more = config(dir.path(), &["run.steps=8".into()]);
     let data = run_data(&more, &|_, _| unreachable!()).unwrap();
-    let resumed = train(&more, &device, true, data, &mut |_| {}).unwrap();
+    let resumed = train(&more, &device, Start::Resume, data, &mut |_| {}).unwrap();
     assert_eq!(resumed.steps, 8);
     assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
 }
@@ -49,7 +52,7 @@ fn each_batch_draws_its_view_count_from_train_views() {
     ];
     let cfg = config(dir.path(), &set);
     let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
-    let summary = train(&cfg, &device, false, data, &mut |_| {}).unwrap();
+    let summary = train(&cfg, &device, Start::New, data, &mut |_| {}).unwrap();
     assert_eq!(summary.steps, 6);
     let logged: Vec<u64> = std::fs::read_to_string(dir.path().join("metrics.jsonl"))
         .unwrap()

@@ -130,7 +130,10 @@ impl TrainConfig {
         if self.run.steps > 0 {
             self.run.steps
         } else {
-            (self.run.epochs * samples_per_epoch.div_ceil(self.run.batch_size)).max(1)
+            self.run
+                .epochs
+                .saturating_mul(samples_per_epoch.div_ceil(self.run.batch_size))
+                .max(1)
         }
     }
 

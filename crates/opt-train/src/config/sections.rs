@@ -86,6 +86,28 @@ impl From<RotationDistanceKind> for RotationDistance {
     }
 }
 
+/// The signal that, besides SIGTERM and SIGINT, makes a run save a checkpoint and stop
+/// (`run.save_on_signal`; a Slurm job's `--signal=USR1@120`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum SaveSignal {
+    /// SIGUSR1 (the usual choice of Slurm jobs and Lightning).
+    #[default]
+    #[serde(rename = "SIGUSR1")]
+    Usr1,
+    /// SIGUSR2.
+    #[serde(rename = "SIGUSR2")]
+    Usr2,
+    /// SIGHUP (the terminal went away).
+    #[serde(rename = "SIGHUP")]
+    Hup,
+    /// SIGXCPU (a CPU-time limit, as some schedulers send).
+    #[serde(rename = "SIGXCPU")]
+    Xcpu,
+    /// None: only SIGTERM and SIGINT.
+    #[serde(rename = "none")]
+    None,
+}
+
 /// Run control.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -142,6 +164,10 @@ pub struct RunConfig {
     /// (0 = never); a rank whose replica diverged stops the run, named.
     #[serde(default = "default_check_replicas_every")]
     pub check_replicas_every: usize,
+    /// Besides SIGTERM and SIGINT, the signal on which the run finishes its step, writes a
+    /// checkpoint and exits with code 75 (`SIGUSR1`, `SIGUSR2`, `SIGHUP`, `SIGXCPU` or `none`).
+    #[serde(default)]
+    pub save_on_signal: SaveSignal,
 }
 
 fn default_collective_timeout_s() -> f64 {

@@ -34,6 +34,13 @@ impl TrainConfig {
 }
 
 fn check_run(run: &RunConfig) -> Check {
+    if run.output_dir.as_os_str().is_empty() {
+        return bad(
+            "run.output_dir",
+            "is empty: name the run folder (an empty path would write the run into the current \
+             directory)",
+        );
+    }
     if (run.steps == 0) == (run.epochs == 0) {
         return bad(
             "run.steps",
