@@ -240,6 +240,10 @@ fn nocs_labels_with_unusable_poses_or_ids_are_refused() {
             nocs_label(|f| set(f, "handle_visibility", i64_array(&[]))),
             "'handle_visibility' has 0 values, expected 3",
         ),
+        (
+            nocs_label(|f| set(f, "class_ids", i64_array(&[1, 99, 3]))),
+            "'class_ids' value 99 is not a NOCS category",
+        ),
     ];
     for (bytes, needle) in cases {
         std::fs::write(label_path(dir.path()), bytes).unwrap();
@@ -624,6 +628,8 @@ fn a_state_position_past_the_epoch_is_a_clear_error_on_resume() {
     state["position"] = serde_json::json!(1_000_000);
     state["step"] = serde_json::json!(0);
     std::fs::write(&state_path, state.to_string()).unwrap();
+    // Without the manifest (which would refuse the edit) the position itself is checked.
+    std::fs::remove_file(ckpt.join("SHA256SUMS")).unwrap();
     let out = opt(&[
         "train",
         "--resume",
@@ -819,6 +825,9 @@ fn an_optimizer_state_of_another_model_is_refused_naming_the_file() {
         ckpt(&a).join("optim_heads.bin"),
     )
     .unwrap();
+    // The checksum would refuse the swapped file first: without the manifest (a checkpoint of
+    // an earlier version) the optimizer state itself is checked against the model.
+    std::fs::remove_file(ckpt(&a).join("SHA256SUMS")).unwrap();
     let out = opt(&[
         "train",
         "--resume",
@@ -1212,4 +1221,165 @@ fn an_empty_output_dir_and_a_state_past_the_run_are_refused() {
             "step 1000000000000000 is past this run's last step 1",
         ],
     );
+}
+
+// ------------------------------------------------------------------ nothing accepted silently
+
+#[test]
+fn a_frame_missing_its_colour_image_or_nocs_map_is_named() {
+    for missing in ["0001_color.png", "0001_coord.png"] {
+        let dir = nocs_copy();
+        std::fs::remove_file(dir.path().join("Real/test/scene_1").join(missing)).unwrap();
+        let out = opt(&[
+            "data",
+            "check",
+            "--format",
+            "nocs-real",
+            "--root",
+            dir.path().to_str().unwrap(),
+            "--split",
+            "test",
+        ]);
+        assert_clear_failure(&out, &[missing, "1 of 2 frames could not be loaded"]);
+    }
+}
+
+/// A copy of the folder tree `from` under `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let p = e.unwrap().path();
+        let dst = to.join(p.file_name().unwrap());
+        if p.is_dir() {
+            copy_tree(&p, &dst);
+        } else {
+            std::fs::copy(&p, &dst).unwrap();
+        }
+    }
+}
+
+#[test]
+fn a_bop_visible_box_outside_the_image_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_tree(
+        &opt_fixtures::folder("datasets").join("bop/tyol"),
+        dir.path(),
+    );
+    let info_path = dir.path().join("test/000001/scene_gt_info.json");
+    let mut info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    let (key, entries) = info.as_object_mut().unwrap().iter_mut().next().unwrap();
+    let key = key.clone();
+    entries[0]["bbox_visib"] = serde_json::json!([1e12, -5, 3]);
+    std::fs::write(&info_path, info.to_string()).unwrap();
+    let out = opt(&[
+        "data",
+        "check",
+        "--format",
+        "bop",
+        "--root",
+        dir.path().to_str().unwrap(),
+        "--split",
+        "test",
+    ]);
+    assert_clear_failure(
+        &out,
+        &[
+            "scene_gt_info.json",
+            &format!("{key}[0].bbox_visib"),
+            "not four whole numbers",
+        ],
+    );
+}
+
+/// A NOCS results pickle of one image: ground truth `gt` and predictions `pred` (class ids;
+/// every object the same box).
+fn nocs_results_pickle(gt: &[i64], pred: &[i64]) -> Vec<u8> {
+    let rt = |n: usize| {
+        let one = [
+            0.2, 0.0, 0.0, 0.0, 0.0, 0.2, 0.0, 0.0, 0.0, 0.0, 0.2, 0.7, 0.0, 0.0, 0.0, 1.0,
+        ];
+        f64_array(&one.repeat(n), &[n as i128, 4, 4])
+    };
+    let sizes = |n: usize| f64_array(&vec![0.5; 3 * n], &[n as i128, 3]);
+    pickle(&Py::Dict(vec![
+        ("gt_class_ids", i64_array(gt)),
+        ("gt_RTs", rt(gt.len())),
+        ("gt_scales", sizes(gt.len())),
+        ("pred_class_ids", i64_array(pred)),
+        (
+            "pred_scores",
+            f64_array(&vec![0.9; pred.len()], &[pred.len() as i128]),
+        ),
+        ("pred_RTs", rt(pred.len())),
+        ("pred_scales", sizes(pred.len())),
+    ]))
+}
+
+#[test]
+fn metrics_over_unknown_classes_or_nothing_are_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("results_0000.pkl");
+    let metrics = |protocol: &str, results: &Path| {
+        opt(&[
+            "metrics",
+            "--protocol",
+            protocol,
+            "--results",
+            results.to_str().unwrap(),
+        ])
+    };
+    std::fs::write(&file, nocs_results_pickle(&[1, 2], &[1, 2])).unwrap();
+    let out = metrics("nocs", &file);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::write(&file, nocs_results_pickle(&[1, 2], &[1, 1000])).unwrap();
+    assert_clear_failure(
+        &metrics("nocs", &file),
+        &["pred_class_ids", "class 1000", "classes 1–6"],
+    );
+    std::fs::write(&file, nocs_results_pickle(&[], &[])).unwrap();
+    assert_clear_failure(&metrics("nocs", &file), &["nothing to score"]);
+    let omni = dir.path().join("omni");
+    std::fs::create_dir_all(&omni).unwrap();
+    std::fs::write(omni.join("frame_0.json"), r#"{"objects": []}"#).unwrap();
+    assert_clear_failure(&metrics("omni6dpose", &omni), &["nothing to score"]);
+}
+
+#[test]
+fn infer_on_a_zero_depth_map_and_an_unwritable_export_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = train_tiny(&run, 1, &[]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (scene, intrinsics) = common::synthetic_scene(dir.path());
+    let zero = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(
+        image::image_dimensions(common::scene_file(&scene, 0, "depth"))
+            .unwrap()
+            .0,
+        image::image_dimensions(common::scene_file(&scene, 0, "depth"))
+            .unwrap()
+            .1,
+    );
+    zero.save(common::scene_file(&scene, 1, "depth")).unwrap();
+    let mut args = common::infer_args(&run, &scene, &dir.path().join("out"));
+    args.extend(["--intrinsics".into(), intrinsics]);
+    let out = opt_owned(&args);
+    assert_clear_failure(&out, &["0001_depth.png", "no depth on any of the object's"]);
+    let target = dir.path().join("no/such/folder/x.safetensors");
+    let out = opt(&[
+        "export",
+        "--checkpoint",
+        run.to_str().unwrap(),
+        "--out",
+        target.to_str().unwrap(),
+    ]);
+    assert_clear_failure(&out, &[&format!("cannot write {}", target.display())]);
 }

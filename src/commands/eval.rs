@@ -304,7 +304,8 @@ impl Collected {
     fn report(self, args: &EvalArgs, config: &TrainConfig, samples: usize) -> Result<()> {
         if self.protocol.as_deref() == Some("omni6dpose") {
             println!("{samples} samples of {} view(s)", config.data.views);
-            let report = opt_eval::omni6dpose::evaluate(&self.omni_pairs);
+            let report = opt_eval::omni6dpose::evaluate(&self.omni_pairs)
+                .context("the evaluation matched no object")?;
             return print_omni(&report, args.json.as_deref());
         }
         let protocol = match self.protocol.as_deref() {

@@ -91,6 +91,31 @@ struct View {
     crop: ObjectCrop,
 }
 
+/// The object's pixels must have sensor depth: none is an error (a pose from no depth would be
+/// made up), under a quarter a warning.
+fn check_object_depth(path: &std::path::Path, depth: &[f32], object: &[u32]) -> Result<()> {
+    let pixels = object.iter().filter(|&&o| o == 1).count();
+    let with_depth = depth
+        .iter()
+        .zip(object)
+        .filter(|&(&d, &o)| o == 1 && d > 0.0 && d.is_finite())
+        .count();
+    ensure!(
+        with_depth > 0,
+        "{}: no depth on any of the object's {pixels} pixels (all zero): the sensor saw \
+         nothing there, so no metric pose can be computed from it",
+        path.display()
+    );
+    if with_depth * 4 < pixels {
+        eprintln!(
+            "warning: {}: only {with_depth} of the object's {pixels} pixels have depth; the \
+             pose rests on them",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
 fn load_view(args: &InferArgs, i: usize, crop_config: &CropConfig) -> Result<View> {
     let path = &args.images[i];
     let (w, h, rgb) = read_rgb8(path).with_context(|| format!("reading {}", path.display()))?;
@@ -106,7 +131,7 @@ fn load_view(args: &InferArgs, i: usize, crop_config: &CropConfig) -> Result<Vie
             Some(
                 d.iter()
                     .map(|&v| (v as f64 / args.depth_scale) as f32)
-                    .collect(),
+                    .collect::<Vec<f32>>(),
             )
         }
         None => None,
@@ -139,6 +164,9 @@ fn load_view(args: &InferArgs, i: usize, crop_config: &CropConfig) -> Result<Vie
         }
         None => vec![1; w * h],
     };
+    if let (Some(d), Some(p)) = (&depth, args.depth.get(i)) {
+        check_object_depth(p, d, &instances)?;
+    }
     let intrinsics = match &args.intrinsics {
         Some(text) => {
             let [fx, fy, cx, cy] = parse_intrinsics(text)?;

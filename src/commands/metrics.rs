@@ -54,7 +54,7 @@ pub fn report_map(
     json_path: Option<&std::path::Path>,
 ) -> Result<()> {
     for (i, variant) in iou.variants().into_iter().enumerate() {
-        let report = evaluate(results, protocol, variant);
+        let report = evaluate(results, protocol, variant)?;
         if i > 0 {
             println!();
         }

@@ -10,6 +10,7 @@ use opt_data::categories::{Category, CategoryTable, Symmetry};
 
 use crate::average_precision::voc_average_precision;
 use crate::pose_error::{rotation_error_deg, translation_error_cm};
+use crate::results::ResultsError;
 
 /// How the 3-D IoU is computed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -390,8 +391,50 @@ fn mean(v: impl Iterator<Item = f64>) -> f64 {
     v.iter().sum::<f64>() / v.len() as f64
 }
 
-/// Runs the protocol over every image.
-pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVariant) -> MapReport {
+/// Checks that `results` can be scored by `protocol`: every class id is one of its categories
+/// (0, the reference's background, is skipped as it skips it), and some image holds a
+/// ground-truth object — a mAP over nothing is an error, not a table of zeros.
+pub fn check_results(results: &[ImageResult], protocol: &Protocol) -> Result<(), ResultsError> {
+    let known = protocol.categories.categories.len() as u32;
+    for r in results {
+        for (field, ids) in [
+            ("gt_class_ids", &r.gt_class_ids),
+            ("pred_class_ids", &r.pred_class_ids),
+        ] {
+            if let Some((i, id)) = ids.iter().enumerate().find(|&(_, &id)| id > known) {
+                return Err(ResultsError::Field {
+                    path: r.image_path.clone().into(),
+                    field: field.into(),
+                    message: format!(
+                        "entry {i} is class {id}, but the {} protocol has classes 1–{known}",
+                        protocol.name
+                    ),
+                });
+            }
+        }
+    }
+    if results.iter().all(|r| r.gt_class_ids.is_empty()) {
+        return Err(ResultsError::Read {
+            path: results
+                .first()
+                .map_or_else(Default::default, |r| r.image_path.clone().into()),
+            message: format!(
+                "none of the {} result images holds a ground-truth object: there is nothing \
+                 to score",
+                results.len()
+            ),
+        });
+    }
+    Ok(())
+}
+
+/// Runs the protocol over every image (after [`check_results`]).
+pub fn evaluate(
+    results: &[ImageResult],
+    protocol: &Protocol,
+    variant: IouVariant,
+) -> Result<MapReport, ResultsError> {
+    check_results(results, protocol)?;
     let categories = &protocol.categories;
     let mut iou_list = protocol.iou_thresholds.clone();
     let pose_iou_index = match iou_list
@@ -426,7 +469,7 @@ pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVarian
             matching.accumulate(r, category, &mut acc[ci]);
         }
     }
-    MapReport {
+    Ok(MapReport {
         protocol: protocol.name,
         iou_variant: variant,
         classes: categories.categories.iter().map(|c| c.name).collect(),
@@ -448,7 +491,7 @@ pub fn evaluate(results: &[ImageResult], protocol: &Protocol, variant: IouVarian
             .map(|a| a.pose.iter().map(class_ap).collect())
             .collect(),
         images,
-    }
+    })
 }
 
 /// A class's AP from its matches, scores and GT count. No GT: the reference divides by zero —
@@ -768,14 +811,14 @@ mod tests {
     #[test]
     fn exact_predictions_give_full_map_and_shifts_cost_what_they_should() {
         let protocol = Protocol::nocs();
-        let report = evaluate(&[perfect_image()], &protocol, IouVariant::Legacy);
+        let report = evaluate(&[perfect_image()], &protocol, IouVariant::Legacy).unwrap();
         for (k, v) in report.figures().iter().filter(|(k, _)| !k.contains('/')) {
             assert!((v - 100.0).abs() < 1e-9, "{k} = {v}");
         }
         // Move the laptop prediction 3 cm: it fails 2 cm but passes 5 cm.
         let mut r = perfect_image();
         r.pred_rts[4][(0, 3)] += 0.03;
-        let report = evaluate(&[r], &protocol, IouVariant::Corrected);
+        let report = evaluate(&[r], &protocol, IouVariant::Corrected).unwrap();
         let figures: std::collections::HashMap<String, f64> =
             report.figures().into_iter().collect();
         assert!((figures["5deg2cm"] - 500.0 / 6.0).abs() < 1e-9);
@@ -806,7 +849,7 @@ mod tests {
         r.pred_rts
             .push(srt(Matrix3::identity(), 0.2, [1.0, 1.0, 3.0]));
         r.pred_scales.push(size);
-        let report = evaluate(&[r], &Protocol::nocs(), IouVariant::Legacy);
+        let report = evaluate(&[r], &Protocol::nocs(), IouVariant::Legacy).unwrap();
         let want = 0.5 + 0.5 * 2.0 / 3.0;
         assert!(
             (report.iou_ap[0][1] - want).abs() < 1e-6,
@@ -834,10 +877,11 @@ mod tests {
             std::slice::from_ref(&r),
             &Protocol::nocs(),
             IouVariant::Corrected,
-        );
+        )
+        .unwrap();
         assert!(plain.mean_iou_ap(2) < 1e-9, "metric IoU75 fails");
         let p = Protocol::real275_scale_agnostic();
-        let report = evaluate(&normalise_scale(&[r.clone()]), &p, IouVariant::Corrected);
+        let report = evaluate(&normalise_scale(&[r.clone()]), &p, IouVariant::Corrected).unwrap();
         let figures: std::collections::HashMap<String, f64> =
             report.figures().into_iter().collect();
         for k in [
@@ -857,7 +901,7 @@ mod tests {
         let k = 2; // camera
         let s = (shifted.pred_rts[k].fixed_view::<3, 3>(0, 0).determinant()).cbrt();
         shifted.pred_rts[k][(2, 3)] += 0.3 * s;
-        let report = evaluate(&normalise_scale(&[shifted]), &p, IouVariant::Corrected);
+        let report = evaluate(&normalise_scale(&[shifted]), &p, IouVariant::Corrected).unwrap();
         let figures: std::collections::HashMap<String, f64> =
             report.figures().into_iter().collect();
         assert!(figures["camera/0.2d"].abs() < 1e-9);
@@ -866,11 +910,31 @@ mod tests {
     }
 
     #[test]
+    fn unknown_classes_and_results_without_objects_are_refused() {
+        let mut r = perfect_image();
+        r.image_path = "scene_1/0000.pkl".into();
+        r.pred_class_ids[2] = 1000;
+        let e = evaluate(&[r], &Protocol::nocs(), IouVariant::Legacy)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("scene_1/0000.pkl") && e.contains("pred_class_ids") && e.contains("1000"),
+            "{e}"
+        );
+        let empty = ImageResult::default();
+        let e = evaluate(&[empty], &Protocol::nocs(), IouVariant::Legacy)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("nothing to score"), "{e}");
+        assert!(evaluate(&[], &Protocol::nocs(), IouVariant::Legacy).is_err());
+    }
+
+    #[test]
     fn housecat6d_reports_its_grid() {
         let p = Protocol::housecat6d();
         assert_eq!(p.iou_thresholds.len(), 4);
         assert_eq!(p.pose_thresholds.len(), 6);
-        let report = evaluate(&[], &p, IouVariant::Legacy);
+        let report = evaluate(&[perfect_image()], &p, IouVariant::Legacy).unwrap();
         let keys: Vec<String> = report
             .figures()
             .into_iter()

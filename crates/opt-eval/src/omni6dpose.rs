@@ -36,6 +36,9 @@ pub enum OmniError {
     /// A class of the pairs has no (or a zero) GT count.
     #[error("class '{0}' has pairs but no positive count in gt_n_objects")]
     MissingCount(String),
+    /// No matched pair at all: every figure would be NaN.
+    #[error("the results hold no matched object: there is nothing to score")]
+    NoPairs,
 }
 
 /// cutoop's `compute_average_precision`: pairs sorted by score (high first; equal scores with
@@ -545,8 +548,8 @@ fn class_figures(c: &[(f64, f64, f64)], detections: Option<(&[f64], usize)>) -> 
 }
 
 /// Runs the protocol on matched pairs (no AP figures).
-pub fn evaluate(pairs: &[MatchedPair]) -> OmniReport {
-    evaluate_detections(pairs, None).expect("without GT counts nothing can be missing")
+pub fn evaluate(pairs: &[MatchedPair]) -> Result<OmniReport, OmniError> {
+    evaluate_detections(pairs, None)
 }
 
 /// Runs the protocol on matched pairs; with the per-class GT counts of the detection setting
@@ -555,6 +558,9 @@ pub fn evaluate_detections(
     pairs: &[MatchedPair],
     gt_n_objects: Option<&BTreeMap<String, usize>>,
 ) -> Result<OmniReport, OmniError> {
+    if pairs.is_empty() {
+        return Err(OmniError::NoPairs);
+    }
     if gt_n_objects.is_some()
         && let Some(i) = pairs.iter().position(|p| p.score.is_none())
     {

@@ -38,6 +38,7 @@ fn check_protocol(results: &Path, expected: &Path, protocol: &Protocol, scale_ag
         (IouVariant::Corrected, "corrected"),
     ] {
         let ours: std::collections::HashMap<String, f64> = evaluate(&results, protocol, variant)
+            .unwrap()
             .figures()
             .into_iter()
             .collect();

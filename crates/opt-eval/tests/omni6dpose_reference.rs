@@ -38,7 +38,7 @@ fn matched_pairs_match_cutoop() {
         assert!((cm - wc).abs() < 1e-9, "pair {i}: {cm} cm vs {wc}");
     }
     let ours: std::collections::HashMap<String, f64> =
-        evaluate(&pairs).figures().into_iter().collect();
+        evaluate(&pairs).unwrap().figures().into_iter().collect();
     let figures = expected["figures"].as_object().unwrap();
     for (k, v) in figures {
         let w = v.as_f64().unwrap();
@@ -72,7 +72,7 @@ fn detection_average_precisions_match_cutoop() {
     }
     // Without the GT counts the same pairs give no AP; with counts, a pair without a score is
     // an error naming it.
-    let plain = evaluate(&results.pairs).figures();
+    let plain = evaluate(&results.pairs).unwrap().figures();
     assert!(plain.iter().all(|(k, _)| !k.contains("ap_")));
     let mut unscored = results.pairs.clone();
     unscored[3].score = None;

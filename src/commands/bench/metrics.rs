@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use opt_eval::nocs::{ImageResult, IouVariant, Protocol, evaluate};
@@ -30,14 +30,14 @@ pub struct MetricsBenchArgs {
 
 pub(super) fn metrics(args: MetricsBenchArgs) -> Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(0);
-    nocs_map(args.images, &mut rng);
-    omni6dpose(args.pairs, &mut rng);
+    nocs_map(args.images, &mut rng)?;
+    omni6dpose(args.pairs, &mut rng)?;
     bop(args.bop_pairs, &mut rng)?;
     relative_ransac(args.ransac_points, &mut rng)
 }
 
 /// NOCS mAP: `count` images of 5 GT objects, predictions a few degrees and centimetres off.
-fn nocs_map(count: usize, rng: &mut ChaCha8Rng) {
+fn nocs_map(count: usize, rng: &mut ChaCha8Rng) -> Result<()> {
     let images: Vec<ImageResult> = (0..count)
         .map(|i| {
             let mut r = ImageResult {
@@ -78,7 +78,8 @@ fn nocs_map(count: usize, rng: &mut ChaCha8Rng) {
         })
         .collect();
     let start = Instant::now();
-    let report = evaluate(&images, &Protocol::nocs(), IouVariant::Corrected);
+    let report = evaluate(&images, &Protocol::nocs(), IouVariant::Corrected)
+        .context("--images must be at least 1")?;
     let nocs_s = start.elapsed().as_secs_f64();
     let figures: std::collections::BTreeMap<String, f64> = report.figures().into_iter().collect();
     println!(
@@ -89,10 +90,11 @@ fn nocs_map(count: usize, rng: &mut ChaCha8Rng) {
         figures.get("iou50").copied().unwrap_or(f64::NAN),
         figures.get("10deg5cm").copied().unwrap_or(f64::NAN)
     );
+    Ok(())
 }
 
 /// Omni6DPose: calibrated rotation + exact oriented-box IoU per pair.
-fn omni6dpose(count: usize, rng: &mut ChaCha8Rng) {
+fn omni6dpose(count: usize, rng: &mut ChaCha8Rng) -> Result<()> {
     let symmetries = [[0, 0, 0], [0, 1, 0], [3, 3, 3], [0, 3, 0], [2, 2, 2]];
     let pairs: Vec<opt_eval::omni6dpose::MatchedPair> = (0..count)
         .map(|i| {
@@ -110,7 +112,7 @@ fn omni6dpose(count: usize, rng: &mut ChaCha8Rng) {
         })
         .collect();
     let start = Instant::now();
-    let omni = opt_eval::omni6dpose::evaluate(&pairs);
+    let omni = opt_eval::omni6dpose::evaluate(&pairs).context("--pairs must be at least 1")?;
     let omni_s = start.elapsed().as_secs_f64();
     println!(
         "Omni6DPose: {} pairs in {:.3} s ({:.2} ms/pair); mean IoU {:.1}",
@@ -119,6 +121,7 @@ fn omni6dpose(count: usize, rng: &mut ChaCha8Rng) {
         1e3 * omni_s / count.max(1) as f64,
         100.0 * omni.mean.iou_mean
     );
+    Ok(())
 }
 
 /// BOP: a 2 000-vertex sphere-like model, VSD renders both poses at 640×480.

@@ -355,19 +355,15 @@ impl BopScene {
                     }
                 }
             }
-            let bbox = self.gt_info.as_ref().and_then(|info| {
-                let b = info[&key].get(g)?["bbox_visib"].as_array()?;
-                let v: Vec<i64> = b.iter().filter_map(|x| x.as_i64()).collect();
-                let in_range = v.iter().all(|x| (0..i64::from(u32::MAX) / 2).contains(x));
-                (v.len() == 4 && in_range).then(|| {
-                    [
-                        v[1] as u32,
-                        v[0] as u32,
-                        (v[1] + v[3] + 1) as u32,
-                        (v[0] + v[2] + 1) as u32,
-                    ]
-                })
-            });
+            let bbox = match self.gt_info.as_ref().and_then(|i| i[&key].get(g)) {
+                Some(entry) => visible_box(
+                    &self.dir.join("scene_gt_info.json"),
+                    &format!("{key}[{g}].bbox_visib"),
+                    &entry["bbox_visib"],
+                    (width, height),
+                )?,
+                None => None,
+            };
             let size = info.size / 1000.0;
             objects.push(ObjectRecord {
                 instance_id: g as u32 + 1,
@@ -450,4 +446,47 @@ impl FrameSource for BopScenes {
             None => Ok(None),
         }
     }
+}
+
+/// A `bbox_visib` `[x, y, w, h]` of a `width × height` image as `[y1, x1, y2, x2]`; `None`
+/// when absent or `[-1, -1, -1, -1]` (BOP's box of an invisible object). Anything else that is
+/// not four whole numbers inside the image is an error naming the file and the entry.
+fn visible_box(
+    path: &Path,
+    what: &str,
+    value: &Value,
+    (width, height): (usize, usize),
+) -> Result<Option<[u32; 4]>, DataError> {
+    if value.is_null() {
+        return Ok(None);
+    }
+    let v: Option<Vec<i64>> = value
+        .as_array()
+        .map(|a| a.iter().map(Value::as_i64).collect::<Option<Vec<i64>>>())
+        .unwrap_or(None);
+    let Some(v) = v.filter(|v| v.len() == 4) else {
+        return Err(inconsistent(
+            path,
+            format!("{what} is {value}, not four whole numbers [x, y, w, h]"),
+        ));
+    };
+    if v == [-1, -1, -1, -1] {
+        return Ok(None);
+    }
+    let (x, y, w, h) = (v[0], v[1], v[2], v[3]);
+    let inside =
+        x >= 0 && y >= 0 && w >= 0 && h >= 0 && x + w <= width as i64 && y + h <= height as i64;
+    if !inside {
+        return Err(inconsistent(
+            path,
+            format!("{what} {value} does not lie inside the {width}×{height} image"),
+        ));
+    }
+    // Inside a u32-sized image: the casts are exact.
+    Ok(Some([
+        y as u32,
+        x as u32,
+        (y + h + 1) as u32,
+        (x + w + 1) as u32,
+    ]))
 }

@@ -56,11 +56,26 @@ pub struct NocsDataset {
     models_dir: PathBuf,
     gts_dir: PathBuf,
     frames: Vec<NocsFrameId>,
+    /// Some frame of the split has a `_coord.png`: every frame must (a missing one is an error,
+    /// not a frame without NOCS).
+    has_coord: bool,
 }
+
+/// The files of a NOCS frame, by suffix: a frame is listed if any of them exists, so one whose
+/// colour image is missing fails naming it instead of vanishing from the split.
+const FRAME_FILES: [&str; 6] = [
+    "_color.png",
+    "_coord.png",
+    "_depth.png",
+    "_composed.png",
+    "_mask.png",
+    "_meta.txt",
+];
 
 impl NocsDataset {
     /// Opens a split under the dataset root (`root/Real/<split>`, `root/CAMERA/<split>` or, for
-    /// synthetic scenes, `root/<split>`) and lists its frames (those with a colour image).
+    /// synthetic scenes, `root/<split>`) and lists its frames (those with any of a frame's
+    /// files: one that lacks its colour image or mask fails to load, naming the file).
     pub fn open(root: &Path, source: NocsSource, split: &str) -> Result<Self, DataError> {
         let split_dir = match source {
             NocsSource::Real => root.join("Real").join(split),
@@ -84,23 +99,29 @@ impl NocsDataset {
             .collect();
         scenes.sort();
         let mut frames = Vec::new();
+        let mut has_coord = false;
         for scene in scenes {
             let name = scene
                 .file_name()
                 .and_then(|n| n.to_str())
                 .unwrap_or_default()
                 .to_string();
-            let mut ids: Vec<String> = std::fs::read_dir(&scene)
+            let files: Vec<String> = std::fs::read_dir(&scene)
                 .map_err(|e| io(&scene, e))?
-                .filter_map(|e| e.ok())
-                .filter_map(|e| {
-                    e.file_name()
-                        .to_str()?
-                        .strip_suffix("_color.png")
+                .filter_map(|e| e.ok()?.file_name().to_str().map(str::to_string))
+                .collect();
+            has_coord |= files.iter().any(|f| f.ends_with("_coord.png"));
+            let mut ids: Vec<String> = files
+                .iter()
+                .filter_map(|f| {
+                    FRAME_FILES
+                        .iter()
+                        .find_map(|suffix| f.strip_suffix(suffix))
                         .map(str::to_string)
                 })
                 .collect();
             ids.sort();
+            ids.dedup();
             frames.extend(ids.into_iter().map(|frame| NocsFrameId {
                 scene: name.clone(),
                 frame,
@@ -113,6 +134,7 @@ impl NocsDataset {
             models_dir,
             gts_dir,
             frames,
+            has_coord,
         })
     }
 
@@ -225,6 +247,11 @@ impl NocsDataset {
             let (cw, ch, c) = read_rgb8(&coord_path)?;
             check(&coord_path, cw, ch)?;
             Some(decode_coord(&c, &instances))
+        } else if self.has_coord {
+            return Err(io(
+                &coord_path,
+                "no such file, though the split's other frames have their NOCS maps",
+            ));
         } else {
             None
         };
@@ -377,7 +404,7 @@ impl NocsDataset {
                     .unwrap_or_default();
                 Ok(object(
                     inst,
-                    id_u32(path, "class_ids", class_ids[i])?,
+                    nocs_class_id(path, "class_ids", class_ids[i])?,
                     model,
                     Matrix3::from_row_slice(&rotations[i * 9..i * 9 + 9]),
                     Vector3::new(
@@ -489,6 +516,26 @@ pub fn read_meta(path: &Path, source: NocsSource) -> Result<Vec<MetaLine>, DataE
         });
     }
     Ok(out)
+}
+
+/// A NOCS class id (1–6, `categories::NOCS`) of a ground-truth file's `what` field: any other
+/// value is an error naming the file, not a class of its own.
+fn nocs_class_id(path: &Path, what: &str, v: i64) -> Result<u32, DataError> {
+    let id = id_u32(path, what, v)?;
+    match NOCS.by_id(id) {
+        Some(_) => Ok(id),
+        None => Err(inconsistent(
+            path,
+            format!(
+                "'{what}' value {id} is not a NOCS category ({})",
+                NOCS.categories
+                    .iter()
+                    .map(|c| format!("{} {}", c.id, c.name))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        )),
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -631,7 +678,7 @@ fn objects_from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectReco
             let unit = Vector3::new(scales[i * 3], scales[i * 3 + 1], scales[i * 3 + 2]);
             Ok(object(
                 annotated[i].instance_id,
-                id_u32(path, "gt_class_ids", class_ids[i])?,
+                nocs_class_id(path, "gt_class_ids", class_ids[i])?,
                 annotated[i].model.clone(),
                 r,
                 t,
@@ -691,6 +738,7 @@ fn from_gt_json(
         if class_id == 0 {
             continue;
         }
+        let class_id = nocs_class_id(path, "class_id", class_id.into())?;
         let inst = o["instance_id"]
             .as_u64()
             .and_then(|v| u32::try_from(v).ok())
