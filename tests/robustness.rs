@@ -1383,3 +1383,77 @@ fn infer_on_a_zero_depth_map_and_an_unwritable_export_are_clear_errors() {
     ]);
     assert_clear_failure(&out, &[&format!("cannot write {}", target.display())]);
 }
+
+#[test]
+fn sizes_beyond_the_memory_are_refused_before_anything_is_allocated() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let run_s = format!("run.output_dir={:?}", run.display().to_string());
+    let cases: &[(&[&str], &str)] = &[
+        (&["data.image_size=14000"], "data.image_size = 14000"),
+        (&["data.image_size=100002"], "data.image_size = 100002"),
+        (&["data.points=10000000"], "data.points = 10000000"),
+        (&["run.batch_size=100000"], "run.batch_size = 100000"),
+        (&["data.views=100"], "data.views = 100"),
+        (
+            &["model.num_keypoints=1000000"],
+            "model.num_keypoints = 1000000",
+        ),
+        (
+            &["data.synthetic.train_scenes=1000000000000000"],
+            "data.synthetic.train_scenes = 1000000000000000",
+        ),
+        (
+            &[
+                "data.synthetic.width=100000",
+                "data.synthetic.height=100000",
+            ],
+            "data.synthetic.width = 100000",
+        ),
+        (&["data.workers=100000"], "data.workers = 100000"),
+    ];
+    for (sets, needle) in cases {
+        let mut args = vec![
+            "train",
+            "--config",
+            "configs/quickstart.toml",
+            "--set",
+            &run_s,
+            "--set",
+            "run.max_memory=\"2GiB\"",
+        ];
+        for s in *sets {
+            args.extend(["--set", s]);
+        }
+        let started = std::time::Instant::now();
+        let out = opt(&args);
+        assert_clear_failure(&out, &[needle]);
+        assert!(
+            started.elapsed().as_secs() < 60,
+            "{needle}: refused only after {:?}",
+            started.elapsed()
+        );
+        assert!(
+            !run.join("checkpoints").exists(),
+            "{needle}: the run started"
+        );
+    }
+    // The machine's own limit, as a cluster job's `ulimit -v` sets it: the same refusal.
+    let out = std::process::Command::new("prlimit")
+        .arg("--as=8589934592")
+        .arg(env!("CARGO_BIN_EXE_opt"))
+        .args([
+            "train",
+            "--config",
+            "configs/quickstart.toml",
+            "--set",
+            &run_s,
+            "--set",
+            "data.image_size=14000",
+        ])
+        .env("OPT_DEVICE", "flex")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("prlimit(1) runs opt");
+    assert_clear_failure(&out, &["data.image_size = 14000", "ulimit -v"]);
+}

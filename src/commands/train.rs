@@ -272,6 +272,21 @@ fn run_stage(
         0 => Some(opt_train::RunLock::acquire(&config.run.output_dir)?),
         _ => None,
     };
+    // Sizes checked before anything is allocated (docs/training.md, "On a shared cluster").
+    let (estimate, budget) = opt_train::memory::check_run(&config, device)?;
+    if rank == 0 {
+        eprintln!(
+            "memory: about {} estimated{}",
+            opt_train::memory::human(estimate.total()),
+            budget
+                .map(|b| format!(
+                    ", {} allowed by {}",
+                    opt_train::memory::human(b.bytes as f64),
+                    b.source
+                ))
+                .unwrap_or_default()
+        );
+    }
     // From here a stop signal saves a checkpoint after the current step (docs/training.md).
     opt_train::stop::install(config.run.save_on_signal)?;
     let opener = |src: &opt_train::config::SourceSection, split: &str| {

@@ -356,6 +356,9 @@ impl<'a> Trainer<'a> {
         collective.all_gather_bytes("barrier before the run folder is written", &[])?;
         let run = RunPlan::new(config)?;
         let mut model = initial_model(config, &run.model, device)?;
+        // The step's memory, before the first step allocates it (callers of `run_data` check
+        // before the data, as the CLI does: `memory::check_run`).
+        crate::memory::check(config, &run.model, model.num_params())?;
         // Resumed weights keep the parameter ids they were saved with (burn-store restores
         // them), and the optimizer state is keyed by those ids: load before the groups are
         // formed.

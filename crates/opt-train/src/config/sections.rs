@@ -108,6 +108,64 @@ pub enum SaveSignal {
     None,
 }
 
+/// A number of bytes as the configuration writes it: an integer, or a string with a unit
+/// (`"24GiB"`, `"500MB"`, `"1.5T"`; K/M/G/T are powers of 1024, KB/MB/GB/TB of 1000).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(transparent)]
+pub struct ByteSize(pub u64);
+
+impl std::str::FromStr for ByteSize {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        let t = text.trim();
+        let split = t
+            .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+            .unwrap_or(t.len());
+        let (number, unit) = t.split_at(split);
+        let value: f64 = number
+            .parse()
+            .map_err(|_| format!("'{text}' is not a size such as \"24GiB\" or \"500MB\""))?;
+        let scale: f64 = match unit.trim().to_ascii_lowercase().as_str() {
+            "" | "b" => 1.0,
+            "k" | "kib" => 1024.0,
+            "m" | "mib" => 1024f64.powi(2),
+            "g" | "gib" => 1024f64.powi(3),
+            "t" | "tib" => 1024f64.powi(4),
+            "kb" => 1e3,
+            "mb" => 1e6,
+            "gb" => 1e9,
+            "tb" => 1e12,
+            other => {
+                return Err(format!(
+                    "'{text}': unknown unit '{other}' (B, KiB, MiB, GiB, TiB, KB, MB, GB, TB)"
+                ));
+            }
+        };
+        let bytes = value * scale;
+        if !(bytes >= 1.0 && bytes < u64::MAX as f64) {
+            return Err(format!("'{text}' is not a size between 1 byte and 16 EiB"));
+        }
+        Ok(ByteSize(bytes as u64))
+    }
+}
+
+impl<'de> Deserialize<'de> for ByteSize {
+    fn deserialize<D: serde::Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Written {
+            Bytes(u64),
+            Text(String),
+        }
+        match Written::deserialize(deserializer)? {
+            Written::Bytes(0) => Err(serde::de::Error::custom("a size of 0 bytes")),
+            Written::Bytes(b) => Ok(ByteSize(b)),
+            Written::Text(t) => t.parse().map_err(serde::de::Error::custom),
+        }
+    }
+}
+
 /// Run control.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -168,6 +226,11 @@ pub struct RunConfig {
     /// checkpoint and exits with code 75 (`SIGUSR1`, `SIGUSR2`, `SIGHUP`, `SIGXCPU` or `none`).
     #[serde(default)]
     pub save_on_signal: SaveSignal,
+    /// The memory the run may use (`"24GiB"`, `"500MB"` or bytes); absent: the least of the
+    /// machine's available memory, the cgroup's limit and `ulimit -v`. A run whose estimated
+    /// peak exceeds it is refused before anything is allocated (docs/training.md).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_memory: Option<ByteSize>,
 }
 
 fn default_collective_timeout_s() -> f64 {
