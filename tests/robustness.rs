@@ -1457,3 +1457,96 @@ fn sizes_beyond_the_memory_are_refused_before_anything_is_allocated() {
         .expect("prlimit(1) runs opt");
     assert_clear_failure(&out, &["data.image_size = 14000", "ulimit -v"]);
 }
+
+/// Every integer key of the resolved quickstart configuration.
+fn integer_keys(value: &toml::Value, prefix: &str, out: &mut Vec<String>) {
+    match value {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                integer_keys(v, &key, out);
+            }
+        }
+        toml::Value::Integer(_) => out.push(prefix.to_string()),
+        _ => {}
+    }
+}
+
+#[test]
+fn no_integer_value_aborts_or_panics_a_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    // The configuration the test runs, resolved (every default written out).
+    let mut args: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        "configs/quickstart.toml".into(),
+    ];
+    args.extend(tiny_run(&run, 1));
+    args.extend(["--set".into(), "run.max_memory=\"2GiB\"".into()]);
+    let out = opt_owned(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let resolved: toml::Value =
+        toml::from_str(&std::fs::read_to_string(run.join("config.toml")).unwrap()).unwrap();
+    let mut keys = Vec::new();
+    integer_keys(&resolved, "", &mut keys);
+    assert!(keys.len() > 20, "{keys:?}");
+    for key in keys {
+        for value in ["0", "1000000000000000"] {
+            let mut case = args.clone();
+            case.extend([
+                "--overwrite".into(),
+                "--set".into(),
+                format!("{key}={value}"),
+            ]);
+            let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_opt"))
+                .args(&case)
+                .env("OPT_DEVICE", "flex")
+                .env_remove("RUST_BACKTRACE")
+                .stdout(std::process::Stdio::null())
+                .stderr(std::fs::File::create(dir.path().join("case.log")).unwrap())
+                .spawn()
+                .unwrap();
+            // A value that only makes the run long (run.steps = 10¹⁵) is no failure: stopped
+            // after a while, as a user would.
+            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(15);
+            let status = loop {
+                if let Some(status) = child.try_wait().unwrap() {
+                    break Some(status);
+                }
+                if std::time::Instant::now() > deadline {
+                    child.kill().unwrap();
+                    child.wait().unwrap();
+                    break None;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            };
+            let log = std::fs::read_to_string(dir.path().join("case.log")).unwrap();
+            let case = format!("{key}={value}");
+            assert!(
+                !log.contains("panicked") && !log.contains("memory allocation of"),
+                "{case}: {log}"
+            );
+            if let Some(status) = status {
+                assert!(
+                    matches!(status.code(), Some(0 | 1)),
+                    "{case}: exit {status}: {log}"
+                );
+                if !status.success() {
+                    assert!(
+                        log.contains("Error"),
+                        "{case}: failed without a message: {log}"
+                    );
+                }
+            }
+        }
+    }
+}

@@ -310,7 +310,7 @@ pub fn run(
             crop.clone(),
             config.data.points,
             None,
-            config.run.seed + 7,
+            config.run.seed.wrapping_add(7),
         );
         let mut models: BTreeMap<String, ObjectModel> = BTreeMap::new();
         let batch_size = config.run.batch_size.max(1);

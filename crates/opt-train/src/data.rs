@@ -87,8 +87,13 @@ pub fn validation_sources(
         && s.val_scenes > 0
     {
         out.push((
-            synthetic(config, s.val_scenes, config.run.seed + 1_000_000, false)
-                .expect("synthetic section"),
+            synthetic(
+                config,
+                s.val_scenes,
+                config.run.seed.wrapping_add(1_000_000),
+                false,
+            )
+            .expect("synthetic section"),
             "val".to_string(),
         ));
     }
@@ -156,7 +161,7 @@ pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunD
             crop,
             config.data.points,
             None,
-            config.run.seed + 7,
+            config.run.seed.wrapping_add(7),
         )))
     };
     Ok(RunData {

@@ -201,7 +201,11 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
         let objects = 1.0 + s.distractors as f64;
         parts.push(Part {
             what: "the index of the synthetic samples",
-            keys: &["data.synthetic.train_scenes", "data.synthetic.val_scenes"],
+            keys: &[
+                "data.synthetic.train_scenes",
+                "data.synthetic.val_scenes",
+                "data.synthetic.distractors",
+            ],
             bytes: scenes * objects * BYTES_PER_SAMPLE,
         });
         parts.push(Part {

@@ -35,7 +35,7 @@ impl SyntheticSource {
         }
         let s = Arc::new(crate::synth::generate_sample(
             &self.config,
-            self.seed + scene as u64,
+            self.seed.wrapping_add(scene as u64),
         ));
         self.cache
             .lock()
