@@ -363,3 +363,75 @@ fn a_killed_rank_stops_the_job_and_the_run_resumes_on_two_ranks_and_on_one() {
         (Some(1), Some(2))
     );
 }
+
+#[test]
+fn a_signal_to_one_rank_stops_every_rank_at_one_step_with_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let log = dir.path().join("stderr.txt");
+    let mut job = mpirun(2, &train_args(&run, 1000, &["run.collective_timeout_s=60"]))
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    let started = Instant::now();
+    let pid = loop {
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "no checkpoint of step 2 in 300 s: {}",
+            std::fs::read_to_string(&log).unwrap_or_default()
+        );
+        assert!(job.try_wait().unwrap().is_none(), "the job ended early");
+        if let Some(pid) = rank_pid(job.id(), 1)
+            && run.join("checkpoints/step_00000002").is_dir()
+        {
+            break pid.to_string();
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    // Rank 1 alone receives it (a node's share of a preempted job): rank 0 must stop with it
+    // and write the checkpoint.
+    assert!(
+        Command::new("kill")
+            .args(["-USR1", &pid])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let signalled = Instant::now();
+    let status = loop {
+        if let Some(status) = job.try_wait().unwrap() {
+            break status;
+        }
+        if signalled.elapsed() > Duration::from_secs(120) {
+            let _ = job.kill();
+            panic!("the job still runs 120 s after the signal");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(status.code(), Some(75), "{stderr}");
+    assert!(stderr.contains("stopped by SIGUSR1 at step"), "{stderr}");
+    let record: serde_json::Value = std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .find(|v| v.get("stopped_by").is_some())
+        .expect("a stopped_by record");
+    let at = record["at_step"].as_u64().unwrap() as usize;
+    assert!(
+        run.join(format!("checkpoints/step_{at:08}/SHA256SUMS"))
+            .is_file(),
+        "{record}"
+    );
+    let resumed = [
+        "train".to_string(),
+        "--resume".into(),
+        run.display().to_string(),
+        "--set".into(),
+        format!("run.steps={}", at + 2),
+    ];
+    succeeded(mpirun(2, &resumed).output().unwrap());
+    let steps: Vec<u64> = objectives(&run).iter().map(|(s, _)| *s).collect();
+    assert_eq!(steps.last().copied(), Some(at as u64 + 2), "{steps:?}");
+}
