@@ -1550,3 +1550,32 @@ fn no_integer_value_aborts_or_panics_a_run() {
         }
     }
 }
+
+#[test]
+fn a_checkpoint_that_cannot_be_written_leaves_no_temporary_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let mut args: Vec<String> = vec![
+        "train".into(),
+        "--config".into(),
+        "configs/quickstart.toml".into(),
+    ];
+    args.extend(tiny_run(&run, 1));
+    // A 1 MiB file-size limit (as a full disk): the logs fit, the model's 7 MB do not.
+    let out = std::process::Command::new("prlimit")
+        .arg("--fsize=1048576")
+        .arg(env!("CARGO_BIN_EXE_opt"))
+        .args(&args)
+        .env("OPT_DEVICE", "flex")
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .expect("prlimit(1) runs opt");
+    assert_clear_failure(&out, &["model.bpk"]);
+    let left: Vec<String> = std::fs::read_dir(run.join("checkpoints"))
+        .map(|r| {
+            r.filter_map(|e| e.ok()?.file_name().to_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default();
+    assert!(left.is_empty(), "left behind: {left:?}");
+}

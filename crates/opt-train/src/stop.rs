@@ -51,8 +51,12 @@ pub fn stop_signals(extra: SaveSignal) -> Vec<libc::c_int> {
     signals
 }
 
-/// Installs the stop handler for SIGTERM, SIGINT and `extra` (the process's, once per run).
+/// Installs the stop handler for SIGTERM, SIGINT and `extra` (the process's, once per run), and
+/// ignores SIGXFSZ, so that a write past a file-size limit (`ulimit -f`) fails as an error naming
+/// the file — the checkpoint's temporary folder removed — instead of killing the run.
 pub fn install(extra: SaveSignal) -> Result<(), TrainError> {
+    // SAFETY: setting a signal's disposition to "ignore" has no handler to be unsafe.
+    unsafe { libc::signal(libc::SIGXFSZ, libc::SIG_IGN) };
     for signal in stop_signals(extra) {
         // SAFETY: a zeroed sigaction with a handler of the right signature, SA_RESTART so that
         // reads and writes interrupted by the signal resume instead of failing with EINTR.
