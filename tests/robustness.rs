@@ -1579,3 +1579,32 @@ fn a_checkpoint_that_cannot_be_written_leaves_no_temporary_folder() {
         .unwrap_or_default();
     assert!(left.is_empty(), "left behind: {left:?}");
 }
+
+#[test]
+fn model_sizes_beyond_any_model_are_refused_before_the_model_is_built() {
+    let dir = tempfile::tempdir().unwrap();
+    let small = std::fs::read_to_string("configs/models/vggt-small.toml").unwrap();
+    for (key, value) in [("embed_dim", "1000000000000000"), ("dpt_features", "65536")] {
+        let sizes = dir.path().join(format!("{key}.toml"));
+        let edited: String = small
+            .lines()
+            .map(|l| match l.starts_with(&format!("{key} = ")) {
+                true => format!("{key} = {value}\n"),
+                false => format!("{l}\n"),
+            })
+            .collect();
+        assert_ne!(edited, small);
+        std::fs::write(&sizes, edited).unwrap();
+        let out = train_tiny(
+            &dir.path().join(format!("run_{key}")),
+            1,
+            &[
+                "--set",
+                &format!("model.vggt={:?}", sizes.display().to_string()),
+                "--set",
+                "run.max_memory=\"2GiB\"",
+            ],
+        );
+        assert_clear_failure(&out, &["model.vggt"]);
+    }
+}

@@ -170,6 +170,16 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
             bytes: v.depth as f64 * batch * heads * (views * tokens).powi(2) * 2.0 * F32,
         },
         Part {
+            what: "the camera head's refinement iterations",
+            keys: &["run.batch_size", "data.views", "model.vggt"],
+            bytes: frames
+                * 2.0
+                * v.embed_dim as f64
+                * (v.camera_trunk_depth * v.camera_iterations) as f64
+                * FLOATS_PER_TOKEN_CHANNEL
+                * F32,
+        },
+        Part {
             what: "the depth and point-map heads",
             keys: &["run.batch_size", "data.views", "data.image_size"],
             bytes: 2.0
@@ -353,9 +363,11 @@ fn config_value(config: &TrainConfig, key: &str) -> String {
     let Ok(value) = toml::Value::try_from(config) else {
         return "?".into();
     };
-    key.split('.')
-        .try_fold(&value, |v, part| v.get(part))
-        .map_or_else(|| "(unset)".into(), |v| v.to_string())
+    match key.split('.').try_fold(&value, |v, part| v.get(part)) {
+        None => "(unset)".into(),
+        Some(toml::Value::Table(_)) => "(its sizes)".into(),
+        Some(v) => v.to_string(),
+    }
 }
 
 /// [`check`] of the model `config` describes, built lazily on `device`'s host to count its

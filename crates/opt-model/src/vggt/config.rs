@@ -9,6 +9,9 @@ use super::{AggregatorConfig, CameraHeadConfig, DptActivation, DptHeadConfig, Vg
 /// The released VGGT-1B sizes, `configs/models/vggt-1b.toml` (the one copy of these numbers).
 const VGGT_1B_TOML: &str = include_str!("../../../../configs/models/vggt-1b.toml");
 
+/// The largest value of any size of a VGGT configuration.
+pub const MAX_SIZE: usize = 1 << 16;
+
 /// A model config that cannot be used.
 #[derive(Debug, Error)]
 pub enum ModelConfigError {
@@ -129,6 +132,22 @@ impl VggtConfig {
         if let Some((name, _)) = nonzero.iter().find(|(_, v)| *v == 0) {
             return Err(format!("{name} must be positive"));
         }
+        // Far above any released model, low enough that no shape product overflows and building
+        // the (lazily initialised) model allocates little: the run's memory estimate then
+        // judges the sizes (docs/training.md).
+        let bounded = nonzero
+            .iter()
+            .copied()
+            .chain([("num_register_tokens", self.num_register_tokens)])
+            .chain(self.dpt_out_channels.map(|c| ("dpt_out_channels", c)));
+        for (name, value) in bounded {
+            if value > MAX_SIZE {
+                return Err(format!(
+                    "{name} = {value} is beyond {MAX_SIZE}, the largest size a model may have \
+                     (VGGT-1B's largest is 1024)"
+                ));
+            }
+        }
         if !self.img_size.is_multiple_of(self.patch_size) {
             return Err(format!(
                 "img_size {} is not a multiple of patch_size {}",
@@ -220,6 +239,26 @@ mod tests {
         );
         assert_eq!(c.dpt_layer_idx, [4, 11, 17, 23]);
         VggtConfig::tiny().validate().unwrap();
+    }
+
+    #[test]
+    fn sizes_beyond_the_bound_are_refused_before_a_model_is_built() {
+        for (name, set) in [
+            (
+                "embed_dim",
+                (|c: &mut VggtConfig| c.embed_dim = 1 << 40) as fn(&mut VggtConfig),
+            ),
+            ("num_register_tokens", |c| {
+                c.num_register_tokens = MAX_SIZE + 1
+            }),
+            ("dpt_out_channels", |c| c.dpt_out_channels[2] = usize::MAX),
+        ] {
+            let mut c = VggtConfig::tiny();
+            set(&mut c);
+            let e = c.validate().unwrap_err();
+            assert!(e.contains(name) && e.contains("beyond 65536"), "{e}");
+        }
+        assert!(VggtConfig::vggt_1b().validate().is_ok());
     }
 
     #[test]
