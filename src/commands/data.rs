@@ -10,6 +10,8 @@ use opt_data::formats::{
     BopScene, HouseCat6dDataset, NocsDataset, NocsSource, Omni6dPoseDataset, OmniSubset,
 };
 use opt_data::pipeline::{BopScenes, FrameSource};
+use opt_train::TrainError;
+use opt_train::config::{DataFormat, SourceSection};
 
 #[derive(Subcommand, Debug)]
 pub enum DataCommand {
@@ -57,6 +59,35 @@ pub fn run(command: DataCommand) -> Result<()> {
     match command {
         DataCommand::Check(args) => check(args),
     }
+}
+
+impl From<DataFormat> for Format {
+    fn from(format: DataFormat) -> Self {
+        match format {
+            DataFormat::NocsReal => Format::NocsReal,
+            DataFormat::NocsCamera => Format::NocsCamera,
+            DataFormat::Synthetic => Format::Synthetic,
+            DataFormat::Housecat6d => Format::Housecat6d,
+            DataFormat::Rope => Format::Rope,
+            DataFormat::Sope => Format::Sope,
+            DataFormat::Bop => Format::Bop,
+        }
+    }
+}
+
+/// Opens a dataset of the configuration (`[[data.sources]]`) for `split`: the opener of
+/// `opt train` and `opt eval`.
+pub fn open_configured(
+    source: &SourceSection,
+    split: &str,
+) -> Result<Arc<dyn FrameSource>, TrainError> {
+    open_source(
+        source.format.into(),
+        &source.root,
+        split,
+        source.object_meta.as_deref(),
+    )
+    .map_err(|e| TrainError::Setup(format!("{e:#}")))
 }
 
 /// Opens a dataset of `format` under `root`.

@@ -14,12 +14,11 @@ use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
 use opt_eval::nocs::{ImageResult, Protocol};
 use opt_geometry::{Sa3, SymmetryCodes};
 use opt_model::opt_pose::ForwardMode;
-use opt_train::{TrainConfig, TrainError, model_input, predicted_sa3};
+use opt_train::{TrainConfig, model_input, predicted_sa3};
 
-use crate::commands::data::open_source;
+use crate::commands::data::open_configured;
 use crate::commands::export::load_model;
 use crate::commands::metrics::{IouChoice, print_omni, report_map};
-use crate::commands::train::format_of;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -125,12 +124,7 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         args.samples.unwrap_or(usize::MAX >> 1)
     ));
     let config = TrainConfig::from_file(&args.config, &overrides)?;
-    let opener = |src: &opt_train::config::SourceSection, split: &str| {
-        let format = format_of(&src.format)
-            .ok_or_else(|| TrainError::Setup(format!("unknown format '{}'", src.format)))?;
-        open_source(format, &src.root, split, src.object_meta.as_deref())
-            .map_err(|e| TrainError::Setup(format!("{e:#}")))
-    };
+    let opener = open_configured;
     if args.relative {
         return run_relative(&args, &config, &opener, device);
     }

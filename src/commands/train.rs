@@ -9,7 +9,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use opt_train::{Collective, SingleProcess, Start, TrainConfig, TrainError, Trainer, run_data};
 
-use crate::commands::data::{Format, open_source};
+use crate::commands::data::open_configured;
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -79,19 +79,6 @@ pub fn finetune(args: FinetuneArgs, device: Option<&str>) -> Result<()> {
         },
         device,
     )
-}
-
-pub fn format_of(name: &str) -> Option<Format> {
-    Some(match name {
-        "nocs-real" => Format::NocsReal,
-        "nocs-camera" => Format::NocsCamera,
-        "synthetic" => Format::Synthetic,
-        "housecat6d" => Format::Housecat6d,
-        "rope" => Format::Rope,
-        "sope" => Format::Sope,
-        "bop" => Format::Bop,
-        _ => return None,
-    })
 }
 
 /// This process's place in the job: a rank of an MPI job when a launcher started it (a build
@@ -289,13 +276,7 @@ fn run_stage(
     }
     // From here a stop signal saves a checkpoint after the current step (docs/training.md).
     opt_train::stop::install(config.run.save_on_signal)?;
-    let opener = |src: &opt_train::config::SourceSection, split: &str| {
-        let format = format_of(&src.format)
-            .ok_or_else(|| TrainError::Setup(format!("unknown format '{}'", src.format)))?;
-        open_source(format, &src.root, split, src.object_meta.as_deref())
-            .map_err(|e| TrainError::Setup(format!("{e:#}")))
-    };
-    let data = run_data(&config, &opener).context("cannot prepare the data")?;
+    let data = run_data(&config, &open_configured).context("cannot prepare the data")?;
     let device = device.clone().autodiff();
     let total = config.total_steps(data.train_samples()) as u64;
     // A cluster job, `nohup` or a pipe gets plain lines (as tqdm prints them) instead of the bar,

@@ -9,7 +9,6 @@ use burn::store::{BurnpackStore, ModuleSnapshot};
 use opt_model::opt_pose::OptPose;
 use serde::{Deserialize, Serialize};
 
-use crate::data::epoch_order;
 use crate::error::{TrainError, io_err};
 
 /// The state a checkpoint restores besides the weights and optimizers.
@@ -367,13 +366,12 @@ pub(crate) fn write_atomically(path: &Path, contents: &[u8]) -> Result<(), Train
 }
 
 /// Reads a checkpoint to resume from: its weights into `model`, both optimizer records and the
-/// loop state (checked against the run's epoch length, from the data's mixing `weights` and
-/// `seed`). Fails naming the file that does not read back.
+/// loop state (checked against the run's `epoch_len`, its samples per epoch). Fails naming the
+/// file that does not read back.
 pub(crate) fn read_checkpoint(
     model: &mut OptPose,
     ckpt: &Path,
-    weights: &[f64],
-    seed: u64,
+    epoch_len: usize,
 ) -> Result<(OptimizerRecord, OptimizerRecord, LoopState), TrainError> {
     verify_checkpoint_files(ckpt, &CHECKPOINT_FILES)?;
     load_weights(model, ckpt)?;
@@ -387,7 +385,6 @@ pub(crate) fn read_checkpoint(
     let p = ckpt.join("state.json");
     let text = std::fs::read_to_string(&p).map_err(|e| io_err(&p, e))?;
     let state: LoopState = serde_json::from_str(&text).map_err(|e| io_err(&p, e))?;
-    let epoch_len = epoch_order(weights, seed, state.epoch).len();
     if state.position > epoch_len {
         return Err(io_err(
             &p,

@@ -174,7 +174,12 @@ mod tests {
             e.contains("in use by pid 4242 on host node07") && e.contains(".lock"),
             "{e}"
         );
-        // The holder died: the kernel released its lock, nothing stale remains.
+        // The holder died: the kernel releases its lock, nothing stale remains. (flock(1)'s
+        // child closes its inherited copy just before it execs `sleep`: wait for that moment.)
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while !free_for_another_process(&lock) && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
         RunLock::acquire(&run).unwrap();
     }
 }

@@ -282,12 +282,11 @@ type Resumed = (OptimizerRecord, OptimizerRecord, LoopState, PathBuf);
 fn newest_readable_checkpoint(
     model: &mut OptPose,
     run_dir: &std::path::Path,
-    weights: &[f64],
-    seed: u64,
+    epoch_len: usize,
 ) -> Result<(Option<Resumed>, Vec<String>), TrainError> {
     let mut unreadable = Vec::new();
     for ckpt in list_checkpoints(run_dir).into_iter().rev() {
-        match read_checkpoint(model, &ckpt, weights, seed) {
+        match read_checkpoint(model, &ckpt, epoch_len) {
             Ok((h, b, s)) => return Ok((Some((h, b, s, ckpt)), unreadable)),
             Err(e) => unreadable.push(e.to_string()),
         }
@@ -363,7 +362,7 @@ impl<'a> Trainer<'a> {
         // them), and the optimizer state is keyed by those ids: load before the groups are
         // formed.
         let (resumed, unreadable) = if resume {
-            newest_readable_checkpoint(&mut model, &run_dir, &data.weights, config.run.seed)?
+            newest_readable_checkpoint(&mut model, &run_dir, data.train_samples())?
         } else {
             (None, Vec::new())
         };

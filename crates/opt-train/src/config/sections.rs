@@ -358,12 +358,32 @@ fn default_height() -> usize {
     120
 }
 
+/// The layout of a dataset on disk (`[[data.sources]].format`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DataFormat {
+    /// NOCS REAL275 (`ROOT/Real/<split>`).
+    NocsReal,
+    /// NOCS CAMERA25 (`ROOT/CAMERA/<split>`).
+    NocsCamera,
+    /// Synthetic scenes of `opt synth` (`ROOT/<split>`).
+    Synthetic,
+    /// HouseCat6D scene folders.
+    Housecat6d,
+    /// Omni6DPose ROPE (real).
+    Rope,
+    /// Omni6DPose SOPE (synthetic).
+    Sope,
+    /// BOP (`ROOT/<split>/<scene>`, `ROOT/models`).
+    Bop,
+}
+
 /// A dataset on disk.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SourceSection {
     /// `nocs-real`, `nocs-camera`, `synthetic`, `housecat6d`, `rope`, `sope`, `bop`.
-    pub format: String,
+    pub format: DataFormat,
     /// Root folder.
     pub root: PathBuf,
     /// Split.

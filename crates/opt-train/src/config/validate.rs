@@ -176,12 +176,6 @@ fn check_sources(data: &DataSection) -> Check {
         );
     }
     for (i, s) in data.sources.iter().enumerate() {
-        if !matches!(
-            s.format.as_str(),
-            "nocs-real" | "nocs-camera" | "synthetic" | "housecat6d" | "rope" | "sope" | "bop"
-        ) {
-            return bad(format!("data.sources[{i}].format"), "unknown format");
-        }
         if s.weight.is_nan() || s.weight < 0.0 {
             return bad(
                 format!("data.sources[{i}].weight"),
