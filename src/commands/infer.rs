@@ -14,8 +14,9 @@ use image::{Rgb, RgbImage};
 use nalgebra::{Matrix3, Vector3};
 use opt_data::crop::{CropConfig, ObjectCrop, crop_object};
 use opt_data::formats::image_io::{read_gray16, read_mask8, read_rgb8};
-use opt_data::pipeline::{MultiViewItem, OptPoseBatch, OptPoseBatcher, sample_pixels};
+use opt_data::pipeline::{MultiViewItem, OptPoseBatch, OptPoseBatcher};
 use opt_data::{FrameRecord, ObjectRecord};
+use opt_geometry::sampling::sample_mask_pixels;
 use opt_geometry::{Intrinsics, Sa3, SymmetryCodes};
 use opt_model::opt_pose::{ForwardMode, OptPoseOutput, PointSource};
 use opt_train::plots::{draw_text, line};
@@ -344,7 +345,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
     let item = MultiViewItem {
         choose: views
             .iter()
-            .map(|v| sample_pixels(&v.crop.mask, config.data.points, &mut rng))
+            .map(|v| sample_mask_pixels(&v.crop.mask, config.data.points, &mut rng))
             .collect(),
         views: views.iter().map(|v| v.crop.clone()).collect(),
         instance_key: "object".into(),

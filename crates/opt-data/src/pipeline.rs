@@ -12,8 +12,8 @@ use burn::data::dataloader::batcher::Batcher;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use nalgebra::{Matrix3, Vector3};
 use opt_geometry::SymmetryCodes;
+use opt_geometry::sampling::sample_mask_pixels;
 use rand::SeedableRng;
-use rand::seq::{IndexedRandom, index::sample};
 use rand_chacha::ChaCha8Rng;
 
 use crate::crop::{Augmentations, CropConfig, ObjectCrop, crop_object};
@@ -132,27 +132,6 @@ pub struct MultiViewDataset {
     seed: u64,
 }
 
-/// K pixel indices from a mask (with replacement only when it has fewer than K pixels); an
-/// empty mask falls back to every pixel.
-pub fn sample_pixels(mask: &[bool], k: usize, rng: &mut ChaCha8Rng) -> Vec<usize> {
-    let object: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
-    let pool: Vec<usize> = if object.is_empty() {
-        (0..mask.len()).collect()
-    } else {
-        object
-    };
-    if pool.len() >= k {
-        sample(rng, pool.len(), k)
-            .into_iter()
-            .map(|i| pool[i])
-            .collect()
-    } else {
-        (0..k)
-            .map(|_| *pool.choose(rng).expect("non-empty pool"))
-            .collect()
-    }
-}
-
 impl MultiViewDataset {
     /// Samples of `groups` from `source`.
     pub fn new(
@@ -215,7 +194,7 @@ impl MultiViewDataset {
                 aug.apply(&mut crop, &mut rng);
             }
             category = object.class_name.clone();
-            choose.push(sample_pixels(&crop.mask, self.points, &mut rng));
+            choose.push(sample_mask_pixels(&crop.mask, self.points, &mut rng));
             files.push(frame.color_path.clone());
             views.push(crop);
         }

@@ -12,6 +12,7 @@ pub mod error;
 pub mod relative;
 pub mod resample;
 pub mod rotation;
+pub mod sampling;
 pub mod symmetry;
 pub mod transform;
 pub mod umeyama;

@@ -4,30 +4,9 @@
 //! normals at those pixels.
 
 use burn::tensor::{Int, Tensor, TensorData};
-use rand::seq::{IndexedRandom, index::sample};
-use rand::{Rng, SeedableRng};
+pub use opt_geometry::sampling::sample_mask_pixels;
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-
-/// K flat pixel indices (`row·W + col`) of a mask (row-major, `true` = object). An empty mask
-/// falls back to the whole image, so a frame always yields K valid indices.
-pub fn sample_mask_pixels<R: Rng>(mask: &[bool], k: usize, rng: &mut R) -> Vec<usize> {
-    let object: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
-    let pool: Vec<usize> = if object.is_empty() {
-        (0..mask.len()).collect()
-    } else {
-        object
-    };
-    if pool.len() >= k {
-        sample(rng, pool.len(), k)
-            .into_iter()
-            .map(|i| pool[i])
-            .collect()
-    } else {
-        (0..k)
-            .map(|_| *pool.choose(rng).expect("a non-empty pool"))
-            .collect()
-    }
-}
 
 /// Indices `[B, S, K]` for masks `[B, S, H, W]` (> 0.5 = object), deterministic by `seed`.
 pub fn sample_indices(masks: Tensor<4>, k: usize, seed: u64) -> Tensor<3, Int> {
@@ -67,25 +46,6 @@ pub fn gather_pixels(map: Tensor<5>, indices: Tensor<3, Int>) -> Tensor<4> {
 mod tests {
     use super::*;
     use burn::tensor::Device;
-
-    #[test]
-    fn samples_come_from_the_mask_with_replacement_only_when_small() {
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let mut mask = vec![false; 100];
-        for i in [3, 17, 42, 77, 91, 95] {
-            mask[i] = true;
-        }
-        let few = sample_mask_pixels(&mask, 4, &mut rng);
-        assert!(few.iter().all(|i| mask[*i]));
-        let mut sorted = few.clone();
-        sorted.dedup();
-        assert_eq!(sorted.len(), 4, "no repeats when the mask is large enough");
-        let many = sample_mask_pixels(&mask, 20, &mut rng);
-        assert_eq!(many.len(), 20);
-        assert!(many.iter().all(|i| mask[*i]));
-        let empty = sample_mask_pixels(&[false; 10], 3, &mut rng);
-        assert!(empty.iter().all(|i| *i < 10));
-    }
 
     #[test]
     fn gathers_pixels_and_is_deterministic() {
