@@ -164,6 +164,27 @@ train_scenes = 4
 val_scenes = 2
 "#;
 
+    /// The multipliers of docs/design.md §5, read from the losses' own defaults.
+    #[test]
+    fn loss_weights_default_to_the_papers() {
+        let w = LossSection::default();
+        assert_eq!(
+            [
+                w.camera,
+                w.depth,
+                w.point,
+                w.nocs,
+                w.keypoint,
+                w.reconstruction,
+                w.pose,
+                w.infonce,
+                w.absolute_scale,
+                w.relative_scale
+            ],
+            [5.0, 1.0, 1.0, 2.0, 0.4, 10.0, 1.0, 1.0, 1.0, 1.0]
+        );
+    }
+
     #[test]
     fn defaults_overrides_and_round_trip() {
         let c = TrainConfig::from_toml_str(

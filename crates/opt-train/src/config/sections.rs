@@ -2,7 +2,10 @@
 
 use std::path::PathBuf;
 
-use opt_losses::RotationDistance;
+use opt_losses::{
+    InfoNceBlockConfig, KeypointLossConfig, ObjectiveConfig, ReconstructionLossConfig,
+    RotationDistance,
+};
 use opt_model::opt_pose::{GeometricEncoderKind, OptPoseConfig, PointSource};
 use opt_model::sonata::PointLookup;
 use serde::{Deserialize, Serialize};
@@ -546,34 +549,34 @@ impl Default for OptimSection {
 #[serde(deny_unknown_fields)]
 pub struct LossSection {
     /// Camera.
-    #[serde(default = "w5")]
+    #[serde(default = "default_camera")]
     pub camera: f64,
     /// Depth.
-    #[serde(default = "w1")]
+    #[serde(default = "default_depth")]
     pub depth: f64,
     /// Point map.
-    #[serde(default = "w1")]
+    #[serde(default = "default_point")]
     pub point: f64,
     /// NOCS.
-    #[serde(default = "w2")]
+    #[serde(default = "default_nocs")]
     pub nocs: f64,
     /// Keypoint regularisers (× (5·diversity + 2·coverage)).
-    #[serde(default = "w04")]
+    #[serde(default = "default_keypoint")]
     pub keypoint: f64,
     /// Reconstruction Chamfer.
-    #[serde(default = "w10")]
+    #[serde(default = "default_reconstruction")]
     pub reconstruction: f64,
     /// Pose.
-    #[serde(default = "w1")]
+    #[serde(default = "default_pose")]
     pub pose: f64,
     /// InfoNCE.
-    #[serde(default = "w1")]
+    #[serde(default = "default_infonce")]
     pub infonce: f64,
     /// Absolute scale (RGB-D).
-    #[serde(default = "w1")]
+    #[serde(default = "default_absolute_scale")]
     pub absolute_scale: f64,
     /// Relative log-scale (RGB).
-    #[serde(default = "w1")]
+    #[serde(default = "default_relative_scale")]
     pub relative_scale: f64,
     /// Soft-min temperature of the symmetry-aware rotation loss. The reference's 0.05 (its
     /// default; the HouseCat6D config does not set it) gives symmetric objects a constant
@@ -595,20 +598,36 @@ fn default_tau() -> f64 {
     0.05
 }
 
-fn w1() -> f64 {
-    1.0
+// The multipliers' defaults are the losses' own (opt-losses: the HouseCat6D configuration).
+fn default_camera() -> f64 {
+    ObjectiveConfig::new().camera
 }
-fn w2() -> f64 {
-    2.0
+fn default_depth() -> f64 {
+    ObjectiveConfig::new().depth
 }
-fn w5() -> f64 {
-    5.0
+fn default_point() -> f64 {
+    ObjectiveConfig::new().point
 }
-fn w04() -> f64 {
-    0.4
+fn default_nocs() -> f64 {
+    ObjectiveConfig::new().nocs
 }
-fn w10() -> f64 {
-    10.0
+fn default_keypoint() -> f64 {
+    KeypointLossConfig::new().keypoint_weight
+}
+fn default_reconstruction() -> f64 {
+    ReconstructionLossConfig::new().weight
+}
+fn default_pose() -> f64 {
+    ObjectiveConfig::new().pose
+}
+fn default_infonce() -> f64 {
+    InfoNceBlockConfig::new().weight
+}
+fn default_absolute_scale() -> f64 {
+    ObjectiveConfig::new().absolute_scale
+}
+fn default_relative_scale() -> f64 {
+    ObjectiveConfig::new().relative_scale
 }
 
 impl Default for LossSection {
