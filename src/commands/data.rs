@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
-use clap::{Args, Subcommand, ValueEnum};
+use clap::{Args, Subcommand};
 use opt_data::formats::{
     BopScene, HouseCat6dDataset, NocsDataset, NocsSource, Omni6dPoseDataset, OmniSubset,
 };
@@ -19,30 +19,16 @@ pub enum DataCommand {
     Check(CheckArgs),
 }
 
-/// On-disk dataset formats.
-#[derive(ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Format {
-    /// NOCS REAL275 (`ROOT/Real/<split>`).
-    NocsReal,
-    /// NOCS CAMERA25 (`ROOT/CAMERA/<split>`).
-    NocsCamera,
-    /// Synthetic scenes of `opt synth` (`ROOT/<split>`).
-    Synthetic,
-    /// HouseCat6D scene folders.
-    Housecat6d,
-    /// Omni6DPose ROPE (real).
-    Rope,
-    /// Omni6DPose SOPE (synthetic).
-    Sope,
-    /// BOP (`ROOT/<split>/<scene>`, `ROOT/models`).
-    Bop,
+/// `--format`: a dataset format as the configuration names it (`nocs-real`, …).
+fn parse_format(text: &str) -> Result<DataFormat, String> {
+    serde_json::from_value(serde_json::Value::String(text.to_string())).map_err(|e| e.to_string())
 }
 
 #[derive(Args, Debug)]
 pub struct CheckArgs {
-    /// Dataset format.
-    #[arg(long, value_enum)]
-    format: Format,
+    /// Dataset format: nocs-real, nocs-camera, synthetic, housecat6d, rope, sope or bop.
+    #[arg(long, value_parser = parse_format)]
+    format: DataFormat,
     /// Dataset root.
     #[arg(long)]
     root: PathBuf,
@@ -61,20 +47,6 @@ pub fn run(command: DataCommand) -> Result<()> {
     }
 }
 
-impl From<DataFormat> for Format {
-    fn from(format: DataFormat) -> Self {
-        match format {
-            DataFormat::NocsReal => Format::NocsReal,
-            DataFormat::NocsCamera => Format::NocsCamera,
-            DataFormat::Synthetic => Format::Synthetic,
-            DataFormat::Housecat6d => Format::Housecat6d,
-            DataFormat::Rope => Format::Rope,
-            DataFormat::Sope => Format::Sope,
-            DataFormat::Bop => Format::Bop,
-        }
-    }
-}
-
 /// Opens a dataset of the configuration (`[[data.sources]]`) for `split`: the opener of
 /// `opt train` and `opt eval`.
 pub fn open_configured(
@@ -82,7 +54,7 @@ pub fn open_configured(
     split: &str,
 ) -> Result<Arc<dyn FrameSource>, TrainError> {
     open_source(
-        source.format.into(),
+        source.format,
         &source.root,
         split,
         source.object_meta.as_deref(),
@@ -92,23 +64,23 @@ pub fn open_configured(
 
 /// Opens a dataset of `format` under `root`.
 pub fn open_source(
-    format: Format,
+    format: DataFormat,
     root: &Path,
     split: &str,
     object_meta: Option<&Path>,
 ) -> Result<Arc<dyn FrameSource>> {
     let ctx = || format!("cannot open {} as {format:?}", root.display());
     Ok(match format {
-        Format::NocsReal => {
+        DataFormat::NocsReal => {
             Arc::new(NocsDataset::open(root, NocsSource::Real, split).with_context(ctx)?)
         }
-        Format::NocsCamera => {
+        DataFormat::NocsCamera => {
             Arc::new(NocsDataset::open(root, NocsSource::Camera, split).with_context(ctx)?)
         }
-        Format::Synthetic => {
+        DataFormat::Synthetic => {
             Arc::new(NocsDataset::open(root, NocsSource::Synthetic, split).with_context(ctx)?)
         }
-        Format::Housecat6d => {
+        DataFormat::Housecat6d => {
             // The release keeps each split in its own folder (`train/`, `test/`, `val/`); a root
             // without split folders is read as one split.
             let dir = root.join(split);
@@ -119,9 +91,9 @@ pub fn open_source(
             };
             Arc::new(HouseCat6dDataset::open(&dir).with_context(ctx)?)
         }
-        Format::Rope | Format::Sope => {
+        DataFormat::Rope | DataFormat::Sope => {
             let (subset, name) = match format {
-                Format::Rope => (OmniSubset::Rope, "real_obj_meta.json"),
+                DataFormat::Rope => (OmniSubset::Rope, "real_obj_meta.json"),
                 _ => (OmniSubset::Sope, "obj_meta.json"),
             };
             let meta = match object_meta {
@@ -130,7 +102,7 @@ pub fn open_source(
             };
             Arc::new(Omni6dPoseDataset::open(root, subset, &meta).with_context(ctx)?)
         }
-        Format::Bop => {
+        DataFormat::Bop => {
             let split_dir = root.join(split);
             let mut scenes: Vec<PathBuf> = std::fs::read_dir(&split_dir)
                 .with_context(|| format!("cannot list {}", split_dir.display()))?

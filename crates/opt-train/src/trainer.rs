@@ -8,18 +8,16 @@
 //! alone writes the run folder (metrics.jsonl, TensorBoard events, plots, checkpoints) and
 //! validates; every rank resumes from its checkpoints.
 
-use std::io::Write;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::{Module, ParamId};
 use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
-use opt_model::opt_pose::{OptPose, OptPoseConfig, PointSource};
+use opt_model::opt_pose::{OptPose, OptPoseConfig};
 
 use crate::checkpoint::{
     LoopState, list_checkpoints, load_weights, read_checkpoint, run_files, save_checkpoint,
-    trim_metrics, write_atomically,
 };
 use crate::clipping::ClipGroups;
 use crate::collective::{Collective, SingleProcess};
@@ -28,43 +26,10 @@ use crate::data::{BatchLoader, RunData, batch_views};
 use crate::error::{TrainError, io_err};
 use crate::plan::RunPlan;
 use crate::run_lock::RunLock;
+use crate::run_log::RunLog;
 use crate::schedule::WarmupCosine;
 use crate::step::{ShardPlan, StepContext, StepGradients, parameter_hash, step_gradients};
-use crate::tensorboard::{EventWriter, scalars_of_line};
 use crate::validation::evaluate;
-
-/// The model a configuration describes.
-pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
-    let mut m = config.model.preset.config();
-    if let Some(sizes) = &config.model.vggt {
-        m.vggt = sizes
-            .resolve()
-            .map_err(|e| TrainError::Setup(e.to_string()))?;
-    }
-    m.point_source = config.model.point_source;
-    m.pose.multi_view_aggregation = config
-        .model
-        .multi_view_pose
-        .unwrap_or(m.point_source == PointSource::PointMap);
-    if let Some(on) = config.model.keypoint_augmentation {
-        m.keypoint_augmentation = on;
-    }
-    if let Some(k) = config.model.num_keypoints {
-        m.num_keypoints = k;
-    }
-    if let Some(kind) = config.model.geometric_encoder {
-        m.geometric_encoder = kind;
-    }
-    if let Some(lookup) = config.model.sonata_point_lookup {
-        m.sonata_point_lookup = lookup;
-    }
-    if m.point_source == PointSource::SensorDepth {
-        // Per-frame metric poses: the embedding stays per frame as well.
-        m.cross_frame_z_obj = config.model.multi_view_pose.unwrap_or(false);
-    }
-    m.validate().map_err(TrainError::Setup)?;
-    Ok(m)
-}
 
 /// Parameter ids of the head group (paths matching a head pattern) and of the rest.
 pub fn optimizer_groups(
@@ -102,61 +67,6 @@ pub struct TrainSummary {
     pub losses: Vec<f32>,
     /// The last checkpoint written.
     pub checkpoint: Option<PathBuf>,
-}
-
-/// The run folder's log (rank 0): every line goes to metrics.jsonl, its numbers to
-/// TensorBoard, and the whole line to the caller's `on_log`.
-struct RunLog<'a> {
-    metrics: std::fs::File,
-    metrics_path: PathBuf,
-    events: EventWriter,
-    on_log: &'a mut dyn FnMut(&serde_json::Value),
-}
-
-impl<'a> RunLog<'a> {
-    /// Opens the run folder's logs (rank 0): writes the resolved configuration — once the run
-    /// has started, so a resume that fails does not rewrite it, and atomically — and appends to
-    /// metrics.jsonl, cut back to `resumed_at` when resuming.
-    fn open(
-        config: &TrainConfig,
-        resumed_at: Option<usize>,
-        on_log: &'a mut dyn FnMut(&serde_json::Value),
-    ) -> Result<Self, TrainError> {
-        let run_dir = &config.run.output_dir;
-        std::fs::create_dir_all(run_dir).map_err(|e| io_err(run_dir, e))?;
-        write_atomically(&run_dir.join("config.toml"), config.to_toml().as_bytes())?;
-        let metrics_path = run_dir.join("metrics.jsonl");
-        if let Some(step) = resumed_at {
-            trim_metrics(&metrics_path, step)?;
-        }
-        let metrics = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&metrics_path)
-            .map_err(|e| io_err(&metrics_path, e))?;
-        let events = EventWriter::create(run_dir).map_err(|e| io_err(run_dir, e))?;
-        Ok(RunLog {
-            metrics,
-            metrics_path,
-            events,
-            on_log,
-        })
-    }
-
-    fn write(&mut self, line: serde_json::Value) -> Result<(), TrainError> {
-        // One write of the whole line: a kill leaves at most a torn last line (which readers
-        // skip), never a fragment merged into the next record.
-        self.metrics
-            .write_all(format!("{line}\n").as_bytes())
-            .map_err(|e| io_err(&self.metrics_path, e))?;
-        if let Some(step) = line["step"].as_u64() {
-            self.events
-                .scalars(step, &scalars_of_line(&line))
-                .map_err(|e| io_err(self.events.path(), e))?;
-        }
-        (self.on_log)(&line);
-        Ok(())
-    }
 }
 
 /// A training run: model, optimizers, schedules, data, log and checkpoints.
@@ -799,67 +709,5 @@ impl<'a> Trainer<'a> {
             return Err(TrainError::Diverged(streak, self.state.step));
         }
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::config::tests::MINIMAL;
-    use opt_model::vggt::VggtConfig;
-
-    #[test]
-    fn model_keys_reach_the_model_config() {
-        let small = ["model.preset=\"small\"".to_string()];
-        let c = TrainConfig::from_toml_str(MINIMAL, "test", &small).unwrap();
-        let m = model_config(&c).unwrap();
-        assert_eq!(m.num_keypoints, OptPoseConfig::small().num_keypoints);
-        assert_eq!(m.feature_dim, OptPoseConfig::small().feature_dim);
-        assert!(
-            m.keypoint_augmentation,
-            "the reference's augmentation by default"
-        );
-        let c = TrainConfig::from_toml_str(
-            MINIMAL,
-            "test",
-            &["model.keypoint_augmentation=false".into()],
-        )
-        .unwrap();
-        let m = model_config(&c).unwrap();
-        assert!(!m.keypoint_augmentation);
-        assert_eq!(m.num_keypoints, OptPoseConfig::tiny().num_keypoints);
-        let small_vggt = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../configs/models/vggt-small.toml"
-        );
-        let c =
-            TrainConfig::from_toml_str(MINIMAL, "test", &[format!("model.vggt=\"{small_vggt}\"")])
-                .unwrap();
-        let m = model_config(&c).unwrap();
-        assert_eq!(
-            m.vggt,
-            VggtConfig::from_toml_file(small_vggt.as_ref()).unwrap()
-        );
-        assert_ne!(m.vggt, VggtConfig::tiny());
-        // The run folder's config.toml carries the sizes, not the path: it loads without the file.
-        let saved = c.to_toml();
-        assert!(!saved.contains("vggt-small.toml"), "{saved}");
-        let reloaded = TrainConfig::from_toml_str(&saved, "config.toml", &[]).unwrap();
-        assert_eq!(reloaded, c);
-        assert_eq!(model_config(&reloaded).unwrap().vggt, m.vggt);
-        let e =
-            TrainConfig::from_toml_str(MINIMAL, "test", &["model.vggt=\"no/such.toml\"".into()])
-                .unwrap_err()
-                .to_string();
-        assert!(
-            e.contains("no/such.toml") && e.contains("model.vggt"),
-            "{e}"
-        );
-        let bad = saved.replace("num_heads = 4\n", "num_heads = 0\n");
-        assert_ne!(bad, saved, "the small VGGT has 4 heads: {saved}");
-        let e = TrainConfig::from_toml_str(&bad, "config.toml", &[])
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("model.vggt"), "{e}");
     }
 }

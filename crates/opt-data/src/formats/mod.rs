@@ -8,6 +8,7 @@ pub mod image_io;
 pub mod nocs;
 pub mod obj;
 pub mod omni6dpose;
+mod pickle_fields;
 pub mod ply;
 mod source;
 

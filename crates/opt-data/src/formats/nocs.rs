@@ -18,8 +18,9 @@ use opt_geometry::Intrinsics;
 use super::FrameSource;
 use super::error::{DataError, check_objects, id_u32, inconsistent, io, parse};
 use super::image_io::{decode_coord, read_mask8, read_rgb8};
+use super::pickle_fields::{dict_get, floats, ints, ints_exactly, split_srt};
 use crate::categories::NOCS;
-use crate::pickle::{ArrayData, PickleValue, read_pickle};
+use crate::pickle::read_pickle;
 use crate::record::{FrameRecord, ObjectRecord};
 
 /// REAL275 intrinsics (hard-coded in the reference code).
@@ -573,80 +574,6 @@ fn object(
 fn bbox_in(path: &Path, v: &[i64]) -> Result<[u32; 4], DataError> {
     let c = |i: usize| id_u32(path, "bboxes", v[i]);
     Ok([c(0)?, c(1)?, c(2)?, c(3)?])
-}
-
-/// [`ints`] of exactly `expected` values.
-fn ints_exactly(
-    v: &PickleValue,
-    path: &Path,
-    what: &str,
-    expected: usize,
-) -> Result<Vec<i64>, DataError> {
-    let values = ints(v, path, what)?;
-    if values.len() != expected {
-        return Err(inconsistent(
-            path,
-            format!("'{what}' has {} values, expected {expected}", values.len()),
-        ));
-    }
-    Ok(values)
-}
-
-fn dict_get<'a>(v: &'a PickleValue, key: &str) -> Option<&'a PickleValue> {
-    match v {
-        PickleValue::Dict(pairs) => pairs
-            .iter()
-            .find(|(k, _)| matches!(k, PickleValue::Str(s) if s == key))
-            .map(|(_, v)| v),
-        _ => None,
-    }
-}
-
-fn ints(v: &PickleValue, path: &Path, what: &str) -> Result<Vec<i64>, DataError> {
-    let bad = || inconsistent(path, format!("'{what}' is not a list or array of integers"));
-    match v {
-        PickleValue::Array(a) => match &a.data {
-            ArrayData::Int(x) => Ok(x.clone()),
-            ArrayData::UInt(x) => Ok(x.iter().map(|v| *v as i64).collect()),
-            _ => Err(bad()),
-        },
-        PickleValue::List(items) | PickleValue::Tuple(items) => items
-            .iter()
-            .map(|i| match i {
-                PickleValue::Int(x) => Ok(*x as i64),
-                PickleValue::Scalar(_, ArrayData::Int(x)) if x.len() == 1 => Ok(x[0]),
-                _ => Err(bad()),
-            })
-            .collect(),
-        _ => Err(bad()),
-    }
-}
-
-fn floats(
-    v: &PickleValue,
-    path: &Path,
-    what: &str,
-    expected: usize,
-) -> Result<Vec<f64>, DataError> {
-    let values = match v {
-        PickleValue::Array(a) => a.to_f64(),
-        _ => None,
-    }
-    .ok_or_else(|| inconsistent(path, format!("'{what}' is not a numeric array")))?;
-    if values.len() != expected {
-        return Err(inconsistent(
-            path,
-            format!("'{what}' has {} values, expected {expected}", values.len()),
-        ));
-    }
-    Ok(values)
-}
-
-/// sRT → (R, t, s) with `s = ∛det(sR)`.
-fn split_srt(m: &[f64]) -> (Matrix3<f64>, Vector3<f64>, f64) {
-    let sr = Matrix3::new(m[0], m[1], m[2], m[4], m[5], m[6], m[8], m[9], m[10]);
-    let s = sr.determinant().cbrt();
-    (sr / s, Vector3::new(m[3], m[7], m[11]), s)
 }
 
 fn objects_from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
