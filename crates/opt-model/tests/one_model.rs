@@ -5,10 +5,15 @@
 mod common;
 
 use burn::module::{Module, ModuleVisitor, Param};
+use burn::nn::DropoutConfig;
 use burn::tensor::{Device, Gradients, Tensor};
 use common::{batch, everything};
 use opt_kernels::reduce::Reductions;
+use opt_model::layers::dropout;
 use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseConfig, OptPoseInput};
+
+/// The host RNG is process-global: the tests that seed it take turns.
+static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 /// Every float parameter's values, in the model's order.
 struct Values(Vec<Vec<f32>>);
@@ -42,6 +47,7 @@ fn seeded_model(config: &OptPoseConfig, device: &Device) -> OptPose {
 /// BatchNorm layers after them (batch statistics of one sample) amplify that in their gradients.
 #[test]
 fn one_seed_one_model_and_flexs_gradients_on_the_backend_under_test() {
+    let _turn = RNG.lock().unwrap_or_else(|p| p.into_inner());
     let config = OptPoseConfig::tiny();
     let device = opt_fixtures::device().autodiff();
     let flex = Device::flex().autodiff();
@@ -166,4 +172,27 @@ impl ModuleVisitor for GradValues<'_> {
             .map(|g| g.to_data().try_to_vec::<f32>().unwrap());
         self.seen.push((self.path.join("."), grad));
     }
+}
+
+/// On flex the host-drawn dropout mask is Burn's own mask: a flex run is unchanged.
+#[test]
+fn host_dropout_equals_burns_dropout_on_flex() {
+    let _turn = RNG.lock().unwrap_or_else(|p| p.into_inner());
+    let device = Device::flex().autodiff();
+    let layer = DropoutConfig::new(0.3).init();
+    let x = Tensor::<2>::ones([16, 9], &device);
+    device.seed(11);
+    let burns = layer.forward(x.clone()).to_data();
+    opt_kernels::host::seed(&device, 11);
+    let ours = dropout(&layer, x).to_data();
+    assert_eq!(burns, ours);
+    let kept = ours
+        .try_to_vec::<f32>()
+        .unwrap()
+        .iter()
+        .filter(|&&v| v > 0.0)
+        .count();
+    assert!((60..=140).contains(&kept), "{kept} of 144 kept at p = 0.3");
+    let eval = Tensor::<2>::ones([3, 3], &Device::flex());
+    assert_eq!(dropout(&layer, eval.clone()).to_data(), eval.to_data());
 }

@@ -1,5 +1,6 @@
 //! Dropout whose mask is drawn on the host (`opt_kernels::host`), so a seed gives the same mask on
-//! every backend; on flex it draws exactly what Burn's `Dropout::forward` draws.
+//! every backend; on flex it draws exactly what Burn's `Dropout::forward` draws (tested in
+//! `tests/one_model.rs`, a binary of its own: the flex RNG is process-global).
 
 use burn::nn::Dropout;
 use burn::tensor::{Distribution, Tensor};
@@ -14,33 +15,4 @@ pub fn dropout<const D: usize>(layer: &Dropout, x: Tensor<D>) -> Tensor<D> {
     let keep = 1.0 - layer.prob;
     let mask = opt_kernels::host::random(x.dims(), Distribution::Bernoulli(keep), &device);
     x * mask * (1.0 / keep)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use burn::nn::DropoutConfig;
-    use burn::tensor::Device;
-
-    /// On flex the host mask is Burn's own mask: a flex run is unchanged.
-    #[test]
-    fn equals_burns_dropout_on_flex() {
-        let device = Device::flex().autodiff();
-        let layer = DropoutConfig::new(0.3).init();
-        let x = Tensor::<2>::ones([16, 9], &device);
-        device.seed(11);
-        let burns = layer.forward(x.clone()).to_data();
-        opt_kernels::host::seed(&device, 11);
-        let ours = dropout(&layer, x.clone()).to_data();
-        assert_eq!(burns, ours);
-        let kept = ours
-            .try_to_vec::<f32>()
-            .unwrap()
-            .iter()
-            .filter(|&&v| v > 0.0)
-            .count();
-        assert!((60..=140).contains(&kept), "{kept} of 144 kept at p = 0.3");
-        let eval = Tensor::<2>::ones([3, 3], &Device::flex());
-        assert_eq!(dropout(&layer, eval.clone()).to_data(), eval.to_data());
-    }
 }
