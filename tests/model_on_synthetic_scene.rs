@@ -6,7 +6,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use opt_data::synth::{SynthConfig, generate_sample};
 use opt_geometry::{ImageSize, SymmetryCodes};
 use opt_losses::{
-    KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
+    KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig, PoseTarget,
     ReconstructionLossConfig, RegressionLossConfig, depth_loss, keypoint_losses, nocs_loss,
     normalize_vggt_ground_truth, pose_loss, reconstruction_loss,
 };
@@ -155,10 +155,12 @@ fn forward_backward_on_a_synthetic_two_view_scene() {
             out.object.pose.rotation.clone(),
             out.object.pose.translation.clone(),
             out.object.pose.size.clone(),
-            t(abs_ext, vec![b, s, 3, 4]),
-            Tensor::<3>::from_data(TensorData::new(sizes, [b, s, 3]), &device),
-            Some(norm.scale.clone()),
-            Some(&symmetry),
+            PoseTarget {
+                abs_extrinsics: t(abs_ext, vec![b, s, 3, 4]),
+                sizes: Tensor::<3>::from_data(TensorData::new(sizes, [b, s, 3]), &device),
+                avg_scale: Some(norm.scale.clone()),
+                symmetry: Some(&symmetry),
+            },
             &PoseLossConfig::new(),
         ),
         &cfg,

@@ -1,17 +1,12 @@
 //! `opt data`: inspect datasets on disk.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::path::PathBuf;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Result, bail};
 use clap::{Args, Subcommand};
-use opt_data::formats::{
-    BopScene, HouseCat6dDataset, NocsDataset, NocsSource, Omni6dPoseDataset, OmniSubset,
-};
-use opt_data::pipeline::{BopScenes, FrameSource};
-use opt_train::TrainError;
-use opt_train::config::{DataFormat, SourceSection};
+use opt_train::config::DataFormat;
+use opt_train::open_source;
 
 #[derive(Subcommand, Debug)]
 pub enum DataCommand {
@@ -45,80 +40,6 @@ pub fn run(command: DataCommand) -> Result<()> {
     match command {
         DataCommand::Check(args) => check(args),
     }
-}
-
-/// Opens a dataset of the configuration (`[[data.sources]]`) for `split`: the opener of
-/// `opt train` and `opt eval`.
-pub fn open_configured(
-    source: &SourceSection,
-    split: &str,
-) -> Result<Arc<dyn FrameSource>, TrainError> {
-    open_source(
-        source.format,
-        &source.root,
-        split,
-        source.object_meta.as_deref(),
-    )
-    .map_err(|e| TrainError::Setup(format!("{e:#}")))
-}
-
-/// Opens a dataset of `format` under `root`.
-pub fn open_source(
-    format: DataFormat,
-    root: &Path,
-    split: &str,
-    object_meta: Option<&Path>,
-) -> Result<Arc<dyn FrameSource>> {
-    let ctx = || format!("cannot open {} as {format:?}", root.display());
-    Ok(match format {
-        DataFormat::NocsReal => {
-            Arc::new(NocsDataset::open(root, NocsSource::Real, split).with_context(ctx)?)
-        }
-        DataFormat::NocsCamera => {
-            Arc::new(NocsDataset::open(root, NocsSource::Camera, split).with_context(ctx)?)
-        }
-        DataFormat::Synthetic => {
-            Arc::new(NocsDataset::open(root, NocsSource::Synthetic, split).with_context(ctx)?)
-        }
-        DataFormat::Housecat6d => {
-            // The release keeps each split in its own folder (`train/`, `test/`, `val/`); a root
-            // without split folders is read as one split.
-            let dir = root.join(split);
-            let dir = if dir.is_dir() {
-                dir
-            } else {
-                root.to_path_buf()
-            };
-            Arc::new(HouseCat6dDataset::open(&dir).with_context(ctx)?)
-        }
-        DataFormat::Rope | DataFormat::Sope => {
-            let (subset, name) = match format {
-                DataFormat::Rope => (OmniSubset::Rope, "real_obj_meta.json"),
-                _ => (OmniSubset::Sope, "obj_meta.json"),
-            };
-            let meta = match object_meta {
-                Some(p) => p.to_path_buf(),
-                None => root.parent().unwrap_or(root).join("Meta").join(name),
-            };
-            Arc::new(Omni6dPoseDataset::open(root, subset, &meta).with_context(ctx)?)
-        }
-        DataFormat::Bop => {
-            let split_dir = root.join(split);
-            let mut scenes: Vec<PathBuf> = std::fs::read_dir(&split_dir)
-                .with_context(|| format!("cannot list {}", split_dir.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.join("scene_gt.json").is_file())
-                .collect();
-            scenes.sort();
-            let models = root.join("models");
-            let scenes = scenes
-                .iter()
-                .map(|s| BopScene::open(s, &models))
-                .collect::<Result<Vec<_>, _>>()
-                .with_context(ctx)?;
-            Arc::new(BopScenes(scenes))
-        }
-    })
 }
 
 fn check(args: CheckArgs) -> Result<()> {

@@ -16,9 +16,9 @@ use opt_geometry::{Sa3, SymmetryCodes};
 use opt_model::opt_pose::ForwardMode;
 use opt_train::{TrainConfig, model_input, predicted_sa3};
 
-use crate::commands::data::open_configured;
-use crate::commands::export::load_model;
 use crate::commands::metrics::{IouChoice, print_omni, report_map};
+use opt_train::load_model;
+use opt_train::open_configured;
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
@@ -56,8 +56,8 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 500, requires = "relative")]
     max_pairs: usize,
     /// Relative pose: `across-scenes` (NOCS default) or `same-scene` (BOP and others).
-    #[arg(long, requires = "relative")]
-    pair_rule: Option<String>,
+    #[arg(long, value_enum, requires = "relative")]
+    pair_rule: Option<crate::commands::eval_relative::PairRuleChoice>,
     /// Relative pose, same-scene rule: the query's image id is at least this much above the
     /// anchor's (BOP default 10, others 1).
     #[arg(long, requires = "relative")]
@@ -180,7 +180,7 @@ fn run_relative(
     let opts = crate::commands::eval_relative::RelativeOptions {
         pairs: args.pairs.clone(),
         max_pairs: args.max_pairs,
-        pair_rule: args.pair_rule.clone(),
+        pair_rule: args.pair_rule,
         min_gap: args.min_gap,
         min_correspondences: args.min_correspondences,
         write_pairs: args.write_pairs.clone(),

@@ -27,7 +27,7 @@ use rand::seq::SliceRandom;
 pub struct RelativeOptions {
     pub pairs: Option<PathBuf>,
     pub max_pairs: usize,
-    pub pair_rule: Option<String>,
+    pub pair_rule: Option<PairRuleChoice>,
     pub min_gap: Option<u64>,
     pub min_correspondences: Option<usize>,
     pub write_pairs: Option<PathBuf>,
@@ -38,17 +38,25 @@ pub struct RelativeOptions {
     pub predictions: Option<PathBuf>,
 }
 
+/// `--pair-rule`: which anchor/query pairs are drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PairRuleChoice {
+    /// Anchor and query from different scenes (NOCS REAL's protocol).
+    AcrossScenes,
+    /// From one scene, the query's image id at least `--min-gap` above the anchor's.
+    SameScene,
+}
+
 /// Oryon's admission threshold for GT correspondences (m).
 const CORRESPONDENCE_DISTANCE: f64 = 0.002;
 
 fn rule_for(source: &dyn FrameSource, opts: &RelativeOptions) -> Result<PairRule> {
     let name = source.name();
-    Ok(match opts.pair_rule.as_deref() {
-        Some("across-scenes") => PairRule::AcrossScenes,
-        Some("same-scene") => PairRule::SameScene {
+    Ok(match opts.pair_rule {
+        Some(PairRuleChoice::AcrossScenes) => PairRule::AcrossScenes,
+        Some(PairRuleChoice::SameScene) => PairRule::SameScene {
             min_gap: opts.min_gap.unwrap_or(10),
         },
-        Some(other) => bail!("--pair-rule {other}: expected across-scenes or same-scene"),
         // NOCS real_test: across scenes; Toyota-Light (BOP): same scene, ids ≥ 10 apart;
         // the synthetic scenes hold one short sequence each: any later view.
         None if name == "nocs" => PairRule::AcrossScenes,
@@ -288,112 +296,30 @@ pub fn run(
         std::fs::write(path, format_pair_list(&specs))
             .with_context(|| format!("writing {}", path.display()))?;
     }
-    let crop = CropConfig {
-        size: config.data.image_size,
-        ..CropConfig::default()
+    let scoring = PairScoring {
+        config,
+        crop: CropConfig {
+            size: config.data.image_size,
+            ..CropConfig::default()
+        },
+        predictor: match (model, &predictions) {
+            _ if opts.oracle => Predictor::Oracle,
+            (_, Some(preds)) => Predictor::File {
+                predictions: preds,
+                path: opts.predictions.as_deref().expect("predictions"),
+            },
+            (Some(model), None) => Predictor::Model(model),
+            (None, None) => bail!("no model and no --predictions to score"),
+        },
+        device,
     };
     let mut scores: Vec<PairScore> = Vec::new();
     // How far the object turns between anchor and query: the error of guessing "no motion".
     let mut gt_motion_deg: Vec<f64> = Vec::new();
     for sp in &selected {
-        let groups: Vec<ViewGroup> = sp
-            .pairs
-            .iter()
-            .map(|(a, q, key, _)| ViewGroup {
-                frames: vec![*a, *q],
-                instance_key: key.clone(),
-            })
-            .collect();
-        let set = MultiViewDataset::new(
-            sp.source.clone(),
-            groups,
-            crop.clone(),
-            config.data.points,
-            None,
-            config.run.seed.wrapping_add(7),
-        );
-        let mut models: BTreeMap<String, ObjectModel> = BTreeMap::new();
-        let batch_size = config.run.batch_size.max(1);
-        for start in (0..set.len()).step_by(batch_size) {
-            let end = (start + batch_size).min(set.len());
-            let items = (start..end)
-                .map(|i| {
-                    set.get(i, 0)
-                        .with_context(|| format!("pair {i} of {} ({})", sp.source.name(), sp.split))
-                })
-                .collect::<Result<Vec<_>>>()?;
-            let relative = match model {
-                Some(model) if !opts.oracle => {
-                    let batch = OptPoseBatcher.batch(items.clone(), device);
-                    let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
-                    Some(out.relative_poses_rgbd(
-                        batch.depth.clone(),
-                        batch.intrinsics.clone(),
-                        batch.masks.clone(),
-                        &opt_geometry::RelativeRansac::default(),
-                    ))
-                }
-                _ => None,
-            };
-            for (b, item) in items.iter().enumerate() {
-                let (a, q, key, spec) = &sp.pairs[start + b];
-                if !models.contains_key(key) {
-                    let m = sp.source.object_model(*q, key)?.with_context(|| {
-                        format!(
-                            "{} has no 3-D model of '{key}': relative-pose metrics need the \
-                             object models (a BOP models folder, or the synthetic scenes)",
-                            sp.source.name()
-                        )
-                    })?;
-                    models.insert(key.clone(), m);
-                }
-                let query = sp.source.load(*q)?;
-                let ga = &item.views[0].object;
-                let gq = &item.views[1].object;
-                let predicted = if opts.oracle {
-                    Some(gt_relative(
-                        &(ga.rotation, ga.translation),
-                        &(gq.rotation, gq.translation),
-                    ))
-                } else if let Some(preds) = &predictions {
-                    let (sa, ia) = sp.source.frame_key(*a)?;
-                    let (sq, iq) = sp.source.frame_key(*q)?;
-                    let k = opt_eval::relative::PairKey::new((&sa, &ia), (&sq, &iq), key);
-                    let Some(p) = preds.get(&k) else {
-                        bail!(
-                            "{}: no prediction for the pair '{}'",
-                            opts.predictions.as_ref().expect("predictions").display(),
-                            format_pair_list(std::slice::from_ref(spec)).trim_end()
-                        );
-                    };
-                    Some(*p)
-                } else {
-                    relative.as_ref().expect("the model ran")[b][0]
-                        .as_ref()
-                        .ok()
-                        .map(|r| (r.relative.rotation, r.relative.translation))
-                };
-                let motion = gt_relative(
-                    &(ga.rotation, ga.translation),
-                    &(gq.rotation, gq.translation),
-                );
-                gt_motion_deg.push(
-                    opt_geometry::geodesic_angle(&motion.0, &Matrix3::identity()).to_degrees(),
-                );
-                scores.push(score(&PairInput {
-                    key: key.clone(),
-                    predicted_relative: predicted,
-                    gt_anchor: (ga.rotation, ga.translation),
-                    gt_query: (gq.rotation, gq.translation),
-                    intrinsics: query.intrinsics,
-                    image_size: (query.width, query.height),
-                    depth: query
-                        .depth
-                        .as_ref()
-                        .map(|d| d.iter().map(|&z| z as f64 * 1000.0).collect()),
-                    model: &models[key],
-                }));
-            }
+        for (score, motion) in scoring.score_source(sp)? {
+            scores.push(score);
+            gt_motion_deg.push(motion);
         }
     }
     let failed = scores.iter().filter(|s| s.recalls.is_none()).count();
@@ -412,6 +338,154 @@ pub fn run(
     json.insert("protocol".into(), "relative".into());
     json.insert("gt_relative_rotation_deg".into(), motion.into());
     crate::commands::metrics::print_relative(&scores, json, opts.json.as_deref())
+}
+
+/// Where a pair's predicted relative pose comes from.
+enum Predictor<'a> {
+    /// The ground truth (checks data, models and units).
+    Oracle,
+    /// Another method's predictions file.
+    File {
+        predictions: &'a opt_eval::relative::Predictions,
+        path: &'a std::path::Path,
+    },
+    /// The model's two-step Umeyama on the views' point maps and depth.
+    Model(&'a OptPose),
+}
+
+/// Scores the pairs of the held-out sources.
+struct PairScoring<'a> {
+    config: &'a TrainConfig,
+    crop: CropConfig,
+    predictor: Predictor<'a>,
+    device: &'a Device,
+}
+
+impl PairScoring<'_> {
+    /// Each pair of one source: its score and how far the object turns between the views
+    /// (degrees).
+    fn score_source(&self, sp: &SourcePairs) -> Result<Vec<(PairScore, f64)>> {
+        let config = self.config;
+        let groups: Vec<ViewGroup> = sp
+            .pairs
+            .iter()
+            .map(|(a, q, key, _)| ViewGroup {
+                frames: vec![*a, *q],
+                instance_key: key.clone(),
+            })
+            .collect();
+        let set = MultiViewDataset::new(
+            sp.source.clone(),
+            groups,
+            self.crop.clone(),
+            config.data.points,
+            None,
+            config.run.seed.wrapping_add(7),
+        );
+        let mut models: BTreeMap<String, ObjectModel> = BTreeMap::new();
+        let mut out = Vec::new();
+        let batch_size = config.run.batch_size.max(1);
+        for start in (0..set.len()).step_by(batch_size) {
+            let end = (start + batch_size).min(set.len());
+            let items = (start..end)
+                .map(|i| {
+                    set.get(i, 0)
+                        .with_context(|| format!("pair {i} of {} ({})", sp.source.name(), sp.split))
+                })
+                .collect::<Result<Vec<_>>>()?;
+            let relative = self.model_relative_poses(&items);
+            for (b, item) in items.iter().enumerate() {
+                let pair = &sp.pairs[start + b];
+                let key = &pair.2;
+                if !models.contains_key(key) {
+                    models.insert(key.clone(), object_model(sp, pair.1, key)?);
+                }
+                let ga = &item.views[0].object;
+                let gq = &item.views[1].object;
+                let (gt_anchor, gt_query) =
+                    ((ga.rotation, ga.translation), (gq.rotation, gq.translation));
+                let predicted = match &self.predictor {
+                    Predictor::Oracle => Some(gt_relative(&gt_anchor, &gt_query)),
+                    Predictor::File { predictions, path } => {
+                        Some(predicted_in_file(sp, pair, predictions, path)?)
+                    }
+                    Predictor::Model(_) => relative.as_ref().expect("the model ran")[b][0]
+                        .as_ref()
+                        .ok()
+                        .map(|r| (r.relative.rotation, r.relative.translation)),
+                };
+                let motion = gt_relative(&gt_anchor, &gt_query);
+                let motion_deg =
+                    opt_geometry::geodesic_angle(&motion.0, &Matrix3::identity()).to_degrees();
+                let query = sp.source.load(pair.1)?;
+                let scored = score(&PairInput {
+                    key: key.clone(),
+                    predicted_relative: predicted,
+                    gt_anchor,
+                    gt_query,
+                    intrinsics: query.intrinsics,
+                    image_size: (query.width, query.height),
+                    depth: query
+                        .depth
+                        .as_ref()
+                        .map(|d| d.iter().map(|&z| z as f64 * 1000.0).collect()),
+                    model: &models[key],
+                });
+                out.push((scored, motion_deg));
+            }
+        }
+        Ok(out)
+    }
+
+    /// The model's relative pose of each pair of `items` (`None` unless the model predicts).
+    fn model_relative_poses(
+        &self,
+        items: &[opt_data::pipeline::MultiViewItem],
+    ) -> Option<Vec<Vec<Result<opt_geometry::RelativePose, opt_geometry::GeometryError>>>> {
+        let Predictor::Model(model) = self.predictor else {
+            return None;
+        };
+        let batch = OptPoseBatcher.batch(items.to_vec(), self.device);
+        let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
+        Some(out.relative_poses_rgbd(
+            batch.depth.clone(),
+            batch.intrinsics.clone(),
+            batch.masks.clone(),
+            &opt_geometry::RelativeRansac::default(),
+        ))
+    }
+}
+
+/// The 3-D model of object `key` in frame `query` of a source.
+fn object_model(sp: &SourcePairs, query: usize, key: &str) -> Result<ObjectModel> {
+    sp.source.object_model(query, key)?.with_context(|| {
+        format!(
+            "{} has no 3-D model of '{key}': relative-pose metrics need the object models (a BOP \
+             models folder, or the synthetic scenes)",
+            sp.source.name()
+        )
+    })
+}
+
+/// A pair's relative pose in another method's predictions file; an error naming the file when
+/// the pair is missing.
+fn predicted_in_file(
+    sp: &SourcePairs,
+    (a, q, key, spec): &(usize, usize, String, PairSpec),
+    predictions: &opt_eval::relative::Predictions,
+    path: &std::path::Path,
+) -> Result<(Matrix3<f64>, Vector3<f64>)> {
+    let (sa, ia) = sp.source.frame_key(*a)?;
+    let (sq, iq) = sp.source.frame_key(*q)?;
+    let k = opt_eval::relative::PairKey::new((&sa, &ia), (&sq, &iq), key);
+    match predictions.get(&k) {
+        Some(p) => Ok(*p),
+        None => bail!(
+            "{}: no prediction for the pair '{}'",
+            path.display(),
+            format_pair_list(std::slice::from_ref(spec)).trim_end()
+        ),
+    }
 }
 
 #[cfg(test)]

@@ -25,7 +25,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use crate::commands::export::load_model;
+use opt_train::load_model;
 
 #[derive(Args, Debug)]
 pub struct InferArgs {

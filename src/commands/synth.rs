@@ -71,6 +71,66 @@ pub fn families(names: &[String]) -> Result<Vec<Family>> {
         .collect()
 }
 
+/// `synth.json`: what generated the scenes, with every scene's seed.
+fn write_manifest(args: &SynthArgs, config: &SynthConfig) -> Result<()> {
+    let manifest = serde_json::json!({
+        "generator": "opt synth",
+        "version": env!("CARGO_PKG_VERSION"),
+        "layout": "NOCS REAL (docs/datasets.md)",
+        "split": args.split,
+        "scenes": args.scenes,
+        "views": args.views,
+        "seed": args.seed,
+        "width": args.width,
+        "height": args.height,
+        "distractors": args.distractors,
+        "families": config.families.iter().map(|f| f.name()).collect::<Vec<_>>(),
+        "sensor": {"depth_noise_at_1m": args.depth_noise, "grazing_cosine": args.grazing_holes, "colour_jitter": args.colour_jitter},
+        "scene_seeds": (0..args.scenes).map(|i| scene_seed(args.seed, i)).collect::<Vec<_>>(),
+    });
+    let manifest_path = args.out.join("synth.json");
+    std::fs::write(&manifest_path, serde_json::to_string_pretty(&manifest)?)
+        .with_context(|| format!("cannot write {}", manifest_path.display()))
+}
+
+/// Renders and writes every scene, on all cores, with a progress bar.
+fn write_scenes(args: &SynthArgs, config: &SynthConfig) -> Result<()> {
+    let bar = ProgressBar::new(args.scenes as u64);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({per_sec}, ETA {eta})",
+        )
+        .expect("valid progress template"),
+    );
+    let next = AtomicUsize::new(0);
+    let threads = std::thread::available_parallelism()
+        .map_or(1, |t| t.get())
+        .min(args.scenes);
+    let results: Vec<Result<()>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..threads)
+            .map(|_| {
+                scope.spawn(|| -> Result<()> {
+                    loop {
+                        let i = next.fetch_add(1, Ordering::Relaxed);
+                        if i >= args.scenes {
+                            return Ok(());
+                        }
+                        let sample = generate_sample(config, scene_seed(args.seed, i));
+                        write_nocs_scene(&args.out, &args.split, i, &sample)?;
+                        bar.inc(1);
+                    }
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a synth worker panicked"))
+            .collect()
+    });
+    bar.finish_and_clear();
+    results.into_iter().collect()
+}
+
 pub fn run(args: SynthArgs) -> Result<()> {
     ensure!(
         args.scenes > 0 && args.views > 0,
@@ -110,61 +170,8 @@ pub fn run(args: SynthArgs) -> Result<()> {
         },
         ..SynthConfig::default()
     };
-    let manifest = serde_json::json!({
-        "generator": "opt synth",
-        "version": env!("CARGO_PKG_VERSION"),
-        "layout": "NOCS REAL (docs/datasets.md)",
-        "split": args.split,
-        "scenes": args.scenes,
-        "views": args.views,
-        "seed": args.seed,
-        "width": args.width,
-        "height": args.height,
-        "distractors": args.distractors,
-        "families": config.families.iter().map(|f| f.name()).collect::<Vec<_>>(),
-        "sensor": {"depth_noise_at_1m": args.depth_noise, "grazing_cosine": args.grazing_holes, "colour_jitter": args.colour_jitter},
-        "scene_seeds": (0..args.scenes).map(|i| scene_seed(args.seed, i)).collect::<Vec<_>>(),
-    });
-    let manifest_path = args.out.join("synth.json");
-    std::fs::write(&manifest_path, serde_json::to_string_pretty(&manifest)?)
-        .with_context(|| format!("cannot write {}", manifest_path.display()))?;
-
-    let bar = ProgressBar::new(args.scenes as u64);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} scenes ({per_sec}, ETA {eta})",
-        )
-        .expect("valid progress template"),
-    );
-    let next = AtomicUsize::new(0);
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |t| t.get())
-        .min(args.scenes);
-    let results: Vec<Result<()>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = (0..threads)
-            .map(|_| {
-                scope.spawn(|| -> Result<()> {
-                    loop {
-                        let i = next.fetch_add(1, Ordering::Relaxed);
-                        if i >= args.scenes {
-                            return Ok(());
-                        }
-                        let sample = generate_sample(&config, scene_seed(args.seed, i));
-                        write_nocs_scene(&args.out, &args.split, i, &sample)?;
-                        bar.inc(1);
-                    }
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("a synth worker panicked"))
-            .collect()
-    });
-    bar.finish_and_clear();
-    for r in results {
-        r?;
-    }
+    write_manifest(&args, &config)?;
+    write_scenes(&args, &config)?;
     println!(
         "wrote {} scenes × {} views ({}×{}) to {}",
         args.scenes,

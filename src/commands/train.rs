@@ -9,7 +9,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use opt_train::{Collective, SingleProcess, Start, TrainConfig, TrainError, Trainer, run_data};
 
-use crate::commands::data::open_configured;
+use opt_train::open_configured;
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -279,56 +279,85 @@ fn run_stage(
     let data = run_data(&config, &open_configured).context("cannot prepare the data")?;
     let device = device.clone().autodiff();
     let total = config.total_steps(data.train_samples()) as u64;
-    // A cluster job, `nohup` or a pipe gets plain lines (as tqdm prints them) instead of the bar,
-    // which indicatif hides when stderr is not a terminal.
-    let plain = !std::io::stderr().is_terminal();
-    let bar = if plain || rank > 0 {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(total)
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
-        )
-        .expect("template"),
-    );
-    let started = Instant::now();
-    let mut first_step: Option<u64> = None;
-    let log_every = config.run.log_every.max(1) as u64;
-    let mut on_log = |line: &serde_json::Value| {
-        let say = |text: String| {
-            if plain {
-                eprintln!("{text}");
-            } else {
-                bar.println(text);
-            }
+    let mut progress = Progress::new(total, config.run.log_every, rank == 0);
+    let summary = Trainer::new(
+        &config,
+        &device,
+        start,
+        data,
+        collective,
+        &mut |line: &serde_json::Value| progress.on_log(line),
+    )
+    .and_then(Trainer::run)
+    .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
+    progress.bar.finish();
+    // Every rank can read the last checkpoint once rank 0 has written it.
+    collective.all_gather_bytes("barrier after the run", &[])?;
+    let last = opt_train::list_checkpoints(&config.run.output_dir).pop();
+    if rank == 0 {
+        print_summary(&config, &summary);
+    }
+    Ok(last)
+}
+
+/// The run's progress on stderr: a bar on a terminal; plain lines, as tqdm prints them, for a
+/// cluster job, `nohup` or a pipe (indicatif hides the bar when stderr is not a terminal).
+struct Progress {
+    bar: ProgressBar,
+    plain: bool,
+    total: u64,
+    log_every: u64,
+    started: Instant,
+    /// The step before the first this process logged (a resumed run starts mid-way).
+    first_step: Option<u64>,
+}
+
+impl Progress {
+    /// Progress over `total` steps, logged every `log_every`; hidden unless `shown`.
+    fn new(total: u64, log_every: usize, shown: bool) -> Self {
+        let plain = !std::io::stderr().is_terminal();
+        let bar = if plain || !shown {
+            ProgressBar::hidden()
+        } else {
+            ProgressBar::new(total)
         };
+        bar.set_style(
+            ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
+            )
+            .expect("template"),
+        );
+        Progress {
+            bar,
+            plain,
+            total,
+            log_every: log_every.max(1) as u64,
+            started: Instant::now(),
+            first_step: None,
+        }
+    }
+
+    fn say(&self, text: String) {
+        if self.plain {
+            eprintln!("{text}");
+        } else {
+            self.bar.println(text);
+        }
+    }
+
+    /// Shows what a person reads of a log line.
+    fn on_log(&mut self, line: &serde_json::Value) {
         if let Some(step) = line["step"].as_u64() {
-            bar.set_position(step);
+            self.bar.set_position(step);
         }
         if let Some(obj) = line["objective"].as_f64() {
-            let lr = line["lr_heads"].as_f64().unwrap_or(0.0);
-            bar.set_message(format!("loss {obj:.4}  lr {lr:.2e}"));
-            if plain && let Some(step) = line["step"].as_u64() {
-                // The ETA from the steps this process ran (a resumed run starts mid-way): the
-                // first line comes `log_every` steps after the start.
-                let first = *first_step.get_or_insert(step.saturating_sub(log_every));
-                let elapsed = started.elapsed().as_secs_f64();
-                let per_step = elapsed / (step - first).max(1) as f64;
-                let eta = per_step * total.saturating_sub(step) as f64;
-                eprintln!(
-                    "step {step}/{total}  loss {obj:.4}  lr {lr:.2e}  elapsed {}  eta {}",
-                    clock(elapsed),
-                    clock(eta)
-                );
-            }
+            self.on_step(line, obj);
         }
         if let Some(eval) = line.get("eval") {
-            say(format!("step {}: validation {eval}", line["step"]));
+            self.say(format!("step {}: validation {eval}", line["step"]));
         }
         if let Some(reason) = line.get("skipped") {
-            say(format!("step {}: skipped ({reason})", line["step"]));
+            self.say(format!("step {}: skipped ({reason})", line["step"]));
         }
         if let Some(from) = line["resumed_from"].as_str() {
             for e in line["unreadable_checkpoints"]
@@ -336,46 +365,65 @@ fn run_stage(
                 .into_iter()
                 .flatten()
             {
-                say(format!(
+                self.say(format!(
                     "skipped an unreadable checkpoint: {}",
                     e.as_str().unwrap_or("")
                 ));
             }
-            say(format!("resuming from {from}"));
+            self.say(format!("resuming from {from}"));
         }
         if let Some(n) = line["unreadable_samples"].as_u64() {
-            say(format!(
+            self.say(format!(
                 "validation skipped {n} unreadable samples (first: {})",
                 line["first_unreadable"].as_str().unwrap_or("")
             ));
         }
         if let Some(error) = line["bad_sample"].as_str() {
-            say(format!(
+            self.say(format!(
                 "step {}: bad sample skipped: {error}",
                 line["step"]
             ));
         }
         if let Some(n) = line["skipped_samples"].as_u64() {
-            say(format!("{n} bad samples skipped in this run"));
+            self.say(format!("{n} bad samples skipped in this run"));
         }
         if let Some(r) = line.get("resumed_ranks") {
-            say(format!(
+            self.say(format!(
                 "the checkpoint was written by {} ranks ({} shards), this run has {} ranks \
                  ({} shards); the global batch stays {} samples",
                 r["checkpoint"], r["shards_before"], r["now"], r["shards_now"], r["batch_size"]
             ));
         }
-    };
-    let summary = Trainer::new(&config, &device, start, data, collective, &mut on_log)
-        .and_then(Trainer::run)
-        .with_context(|| format!("training run {}", config.run.output_dir.display()))?;
-    bar.finish();
-    // Every rank can read the last checkpoint once rank 0 has written it.
-    collective.all_gather_bytes("barrier after the run", &[])?;
-    let last = opt_train::list_checkpoints(&config.run.output_dir).pop();
-    if rank > 0 {
-        return Ok(last);
     }
+
+    /// A step's loss line: the bar's message, or a plain line with the time estimate.
+    fn on_step(&mut self, line: &serde_json::Value, objective: f64) {
+        let lr = line["lr_heads"].as_f64().unwrap_or(0.0);
+        self.bar
+            .set_message(format!("loss {objective:.4}  lr {lr:.2e}"));
+        if self.plain
+            && let Some(step) = line["step"].as_u64()
+        {
+            // The ETA from the steps this process ran: the first line comes `log_every` steps
+            // after the start.
+            let first = *self
+                .first_step
+                .get_or_insert(step.saturating_sub(self.log_every));
+            let elapsed = self.started.elapsed().as_secs_f64();
+            let per_step = elapsed / (step - first).max(1) as f64;
+            let eta = per_step * self.total.saturating_sub(step) as f64;
+            eprintln!(
+                "step {step}/{}  loss {objective:.4}  lr {lr:.2e}  elapsed {}  eta {}",
+                self.total,
+                clock(elapsed),
+                clock(eta)
+            );
+        }
+    }
+}
+
+/// The run folder, the validation before and after, and the last checkpoint, on stdout.
+fn print_summary(config: &TrainConfig, summary: &opt_train::TrainSummary) {
     let show = |e: &Option<Vec<(String, f64)>>| {
         e.as_ref()
             .map(|v| {
@@ -392,7 +440,6 @@ fn run_stage(
     if let Some(c) = &summary.checkpoint {
         println!("checkpoint: {}", c.display());
     }
-    Ok(last)
 }
 
 /// `h:mm:ss` of a duration in seconds.

@@ -253,23 +253,34 @@ fn distance_image(depth: &[f64], k: &Intrinsics, width: usize) -> Vec<f64> {
         .collect()
 }
 
-/// Visible Surface Discrepancy (`vsd`, step cost, BOP19 visibility) for each τ: `depth_test`
-/// is the scene's depth (mm, 0 = none), δ the visibility tolerance (mm; 15), τ relative to the
+/// A scene's depth image as [`vsd`] compares renderings with.
+#[derive(Debug, Clone, Copy)]
+pub struct SceneDepth<'a> {
+    /// Depth, row-major `[height × width]`, millimetres (0 = none).
+    pub depth: &'a [f64],
+    /// The camera.
+    pub intrinsics: &'a Intrinsics,
+    /// Image width, pixels.
+    pub width: usize,
+    /// Image height, pixels.
+    pub height: usize,
+}
+
+/// Visible Surface Discrepancy (`vsd`, step cost, BOP19 visibility) for each τ against the
+/// `scene`'s depth; δ the visibility tolerance (mm; 15), τ relative to the
 /// diameter when `diameter` is given.
-#[allow(clippy::too_many_arguments)]
 pub fn vsd(
     est: &Pose,
     gt: &Pose,
     mesh: (&[Vector3<f64>], &[[u32; 3]]),
-    depth_test: &[f64],
-    k: &Intrinsics,
-    (width, height): (usize, usize),
+    scene: &SceneDepth<'_>,
     delta: f64,
     taus: &[f64],
     diameter: Option<f64>,
 ) -> Vec<f64> {
-    let render = |p: &Pose| render_depth(mesh.0, mesh.1, p, k, width, height);
-    let dist_test = distance_image(depth_test, k, width);
+    let (k, width) = (scene.intrinsics, scene.width);
+    let render = |p: &Pose| render_depth(mesh.0, mesh.1, p, k, width, scene.height);
+    let dist_test = distance_image(scene.depth, k, width);
     let dist_gt = distance_image(&render(gt), k, width);
     let dist_est = distance_image(&render(est), k, width);
     // BOP19: visible where the model is in front of the scene (within δ) or the scene depth is
@@ -399,9 +410,12 @@ pub fn score_pair(pair: &RelativePair, model: &ObjectModel, max_sym_disc_step: f
             &pair.est,
             &pair.gt,
             (&model.vertices, &model.faces),
-            depth,
-            &pair.intrinsics,
-            pair.image_size,
+            &SceneDepth {
+                depth,
+                intrinsics: &pair.intrinsics,
+                width: pair.image_size.0,
+                height: pair.image_size.1,
+            },
             15.0,
             &recall_fractions(),
             Some(model.info.diameter),
@@ -496,31 +510,17 @@ mod tests {
             "{covered}"
         );
         let taus = recall_fractions();
-        let errors = vsd(
-            &gt,
-            &gt,
-            (&v, &f),
-            &depth,
-            &k,
-            (w, h),
-            15.0,
-            &taus,
-            Some(100.0),
-        );
+        let scene = SceneDepth {
+            depth: &depth,
+            intrinsics: &k,
+            width: w,
+            height: h,
+        };
+        let errors = vsd(&gt, &gt, (&v, &f), &scene, 15.0, &taus, Some(100.0));
         assert!(errors.iter().all(|e| *e == 0.0));
         assert_eq!(vsd_recall(&errors), 1.0);
         let far: Pose = (gt.0, gt.1 + Vector3::new(400.0, 0.0, 0.0));
-        let errors = vsd(
-            &far,
-            &gt,
-            (&v, &f),
-            &depth,
-            &k,
-            (w, h),
-            15.0,
-            &taus,
-            Some(100.0),
-        );
+        let errors = vsd(&far, &gt, (&v, &f), &scene, 15.0, &taus, Some(100.0));
         assert!(errors.iter().all(|e| *e == 1.0), "{errors:?}");
         assert_eq!(vsd_recall(&errors), 0.0);
     }

@@ -26,16 +26,6 @@ pub enum ResultsError {
     },
 }
 
-fn dict_get<'a>(v: &'a PickleValue, key: &str) -> Option<&'a PickleValue> {
-    match v {
-        PickleValue::Dict(items) => items.iter().find_map(|(k, v)| match k {
-            PickleValue::Str(s) if s == key => Some(v),
-            _ => None,
-        }),
-        _ => None,
-    }
-}
-
 /// Values and shape of a numeric field (an array, a list of numbers or of arrays).
 fn numbers(v: &PickleValue) -> Option<(Vec<f64>, Vec<usize>)> {
     match v {
@@ -74,102 +64,135 @@ pub fn read_nocs_result(path: &Path) -> Result<ImageResult, ResultsError> {
         path: path.to_path_buf(),
         message: e.to_string(),
     })?;
-    let field_err = |field: &str, message: String| ResultsError::Field {
-        path: path.to_path_buf(),
-        field: field.to_string(),
-        message,
+    let fields = ResultFields {
+        path,
+        value: &value,
     };
-    // A field as rows of `per_row` numbers (`n` rows); an empty array of any shape is 0 rows.
-    let rows = |field: &str, per_row: usize| -> Result<Vec<Vec<f64>>, ResultsError> {
-        let v = dict_get(&value, field).ok_or_else(|| field_err(field, "missing".into()))?;
+    let image_path = match value.get("image_path") {
+        Some(PickleValue::Str(s)) => s.clone(),
+        _ => path.display().to_string(),
+    };
+    let result = ImageResult {
+        image_path,
+        gt_class_ids: fields.ids("gt_class_ids")?,
+        gt_rts: fields.matrices("gt_RTs")?,
+        gt_scales: fields.vectors("gt_scales")?,
+        gt_handle_visibility: match value.get("gt_handle_visibility") {
+            Some(_) => fields
+                .rows("gt_handle_visibility", 1)?
+                .into_iter()
+                .map(|r| r[0] != 0.0)
+                .collect(),
+            None => Vec::new(),
+        },
+        pred_class_ids: fields.ids("pred_class_ids")?,
+        pred_scores: fields
+            .rows("pred_scores", 1)?
+            .into_iter()
+            .map(|r| r[0])
+            .collect(),
+        pred_rts: fields.matrices("pred_RTs")?,
+        pred_scales: fields.vectors("pred_scales")?,
+    };
+    fields.check_counts(&result)?;
+    Ok(result)
+}
+
+/// The fields of one NOCS result pickle, read with errors naming the file and the field.
+struct ResultFields<'a> {
+    path: &'a Path,
+    value: &'a PickleValue,
+}
+
+impl ResultFields<'_> {
+    fn error(&self, field: &str, message: String) -> ResultsError {
+        ResultsError::Field {
+            path: self.path.to_path_buf(),
+            field: field.to_string(),
+            message,
+        }
+    }
+
+    /// A field as rows of `per_row` numbers; an empty array of any shape is no rows.
+    fn rows(&self, field: &str, per_row: usize) -> Result<Vec<Vec<f64>>, ResultsError> {
+        let v = self
+            .value
+            .get(field)
+            .ok_or_else(|| self.error(field, "missing".into()))?;
         let (data, shape) =
-            numbers(v).ok_or_else(|| field_err(field, "not a numeric array".into()))?;
+            numbers(v).ok_or_else(|| self.error(field, "not a numeric array".into()))?;
         if data.is_empty() {
             return Ok(Vec::new());
         }
         let row: usize = shape.iter().skip(1).product();
         if row != per_row || shape.is_empty() {
-            return Err(field_err(
+            return Err(self.error(
                 field,
                 format!("shape {shape:?}, expected [N, …] with {per_row} values per row"),
             ));
         }
         Ok(data.chunks(per_row).map(<[f64]>::to_vec).collect())
-    };
-    let ids = |field: &str| -> Result<Vec<u32>, ResultsError> {
-        rows(field, 1)?
+    }
+
+    /// Class ids: non-negative integers.
+    fn ids(&self, field: &str) -> Result<Vec<u32>, ResultsError> {
+        self.rows(field, 1)?
             .into_iter()
             .map(|r| {
                 let v = r[0];
                 if v >= 0.0 && v.fract() == 0.0 {
                     Ok(v as u32)
                 } else {
-                    Err(field_err(
-                        field,
-                        format!("class id {v} is not a non-negative integer"),
-                    ))
+                    Err(self.error(field, format!("class id {v} is not a non-negative integer")))
                 }
             })
             .collect()
-    };
-    let matrices = |field: &str| -> Result<Vec<Matrix4<f64>>, ResultsError> {
-        Ok(rows(field, 16)?
+    }
+
+    fn matrices(&self, field: &str) -> Result<Vec<Matrix4<f64>>, ResultsError> {
+        Ok(self
+            .rows(field, 16)?
             .into_iter()
             .map(|r| Matrix4::from_row_slice(&r))
             .collect())
-    };
-    let vectors = |field: &str| -> Result<Vec<Vector3<f64>>, ResultsError> {
-        Ok(rows(field, 3)?
+    }
+
+    fn vectors(&self, field: &str) -> Result<Vec<Vector3<f64>>, ResultsError> {
+        Ok(self
+            .rows(field, 3)?
             .into_iter()
             .map(|r| Vector3::new(r[0], r[1], r[2]))
             .collect())
-    };
-    let image_path = match dict_get(&value, "image_path") {
-        Some(PickleValue::Str(s)) => s.clone(),
-        _ => path.display().to_string(),
-    };
-    let result = ImageResult {
-        image_path,
-        gt_class_ids: ids("gt_class_ids")?,
-        gt_rts: matrices("gt_RTs")?,
-        gt_scales: vectors("gt_scales")?,
-        gt_handle_visibility: match dict_get(&value, "gt_handle_visibility") {
-            Some(_) => rows("gt_handle_visibility", 1)?
-                .into_iter()
-                .map(|r| r[0] != 0.0)
-                .collect(),
-            None => Vec::new(),
-        },
-        pred_class_ids: ids("pred_class_ids")?,
-        pred_scores: rows("pred_scores", 1)?.into_iter().map(|r| r[0]).collect(),
-        pred_rts: matrices("pred_RTs")?,
-        pred_scales: vectors("pred_scales")?,
-    };
-    let check = |field: &str, n: usize, want: usize| {
-        if n == want {
-            Ok(())
-        } else {
-            Err(field_err(field, format!("{n} entries for {want} objects")))
+    }
+
+    /// Every per-object field has one entry per object, and no score is NaN.
+    fn check_counts(&self, result: &ImageResult) -> Result<(), ResultsError> {
+        let check = |field: &str, n: usize, want: usize| {
+            if n == want {
+                Ok(())
+            } else {
+                Err(self.error(field, format!("{n} entries for {want} objects")))
+            }
+        };
+        let n_gt = result.gt_class_ids.len();
+        check("gt_RTs", result.gt_rts.len(), n_gt)?;
+        check("gt_scales", result.gt_scales.len(), n_gt)?;
+        if !result.gt_handle_visibility.is_empty() {
+            check(
+                "gt_handle_visibility",
+                result.gt_handle_visibility.len(),
+                n_gt,
+            )?;
         }
-    };
-    let n_gt = result.gt_class_ids.len();
-    check("gt_RTs", result.gt_rts.len(), n_gt)?;
-    check("gt_scales", result.gt_scales.len(), n_gt)?;
-    if !result.gt_handle_visibility.is_empty() {
-        check(
-            "gt_handle_visibility",
-            result.gt_handle_visibility.len(),
-            n_gt,
-        )?;
+        let n_pred = result.pred_class_ids.len();
+        check("pred_scores", result.pred_scores.len(), n_pred)?;
+        check("pred_RTs", result.pred_rts.len(), n_pred)?;
+        check("pred_scales", result.pred_scales.len(), n_pred)?;
+        match result.pred_scores.iter().position(|s| s.is_nan()) {
+            Some(i) => Err(self.error("pred_scores", format!("entry {i} is NaN"))),
+            None => Ok(()),
+        }
     }
-    let n_pred = result.pred_class_ids.len();
-    check("pred_scores", result.pred_scores.len(), n_pred)?;
-    check("pred_RTs", result.pred_rts.len(), n_pred)?;
-    check("pred_scales", result.pred_scales.len(), n_pred)?;
-    if let Some(i) = result.pred_scores.iter().position(|s| s.is_nan()) {
-        return Err(field_err("pred_scores", format!("entry {i} is NaN")));
-    }
-    Ok(result)
 }
 
 /// Reads every `*.pkl` under `path` (a folder, searched recursively, in name order) or the one
@@ -291,20 +314,7 @@ pub fn read_omni6dpose_results(path: &Path) -> Result<OmniResults, ResultsError>
                 message: format!("not JSON: {e}"),
             })?;
         if let Some(n) = value.get("gt_n_objects") {
-            let map = n.as_object().ok_or_else(|| ResultsError::Field {
-                path: file.clone(),
-                field: "gt_n_objects".into(),
-                message: "not an object of class → count".into(),
-            })?;
-            let total = counts.get_or_insert_with(BTreeMap::new);
-            for (class, c) in map {
-                let c = c.as_u64().ok_or_else(|| ResultsError::Field {
-                    path: file.clone(),
-                    field: format!("gt_n_objects.{class}"),
-                    message: "not a non-negative integer".into(),
-                })?;
-                *total.entry(class.clone()).or_default() += c as usize;
-            }
+            add_gt_counts(&file, n, counts.get_or_insert_with(BTreeMap::new))?;
         }
         let objects = value["objects"]
             .as_array()
@@ -314,71 +324,172 @@ pub fn read_omni6dpose_results(path: &Path) -> Result<OmniResults, ResultsError>
                 message: "missing or not a list".into(),
             })?;
         for (i, o) in objects.iter().enumerate() {
-            let field = |name: &str, message: String| ResultsError::Field {
-                path: file.clone(),
-                field: format!("objects[{i}].{name}"),
-                message,
-            };
-            let numbers =
-                |v: &serde_json::Value, name: &str, n: usize| -> Result<Vec<f64>, ResultsError> {
-                    json_numbers(v)
-                        .filter(|flat| flat.len() == n)
-                        .ok_or_else(|| field(name, format!("expected {n} finite numbers")))
-                };
-            let pose = |key: &str| -> Result<_, ResultsError> {
-                let p = &o[key];
-                let r = numbers(&p["rotation"], &format!("{key}.rotation"), 9)?;
-                let t = numbers(&p["translation"], &format!("{key}.translation"), 3)?;
-                let s = numbers(&p["size"], &format!("{key}.size"), 3)?;
-                let rotation = nalgebra::Matrix3::from_row_slice(&r);
-                if let Some(defect) = opt_geometry::rotation_defect(&rotation) {
-                    return Err(field(&format!("{key}.rotation"), defect));
-                }
-                if s.iter().any(|v| *v < 0.0) || (key == "gt" && s.iter().any(|v| *v <= 0.0)) {
-                    return Err(field(
-                        &format!("{key}.size"),
-                        format!("{s:?}: sizes must be positive"),
-                    ));
-                }
-                Ok((
-                    rotation,
-                    Vector3::new(t[0], t[1], t[2]),
-                    Vector3::new(s[0], s[1], s[2]),
-                ))
-            };
-            let codes = match &o["symmetry"] {
-                serde_json::Value::String(name) => symmetry_codes_of_name(name)
-                    .ok_or_else(|| field("symmetry", format!("unknown symmetry '{name}'")))?,
-                v => {
-                    let c = numbers(v, "symmetry", 3)?;
-                    [c[0] as i64, c[1] as i64, c[2] as i64]
-                }
-            };
-            let symmetry = opt_geometry::SymmetryCodes::from_codes(codes)
-                .map_err(|e| field("symmetry", e.to_string()))?;
-            pairs.push(crate::omni6dpose::MatchedPair {
-                class: o["class"]
-                    .as_str()
-                    .map(str::to_string)
-                    .or_else(|| o["class"].as_i64().map(|c| c.to_string()))
-                    .ok_or_else(|| field("class", "missing".into()))?,
-                symmetry,
-                gt: pose("gt")?,
-                pred: pose("pred")?,
-                score: match o.get("score") {
-                    None | Some(serde_json::Value::Null) => None,
-                    Some(v) => Some(
-                        v.as_f64()
-                            .filter(|x| x.is_finite())
-                            .ok_or_else(|| field("score", "not a finite number".into()))?,
-                    ),
-                },
-            });
+            pairs.push(matched_pair(&file, i, o)?);
         }
     }
     Ok(OmniResults {
         pairs,
         gt_n_objects: counts,
+    })
+}
+
+/// Adds a results file's `gt_n_objects` (class → count) to `total`.
+fn add_gt_counts(
+    file: &Path,
+    n: &serde_json::Value,
+    total: &mut BTreeMap<String, usize>,
+) -> Result<(), ResultsError> {
+    let map = n.as_object().ok_or_else(|| ResultsError::Field {
+        path: file.to_path_buf(),
+        field: "gt_n_objects".into(),
+        message: "not an object of class → count".into(),
+    })?;
+    for (class, c) in map {
+        let c = c.as_u64().ok_or_else(|| ResultsError::Field {
+            path: file.to_path_buf(),
+            field: format!("gt_n_objects.{class}"),
+            message: "not a non-negative integer".into(),
+        })?;
+        *total.entry(class.clone()).or_default() += c as usize;
+    }
+    Ok(())
+}
+
+/// The `i`-th entry `o` of a results file's `objects`.
+fn matched_pair(
+    file: &Path,
+    i: usize,
+    o: &serde_json::Value,
+) -> Result<crate::omni6dpose::MatchedPair, ResultsError> {
+    let field = |name: &str, message: String| ResultsError::Field {
+        path: file.to_path_buf(),
+        field: format!("objects[{i}].{name}"),
+        message,
+    };
+    let numbers = |v: &serde_json::Value, name: &str, n: usize| -> Result<Vec<f64>, ResultsError> {
+        json_numbers(v)
+            .filter(|flat| flat.len() == n)
+            .ok_or_else(|| field(name, format!("expected {n} finite numbers")))
+    };
+    let pose = |key: &str| -> Result<_, ResultsError> {
+        let p = &o[key];
+        let r = numbers(&p["rotation"], &format!("{key}.rotation"), 9)?;
+        let t = numbers(&p["translation"], &format!("{key}.translation"), 3)?;
+        let s = numbers(&p["size"], &format!("{key}.size"), 3)?;
+        let rotation = nalgebra::Matrix3::from_row_slice(&r);
+        if let Some(defect) = opt_geometry::rotation_defect(&rotation) {
+            return Err(field(&format!("{key}.rotation"), defect));
+        }
+        if s.iter().any(|v| *v < 0.0) || (key == "gt" && s.iter().any(|v| *v <= 0.0)) {
+            return Err(field(
+                &format!("{key}.size"),
+                format!("{s:?}: sizes must be positive"),
+            ));
+        }
+        Ok((
+            rotation,
+            Vector3::new(t[0], t[1], t[2]),
+            Vector3::new(s[0], s[1], s[2]),
+        ))
+    };
+    let codes = match &o["symmetry"] {
+        serde_json::Value::String(name) => symmetry_codes_of_name(name)
+            .ok_or_else(|| field("symmetry", format!("unknown symmetry '{name}'")))?,
+        v => {
+            let c = numbers(v, "symmetry", 3)?;
+            [c[0] as i64, c[1] as i64, c[2] as i64]
+        }
+    };
+    let symmetry = opt_geometry::SymmetryCodes::from_codes(codes)
+        .map_err(|e| field("symmetry", e.to_string()))?;
+    Ok(crate::omni6dpose::MatchedPair {
+        class: o["class"]
+            .as_str()
+            .map(str::to_string)
+            .or_else(|| o["class"].as_i64().map(|c| c.to_string()))
+            .ok_or_else(|| field("class", "missing".into()))?,
+        symmetry,
+        gt: pose("gt")?,
+        pred: pose("pred")?,
+        score: match o.get("score") {
+            None | Some(serde_json::Value::Null) => None,
+            Some(v) => Some(
+                v.as_f64()
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| field("score", "not a finite number".into()))?,
+            ),
+        },
+    })
+}
+
+/// The `i`-th entry `p` of a pairs file's `pairs` (of object `obj_id`); its depth file, when
+/// named, is relative to the pairs file `path`.
+fn bop_pair(
+    path: &Path,
+    i: usize,
+    p: &serde_json::Value,
+    obj_id: u32,
+) -> Result<crate::bop::RelativePair, ResultsError> {
+    let read_err = |p: &Path, message: String| ResultsError::Read {
+        path: p.to_path_buf(),
+        message,
+    };
+    let field = |name: &str, message: &str| ResultsError::Field {
+        path: path.to_path_buf(),
+        field: format!("pairs[{i}].{name}"),
+        message: message.to_string(),
+    };
+    let pose = |key: &str| -> Result<crate::bop::Pose, ResultsError> {
+        let r = json_numbers(&p[key]["rotation"])
+            .filter(|v| v.len() == 9)
+            .ok_or_else(|| field(&format!("{key}.rotation"), "expected 3×3 numbers"))?;
+        let t = json_numbers(&p[key]["translation"])
+            .filter(|v| v.len() == 3)
+            .ok_or_else(|| field(&format!("{key}.translation"), "expected 3 numbers"))?;
+        let rotation = nalgebra::Matrix3::from_row_slice(&r);
+        if let Some(defect) = opt_geometry::rotation_defect(&rotation) {
+            return Err(field(&format!("{key}.rotation"), &defect));
+        }
+        Ok((rotation, Vector3::new(t[0], t[1], t[2])))
+    };
+    let k = json_numbers(&p["intrinsics"])
+        .filter(|v| v.len() == 4)
+        .ok_or_else(|| field("intrinsics", "expected [fx, fy, cx, cy]"))?;
+    let intrinsics = opt_geometry::Intrinsics::new(k[0], k[1], k[2], k[3])
+        .map_err(|e| field("intrinsics", &e.to_string()))?;
+    let size = json_numbers(&p["image_size"])
+        .filter(|v| v.len() == 2 && v.iter().all(|x| *x >= 1.0))
+        .ok_or_else(|| field("image_size", "expected [width, height]"))?;
+    let image_size = (size[0] as usize, size[1] as usize);
+    let depth = match p["depth"].as_str() {
+        Some(file) => {
+            let file = path.parent().unwrap_or(Path::new(".")).join(file);
+            let (w, h, d) = opt_data::formats::read_gray16(&file)
+                .map_err(|e| read_err(&file, e.to_string()))?;
+            if (w, h) != image_size {
+                return Err(read_err(
+                    &file,
+                    format!("{w}×{h}, but image_size is {image_size:?}"),
+                ));
+            }
+            let scale = match &p["depth_scale"] {
+                serde_json::Value::Null => 1.0,
+                v => v
+                    .as_f64()
+                    .filter(|s| s.is_finite() && *s > 0.0)
+                    .ok_or_else(|| field("depth_scale", "expected a finite positive number"))?,
+            };
+            Some(d.iter().map(|&v| v as f64 * scale).collect())
+        }
+        None => None,
+    };
+    Ok(crate::bop::RelativePair {
+        obj_id,
+        est: pose("est")?,
+        gt: pose("gt")?,
+        intrinsics,
+        image_size,
+        depth,
     })
 }
 
@@ -441,60 +552,7 @@ pub fn read_bop_pairs(
                 info: info.clone(),
             });
         }
-        let pose = |key: &str| -> Result<crate::bop::Pose, ResultsError> {
-            let r = json_numbers(&p[key]["rotation"])
-                .filter(|v| v.len() == 9)
-                .ok_or_else(|| field(at(&format!("{key}.rotation")), "expected 3×3 numbers"))?;
-            let t = json_numbers(&p[key]["translation"])
-                .filter(|v| v.len() == 3)
-                .ok_or_else(|| field(at(&format!("{key}.translation")), "expected 3 numbers"))?;
-            let rotation = nalgebra::Matrix3::from_row_slice(&r);
-            if let Some(defect) = opt_geometry::rotation_defect(&rotation) {
-                return Err(field(at(&format!("{key}.rotation")), &defect));
-            }
-            Ok((rotation, Vector3::new(t[0], t[1], t[2])))
-        };
-        let k = json_numbers(&p["intrinsics"])
-            .filter(|v| v.len() == 4)
-            .ok_or_else(|| field(at("intrinsics"), "expected [fx, fy, cx, cy]"))?;
-        let intrinsics = opt_geometry::Intrinsics::new(k[0], k[1], k[2], k[3])
-            .map_err(|e| field(at("intrinsics"), &e.to_string()))?;
-        let size = json_numbers(&p["image_size"])
-            .filter(|v| v.len() == 2 && v.iter().all(|x| *x >= 1.0))
-            .ok_or_else(|| field(at("image_size"), "expected [width, height]"))?;
-        let image_size = (size[0] as usize, size[1] as usize);
-        let depth = match p["depth"].as_str() {
-            Some(file) => {
-                let file = base.join(file);
-                let (w, h, d) = opt_data::formats::read_gray16(&file)
-                    .map_err(|e| read_err(&file, e.to_string()))?;
-                if (w, h) != image_size {
-                    return Err(read_err(
-                        &file,
-                        format!("{w}×{h}, but image_size is {image_size:?}"),
-                    ));
-                }
-                let scale = match &p["depth_scale"] {
-                    serde_json::Value::Null => 1.0,
-                    v => v
-                        .as_f64()
-                        .filter(|s| s.is_finite() && *s > 0.0)
-                        .ok_or_else(|| {
-                            field(at("depth_scale"), "expected a finite positive number")
-                        })?,
-                };
-                Some(d.iter().map(|&v| v as f64 * scale).collect())
-            }
-            None => None,
-        };
-        pairs.push(crate::bop::RelativePair {
-            obj_id,
-            est: pose("est")?,
-            gt: pose("gt")?,
-            intrinsics,
-            image_size,
-            depth,
-        });
+        pairs.push(bop_pair(path, i, p, obj_id)?);
     }
     Ok((pairs, models))
 }

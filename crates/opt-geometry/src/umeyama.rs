@@ -69,13 +69,23 @@ fn validate(
     Ok(())
 }
 
-/// The closed-form solve on validated input. `estimate_scale = false` fixes `s = 1`.
-fn solve(
+/// Weighted first and second moments of a correspondence set.
+struct Moments {
+    mu_x: Vector3<f64>,
+    mu_y: Vector3<f64>,
+    /// `Σ w (y − μy)(x − μx)ᵀ / Σ w`.
+    cov_xy: Matrix3<f64>,
+    /// `tr Σxx`.
+    var_x: f64,
+}
+
+/// The moments of validated input; too few positive weights, a bad weight sum or degenerate
+/// points are errors.
+fn moments(
     source: &[Vector3<f64>],
     target: &[Vector3<f64>],
     weights: Option<&[f64]>,
-    estimate_scale: bool,
-) -> Result<Sim3> {
+) -> Result<Moments> {
     let w = |i: usize| weights.map_or(1.0, |w| w[i]);
     let positive = (0..source.len()).filter(|&i| w(i) > 0.0).count();
     if positive < 3 {
@@ -135,7 +145,27 @@ fn solve(
             reason: "target points coincide",
         });
     }
+    Ok(Moments {
+        mu_x,
+        mu_y,
+        cov_xy,
+        var_x,
+    })
+}
 
+/// The closed-form solve on validated input. `estimate_scale = false` fixes `s = 1`.
+fn solve(
+    source: &[Vector3<f64>],
+    target: &[Vector3<f64>],
+    weights: Option<&[f64]>,
+    estimate_scale: bool,
+) -> Result<Sim3> {
+    let Moments {
+        mu_x,
+        mu_y,
+        cov_xy,
+        var_x,
+    } = moments(source, target, weights)?;
     let svd = cov_xy.svd(true, true);
     let (u, v_t) = match (svd.u, svd.v_t) {
         (Some(u), Some(v_t)) => (u, v_t),

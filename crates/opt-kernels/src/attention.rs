@@ -23,7 +23,8 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::bridge::{self, Route};
-use crate::{math, matmul};
+use crate::math;
+use crate::matmul::{self, Mat, Out};
 
 /// Scaled dot-product attention `softmax(q·kᵀ/√d)·v` per batch element and head.
 ///
@@ -91,34 +92,8 @@ impl Dims {
 }
 
 /// A product inside one head's task: heads already run in parallel.
-#[allow(clippy::too_many_arguments)]
-fn gemm(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: &[f32],
-    lhs_strides: (usize, usize),
-    rhs: &[f32],
-    rhs_strides: (usize, usize),
-    alpha: f32,
-) {
-    matmul::gemm(
-        m,
-        n,
-        k,
-        dst,
-        dst_rs,
-        accumulate,
-        lhs,
-        lhs_strides,
-        rhs,
-        rhs_strides,
-        alpha,
-        matmul::Parallelism::None,
-    );
+fn gemm(mnk: [usize; 3], dst: Out<'_>, lhs: Mat<'_>, rhs: Mat<'_>, alpha: f32) {
+    matmul::gemm(mnk, dst, lhs, rhs, alpha, matmul::Parallelism::None);
 }
 
 /// One head's forward: `o` `[nq, dv]` (and the row log-sum-exps into `lse` when given) from
@@ -148,16 +123,10 @@ pub(crate) fn head_forward(
         let rows = block.min(nq - r0);
         let s = &mut scores[..rows * nk];
         gemm(
-            rows,
-            nk,
-            d,
-            s,
-            nk,
-            false,
-            &q[r0 * d..],
-            (d, 1),
-            k,
-            (1, d),
+            [rows, nk, d],
+            Out::new(s, nk, false),
+            Mat::new(&q[r0 * d..], (d, 1)),
+            Mat::new(k, (1, d)),
             scale,
         );
         for (i, row) in s.chunks_exact_mut(nk.max(1)).enumerate() {
@@ -168,36 +137,39 @@ pub(crate) fn head_forward(
             }
         }
         gemm(
-            rows,
-            dv,
-            nk,
-            &mut o[r0 * dv..],
-            dv,
-            false,
-            s,
-            (nk, 1),
-            v,
-            (dv, 1),
+            [rows, dv, nk],
+            Out::new(&mut o[r0 * dv..], dv, false),
+            Mat::new(s, (nk, 1)),
+            Mat::new(v, (dv, 1)),
             1.0,
         );
     }
 }
 
-/// One head's backward: `dq` `[nq, d]`, `dk` `[nk, d]`, `dv` `[nk, dv]` (all overwritten) from
-/// the head's inputs, output `o`, its gradient `dout` and the saved log-sum-exps.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn head_backward(
-    dims: &Dims,
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    o: &[f32],
-    dout: &[f32],
-    lse: &[f32],
-    dq: &mut [f32],
-    dk: &mut [f32],
-    dvh: &mut [f32],
-) {
+/// What one head's backward reads, each contiguous: its inputs `q` `[nq, d]`, `k` `[nk, d]`,
+/// `v` `[nk, dv]`, its output `o` and the output's gradient `dout` `[nq, dv]`, and the saved
+/// row log-sum-exps `lse` `[nq]`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct HeadSaved<'a> {
+    pub(crate) q: &'a [f32],
+    pub(crate) k: &'a [f32],
+    pub(crate) v: &'a [f32],
+    pub(crate) o: &'a [f32],
+    pub(crate) dout: &'a [f32],
+    pub(crate) lse: &'a [f32],
+}
+
+/// One head's backward: `dq` `[nq, d]`, `dk` `[nk, d]`, `dvh` `[nk, dv]` (all overwritten) from
+/// what the forward saved.
+pub(crate) fn head_backward(dims: &Dims, saved: HeadSaved<'_>, [dq, dk, dvh]: [&mut [f32]; 3]) {
+    let HeadSaved {
+        q,
+        k,
+        v,
+        o,
+        dout,
+        lse,
+    } = saved;
     let Dims {
         nq,
         nk,
@@ -232,15 +204,33 @@ pub(crate) fn head_backward(
         let q_b = &q[r0 * d..];
         let do_b = &dout[r0 * dv..];
         // P = exp(scale·q·kᵀ − lse)
-        gemm(rows, nk, d, p, nk, false, q_b, (d, 1), k, (1, d), scale);
+        gemm(
+            [rows, nk, d],
+            Out::new(p, nk, false),
+            Mat::new(q_b, (d, 1)),
+            Mat::new(k, (1, d)),
+            scale,
+        );
         for (i, row) in p.chunks_exact_mut(nk).enumerate() {
             math::exp_minus(row, lse[r0 + i]);
         }
         // dV += Pᵀ·dO
-        gemm(nk, dv, rows, dvh, dv, true, p, (1, nk), do_b, (dv, 1), 1.0);
+        gemm(
+            [nk, dv, rows],
+            Out::new(dvh, dv, true),
+            Mat::new(p, (1, nk)),
+            Mat::new(do_b, (dv, 1)),
+            1.0,
+        );
         // dP = dO·Vᵀ
         if dv > 0 {
-            gemm(rows, nk, dv, dp, nk, false, do_b, (dv, 1), v, (1, dv), 1.0);
+            gemm(
+                [rows, nk, dv],
+                Out::new(dp, nk, false),
+                Mat::new(do_b, (dv, 1)),
+                Mat::new(v, (1, dv)),
+                1.0,
+            );
         } else {
             dp.fill(0.0);
         }
@@ -254,20 +244,20 @@ pub(crate) fn head_backward(
         if d > 0 {
             // dQ = scale·dS·K
             gemm(
-                rows,
-                d,
-                nk,
-                &mut dq[r0 * d..],
-                d,
-                false,
-                dp,
-                (nk, 1),
-                k,
-                (d, 1),
+                [rows, d, nk],
+                Out::new(&mut dq[r0 * d..], d, false),
+                Mat::new(dp, (nk, 1)),
+                Mat::new(k, (d, 1)),
                 scale,
             );
             // dK += scale·dSᵀ·Q
-            gemm(nk, d, rows, dk, d, true, dp, (1, nk), q_b, (d, 1), scale);
+            gemm(
+                [nk, d, rows],
+                Out::new(dk, d, true),
+                Mat::new(dp, (1, nk)),
+                Mat::new(q_b, (d, 1)),
+                scale,
+            );
         }
     }
 }
@@ -347,18 +337,15 @@ fn backward(state: &AttentionState, dout: &FlexTensor) -> (FlexTensor, FlexTenso
             .zip(dvv.par_chunks_mut(nk * dv.max(1)))
             .enumerate()
             .for_each(|(h, ((dq, dk), dvh))| {
-                head_backward(
-                    &dims,
-                    &qs[h * nq * d..][..nq * d],
-                    &ks[h * nk * d..][..nk * d],
-                    &vs[h * nk * dv..][..nk * dv],
-                    &os[h * nq * dv..][..nq * dv],
-                    &dos[h * nq * dv..][..nq * dv],
-                    &lse[h * nq..][..nq],
-                    dq,
-                    dk,
-                    dvh,
-                )
+                let saved = HeadSaved {
+                    q: &qs[h * nq * d..][..nq * d],
+                    k: &ks[h * nk * d..][..nk * d],
+                    v: &vs[h * nk * dv..][..nk * dv],
+                    o: &os[h * nq * dv..][..nq * dv],
+                    dout: &dos[h * nq * dv..][..nq * dv],
+                    lse: &lse[h * nq..][..nq],
+                };
+                head_backward(&dims, saved, [dq, dk, dvh])
             });
     }
     let [b, h] = [q.shape()[0], q.shape()[1]];

@@ -24,7 +24,7 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::bridge::{self, Route, SharedOut};
-use crate::matmul;
+use crate::matmul::{self, Mat, Out};
 
 /// Elements of an im2col tile (4 MiB of f32).
 const TILE_ELEMS: usize = 1 << 20;
@@ -340,31 +340,19 @@ fn backward(
             let par = gemm_parallelism(outer);
             // dW [c_out, k] += dY [c_out, n] · colᵀ [n, k] (dY rows are plane-strided)
             matmul::gemm(
-                g.c_out,
-                k,
-                n,
-                dw,
-                k,
-                true,
-                dy_t,
-                (plane, 1),
-                col,
-                (1, n),
+                [g.c_out, k, n],
+                Out::new(dw, k, true),
+                Mat::new(dy_t, (plane, 1)),
+                Mat::new(col, (1, n)),
                 1.0,
                 par,
             );
             // dcol [k, n] = Wᵀ [k, c_out] · dY [c_out, n]
             matmul::gemm(
-                k,
-                n,
-                g.c_out,
-                dcol,
-                n,
-                false,
-                ws,
-                (1, k),
-                dy_t,
-                (plane, 1),
+                [k, n, g.c_out],
+                Out::new(dcol, n, false),
+                Mat::new(ws, (1, k)),
+                Mat::new(dy_t, (plane, 1)),
                 1.0,
                 par,
             );

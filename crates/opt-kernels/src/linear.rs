@@ -19,7 +19,7 @@ use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
 use crate::bridge::{self, Route};
-use crate::matmul;
+use crate::matmul::{self, Mat, Out};
 
 /// `x·weight + bias` over the last axis: `x` `[..., d_in]`, `weight` `[d_in, d_out]` (Burn's
 /// layout), `bias` `[d_out]` → `[..., d_out]`. On flex (float32) one op with its own backward;
@@ -49,33 +49,15 @@ pub fn linear<const D: usize>(
     }
 }
 
-/// `dst [m, n] (=|+=) lhs [m, k] · rhs [k, n]`, strides `(row, column)` in elements.
-#[allow(clippy::too_many_arguments)]
-fn product(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    accumulate: bool,
-    lhs: &[f32],
-    lhs_strides: (usize, usize),
-    rhs: &[f32],
-    rhs_strides: (usize, usize),
-) {
-    let parallelism = matmul::parallelism_for(m, n, k);
+/// `dst [m, n] (=|+=) lhs [m, k] · rhs [k, n]`.
+fn product([m, n, k]: [usize; 3], dst: Out<'_>, lhs: Mat<'_>, rhs: Mat<'_>) {
     matmul::gemm(
-        m,
-        n,
-        k,
+        [m, n, k],
         dst,
-        n,
-        accumulate,
         lhs,
-        lhs_strides,
         rhs,
-        rhs_strides,
         1.0,
-        parallelism,
+        matmul::parallelism_for(m, n, k),
     );
 }
 
@@ -90,15 +72,10 @@ fn forward(x: &FlexTensor, w: &FlexTensor, bias: Option<&FlexTensor>) -> FlexTen
         None => vec![0.0f32; rows * d_out],
     };
     product(
-        rows,
-        d_out,
-        d_in,
-        &mut out,
-        bias.is_some(),
-        xs,
-        (d_in, 1),
-        bridge::values(w),
-        (d_out, 1),
+        [rows, d_out, d_in],
+        Out::new(&mut out, d_out, bias.is_some()),
+        Mat::new(xs, (d_in, 1)),
+        Mat::new(bridge::values(w), (d_out, 1)),
     );
     let mut dims: Vec<usize> = shape.to_vec();
     *dims.last_mut().expect("rank >= 2") = d_out;
@@ -118,28 +95,18 @@ fn backward(
     // dx [rows, d_in] = dy [rows, d_out] · Wᵀ [d_out, d_in]
     let mut dx = vec![0.0f32; rows * d_in];
     product(
-        rows,
-        d_in,
-        d_out,
-        &mut dx,
-        false,
-        dys,
-        (d_out, 1),
-        ws,
-        (1, d_out),
+        [rows, d_in, d_out],
+        Out::new(&mut dx, d_in, false),
+        Mat::new(dys, (d_out, 1)),
+        Mat::new(ws, (1, d_out)),
     );
     // dW [d_in, d_out] = xᵀ [d_in, rows] · dy [rows, d_out]
     let mut dw = vec![0.0f32; d_in * d_out];
     product(
-        d_in,
-        d_out,
-        rows,
-        &mut dw,
-        false,
-        xs,
-        (1, d_in),
-        dys,
-        (d_out, 1),
+        [d_in, d_out, rows],
+        Out::new(&mut dw, d_out, false),
+        Mat::new(xs, (1, d_in)),
+        Mat::new(dys, (d_out, 1)),
     );
     // db = Σ_rows dy, in row chunks summed in order (deterministic).
     let chunk = (16_384 / d_out.max(1)).max(1);

@@ -15,26 +15,68 @@ pub(crate) fn parallelism_for(m: usize, n: usize, k: usize) -> Parallelism {
     }
 }
 
-/// `dst [m×n] = alpha·lhs [m×k]·rhs [k×n]`, or `dst += …` when `accumulate`. Strides are
-/// `(row, column)` in elements; `dst`'s columns are contiguous, its rows `dst_rs` apart.
+/// A strided read-only matrix: element `(i, j)` at `data[i·rs + j·cs]`.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Mat<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl<'a> Mat<'a> {
+    /// `data` with strides `(row, column)` in elements.
+    pub(crate) fn new(data: &'a [f32], (rs, cs): (usize, usize)) -> Self {
+        Mat { data, rs, cs }
+    }
+}
+
+/// A product's destination: columns contiguous, rows `rs` apart; the product overwrites it, or
+/// is added to it when `accumulate`.
+#[derive(Debug)]
+pub(crate) struct Out<'a> {
+    data: &'a mut [f32],
+    rs: usize,
+    accumulate: bool,
+}
+
+impl<'a> Out<'a> {
+    /// `data` with rows `rs` apart.
+    pub(crate) fn new(data: &'a mut [f32], rs: usize, accumulate: bool) -> Self {
+        Out {
+            data,
+            rs,
+            accumulate,
+        }
+    }
+}
+
+/// `dst [m×n] = alpha·lhs [m×k]·rhs [k×n]`, or `dst += …` when `dst` accumulates.
 ///
 /// # Panics
 /// If a slice does not cover every element its strides address.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: &mut [f32],
-    dst_rs: usize,
-    accumulate: bool,
-    lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
+    [m, n, k]: [usize; 3],
+    dst: Out<'_>,
+    lhs: Mat<'_>,
+    rhs: Mat<'_>,
     alpha: f32,
     parallelism: Parallelism,
 ) {
+    let Out {
+        data: dst,
+        rs: dst_rs,
+        accumulate,
+    } = dst;
+    let Mat {
+        data: lhs,
+        rs: lhs_rs,
+        cs: lhs_cs,
+    } = lhs;
+    let Mat {
+        data: rhs,
+        rs: rhs_rs,
+        cs: rhs_cs,
+    } = rhs;
     if m == 0 || n == 0 {
         return;
     }

@@ -23,7 +23,7 @@ use burn_dispatch::{DispatchKindConversion, DispatchTensor};
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
-use crate::attention::{Dims, head_backward, head_forward};
+use crate::attention::{Dims, HeadSaved, head_backward, head_forward};
 use crate::bridge::{self, Route, SharedOut};
 use crate::layer_norm::{backward_rows, forward_rows};
 use crate::rope::{RopeTables, rotate_sequence};
@@ -294,24 +294,12 @@ fn backward(s: &State, dout: &FlexTensor) -> (FlexTensor, Vec<f32>) {
             l.gather(xs, bi, h, 1, &mut k_raw);
             l.gather(xs, bi, h, 2, &mut v);
             // The forward's normalised, rotated q and k, recomputed (with the norms' statistics).
-            prepare(
-                &q_raw,
-                qn,
-                spec.rope.as_ref(),
-                &mut qm,
-                &mut qr,
-                &mut scratch,
-                &mut q,
-            );
-            prepare(
-                &k_raw,
-                kn,
-                spec.rope.as_ref(),
-                &mut km,
-                &mut kr,
-                &mut scratch,
-                &mut k,
-            );
+            for (raw, norm, mean, rstd, out) in [
+                (&q_raw, qn, &mut qm, &mut qr, &mut q),
+                (&k_raw, kn, &mut km, &mut kr, &mut k),
+            ] {
+                prepare(raw, norm, spec.rope.as_ref(), mean, rstd, &mut scratch, out);
+            }
             for i in 0..n {
                 let at = (bi * n + i) * l.dim + h * hd;
                 o[i * hd..][..hd].copy_from_slice(&os[at..][..hd]);
@@ -319,7 +307,15 @@ fn backward(s: &State, dout: &FlexTensor) -> (FlexTensor, Vec<f32>) {
             }
             let lse = &s.lse[task * n..][..n];
             let (mut dq, mut dk, mut dv) = (buf(), buf(), buf());
-            head_backward(&dims, &q, &k, &v, &o, &g, lse, &mut dq, &mut dk, &mut dv);
+            let saved = HeadSaved {
+                q: &q,
+                k: &k,
+                v: &v,
+                o: &o,
+                dout: &g,
+                lse,
+            };
+            head_backward(&dims, saved, [&mut dq, &mut dk, &mut dv]);
             // Back through the rotation and the norms, into the raw q and k.
             let (acc_q, acc_k) = acc.split_at_mut(2 * hd);
             for (d, raw, norm, mean, rstd, acc) in [

@@ -232,6 +232,43 @@ fn mean_or_nan(values: impl Iterator<Item = f32>) -> f32 {
     }
 }
 
+/// The block's diagnostics over the `[N, D]` latents `z_all`: positives per anchor, the mean
+/// cosine similarity of positive and of negative pairs, and the anchors with a positive.
+fn similarity_stats(z_all: Tensor<2>, positives: &[bool], anchors: &[bool]) -> InfoNceStats {
+    let n = z_all.dims()[0];
+    let sim = {
+        let zn = l2_normalise(z_all.detach());
+        zn.clone().matmul(zn.transpose())
+    };
+    let sim = sim
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("similarities");
+    let anchor_rows: Vec<usize> = (0..n).filter(|&i| anchors[i]).collect();
+    let pos_count = mean_or_nan(
+        anchor_rows
+            .iter()
+            .map(|&i| positives[i * n..(i + 1) * n].iter().filter(|p| **p).count() as f32),
+    );
+    let pos_sim = mean_or_nan((0..n * n).filter(|&k| positives[k]).map(|k| sim[k]));
+    let neg_sim = mean_or_nan(
+        (0..n * n)
+            .filter(|&k| anchors[k / n] && k / n != k % n && !positives[k])
+            .map(|k| sim[k]),
+    );
+    InfoNceStats {
+        pos_count,
+        pos_sim,
+        neg_sim,
+        gap: pos_sim - neg_sim,
+        anchors: anchors_with_positives(positives, n)
+            .iter()
+            .filter(|a| **a)
+            .count(),
+    }
+}
+
 /// The InfoNCE block of the reference's `MultitaskLoss` for object embeddings `z_obj`
 /// `[B, S, D]`: positives from `seq_ids` (`B·S` entries; any other length is ignored) or
 /// `categories` (`B·S`, or `B` repeated over the views), the supervised InfoNCE over the local
@@ -274,7 +311,6 @@ pub fn infonce_block(
             (g.z, mask, anchors)
         }
     };
-    let n = z_all.dims()[0];
     let infonce = check_and_fix_inf_nan(supervised_infonce(
         z_all.clone(),
         &positives,
@@ -282,38 +318,7 @@ pub fn infonce_block(
         &config.infonce,
     ));
 
-    let sim = {
-        let zn = l2_normalise(z_all.detach());
-        zn.clone().matmul(zn.transpose())
-    };
-    let sim = sim
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("similarities");
-    let anchor_rows: Vec<usize> = (0..n).filter(|&i| anchors[i]).collect();
-    let pos_count = mean_or_nan(
-        anchor_rows
-            .iter()
-            .map(|&i| positives[i * n..(i + 1) * n].iter().filter(|p| **p).count() as f32),
-    );
-    let pos_sim = mean_or_nan((0..n * n).filter(|&k| positives[k]).map(|k| sim[k]));
-    let neg_sim = mean_or_nan(
-        (0..n * n)
-            .filter(|&k| anchors[k / n] && k / n != k % n && !positives[k])
-            .map(|k| sim[k]),
-    );
-    let stats = InfoNceStats {
-        pos_count,
-        pos_sim,
-        neg_sim,
-        gap: pos_sim - neg_sim,
-        anchors: anchors_with_positives(&positives, n)
-            .iter()
-            .filter(|a| **a)
-            .count(),
-    };
-
+    let stats = similarity_stats(z_all, &positives, &anchors);
     let instance_ids: Option<Vec<i64>> = seq_ids.and_then(|ids| {
         if ids.len() == b && s > 1 {
             Some(

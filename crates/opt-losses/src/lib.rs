@@ -37,7 +37,7 @@ pub use nocs::{
 pub use normalize::{NormalizedGroundTruth, normalize_vggt_ground_truth};
 pub use objective::{Objective, ObjectiveConfig};
 pub use pose::{
-    PoseLoss, PoseLossConfig, RotationDistance, codes_per_row, pose_loss,
+    PoseLoss, PoseLossConfig, PoseTarget, RotationDistance, codes_per_row, pose_loss,
     symmetric_rotation_distances, symmetry_aware_rotation_loss,
 };
 pub use reconstruction::{

@@ -233,22 +233,36 @@ pub fn symmetry_aware_rotation_loss(
     .mean_all()
 }
 
+/// The ground truth [`pose_loss`] compares a prediction with.
+#[derive(Debug, Clone)]
+pub struct PoseTarget<'a> {
+    /// Object → camera `[B, S, 3, 4]`, metres.
+    pub abs_extrinsics: Tensor<4>,
+    /// Per-axis object sizes `[B, S, 3]`, metres.
+    pub sizes: Tensor<3>,
+    /// VGGT's normalisation scale `[B]`: the predicted translation and size are in the
+    /// normalised frame and are multiplied by it first; `None` when they are in metres.
+    pub avg_scale: Option<Tensor<1>>,
+    /// Symmetry codes (per object or per frame) for the symmetry-aware rotation term; `None`
+    /// uses the plain distance.
+    pub symmetry: Option<&'a [SymmetryCodes]>,
+}
+
 /// The absolute pose loss of `rotation` `[B, S, 3, 3]`, `translation` and `size` `[B, S, 3]`
-/// (in the normalised frame) against `abs_extrinsics` `[B, S, 3, 4]` (object → camera, metres)
-/// and `sizes` `[B, S, 3]`. `avg_scale` `[B]` (VGGT's normalisation scale) multiplies the
-/// predicted translation and size first; `symmetry` (per object or per frame) selects the
-/// symmetry-aware rotation term, otherwise the plain distance is used.
-#[allow(clippy::too_many_arguments)]
+/// against `target`.
 pub fn pose_loss(
     rotation: Tensor<4>,
     translation: Tensor<3>,
     size: Tensor<3>,
-    abs_extrinsics: Tensor<4>,
-    sizes: Tensor<3>,
-    avg_scale: Option<Tensor<1>>,
-    symmetry: Option<&[SymmetryCodes]>,
+    target: PoseTarget<'_>,
     config: &PoseLossConfig,
 ) -> PoseLoss {
+    let PoseTarget {
+        abs_extrinsics,
+        sizes,
+        avg_scale,
+        symmetry,
+    } = target;
     let [b, s, _, _] = rotation.dims();
     let mut gt_r = abs_extrinsics.clone().narrow(3, 0, 3);
     let mut gt_t = abs_extrinsics.narrow(3, 3, 1).reshape([b, s, 3]);
@@ -423,16 +437,13 @@ mod tests {
         let size = Tensor::<3>::from_floats([[[0.1, 0.1, 0.1]]], &device);
         let sizes = Tensor::<3>::from_floats([[[0.2, 0.2, 0.2]]], &device);
         let scale = Tensor::<1>::from_floats([2.0], &device);
-        let loss = pose_loss(
-            r,
-            t,
-            size,
-            ext,
+        let target = PoseTarget {
+            abs_extrinsics: ext,
             sizes,
-            Some(scale),
-            None,
-            &PoseLossConfig::new(),
-        );
+            avg_scale: Some(scale),
+            symmetry: None,
+        };
+        let loss = pose_loss(r, t, size, target, &PoseLossConfig::new());
         // t·2 = (0, 0.6, 1.0) vs (0, 0, 1): 0.6; size·2 = gt: 0; R identical: 0.
         assert!((loss.translation.into_scalar::<f32>() - 0.6).abs() < 1e-6);
         assert!(loss.size.into_scalar::<f32>().abs() < 1e-6);

@@ -4,8 +4,8 @@
 use burn::tensor::{Device, Tensor, TensorData};
 use opt_geometry::SymmetryCodes;
 use opt_losses::{
-    InfoNceConfig, NocsLossConfig, PoseLossConfig, RegressionLossConfig, RotationDistance,
-    nocs_loss, pose_loss, positive_mask, regression_loss, supervised_infonce,
+    InfoNceConfig, NocsLossConfig, PoseLossConfig, PoseTarget, RegressionLossConfig,
+    RotationDistance, nocs_loss, pose_loss, positive_mask, regression_loss, supervised_infonce,
 };
 
 /// Deterministic pseudo-random numbers in `[-1, 1)`.
@@ -124,7 +124,13 @@ fn pose_loss_gradient() {
                 let ext = Tensor::cat(vec![r, t_gt], 3);
                 let sizes =
                     Tensor::<3>::from_floats([[[0.2, 0.3, 0.25]], [[0.3, 0.3, 0.1]]], &device);
-                pose_loss(rot, tr, sz, ext, sizes, None, Some(&codes), &config).total
+                let target = PoseTarget {
+                    abs_extrinsics: ext,
+                    sizes,
+                    avg_scale: None,
+                    symmetry: Some(&codes),
+                };
+                pose_loss(rot, tr, sz, target, &config).total
             },
             1e-3,
             2e-3,

@@ -7,8 +7,8 @@ use opt_fixtures::{Case, assert_close, cases_with_prefix, values};
 use opt_geometry::SymmetryCodes;
 use opt_losses::{
     GradientLoss, InfoNceBlockConfig, InfoNceConfig, NocsLossConfig, Objective, ObjectiveConfig,
-    PoseLossConfig, PositiveMode, RegressionLossConfig, depth_loss, infonce_block, nocs_loss,
-    point_loss, pose_loss,
+    PoseLossConfig, PoseTarget, PositiveMode, RegressionLossConfig, depth_loss, infonce_block,
+    nocs_loss, point_loss, pose_loss,
 };
 
 fn case(name: &str) -> Case {
@@ -64,10 +64,12 @@ fn objective_sums_the_reference_head_totals() {
             pose.io.tensor("in.rotation", &device),
             pose.io.tensor("in.translation", &device),
             pose.io.tensor("in.size", &device),
-            pose.io.tensor("in.abs_extrinsics", &device),
-            pose.io.tensor("in.sizes", &device),
-            Some(pose.io.tensor("in.avg_scale", &device)),
-            Some(&codes),
+            PoseTarget {
+                abs_extrinsics: pose.io.tensor("in.abs_extrinsics", &device),
+                sizes: pose.io.tensor("in.sizes", &device),
+                avg_scale: Some(pose.io.tensor("in.avg_scale", &device)),
+                symmetry: Some(&codes),
+            },
             &PoseLossConfig::new(),
         ),
         &config,

@@ -6,7 +6,7 @@ use burn::tensor::Tensor;
 use opt_fixtures::{Case, TensorFile, assert_close, assert_grad_close, cases_with_prefix, values};
 use opt_geometry::SymmetryCodes;
 use opt_losses::{
-    PoseLossConfig, RotationDistance, pose_loss, symmetric_rotation_distances,
+    PoseLossConfig, PoseTarget, RotationDistance, pose_loss, symmetric_rotation_distances,
     symmetry_aware_rotation_loss,
 };
 
@@ -117,10 +117,12 @@ fn pose_loss_matches_every_case() {
                 rotation.clone(),
                 translation.clone(),
                 size.clone(),
-                ext.clone(),
-                sizes.clone(),
-                scale.clone(),
-                codes.as_deref(),
+                PoseTarget {
+                    abs_extrinsics: ext.clone(),
+                    sizes: sizes.clone(),
+                    avg_scale: scale.clone(),
+                    symmetry: codes.as_deref(),
+                },
                 &config,
             );
             let terms = [loss.total, loss.rotation, loss.translation, loss.size];

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{TrainError, io_err};
 
 /// The state a checkpoint restores besides the weights and optimizers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct LoopState {
     /// Optimizer steps done.
     pub step: usize,

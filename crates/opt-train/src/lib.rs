@@ -18,6 +18,7 @@ pub mod memory;
 #[cfg(feature = "mpi")]
 pub mod mpi_collective;
 pub mod objective;
+pub mod open;
 pub mod plan;
 pub mod plots;
 pub mod run_lock;
@@ -36,6 +37,7 @@ pub use config::{ConfigError, TrainConfig, VggtSizes, apply_overrides};
 pub use data::{RunData, epoch_order, run_data, validation_sources};
 pub use error::TrainError;
 pub use objective::{model_input, objective, objective_with};
+pub use open::{load_model, open_configured, open_source};
 pub use plan::{RunPlan, model_config};
 pub use run_lock::RunLock;
 pub use schedule::{ScheduleError, WarmupCosine};

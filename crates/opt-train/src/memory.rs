@@ -13,8 +13,9 @@
 use burn::module::Module;
 use burn::tensor::Device;
 use opt_model::opt_pose::{GeometricEncoderKind, OptPoseConfig};
+use opt_model::vggt::VggtConfig;
 
-use crate::config::TrainConfig;
+use crate::config::{SyntheticSection, TrainConfig};
 use crate::error::TrainError;
 
 /// Bytes of an `f32`.
@@ -101,38 +102,7 @@ pub fn human(bytes: f64) -> String {
 /// The estimate for `config`, whose model is `model` (its parameter count read from the lazy
 /// parameters' shapes: nothing is allocated).
 pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) -> MemoryEstimate {
-    let data = &config.data;
-    let batch = config.run.batch_size as f64;
-    let views = data.train_views.map_or(data.views, |[_, max]| max) as f64;
-    let frames = batch * views;
-    let side = data.image_size as f64;
-    let pixels = side * side;
-    let v = &model.vggt;
-    let tokens = (side / v.patch_size as f64).powi(2) + 1.0 + v.num_register_tokens as f64;
-    let blocks = (2 * v.depth + v.dino_depth) as f64;
-    let heads = v.num_heads as f64;
-    let points = data.points as f64;
-    let keypoints = model.num_keypoints as f64;
-    let feature = model.feature_dim as f64;
-    let encoder_width = match model.geometric_encoder {
-        GeometricEncoderKind::Sonata => {
-            let s = &model.sonata;
-            s.enc_channels
-                .iter()
-                .zip(&s.enc_depths)
-                .map(|(c, d)| (c * d) as f64)
-                .sum::<f64>()
-        }
-        GeometricEncoderKind::Pointnet2 => model
-            .geometric
-            .sa_mlps
-            .iter()
-            .chain(&model.geometric.fp_mlps)
-            .flatten()
-            .map(|c| *c as f64)
-            .sum::<f64>(),
-    };
-    let in_flight = (data.workers + 2) as f64;
+    let sizes = StepSizes::of(config);
     let mut parts = vec![
         Part {
             what: "the process itself (code, threads, allocator caches, validation)",
@@ -152,8 +122,64 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
                 "data.views",
                 "data.image_size",
             ],
-            bytes: in_flight * frames * pixels * 8.0 * F32,
+            bytes: sizes.in_flight * sizes.frames * sizes.pixels * 8.0 * F32,
         },
+    ];
+    parts.extend(backbone_parts(&model.vggt, &sizes));
+    parts.extend(object_parts(config, model, &sizes));
+    if let Some(s) = &config.data.synthetic {
+        parts.extend(synthetic_parts(s, &sizes));
+    }
+    MemoryEstimate { parts }
+}
+
+/// The sizes of one step the estimate scales with.
+struct StepSizes {
+    batch: f64,
+    /// The most views a batch has.
+    views: f64,
+    /// `batch × views`.
+    frames: f64,
+    /// Crop pixels per frame.
+    pixels: f64,
+    /// The crop's side.
+    side: f64,
+    /// Batches being prepared or held at once (`data.workers` + 2).
+    in_flight: f64,
+}
+
+impl StepSizes {
+    fn of(config: &TrainConfig) -> Self {
+        let data = &config.data;
+        let batch = config.run.batch_size as f64;
+        let views = data.train_views.map_or(data.views, |[_, max]| max) as f64;
+        let side = data.image_size as f64;
+        StepSizes {
+            batch,
+            views,
+            frames: batch * views,
+            pixels: side * side,
+            side,
+            in_flight: (data.workers + 2) as f64,
+        }
+    }
+}
+
+/// VGGT's activations: tokens, both attentions' scores, the camera head's iterations and the
+/// dense heads.
+fn backbone_parts(v: &VggtConfig, sizes: &StepSizes) -> [Part; 5] {
+    let &StepSizes {
+        batch,
+        views,
+        frames,
+        pixels,
+        side,
+        ..
+    } = sizes;
+    let tokens = (side / v.patch_size as f64).powi(2) + 1.0 + v.num_register_tokens as f64;
+    let blocks = (2 * v.depth + v.dino_depth) as f64;
+    let heads = v.num_heads as f64;
+    [
         Part {
             what: "VGGT's token activations",
             keys: &["run.batch_size", "data.views", "data.image_size"],
@@ -189,6 +215,35 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
                 * FLOATS_PER_DPT_PIXEL_CHANNEL
                 * F32,
         },
+    ]
+}
+
+/// The object branch's activations: the points through the point encoder, and the keypoints'
+/// attention over them.
+fn object_parts(config: &TrainConfig, model: &OptPoseConfig, sizes: &StepSizes) -> [Part; 2] {
+    let frames = sizes.frames;
+    let points = config.data.points as f64;
+    let keypoints = model.num_keypoints as f64;
+    let feature = model.feature_dim as f64;
+    let encoder_width = match model.geometric_encoder {
+        GeometricEncoderKind::Sonata => {
+            let s = &model.sonata;
+            s.enc_channels
+                .iter()
+                .zip(&s.enc_depths)
+                .map(|(c, d)| (c * d) as f64)
+                .sum::<f64>()
+        }
+        GeometricEncoderKind::Pointnet2 => model
+            .geometric
+            .sa_mlps
+            .iter()
+            .chain(&model.geometric.fp_mlps)
+            .flatten()
+            .map(|c| *c as f64)
+            .sum::<f64>(),
+    };
+    [
         Part {
             what: "the object branch's points",
             keys: &["run.batch_size", "data.views", "data.points"],
@@ -205,11 +260,15 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
             bytes: frames * keypoints * points * model.num_heads as f64 * 2.0 * F32
                 + frames * keypoints * feature * FLOATS_PER_POINT_CHANNEL * F32,
         },
-    ];
-    if let Some(s) = &data.synthetic {
-        let scenes = (s.train_scenes + s.val_scenes) as f64;
-        let objects = 1.0 + s.distractors as f64;
-        parts.push(Part {
+    ]
+}
+
+/// The synthetic data's sample index and the frames being rendered.
+fn synthetic_parts(s: &SyntheticSection, sizes: &StepSizes) -> [Part; 2] {
+    let scenes = (s.train_scenes + s.val_scenes) as f64;
+    let objects = 1.0 + s.distractors as f64;
+    [
+        Part {
             what: "the index of the synthetic samples",
             keys: &[
                 "data.synthetic.train_scenes",
@@ -217,18 +276,20 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
                 "data.synthetic.distractors",
             ],
             bytes: scenes * objects * BYTES_PER_SAMPLE,
-        });
-        parts.push(Part {
+        },
+        Part {
             what: "synthetic frames being rendered",
             keys: &[
                 "data.workers",
                 "data.synthetic.width",
                 "data.synthetic.height",
             ],
-            bytes: in_flight * views * (s.width * s.height) as f64 * BYTES_PER_RENDERED_PIXEL,
-        });
-    }
-    MemoryEstimate { parts }
+            bytes: sizes.in_flight
+                * sizes.views
+                * (s.width * s.height) as f64
+                * BYTES_PER_RENDERED_PIXEL,
+        },
+    ]
 }
 
 /// The first line of `/proc/meminfo`-style `text` named `key`, in bytes (the file says kB).

@@ -6,10 +6,10 @@ use opt_geometry::ImageSize;
 use opt_losses::NormalizedGroundTruth;
 use opt_losses::{
     AbsoluteScaleLossConfig, CameraLossConfig, GatheredLatents, GradientLoss, InfoNceBlockConfig,
-    KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLossConfig,
-    ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig, absolute_scale_loss,
-    camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss, point_loss, pose_loss,
-    reconstruction_loss, relative_scale_loss, valid_camera_batches,
+    KeypointLossConfig, NocsLossConfig, Objective, ObjectiveConfig, PoseLoss, PoseLossConfig,
+    PoseTarget, ReconstructionLossConfig, RegressionLossConfig, RelativeScaleLossConfig,
+    absolute_scale_loss, camera_loss, depth_loss, infonce_block, keypoint_losses, nocs_loss,
+    point_loss, pose_loss, reconstruction_loss, relative_scale_loss, valid_camera_batches,
 };
 use opt_model::opt_pose::{OptPoseInput, OptPoseOutput, PointSource};
 use opt_model::vggt::VggtOutput;
@@ -127,6 +127,72 @@ fn geometry_terms(
     norm
 }
 
+/// The absolute pose loss of the pose head's prediction; its translation and size are in
+/// VGGT's normalised frame when the object branch reads the point map.
+fn pose_term(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    plan: &RunPlan,
+    norm: &NormalizedGroundTruth,
+) -> PoseLoss {
+    let w = &plan.config.loss;
+    let scale = (plan.point_source() == PointSource::PointMap).then(|| norm.scale.clone());
+    pose_loss(
+        out.object.pose.rotation.clone(),
+        out.object.pose.translation.clone(),
+        out.object.pose.size.clone(),
+        PoseTarget {
+            abs_extrinsics: batch.abs_extrinsics.clone(),
+            sizes: batch.sizes.clone(),
+            avg_scale: scale,
+            symmetry: Some(&batch.symmetry),
+        },
+        &PoseLossConfig::new()
+            .with_rotation_distance(w.rotation_distance.into())
+            .with_soft_min_temperature(w.pose_soft_min_temperature)
+            .with_multi_view_aggregation(plan.multi_view()),
+    )
+}
+
+/// The scale heads' terms: the absolute scale (translation and size in metres) and the
+/// relative scale (VGGT's normalisation scale), each where its head and weight are on.
+fn scale_terms(
+    objective: &mut Objective,
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    norm: &NormalizedGroundTruth,
+    config: &TrainConfig,
+    mult: &ObjectiveConfig,
+) {
+    let w = &config.loss;
+    if w.absolute_scale > 0.0
+        && let Some(abs) = &out.absolute_scale
+    {
+        objective.absolute_scale(
+            absolute_scale_loss(
+                abs.translation.clone(),
+                abs.size.clone(),
+                batch.abs_extrinsics.clone(),
+                batch.sizes.clone(),
+                &AbsoluteScaleLossConfig::new(),
+            ),
+            mult,
+        );
+    }
+    if w.relative_scale > 0.0
+        && let Some(rel) = &out.relative_scale
+    {
+        objective.relative_scale(
+            relative_scale_loss(
+                rel.log_scale.clone(),
+                norm.scale.clone(),
+                &RelativeScaleLossConfig::new(),
+            ),
+            mult,
+        );
+    }
+}
+
 /// [`objective`] with the InfoNCE term over latents gathered from every device (data-parallel
 /// training; `None` = this batch only).
 pub fn objective_with(
@@ -176,23 +242,7 @@ pub fn objective_with(
         ));
     }
     if w.pose > 0.0 {
-        let scale = (plan.point_source() == PointSource::PointMap).then(|| norm.scale.clone());
-        objective.pose(
-            pose_loss(
-                out.object.pose.rotation.clone(),
-                out.object.pose.translation.clone(),
-                out.object.pose.size.clone(),
-                batch.abs_extrinsics.clone(),
-                batch.sizes.clone(),
-                scale,
-                Some(&batch.symmetry),
-                &PoseLossConfig::new()
-                    .with_rotation_distance(w.rotation_distance.into())
-                    .with_soft_min_temperature(w.pose_soft_min_temperature)
-                    .with_multi_view_aggregation(plan.multi_view()),
-            ),
-            &mult,
-        );
+        objective.pose(pose_term(out, batch, plan, &norm), &mult);
     }
     if w.infonce > 0.0 {
         objective.infonce(infonce_block(
@@ -203,32 +253,6 @@ pub fn objective_with(
             &InfoNceBlockConfig::new().with_weight(w.infonce),
         ));
     }
-    if w.absolute_scale > 0.0
-        && let Some(abs) = &out.absolute_scale
-    {
-        let gt_pose = batch.abs_extrinsics.clone();
-        objective.absolute_scale(
-            absolute_scale_loss(
-                abs.translation.clone(),
-                abs.size.clone(),
-                gt_pose,
-                batch.sizes.clone(),
-                &AbsoluteScaleLossConfig::new(),
-            ),
-            &mult,
-        );
-    }
-    if w.relative_scale > 0.0
-        && let Some(rel) = &out.relative_scale
-    {
-        objective.relative_scale(
-            relative_scale_loss(
-                rel.log_scale.clone(),
-                norm.scale.clone(),
-                &RelativeScaleLossConfig::new(),
-            ),
-            &mult,
-        );
-    }
+    scale_terms(&mut objective, out, batch, &norm, config, &mult);
     objective
 }

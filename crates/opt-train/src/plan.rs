@@ -31,6 +31,12 @@ pub fn model_config(config: &TrainConfig) -> Result<OptPoseConfig, TrainError> {
     if let Some(lookup) = config.model.sonata_point_lookup {
         m.sonata_point_lookup = lookup;
     }
+    if let Some(layers) = config.model.visual_layer_idx {
+        m.visual_layer_idx = Some(layers);
+    }
+    if let Some(channels) = config.model.visual_out_channels {
+        m.visual_out_channels = Some(channels);
+    }
     if m.point_source == PointSource::SensorDepth {
         // Per-frame metric poses: the embedding stays per frame as well.
         m.cross_frame_z_obj = config.model.multi_view_pose.unwrap_or(false);
@@ -73,6 +79,25 @@ mod tests {
     use super::*;
     use crate::config::tests::MINIMAL;
     use opt_model::vggt::VggtConfig;
+
+    /// The NOCS visual extractor's layers and widths are the run's to set (the reference's
+    /// `nocs_kwargs`), checked against the aggregator's depth.
+    #[test]
+    fn the_visual_extractor_takes_its_own_layers() {
+        let set = |layers: &str| {
+            let keys = [
+                format!("model.visual_layer_idx={layers}"),
+                "model.visual_out_channels=[8, 16, 16, 32]".to_string(),
+            ];
+            TrainConfig::from_toml_str(MINIMAL, "test", &keys).map(|c| model_config(&c))
+        };
+        let depth = OptPoseConfig::tiny().vggt.depth;
+        let m = set(&format!("[0, 1, 1, {}]", depth - 1)).unwrap().unwrap();
+        assert_eq!(m.visual_layer_idx, Some([0, 1, 1, depth - 1]));
+        assert_eq!(m.visual_out_channels, Some([8, 16, 16, 32]));
+        let e = set(&format!("[0, 1, 1, {depth}]")).unwrap().unwrap_err();
+        assert!(e.to_string().contains("visual_layer_idx"), "{e}");
+    }
 
     #[test]
     fn model_keys_reach_the_model_config() {

@@ -14,6 +14,7 @@ use std::time::Instant;
 use burn::module::{Module, ParamId};
 use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
+use opt_data::pipeline::MultiViewItem;
 use opt_model::opt_pose::{OptPose, OptPoseConfig};
 
 use crate::checkpoint::{
@@ -71,7 +72,6 @@ pub struct TrainSummary {
 
 /// A training run: model, optimizers, schedules, data, log and checkpoints.
 pub struct Trainer<'a> {
-    config: &'a TrainConfig,
     device: Device,
     collective: &'a dyn Collective,
     data: RunData,
@@ -83,6 +83,7 @@ pub struct Trainer<'a> {
     head_ids: Vec<ParamId>,
     backbone_ids: Vec<ParamId>,
     clip_groups: ClipGroups,
+    /// The configuration and what is derived from it.
     run: RunPlan<'a>,
     plan: ShardPlan,
     loader: BatchLoader,
@@ -232,6 +233,99 @@ fn shard_count(config: &TrainConfig, state: &LoopState, world: usize) -> Result<
     Ok(shards)
 }
 
+/// Rank 0 takes the run folder's lock and prepares the folder as `start` says; every rank
+/// waits until it has.
+fn prepare_run_folder(
+    run_dir: &std::path::Path,
+    start: Start,
+    collective: &dyn Collective,
+) -> Result<Option<RunLock>, TrainError> {
+    let lock = match collective.rank() {
+        0 => {
+            let lock = RunLock::acquire(run_dir)?;
+            match start {
+                Start::New => refuse_a_used_folder(run_dir)?,
+                Start::Overwrite => clear_run_folder(run_dir)?,
+                Start::Resume => {}
+            }
+            Some(lock)
+        }
+        _ => None,
+    };
+    collective.all_gather_bytes("barrier before the run folder is written", &[])?;
+    Ok(lock)
+}
+
+/// A checkpoint whose step is past the run's last is not this run's (or the run was shortened).
+fn refuse_a_step_past_the_run(
+    ckpt: &std::path::Path,
+    step: usize,
+    steps: usize,
+) -> Result<(), TrainError> {
+    if step <= steps {
+        return Ok(());
+    }
+    Err(io_err(
+        &ckpt.join("state.json"),
+        format!(
+            "step {step} is past this run's last step {steps} (run.steps / run.epochs): not a \
+             checkpoint of this run, or raise run.steps to continue it"
+        ),
+    ))
+}
+
+/// The gradient-clipping groups: `optim.clip`'s modules, each with its own norm, and the rest
+/// under `optim.clip_norm`.
+fn clip_groups(config: &TrainConfig, model: &OptPose) -> Result<ClipGroups, TrainError> {
+    let modules: Vec<(String, f64)> = config
+        .optim
+        .clip
+        .iter()
+        .map(|c| (c.pattern.clone(), c.max_norm))
+        .collect();
+    ClipGroups::new(model, &modules, config.optim.clip_norm).map_err(TrainError::Setup)
+}
+
+/// The heads' and the backbone's learning-rate schedules over `steps`: warm-up from 1 % of the
+/// peak, cosine down to 1 %.
+fn schedules(
+    config: &TrainConfig,
+    steps: usize,
+) -> Result<(WarmupCosine, WarmupCosine), TrainError> {
+    let sched = |peak: f64| {
+        WarmupCosine::new(peak / 100.0, peak, peak / 100.0, config.optim.warmup, steps)
+            .map_err(|e| TrainError::Setup(e.to_string()))
+    };
+    Ok((
+        sched(config.optim.heads_lr)?,
+        sched(config.optim.backbone_lr)?,
+    ))
+}
+
+/// The log line of a resume: the checkpoint, the unreadable newer ones, and the ranks and shards
+/// before and `now` when they changed.
+fn resumed_line(
+    config: &TrainConfig,
+    ckpt: &std::path::Path,
+    unreadable: &[String],
+    before: (usize, usize),
+    now: (usize, usize),
+) -> serde_json::Value {
+    let mut line = serde_json::json!({
+        "resumed_from": ckpt.display().to_string(),
+        "unreadable_checkpoints": unreadable,
+    });
+    if before.0 > 0 && before != now {
+        // Another number of ranks: the global batch stays run.batch_size.
+        line["resumed_ranks"] = serde_json::json!({
+            "checkpoint": before.0, "now": now.0,
+            "shards_before": before.1, "shards_now": now.1,
+            "batch_size": config.run.batch_size,
+        });
+    }
+    line
+}
+
 impl<'a> Trainer<'a> {
     /// Builds the model (initial weights, `model.init`, `model.reinit`, frozen modules), the
     /// optimizers and the data order; with [`Start::Resume`], from the run folder's newest
@@ -249,20 +343,7 @@ impl<'a> Trainer<'a> {
         collective.set_timeout(config.run.collective_timeout_s);
         let run_dir = config.run.output_dir.clone();
         let resume = start == Start::Resume;
-        let lock = match rank {
-            0 => {
-                let lock = RunLock::acquire(&run_dir)?;
-                match start {
-                    Start::New => refuse_a_used_folder(&run_dir)?,
-                    Start::Overwrite => clear_run_folder(&run_dir)?,
-                    Start::Resume => {}
-                }
-                Some(lock)
-            }
-            _ => None,
-        };
-        // Every rank looks at the folder once rank 0 holds and has prepared it.
-        collective.all_gather_bytes("barrier before the run folder is written", &[])?;
+        let lock = prepare_run_folder(&run_dir, start, collective)?;
         let run = RunPlan::new(config)?;
         let mut model = initial_model(config, &run.model, device)?;
         // The step's memory, before the first step allocates it (callers of `run_data` check
@@ -279,27 +360,13 @@ impl<'a> Trainer<'a> {
         let names: Vec<&str> = config.model.freeze.iter().map(String::as_str).collect();
         model = model.freeze(&names).map_err(TrainError::Setup)?;
         let (head_ids, backbone_ids) = optimizer_groups(&model, &config.optim.head_patterns)?;
-        let clip_modules: Vec<(String, f64)> = config
-            .optim
-            .clip
-            .iter()
-            .map(|c| (c.pattern.clone(), c.max_norm))
-            .collect();
-        let clip_groups = ClipGroups::new(&model, &clip_modules, config.optim.clip_norm)
-            .map_err(TrainError::Setup)?;
-        let mut heads = AdamWConfig::new()
-            .with_weight_decay(config.optim.heads_weight_decay as f32)
-            .init();
-        let mut backbone = AdamWConfig::new()
-            .with_weight_decay(config.optim.backbone_weight_decay as f32)
-            .init();
+        let clip_groups = clip_groups(config, &model)?;
+        let adamw = |decay: f64| AdamWConfig::new().with_weight_decay(decay as f32).init();
+        let mut heads = adamw(config.optim.heads_weight_decay);
+        let mut backbone = adamw(config.optim.backbone_weight_decay);
         let mut state = LoopState {
-            step: 0,
-            epoch: 0,
-            position: 0,
-            bad_steps: 0,
             ranks: world,
-            shards: 0,
+            ..LoopState::default()
         };
         let mut resumed_from = None;
         if let Some((heads_record, backbone_record, loop_state, ckpt)) = resumed {
@@ -314,33 +381,16 @@ impl<'a> Trainer<'a> {
         state.shards = shards;
         let plan = ShardPlan::new(config.run.batch_size, shards, rank, world);
         let steps = config.total_steps(data.train_samples());
-        if let Some(ckpt) = &resumed_from
-            && state.step > steps
-        {
-            return Err(io_err(
-                &ckpt.join("state.json"),
-                format!(
-                    "step {} is past this run's last step {steps} (run.steps / run.epochs): not \
-                     a checkpoint of this run, or raise run.steps to continue it",
-                    state.step
-                ),
-            ));
+        if let Some(ckpt) = &resumed_from {
+            refuse_a_step_past_the_run(ckpt, state.step, steps)?;
         }
-        let sched = |peak: f64| {
-            WarmupCosine::new(peak / 100.0, peak, peak / 100.0, config.optim.warmup, steps)
-                .map_err(|e| TrainError::Setup(e.to_string()))
-        };
-        let (heads_lr, backbone_lr) = (
-            sched(config.optim.heads_lr)?,
-            sched(config.optim.backbone_lr)?,
-        );
+        let (heads_lr, backbone_lr) = schedules(config, steps)?;
         let log = match rank {
             0 => Some(RunLog::open(config, resume.then_some(state.step), on_log)?),
             _ => None,
         };
         let loader = BatchLoader::new(&data, config, &state, plan.items());
         let mut trainer = Self {
-            config,
             device: device.clone(),
             collective,
             data,
@@ -366,18 +416,7 @@ impl<'a> Trainer<'a> {
             resumed: resume,
         };
         if let Some(ckpt) = resumed_from {
-            let mut line = serde_json::json!({
-                "resumed_from": ckpt.display().to_string(),
-                "unreadable_checkpoints": unreadable,
-            });
-            if resumed_shape.0 > 0 && resumed_shape != (world, shards) {
-                // Another number of ranks: the global batch stays run.batch_size.
-                line["resumed_ranks"] = serde_json::json!({
-                    "checkpoint": resumed_shape.0, "now": world,
-                    "shards_before": resumed_shape.1, "shards_now": shards,
-                    "batch_size": config.run.batch_size,
-                });
-            }
+            let line = resumed_line(config, &ckpt, &unreadable, resumed_shape, (world, shards));
             trainer.write_log(line)?;
         }
         Ok(trainer)
@@ -411,25 +450,10 @@ impl<'a> Trainer<'a> {
     pub fn step(&mut self) -> Result<(), TrainError> {
         let step_started = Instant::now();
         let in_collectives = self.collective.seconds_in_collectives();
-        let state_step = self.state.step;
-        let log = &mut self.log;
-        let mut local = self.loader.next_batch(
-            self.config.run.batch_size,
-            &mut self.state,
-            &mut |e| match log {
-                Some(log) => log.write(serde_json::json!({"step": state_step, "bad_sample": e})),
-                None => Ok(()),
-            },
-        )?;
-        // The batch's view count (the groups hold the most a batch can have); what is logged is
-        // the count the batch has after that.
-        let draw = batch_views(self.config, state_step);
-        for item in &mut local {
-            item.keep_views(draw);
-        }
+        let local = self.next_local_batch()?;
         let views = local.first().map_or(0, |item| item.views.len());
         let seed =
-            self.config.run.seed ^ (self.state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
+            self.run.config.run.seed ^ (self.state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
         let ctx = StepContext {
             run: &self.run,
             shards: &self.plan,
@@ -465,11 +489,11 @@ impl<'a> Trainer<'a> {
         self.losses.push(value);
         let world = self.collective.world_size();
         if world > 1
-            && self.config.run.check_replicas_every > 0
+            && self.run.config.run.check_replicas_every > 0
             && (self
                 .state
                 .step
-                .is_multiple_of(self.config.run.check_replicas_every)
+                .is_multiple_of(self.run.config.run.check_replicas_every)
                 || self.state.step == self.steps)
         {
             self.check_replicas()?;
@@ -477,39 +501,79 @@ impl<'a> Trainer<'a> {
         if self
             .state
             .step
-            .is_multiple_of(self.config.run.log_every.max(1))
+            .is_multiple_of(self.run.config.run.log_every.max(1))
             || self.state.step == self.steps
         {
-            let mut line = serde_json::Map::new();
-            line.insert("step".into(), serde_json::json!(self.state.step));
-            line.insert("views".into(), serde_json::json!(views));
-            line.insert("lr_heads".into(), serde_json::json!(lr_h));
-            line.insert("lr_backbone".into(), serde_json::json!(lr_b));
-            let total: f64 = norms.iter().map(|n| n * n).sum();
-            line.insert("grad_norm".into(), serde_json::json!(total.sqrt()));
-            for (name, n) in self.clip_groups.names().iter().zip(&norms) {
-                let name: String = name
-                    .chars()
-                    .filter(|c| c.is_ascii_alphanumeric() || *c == '_')
-                    .collect();
-                line.insert(format!("grad_norm_{name}"), serde_json::json!(n));
-            }
-            for (k, v) in scalars {
-                line.insert(k, serde_json::json!(v));
-            }
-            let done = (self.state.step - self.start_step) as f64;
-            let eta =
-                self.started.elapsed().as_secs_f64() / done * (self.steps - self.state.step) as f64;
-            line.insert("eta_s".into(), serde_json::json!(eta));
-            if world > 1 {
-                // This step's share of rank 0's time spent in collectives (waiting included).
-                let spent = self.collective.seconds_in_collectives() - in_collectives;
-                let fraction = spent / step_started.elapsed().as_secs_f64().max(1e-9);
-                line.insert("collective_fraction".into(), serde_json::json!(fraction));
-            }
-            self.write_log(serde_json::Value::Object(line))?;
+            let spent = self.collective.seconds_in_collectives() - in_collectives;
+            // This step's share of rank 0's time spent in collectives (waiting included).
+            let collective_fraction =
+                (world > 1).then(|| spent / step_started.elapsed().as_secs_f64().max(1e-9));
+            let line = self.step_line(views, (lr_h, lr_b), &norms, scalars, collective_fraction);
+            self.write_log(line)?;
         }
         Ok(())
+    }
+
+    /// This rank's items of the next global batch, cut to the step's view count (the groups
+    /// hold the most a batch can have). A bad sample is logged and replaced.
+    fn next_local_batch(&mut self) -> Result<Vec<MultiViewItem>, TrainError> {
+        let state_step = self.state.step;
+        let log = &mut self.log;
+        let mut local =
+            self.loader
+                .next_batch(
+                    self.run.config.run.batch_size,
+                    &mut self.state,
+                    &mut |e| match log {
+                        Some(log) => {
+                            log.write(serde_json::json!({"step": state_step, "bad_sample": e}))
+                        }
+                        None => Ok(()),
+                    },
+                )?;
+        let draw = batch_views(self.run.config, state_step);
+        for item in &mut local {
+            item.keep_views(draw);
+        }
+        Ok(local)
+    }
+
+    /// The log line of a step just made: its view count, learning rates `(heads, backbone)`,
+    /// gradient norms (total and per clip group), the objective's scalars, the time estimate
+    /// and, with several ranks, the share of the step spent in collectives.
+    fn step_line(
+        &self,
+        views: usize,
+        (lr_h, lr_b): (f64, f64),
+        norms: &[f64],
+        scalars: Vec<(String, f32)>,
+        collective_fraction: Option<f64>,
+    ) -> serde_json::Value {
+        let mut line = serde_json::Map::new();
+        line.insert("step".into(), serde_json::json!(self.state.step));
+        line.insert("views".into(), serde_json::json!(views));
+        line.insert("lr_heads".into(), serde_json::json!(lr_h));
+        line.insert("lr_backbone".into(), serde_json::json!(lr_b));
+        let total: f64 = norms.iter().map(|n| n * n).sum();
+        line.insert("grad_norm".into(), serde_json::json!(total.sqrt()));
+        for (name, n) in self.clip_groups.names().iter().zip(norms) {
+            let name: String = name
+                .chars()
+                .filter(|c| c.is_ascii_alphanumeric() || *c == '_')
+                .collect();
+            line.insert(format!("grad_norm_{name}"), serde_json::json!(n));
+        }
+        for (k, v) in scalars {
+            line.insert(k, serde_json::json!(v));
+        }
+        let done = (self.state.step - self.start_step) as f64;
+        let eta =
+            self.started.elapsed().as_secs_f64() / done * (self.steps - self.state.step) as f64;
+        line.insert("eta_s".into(), serde_json::json!(eta));
+        if let Some(fraction) = collective_fraction {
+            line.insert("collective_fraction".into(), serde_json::json!(fraction));
+        }
+        serde_json::Value::Object(line)
     }
 
     fn skip(&mut self, reason: &str) -> Result<(), TrainError> {
@@ -520,7 +584,7 @@ impl<'a> Trainer<'a> {
             "consecutive": self.state.bad_steps,
         });
         self.write_log(line)?;
-        if self.state.bad_steps >= self.config.run.max_bad_steps {
+        if self.state.bad_steps >= self.run.config.run.max_bad_steps {
             return Err(TrainError::Diverged(self.state.bad_steps, self.state.step));
         }
         self.state.step += 1;
@@ -563,9 +627,9 @@ impl<'a> Trainer<'a> {
         let (acc, geometry, skipped) = evaluate(
             &self.model.clone().valid(),
             val,
-            self.config.run.batch_size,
+            self.run.config.run.batch_size,
             self.run.point_source(),
-            self.config.run.stage == Stage::Geometry,
+            self.run.config.run.stage == Stage::Geometry,
             &self.device,
         )?;
         let mut summary = if acc.is_empty() {
@@ -595,13 +659,13 @@ impl<'a> Trainer<'a> {
             return Ok(None);
         }
         let path = save_checkpoint(
-            &self.config.run.output_dir,
+            &self.run.config.run.output_dir,
             &self.model,
             &self.heads,
             &self.backbone,
             &self.state,
-            &self.config.to_toml(),
-            self.config.run.keep_last,
+            &self.run.config.to_toml(),
+            self.run.config.run.keep_last,
         )?;
         self.checkpoint = Some(path.clone());
         Ok(Some(path))
@@ -613,7 +677,7 @@ impl<'a> Trainer<'a> {
     /// skipped-sample count. A stop signal ([`crate::stop`]) ends it after the current step
     /// with a checkpoint and [`TrainError::Stopped`].
     pub fn run(mut self) -> Result<TrainSummary, TrainError> {
-        let run = &self.config.run;
+        let run = &self.run.config.run;
         let first_eval = match self.resumed {
             false => self.validate()?,
             true => None,
@@ -674,13 +738,13 @@ impl<'a> Trainer<'a> {
     /// written), a `stopped_by` record, and the error saying how to resume.
     fn stop(&mut self, signal: i32) -> Result<TrainError, TrainError> {
         let step = self.state.step;
-        let written = list_checkpoints(&self.config.run.output_dir)
+        let written = list_checkpoints(&self.run.config.run.output_dir)
             .last()
             .is_some_and(|c| c.ends_with(format!("step_{step:08}")));
         if self.log.is_some() && !written {
             self.checkpoint()?;
         }
-        let checkpoint = list_checkpoints(&self.config.run.output_dir).pop();
+        let checkpoint = list_checkpoints(&self.run.config.run.output_dir).pop();
         let name = crate::stop::signal_name(signal);
         // No `step` key: a resume keeps the record (it trims by step).
         self.write_log(serde_json::json!({
@@ -694,7 +758,7 @@ impl<'a> Trainer<'a> {
         Ok(TrainError::Stopped {
             signal: name,
             step,
-            run_dir: self.config.run.output_dir.clone(),
+            run_dir: self.run.config.run.output_dir.clone(),
         })
     }
 
@@ -705,7 +769,7 @@ impl<'a> Trainer<'a> {
     fn refuse_a_diverged_end(&self) -> Result<(), TrainError> {
         let ran = self.state.step - self.start_step;
         let streak = self.state.bad_steps;
-        if streak > 0 && streak >= ran.div_ceil(2).min(self.config.run.max_bad_steps) {
+        if streak > 0 && streak >= ran.div_ceil(2).min(self.run.config.run.max_bad_steps) {
             return Err(TrainError::Diverged(streak, self.state.step));
         }
         Ok(())

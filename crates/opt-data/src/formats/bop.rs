@@ -299,23 +299,7 @@ impl BopScene {
         let intrinsics = Intrinsics::new(k[0], k[4], k[2], k[5])
             .map_err(|e| inconsistent(&cam_path, e.to_string()))?;
         let depth_scale = cam["depth_scale"].as_f64().unwrap_or(1.0);
-        let depth_path = self.dir.join("depth").join(format!("{im:06}.png"));
-        let depth = if depth_path.is_file() {
-            let (w, h, d) = read_gray16(&depth_path)?;
-            if (w, h) != (width, height) {
-                return Err(inconsistent(
-                    &depth_path,
-                    format!("{w}×{h} does not match the colour image"),
-                ));
-            }
-            Some(
-                d.iter()
-                    .map(|v| (*v as f64 * depth_scale / 1000.0) as f32)
-                    .collect(),
-            )
-        } else {
-            None
-        };
+        let depth = self.read_depth(im, depth_scale, (width, height))?;
         let gt_path = self.dir.join("scene_gt.json");
         let entries = self.gt[&key]
             .as_array()
@@ -323,60 +307,7 @@ impl BopScene {
         let mut instances = vec![0u32; width * height];
         let mut objects = Vec::new();
         for (g, e) in entries.iter().enumerate() {
-            let obj_id = e["obj_id"]
-                .as_u64()
-                .and_then(|v| u32::try_from(v).ok())
-                .ok_or_else(|| {
-                    inconsistent(&gt_path, format!("image {im} GT {g}: no obj_id in 0..2³²"))
-                })?;
-            let r = numbers(&e["cam_R_m2c"], 9, &gt_path, "cam_R_m2c")?;
-            let t = numbers(&e["cam_t_m2c"], 3, &gt_path, "cam_t_m2c")?;
-            let info = self.models.get(&obj_id).ok_or_else(|| {
-                inconsistent(
-                    &gt_path,
-                    format!("object {obj_id} is not in models_info.json"),
-                )
-            })?;
-            let mask_path = self
-                .dir
-                .join("mask_visib")
-                .join(format!("{im:06}_{g:06}.png"));
-            if mask_path.is_file() {
-                let (w, h, m) = read_mask8(&mask_path)?;
-                if (w, h) != (width, height) {
-                    return Err(inconsistent(
-                        &mask_path,
-                        format!("{w}×{h} does not match the colour image"),
-                    ));
-                }
-                for (dst, v) in instances.iter_mut().zip(&m) {
-                    if *v > 127 {
-                        *dst = g as u32 + 1;
-                    }
-                }
-            }
-            let bbox = match self.gt_info.as_ref().and_then(|i| i[&key].get(g)) {
-                Some(entry) => visible_box(
-                    &self.dir.join("scene_gt_info.json"),
-                    &format!("{key}[{g}].bbox_visib"),
-                    &entry["bbox_visib"],
-                    (width, height),
-                )?,
-                None => None,
-            };
-            let size = info.size / 1000.0;
-            objects.push(ObjectRecord {
-                instance_id: g as u32 + 1,
-                class_id: obj_id,
-                class_name: format!("obj_{obj_id:06}"),
-                instance_key: format!("obj_{obj_id:06}"),
-                rotation: Matrix3::from_row_slice(&r),
-                translation: Vector3::new(t[0], t[1], t[2]) / 1000.0,
-                size,
-                nocs_scale: size.norm(),
-                symmetry: info.symmetry_codes(),
-                bbox,
-            });
+            objects.push(self.object(im, g, e, (width, height), &mut instances)?);
         }
         check_objects(&gt_path, &objects)?;
         Ok(FrameRecord {
@@ -397,6 +328,99 @@ impl BopScene {
             nocs: None,
             intrinsics,
             objects,
+        })
+    }
+
+    /// Image `im`'s depth (metres; `depth_scale` mm per unit), when the scene has it.
+    fn read_depth(
+        &self,
+        im: u32,
+        depth_scale: f64,
+        (width, height): (usize, usize),
+    ) -> Result<Option<Vec<f32>>, DataError> {
+        let depth_path = self.dir.join("depth").join(format!("{im:06}.png"));
+        if !depth_path.is_file() {
+            return Ok(None);
+        }
+        let (w, h, d) = read_gray16(&depth_path)?;
+        if (w, h) != (width, height) {
+            return Err(inconsistent(
+                &depth_path,
+                format!("{w}×{h} does not match the colour image"),
+            ));
+        }
+        Ok(Some(
+            d.iter()
+                .map(|v| (*v as f64 * depth_scale / 1000.0) as f32)
+                .collect(),
+        ))
+    }
+
+    /// GT entry `g` (`e`) of image `im`: its object, with its visible mask drawn into
+    /// `instances` as instance `g + 1`.
+    fn object(
+        &self,
+        im: u32,
+        g: usize,
+        e: &Value,
+        (width, height): (usize, usize),
+        instances: &mut [u32],
+    ) -> Result<ObjectRecord, DataError> {
+        let key = im.to_string();
+        let gt_path = self.dir.join("scene_gt.json");
+        let obj_id = e["obj_id"]
+            .as_u64()
+            .and_then(|v| u32::try_from(v).ok())
+            .ok_or_else(|| {
+                inconsistent(&gt_path, format!("image {im} GT {g}: no obj_id in 0..2³²"))
+            })?;
+        let r = numbers(&e["cam_R_m2c"], 9, &gt_path, "cam_R_m2c")?;
+        let t = numbers(&e["cam_t_m2c"], 3, &gt_path, "cam_t_m2c")?;
+        let info = self.models.get(&obj_id).ok_or_else(|| {
+            inconsistent(
+                &gt_path,
+                format!("object {obj_id} is not in models_info.json"),
+            )
+        })?;
+        let mask_path = self
+            .dir
+            .join("mask_visib")
+            .join(format!("{im:06}_{g:06}.png"));
+        if mask_path.is_file() {
+            let (w, h, m) = read_mask8(&mask_path)?;
+            if (w, h) != (width, height) {
+                return Err(inconsistent(
+                    &mask_path,
+                    format!("{w}×{h} does not match the colour image"),
+                ));
+            }
+            for (dst, v) in instances.iter_mut().zip(&m) {
+                if *v > 127 {
+                    *dst = g as u32 + 1;
+                }
+            }
+        }
+        let bbox = match self.gt_info.as_ref().and_then(|i| i[&key].get(g)) {
+            Some(entry) => visible_box(
+                &self.dir.join("scene_gt_info.json"),
+                &format!("{key}[{g}].bbox_visib"),
+                &entry["bbox_visib"],
+                (width, height),
+            )?,
+            None => None,
+        };
+        let size = info.size / 1000.0;
+        Ok(ObjectRecord {
+            instance_id: g as u32 + 1,
+            class_id: obj_id,
+            class_name: format!("obj_{obj_id:06}"),
+            instance_key: format!("obj_{obj_id:06}"),
+            rotation: Matrix3::from_row_slice(&r),
+            translation: Vector3::new(t[0], t[1], t[2]) / 1000.0,
+            size,
+            nocs_scale: size.norm(),
+            symmetry: info.symmetry_codes(),
+            bbox,
         })
     }
 }

@@ -18,7 +18,7 @@ use opt_geometry::Intrinsics;
 use super::FrameSource;
 use super::error::{DataError, check_objects, id_u32, inconsistent, io, parse};
 use super::image_io::{decode_coord, read_mask8, read_rgb8};
-use super::pickle_fields::{dict_get, floats, ints, ints_exactly, split_srt};
+use super::pickle_fields::{floats, ints, ints_exactly, split_srt};
 use crate::categories::NOCS;
 use crate::pickle::read_pickle;
 use crate::record::{FrameRecord, ObjectRecord};
@@ -374,7 +374,7 @@ impl NocsDataset {
     fn objects_from_label(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
         let dict = read_pickle(path)?;
         let field = |name: &str| {
-            dict_get(&dict, name)
+            dict.get(name)
                 .ok_or_else(|| inconsistent(path, format!("label has no '{name}'")))
         };
         let class_ids = ints(field("class_ids")?, path, "class_ids")?;
@@ -384,10 +384,12 @@ impl NocsDataset {
         let translations = floats(field("translations")?, path, "translations", n * 3)?;
         let scales = floats(field("scales")?, path, "scales", n)?;
         let size = floats(field("size")?, path, "size", n * 3)?;
-        let bboxes = dict_get(&dict, "bboxes")
+        let bboxes = dict
+            .get("bboxes")
             .map(|b| ints_exactly(b, path, "bboxes", n * 4))
             .transpose()?;
-        let handles = dict_get(&dict, "handle_visibility")
+        let handles = dict
+            .get("handle_visibility")
             .map(|h| ints_exactly(h, path, "handle_visibility", n))
             .transpose()?;
         (0..n)
@@ -403,24 +405,25 @@ impl NocsDataset {
                     .find(|m| m.instance_id == inst)
                     .map(|m| m.model.clone())
                     .unwrap_or_default();
-                Ok(object(
-                    inst,
-                    nocs_class_id(path, "class_ids", class_ids[i])?,
+                Ok(NocsObject {
+                    instance_id: inst,
+                    class_id: nocs_class_id(path, "class_ids", class_ids[i])?,
                     model,
-                    Matrix3::from_row_slice(&rotations[i * 9..i * 9 + 9]),
-                    Vector3::new(
+                    rotation: Matrix3::from_row_slice(&rotations[i * 9..i * 9 + 9]),
+                    translation: Vector3::new(
                         translations[i * 3],
                         translations[i * 3 + 1],
                         translations[i * 3 + 2],
                     ),
-                    unit * scales[i],
-                    scales[i],
-                    handles.as_ref().is_none_or(|h| h[i] != 0),
-                    bboxes
+                    size: unit * scales[i],
+                    nocs_scale: scales[i],
+                    handle_visible: handles.as_ref().is_none_or(|h| h[i] != 0),
+                    bbox: bboxes
                         .as_ref()
                         .map(|b| bbox_in(path, &b[i * 4..i * 4 + 4]))
                         .transpose()?,
-                ))
+                }
+                .record())
             })
             .collect()
     }
@@ -539,8 +542,9 @@ fn nocs_class_id(path: &Path, what: &str, v: i64) -> Result<u32, DataError> {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn object(
+/// One object as a NOCS ground-truth file gives it (`class_id` checked by [`nocs_class_id`]);
+/// [`NocsObject::record`] adds the class's name and symmetry.
+struct NocsObject {
     instance_id: u32,
     class_id: u32,
     model: String,
@@ -550,23 +554,27 @@ fn object(
     nocs_scale: f64,
     handle_visible: bool,
     bbox: Option<[u32; 4]>,
-) -> ObjectRecord {
-    let category = NOCS.by_id(class_id);
-    ObjectRecord {
-        instance_id,
-        class_id,
-        class_name: category
-            .map(|c| c.name.to_string())
-            .unwrap_or_else(|| format!("class_{class_id}")),
-        instance_key: model,
-        rotation,
-        translation,
-        size,
-        nocs_scale,
-        symmetry: category
-            .map(|c| c.symmetry.codes(handle_visible))
-            .unwrap_or(opt_geometry::SymmetryCodes::NONE),
-        bbox,
+}
+
+impl NocsObject {
+    fn record(self) -> ObjectRecord {
+        let category = NOCS.by_id(self.class_id);
+        ObjectRecord {
+            instance_id: self.instance_id,
+            class_id: self.class_id,
+            class_name: category
+                .map(|c| c.name.to_string())
+                .unwrap_or_else(|| format!("class_{}", self.class_id)),
+            instance_key: self.model,
+            rotation: self.rotation,
+            translation: self.translation,
+            size: self.size,
+            nocs_scale: self.nocs_scale,
+            symmetry: category
+                .map(|c| c.symmetry.codes(self.handle_visible))
+                .unwrap_or(opt_geometry::SymmetryCodes::NONE),
+            bbox: self.bbox,
+        }
     }
 }
 
@@ -579,14 +587,16 @@ fn bbox_in(path: &Path, v: &[i64]) -> Result<[u32; 4], DataError> {
 fn objects_from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectRecord>, DataError> {
     let dict = read_pickle(path)?;
     let field = |name: &str| {
-        dict_get(&dict, name).ok_or_else(|| inconsistent(path, format!("results have no '{name}'")))
+        dict.get(name)
+            .ok_or_else(|| inconsistent(path, format!("results have no '{name}'")))
     };
     let class_ids = ints(field("gt_class_ids")?, path, "gt_class_ids")?;
     let n = class_ids.len();
     let rts = floats(field("gt_RTs")?, path, "gt_RTs", n * 16)?;
     let scales = floats(field("gt_scales")?, path, "gt_scales", n * 3)?;
     let bboxes = ints(field("gt_bboxes")?, path, "gt_bboxes")?;
-    let handles = dict_get(&dict, "gt_handle_visibility")
+    let handles = dict
+        .get("gt_handle_visibility")
         .map(|h| ints_exactly(h, path, "gt_handle_visibility", n))
         .transpose()?;
     let annotated: Vec<&MetaLine> = meta.iter().filter(|m| m.class_id != 0).collect();
@@ -603,22 +613,23 @@ fn objects_from_results(path: &Path, meta: &[MetaLine]) -> Result<Vec<ObjectReco
         .map(|i| {
             let (r, t, s) = split_srt(&rts[i * 16..i * 16 + 16]);
             let unit = Vector3::new(scales[i * 3], scales[i * 3 + 1], scales[i * 3 + 2]);
-            Ok(object(
-                annotated[i].instance_id,
-                nocs_class_id(path, "gt_class_ids", class_ids[i])?,
-                annotated[i].model.clone(),
-                r,
-                t,
-                unit * s,
-                s,
-                handles.as_ref().is_none_or(|h| h[i] != 0),
+            Ok(NocsObject {
+                instance_id: annotated[i].instance_id,
+                class_id: nocs_class_id(path, "gt_class_ids", class_ids[i])?,
+                model: annotated[i].model.clone(),
+                rotation: r,
+                translation: t,
+                size: unit * s,
+                nocs_scale: s,
+                handle_visible: handles.as_ref().is_none_or(|h| h[i] != 0),
                 // The reference's results pickles keep fewer boxes than objects in some
                 // frames; a missing box is no box.
-                bboxes
+                bbox: bboxes
                     .get(i * 4..i * 4 + 4)
                     .map(|b| bbox_in(path, b))
                     .transpose()?,
-            ))
+            }
+            .record())
         })
         .collect()
 }
@@ -705,17 +716,20 @@ fn from_gt_json(
             })
             .unwrap_or_default();
         let handle = o["handle_visibility"].as_u64().unwrap_or(1) != 0;
-        objects.push(object(
-            inst,
-            class_id,
-            model,
-            r,
-            vec3(&o["translation"], "translation")?,
-            vec3(&o["metric_size"], "metric_size")?,
-            num(&o["scale"], "scale")?,
-            handle,
-            bbox,
-        ));
+        objects.push(
+            NocsObject {
+                instance_id: inst,
+                class_id,
+                model,
+                rotation: r,
+                translation: vec3(&o["translation"], "translation")?,
+                size: vec3(&o["metric_size"], "metric_size")?,
+                nocs_scale: num(&o["scale"], "scale")?,
+                handle_visible: handle,
+                bbox,
+            }
+            .record(),
+        );
     }
     Ok((objects, intrinsics))
 }

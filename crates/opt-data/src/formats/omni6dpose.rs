@@ -198,8 +198,55 @@ impl Omni6dPoseDataset {
             .and_then(|n| n.strip_suffix("_meta.json"))
             .ok_or_else(|| io(meta_path, "not a *_meta.json file"))?;
         let dir = meta_path.parent().unwrap_or(Path::new("."));
-        let file = |s: &str| dir.join(format!("{stem}_{s}"));
         let meta = read_json(meta_path)?;
+        let images = self.read_images(dir, stem)?;
+        let k = &meta["camera"]["intrinsics"];
+        let num = |v: &Value, what: &str| number(meta_path, v, what);
+        let intrinsics = Intrinsics::new(
+            num(&k["fx"], "fx")?,
+            num(&k["fy"], "fy")?,
+            num(&k["cx"], "cx")?,
+            num(&k["cy"], "cy")?,
+        )
+        .map_err(|e| inconsistent(meta_path, e.to_string()))?;
+        let entries = meta["objects"]
+            .as_object()
+            .ok_or_else(|| inconsistent(meta_path, "no 'objects'"))?;
+        let mut objects = Vec::new();
+        for (key, o) in entries {
+            if o["is_valid"].as_bool() == Some(false)
+                || o["meta"]["is_background"].as_bool() == Some(true)
+            {
+                continue;
+            }
+            objects.push(self.object(meta_path, key, o, &images)?);
+        }
+        objects.sort_by_key(|o| o.instance_id);
+        check_objects(meta_path, &objects)?;
+        Ok(FrameRecord {
+            dataset: match self.subset {
+                OmniSubset::Rope => "omni6dpose_rope",
+                OmniSubset::Sope => "omni6dpose_sope",
+            }
+            .into(),
+            scene: dir.display().to_string(),
+            frame: stem.to_string(),
+            color_path: images.color_path,
+            width: images.width,
+            height: images.height,
+            rgb: images.rgb,
+            depth: Some(images.depth),
+            instances: images.instances,
+            nocs: images.nocs,
+            intrinsics,
+            objects,
+        })
+    }
+
+    /// The colour, depth, mask and (when present) coord images of frame `stem` in `dir`, each
+    /// checked against the colour image's size.
+    fn read_images(&self, dir: &Path, stem: &str) -> Result<FrameImages, DataError> {
+        let file = |s: &str| dir.join(format!("{stem}_{s}"));
         let color_path = file("color.png");
         let (width, height, rgb) = read_rgb8(&color_path)?;
         let check = |path: &Path, w: usize, h: usize| {
@@ -236,117 +283,112 @@ impl Omni6dPoseDataset {
         } else {
             None
         };
-        let k = &meta["camera"]["intrinsics"];
-        let num = |v: &Value, what: &str| {
-            v.as_f64()
-                .ok_or_else(|| inconsistent(meta_path, format!("'{what}' is not a number")))
-        };
-        let intrinsics = Intrinsics::new(
-            num(&k["fx"], "fx")?,
-            num(&k["fy"], "fy")?,
-            num(&k["cx"], "cx")?,
-            num(&k["cy"], "cy")?,
-        )
-        .map_err(|e| inconsistent(meta_path, e.to_string()))?;
-        let mut objects = Vec::new();
-        let entries = meta["objects"]
-            .as_object()
-            .ok_or_else(|| inconsistent(meta_path, "no 'objects'"))?;
-        for (key, o) in entries {
-            if o["is_valid"].as_bool() == Some(false)
-                || o["meta"]["is_background"].as_bool() == Some(true)
-            {
-                continue;
-            }
-            // The mask id is the key's prefix (`"<mask_id>_<oid>"`); `id` is a running index.
-            let id = key
-                .split('_')
-                .next()
-                .and_then(|p| p.parse::<u32>().ok())
-                .ok_or_else(|| {
-                    inconsistent(
-                        meta_path,
-                        format!("object key '{key}' does not start with a mask id"),
-                    )
-                })?;
-            let oid = o["meta"]["oid"]
-                .as_str()
-                .ok_or_else(|| inconsistent(meta_path, format!("{key}: no 'meta.oid'")))?;
-            let info = self.objects.get(oid).ok_or_else(|| {
-                inconsistent(
-                    &self.meta_path,
-                    format!(
-                        "object '{oid}' (used by {}) is not in the object metadata",
-                        meta_path.display()
-                    ),
-                )
-            })?;
-            let arr = |v: &Value, n: usize, what: &str| -> Result<Vec<f64>, DataError> {
-                let a = v.as_array().filter(|a| a.len() == n).ok_or_else(|| {
-                    inconsistent(meta_path, format!("{key}: '{what}' is not {n} numbers"))
-                })?;
-                a.iter().map(|x| num(x, what)).collect()
-            };
-            let q = arr(&o["quaternion_wxyz"], 4, "quaternion_wxyz")?;
-            let t = arr(&o["translation"], 3, "translation")?;
-            let scale = arr(&o["meta"]["scale"], 3, "scale")?;
-            let q_norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-            if !(q_norm.is_finite() && (q_norm - 1.0).abs() <= ROTATION_TOLERANCE) {
-                return Err(inconsistent(
-                    meta_path,
-                    format!("{key}: 'quaternion_wxyz' {q:?} is not a unit quaternion"),
-                ));
-            }
-            let rotation: Matrix3<f64> =
-                UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
-                    .to_rotation_matrix()
-                    .into_inner();
-            let size = Vector3::new(
-                scale[0] * info.dimensions.x,
-                scale[1] * info.dimensions.y,
-                scale[2] * info.dimensions.z,
-            );
-            objects.push(ObjectRecord {
-                instance_id: id,
-                class_id: o["meta"]["class_label"]
-                    .as_u64()
-                    .map(|v| id_u32(meta_path, "class_label", v as i64))
-                    .transpose()?
-                    .unwrap_or(info.class_label),
-                class_name: o["meta"]["class_name"]
-                    .as_str()
-                    .map(str::to_string)
-                    .unwrap_or_else(|| info.class_name.clone()),
-                instance_key: oid.to_string(),
-                rotation,
-                translation: Vector3::new(t[0], t[1], t[2]),
-                size,
-                nocs_scale: size.norm(),
-                symmetry: info.symmetry,
-                bbox: bbox_of(&instances, width, id),
-            });
-        }
-        objects.sort_by_key(|o| o.instance_id);
-        check_objects(meta_path, &objects)?;
-        Ok(FrameRecord {
-            dataset: match self.subset {
-                OmniSubset::Rope => "omni6dpose_rope",
-                OmniSubset::Sope => "omni6dpose_sope",
-            }
-            .into(),
-            scene: dir.display().to_string(),
-            frame: stem.to_string(),
+        Ok(FrameImages {
             color_path,
             width,
             height,
             rgb,
-            depth: Some(depth),
+            depth,
             instances,
             nocs,
-            intrinsics,
-            objects,
         })
     }
+
+    /// The object under `key` (`"<mask_id>_<oid>"`) of a frame's meta file.
+    fn object(
+        &self,
+        meta_path: &Path,
+        key: &str,
+        o: &Value,
+        images: &FrameImages,
+    ) -> Result<ObjectRecord, DataError> {
+        // The mask id is the key's prefix; `id` is a running index.
+        let id = key
+            .split('_')
+            .next()
+            .and_then(|p| p.parse::<u32>().ok())
+            .ok_or_else(|| {
+                inconsistent(
+                    meta_path,
+                    format!("object key '{key}' does not start with a mask id"),
+                )
+            })?;
+        let oid = o["meta"]["oid"]
+            .as_str()
+            .ok_or_else(|| inconsistent(meta_path, format!("{key}: no 'meta.oid'")))?;
+        let info = self.objects.get(oid).ok_or_else(|| {
+            inconsistent(
+                &self.meta_path,
+                format!(
+                    "object '{oid}' (used by {}) is not in the object metadata",
+                    meta_path.display()
+                ),
+            )
+        })?;
+        let arr = |v: &Value, n: usize, what: &str| -> Result<Vec<f64>, DataError> {
+            let a = v.as_array().filter(|a| a.len() == n).ok_or_else(|| {
+                inconsistent(meta_path, format!("{key}: '{what}' is not {n} numbers"))
+            })?;
+            a.iter().map(|x| number(meta_path, x, what)).collect()
+        };
+        let q = arr(&o["quaternion_wxyz"], 4, "quaternion_wxyz")?;
+        let t = arr(&o["translation"], 3, "translation")?;
+        let scale = arr(&o["meta"]["scale"], 3, "scale")?;
+        let q_norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if !(q_norm.is_finite() && (q_norm - 1.0).abs() <= ROTATION_TOLERANCE) {
+            return Err(inconsistent(
+                meta_path,
+                format!("{key}: 'quaternion_wxyz' {q:?} is not a unit quaternion"),
+            ));
+        }
+        let rotation: Matrix3<f64> =
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+                .to_rotation_matrix()
+                .into_inner();
+        let size = Vector3::new(
+            scale[0] * info.dimensions.x,
+            scale[1] * info.dimensions.y,
+            scale[2] * info.dimensions.z,
+        );
+        Ok(ObjectRecord {
+            instance_id: id,
+            class_id: o["meta"]["class_label"]
+                .as_u64()
+                .map(|v| id_u32(meta_path, "class_label", v as i64))
+                .transpose()?
+                .unwrap_or(info.class_label),
+            class_name: o["meta"]["class_name"]
+                .as_str()
+                .map(str::to_string)
+                .unwrap_or_else(|| info.class_name.clone()),
+            instance_key: oid.to_string(),
+            rotation,
+            translation: Vector3::new(t[0], t[1], t[2]),
+            size,
+            nocs_scale: size.norm(),
+            symmetry: info.symmetry,
+            bbox: bbox_of(&images.instances, images.width, id),
+        })
+    }
+}
+
+/// The images of one Omni6DPose frame, all `width × height`.
+struct FrameImages {
+    color_path: PathBuf,
+    width: usize,
+    height: usize,
+    rgb: Vec<u8>,
+    /// Metres, 0 = none.
+    depth: Vec<f32>,
+    /// The mask's instance ids.
+    instances: Vec<u32>,
+    nocs: Option<Vec<[f32; 3]>>,
+}
+
+/// A JSON number of `path`'s field `what`.
+fn number(path: &Path, v: &Value, what: &str) -> Result<f64, DataError> {
+    v.as_f64()
+        .ok_or_else(|| inconsistent(path, format!("'{what}' is not a number")))
 }
 
 /// The visible-mask box `[y1, x1, y2, x2]` (exclusive end) of instance `id`, NOCS's

@@ -25,16 +25,6 @@ pub(super) fn ints_exactly(
     Ok(values)
 }
 
-pub(super) fn dict_get<'a>(v: &'a PickleValue, key: &str) -> Option<&'a PickleValue> {
-    match v {
-        PickleValue::Dict(pairs) => pairs
-            .iter()
-            .find(|(k, _)| matches!(k, PickleValue::Str(s) if s == key))
-            .map(|(_, v)| v),
-        _ => None,
-    }
-}
-
 pub(super) fn ints(v: &PickleValue, path: &Path, what: &str) -> Result<Vec<i64>, DataError> {
     let bad = || inconsistent(path, format!("'{what}' is not a list or array of integers"));
     match v {

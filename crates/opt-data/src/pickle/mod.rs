@@ -52,6 +52,19 @@ pub enum PickleValue {
     Constructor(Constructor),
 }
 
+impl PickleValue {
+    /// The value under the text key `key` of a dict; `None` for a missing key or a non-dict.
+    pub fn get(&self, key: &str) -> Option<&PickleValue> {
+        match self {
+            PickleValue::Dict(pairs) => pairs
+                .iter()
+                .find(|(k, _)| matches!(k, PickleValue::Str(s) if s == key))
+                .map(|(_, v)| v),
+            _ => None,
+        }
+    }
+}
+
 /// A numpy dtype: kind (`f`, `i`, `u`, `b`, `c`, `O`), item size in bytes and byte order.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct DType {

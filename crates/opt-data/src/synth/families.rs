@@ -176,112 +176,30 @@ fn rotation_x(angle: f64) -> Matrix3<f64> {
     Matrix3::new(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
 }
 
+/// A family's metric mesh, before normalisation.
+struct Shape {
+    mesh: Mesh,
+    /// Material parts (a triangle's part indexes them).
+    parts: u8,
+    /// The handle's part, when the family has one.
+    handle_part: Option<u8>,
+}
+
 /// A random instance of a family (metric mesh normalised to NOCS).
 pub fn sample_model(family: Family, rng: &mut impl Rng) -> ObjectModel {
-    let mut mesh = Mesh::default();
-    let mut handle_part = None;
-    let parts: u8;
-    match family {
-        Family::Bottle => {
-            let r = rng.random_range(0.03..0.045);
-            let h = rng.random_range(0.18..0.30);
-            let neck_r = r * rng.random_range(0.3..0.5);
-            let body = h * rng.random_range(0.55..0.7);
-            let shoulder = h * rng.random_range(0.08..0.15);
-            let profile = [
-                (r * 0.9, 0.0),
-                (r, 0.01),
-                (r, body),
-                (neck_r, body + shoulder),
-                (neck_r, h),
-            ];
-            mesh.append(&Mesh::lathe(&profile, SEGMENTS), 0);
-            parts = 1;
-        }
-        Family::Bowl => {
-            let top = rng.random_range(0.06..0.10);
-            let base = top * rng.random_range(0.4..0.6);
-            let h = rng.random_range(0.04..0.08);
-            let wall = 0.005;
-            let profile = [
-                (base, 0.0),
-                (top * 0.85, h * 0.6),
-                (top, h),
-                (top - wall, h),
-                (top * 0.85 - wall, h * 0.6),
-                (base - wall, wall),
-            ];
-            mesh.append(&Mesh::lathe(&profile, SEGMENTS), 0);
-            parts = 1;
-        }
-        Family::Can => {
-            let r = rng.random_range(0.03..0.045);
-            let h = rng.random_range(0.09..0.16);
-            mesh.append(&Mesh::cylinder(r, 0.0, h, SEGMENTS), 0);
-            parts = 1;
-        }
-        Family::Mug => {
-            let r = rng.random_range(0.035..0.05);
-            let h = rng.random_range(0.08..0.11);
-            let wall = 0.004;
-            let cup = [(r, 0.0), (r, h), (r - wall, h), (r - wall, wall)];
-            mesh.append(&Mesh::lathe(&cup, SEGMENTS), 0);
-            let arc = h * rng.random_range(0.25..0.35);
-            let handle = Mesh::arc_tube(
-                arc,
-                0.006,
-                -std::f64::consts::FRAC_PI_2,
-                std::f64::consts::FRAC_PI_2,
-                16,
-                10,
-            )
-            .transform(&Matrix3::identity(), &Vector3::new(r - 0.002, h / 2.0, 0.0));
-            mesh.append(&handle, 1);
-            handle_part = Some(1);
-            parts = 2;
-        }
-        Family::Laptop => {
-            let w = rng.random_range(0.28..0.36);
-            let d = rng.random_range(0.20..0.25);
-            let t = rng.random_range(0.012..0.02);
-            let opening = rng.random_range(70f64..130.0).to_radians();
-            let base = Mesh::cuboid(Vector3::new(w, t, d))
-                .transform(&Matrix3::identity(), &Vector3::new(0.0, t / 2.0, 0.0));
-            let ts = t * 0.6;
-            let screen = Mesh::cuboid(Vector3::new(w, ts, d))
-                .transform(&Matrix3::identity(), &Vector3::new(0.0, ts / 2.0, d / 2.0))
-                .transform(&rotation_x(-opening), &Vector3::new(0.0, t, -d / 2.0));
-            mesh.append(&base, 0);
-            mesh.append(&screen, 1);
-            parts = 2;
-        }
-        Family::Camera => {
-            let w = rng.random_range(0.10..0.14);
-            let h = rng.random_range(0.06..0.09);
-            let d = rng.random_range(0.04..0.06);
-            let lens_r = rng.random_range(0.018f64..0.028).min(h * 0.45);
-            let lens_len = rng.random_range(0.03..0.06);
-            mesh.append(&Mesh::cuboid(Vector3::new(w, h, d)), 0);
-            let lens = Mesh::cylinder(lens_r, 0.0, lens_len, SEGMENTS).transform(
-                &rotation_x(std::f64::consts::FRAC_PI_2),
-                &Vector3::new(w * rng.random_range(-0.15..0.15), -h * 0.05, d / 2.0),
-            );
-            mesh.append(&lens, 1);
-            let finder = Mesh::cuboid(Vector3::new(w * 0.3, h * 0.2, d * 0.6))
-                .transform(&Matrix3::identity(), &Vector3::new(-w * 0.2, h * 0.6, 0.0));
-            mesh.append(&finder, 2);
-            parts = 3;
-        }
-        Family::Box => {
-            let e = Vector3::new(
-                rng.random_range(0.05..0.2),
-                rng.random_range(0.05..0.2),
-                rng.random_range(0.05..0.2),
-            );
-            mesh.append(&Mesh::cuboid(e), 0);
-            parts = 1;
-        }
-    }
+    let Shape {
+        mesh,
+        parts,
+        handle_part,
+    } = match family {
+        Family::Bottle => bottle(rng),
+        Family::Bowl => bowl(rng),
+        Family::Can => can(rng),
+        Family::Mug => mug(rng),
+        Family::Laptop => laptop(rng),
+        Family::Camera => camera(rng),
+        Family::Box => cuboid(rng),
+    };
     let symmetric = family.symmetry() != Symmetry::None;
     let materials = (0..parts)
         .map(|_| random_material(rng, symmetric))
@@ -297,6 +215,153 @@ pub fn sample_model(family: Family, rng: &mut impl Rng) -> ObjectModel {
         scale,
         extent: hi - lo,
         handle_part,
+    }
+}
+
+/// A bottle: a lathed body, shoulder and neck.
+fn bottle(rng: &mut impl Rng) -> Shape {
+    let mut mesh = Mesh::default();
+    let r = rng.random_range(0.03..0.045);
+    let h = rng.random_range(0.18..0.30);
+    let neck_r = r * rng.random_range(0.3..0.5);
+    let body = h * rng.random_range(0.55..0.7);
+    let shoulder = h * rng.random_range(0.08..0.15);
+    let profile = [
+        (r * 0.9, 0.0),
+        (r, 0.01),
+        (r, body),
+        (neck_r, body + shoulder),
+        (neck_r, h),
+    ];
+    mesh.append(&Mesh::lathe(&profile, SEGMENTS), 0);
+    Shape {
+        mesh,
+        parts: 1,
+        handle_part: None,
+    }
+}
+
+/// A bowl: a lathed open shell.
+fn bowl(rng: &mut impl Rng) -> Shape {
+    let mut mesh = Mesh::default();
+    let top = rng.random_range(0.06..0.10);
+    let base = top * rng.random_range(0.4..0.6);
+    let h = rng.random_range(0.04..0.08);
+    let wall = 0.005;
+    let profile = [
+        (base, 0.0),
+        (top * 0.85, h * 0.6),
+        (top, h),
+        (top - wall, h),
+        (top * 0.85 - wall, h * 0.6),
+        (base - wall, wall),
+    ];
+    mesh.append(&Mesh::lathe(&profile, SEGMENTS), 0);
+    Shape {
+        mesh,
+        parts: 1,
+        handle_part: None,
+    }
+}
+
+/// A can: a closed cylinder.
+fn can(rng: &mut impl Rng) -> Shape {
+    let mut mesh = Mesh::default();
+    let r = rng.random_range(0.03..0.045);
+    let h = rng.random_range(0.09..0.16);
+    mesh.append(&Mesh::cylinder(r, 0.0, h, SEGMENTS), 0);
+    Shape {
+        mesh,
+        parts: 1,
+        handle_part: None,
+    }
+}
+
+/// A mug: a lathed cup (part 0) and a handle (part 1).
+fn mug(rng: &mut impl Rng) -> Shape {
+    let mut mesh = Mesh::default();
+    let r = rng.random_range(0.035..0.05);
+    let h = rng.random_range(0.08..0.11);
+    let wall = 0.004;
+    let cup = [(r, 0.0), (r, h), (r - wall, h), (r - wall, wall)];
+    mesh.append(&Mesh::lathe(&cup, SEGMENTS), 0);
+    let arc = h * rng.random_range(0.25..0.35);
+    let handle = Mesh::arc_tube(
+        arc,
+        0.006,
+        -std::f64::consts::FRAC_PI_2,
+        std::f64::consts::FRAC_PI_2,
+        16,
+        10,
+    )
+    .transform(&Matrix3::identity(), &Vector3::new(r - 0.002, h / 2.0, 0.0));
+    mesh.append(&handle, 1);
+    Shape {
+        mesh,
+        parts: 2,
+        handle_part: Some(1),
+    }
+}
+
+/// A laptop: a base (part 0) and a screen (part 1) opened 70–130°.
+fn laptop(rng: &mut impl Rng) -> Shape {
+    let mut mesh = Mesh::default();
+    let w = rng.random_range(0.28..0.36);
+    let d = rng.random_range(0.20..0.25);
+    let t = rng.random_range(0.012..0.02);
+    let opening = rng.random_range(70f64..130.0).to_radians();
+    let base = Mesh::cuboid(Vector3::new(w, t, d))
+        .transform(&Matrix3::identity(), &Vector3::new(0.0, t / 2.0, 0.0));
+    let ts = t * 0.6;
+    let screen = Mesh::cuboid(Vector3::new(w, ts, d))
+        .transform(&Matrix3::identity(), &Vector3::new(0.0, ts / 2.0, d / 2.0))
+        .transform(&rotation_x(-opening), &Vector3::new(0.0, t, -d / 2.0));
+    mesh.append(&base, 0);
+    mesh.append(&screen, 1);
+    Shape {
+        mesh,
+        parts: 2,
+        handle_part: None,
+    }
+}
+
+/// A camera: a body (part 0), a lens (part 1) and a viewfinder (part 2).
+fn camera(rng: &mut impl Rng) -> Shape {
+    let mut mesh = Mesh::default();
+    let w = rng.random_range(0.10..0.14);
+    let h = rng.random_range(0.06..0.09);
+    let d = rng.random_range(0.04..0.06);
+    let lens_r = rng.random_range(0.018f64..0.028).min(h * 0.45);
+    let lens_len = rng.random_range(0.03..0.06);
+    mesh.append(&Mesh::cuboid(Vector3::new(w, h, d)), 0);
+    let lens = Mesh::cylinder(lens_r, 0.0, lens_len, SEGMENTS).transform(
+        &rotation_x(std::f64::consts::FRAC_PI_2),
+        &Vector3::new(w * rng.random_range(-0.15..0.15), -h * 0.05, d / 2.0),
+    );
+    mesh.append(&lens, 1);
+    let finder = Mesh::cuboid(Vector3::new(w * 0.3, h * 0.2, d * 0.6))
+        .transform(&Matrix3::identity(), &Vector3::new(-w * 0.2, h * 0.6, 0.0));
+    mesh.append(&finder, 2);
+    Shape {
+        mesh,
+        parts: 3,
+        handle_part: None,
+    }
+}
+
+/// A box of random extents.
+fn cuboid(rng: &mut impl Rng) -> Shape {
+    let mut mesh = Mesh::default();
+    let e = Vector3::new(
+        rng.random_range(0.05..0.2),
+        rng.random_range(0.05..0.2),
+        rng.random_range(0.05..0.2),
+    );
+    mesh.append(&Mesh::cuboid(e), 0);
+    Shape {
+        mesh,
+        parts: 1,
+        handle_part: None,
     }
 }
 

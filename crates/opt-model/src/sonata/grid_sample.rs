@@ -73,7 +73,7 @@ pub fn fnv_hash(grid: [i64; 3]) -> u64 {
 
 /// The transformed and collated batch: the per-point bookkeeping of the transform and the
 /// per-voxel network input.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct GridSampled {
     /// CenterShift of every frame `[F]`.
     pub shift: Vec<[f32; 3]>,
@@ -126,6 +126,90 @@ impl GridSampled {
     }
 }
 
+/// An empty frame, mismatched lengths or a non-finite coordinate is an error naming frame `f`.
+fn check_frame(f: usize, frame: &FrameCloud) -> Result<(), SonataError> {
+    let n = frame.len();
+    if n == 0 {
+        return Err(SonataError::EmptyFrame { frame: f });
+    }
+    if frame.color.len() != n || frame.normal.len() != n {
+        return Err(SonataError::FrameLengths {
+            frame: f,
+            coord: n,
+            color: frame.color.len(),
+            normal: frame.normal.len(),
+        });
+    }
+    match frame
+        .coord
+        .iter()
+        .position(|c| c.iter().any(|v| !v.is_finite()))
+    {
+        Some(p) => Err(SonataError::NonFinite { frame: f, point: p }),
+        None => Ok(()),
+    }
+}
+
+/// A frame's points centred and on the grid.
+struct Voxelized {
+    /// `CenterShift`'s shift: the box centre in x and y, the minimum in z.
+    shift: [f32; 3],
+    /// The points minus the shift.
+    centered: Vec<[f32; 3]>,
+    /// The minimum raw grid coordinate, subtracted from `grid`.
+    min: [i64; 3],
+    /// Each point's grid coordinate, from 0.
+    grid: Vec<[i64; 3]>,
+}
+
+/// `CenterShift(apply_z=True)` then `GridSample`'s grid coordinates of frame `f`; a cloud too
+/// large for the 16-bit grid of the serialization is an error.
+fn voxelize(f: usize, frame: &FrameCloud, grid_size: f64) -> Result<Voxelized, SonataError> {
+    // Float32, as NumPy computes it on a float32 array.
+    let mut lo = frame.coord[0];
+    let mut hi = frame.coord[0];
+    for c in &frame.coord {
+        for a in 0..3 {
+            lo[a] = lo[a].min(c[a]);
+            hi[a] = hi[a].max(c[a]);
+        }
+    }
+    let shift = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, lo[2]];
+    let centered: Vec<[f32; 3]> = frame
+        .coord
+        .iter()
+        .map(|c| [c[0] - shift[0], c[1] - shift[1], c[2] - shift[2]])
+        .collect();
+    // The division in float64 (float32 array / np.array(grid_size)).
+    let raw: Vec<[i64; 3]> = centered
+        .iter()
+        .map(|c| c.map(|v| (f64::from(v) / grid_size).floor() as i64))
+        .collect();
+    let mut min = raw[0];
+    for g in &raw {
+        for a in 0..3 {
+            min[a] = min[a].min(g[a]);
+        }
+    }
+    let grid: Vec<[i64; 3]> = raw
+        .iter()
+        .map(|g| [g[0] - min[0], g[1] - min[1], g[2] - min[2]])
+        .collect();
+    if let Some(p) = grid.iter().position(|g| g.iter().any(|&v| v >= 1 << 16)) {
+        return Err(SonataError::TooLarge {
+            frame: f,
+            point: p,
+            grid_size,
+        });
+    }
+    Ok(Voxelized {
+        shift,
+        centered,
+        min,
+        grid,
+    })
+}
+
 /// Runs the transform on every frame and collates the result.
 ///
 /// Errors name the frame (and point or voxel) of an empty frame, a non-finite coordinate, a
@@ -143,80 +227,16 @@ pub fn grid_sample(
         VoxelPick::Seeded(seed) => Some(ChaCha8Rng::seed_from_u64(seed)),
         VoxelPick::Given(_) => None,
     };
-    let mut out = GridSampled {
-        shift: Vec::new(),
-        centered: Vec::new(),
-        grid_coord_point: Vec::new(),
-        grid_min: Vec::new(),
-        hash: Vec::new(),
-        point_offsets: Vec::new(),
-        select_local: Vec::new(),
-        inverse_local: Vec::new(),
-        inverse_global: Vec::new(),
-        coord: Vec::new(),
-        grid_coord: Vec::new(),
-        color: Vec::new(),
-        normal: Vec::new(),
-        offsets: Vec::new(),
-        batch: Vec::new(),
-    };
+    let mut out = GridSampled::default();
     for (f, frame) in frames.iter().enumerate() {
+        check_frame(f, frame)?;
         let n = frame.len();
-        if n == 0 {
-            return Err(SonataError::EmptyFrame { frame: f });
-        }
-        if frame.color.len() != n || frame.normal.len() != n {
-            return Err(SonataError::FrameLengths {
-                frame: f,
-                coord: n,
-                color: frame.color.len(),
-                normal: frame.normal.len(),
-            });
-        }
-        if let Some(p) = frame
-            .coord
-            .iter()
-            .position(|c| c.iter().any(|v| !v.is_finite()))
-        {
-            return Err(SonataError::NonFinite { frame: f, point: p });
-        }
-        // CenterShift(apply_z=True), float32 as NumPy does it on a float32 array.
-        let mut lo = frame.coord[0];
-        let mut hi = frame.coord[0];
-        for c in &frame.coord {
-            for a in 0..3 {
-                lo[a] = lo[a].min(c[a]);
-                hi[a] = hi[a].max(c[a]);
-            }
-        }
-        let shift = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, lo[2]];
-        let centered: Vec<[f32; 3]> = frame
-            .coord
-            .iter()
-            .map(|c| [c[0] - shift[0], c[1] - shift[1], c[2] - shift[2]])
-            .collect();
-        // GridSample: the division in float64 (float32 array / np.array(grid_size)).
-        let raw: Vec<[i64; 3]> = centered
-            .iter()
-            .map(|c| c.map(|v| (f64::from(v) / grid_size).floor() as i64))
-            .collect();
-        let mut min = raw[0];
-        for g in &raw {
-            for a in 0..3 {
-                min[a] = min[a].min(g[a]);
-            }
-        }
-        let grid: Vec<[i64; 3]> = raw
-            .iter()
-            .map(|g| [g[0] - min[0], g[1] - min[1], g[2] - min[2]])
-            .collect();
-        if let Some(p) = grid.iter().position(|g| g.iter().any(|&v| v >= 1 << 16)) {
-            return Err(SonataError::TooLarge {
-                frame: f,
-                point: p,
-                grid_size,
-            });
-        }
+        let Voxelized {
+            shift,
+            centered,
+            min,
+            grid,
+        } = voxelize(f, frame, grid_size)?;
         let hash: Vec<u64> = grid.iter().map(|&g| fnv_hash(g)).collect();
         // Voxels in ascending unsigned hash order; members in ascending point index.
         let mut voxels: BTreeMap<u64, Vec<usize>> = BTreeMap::new();

@@ -413,25 +413,8 @@ impl Sonata {
                     None,
                 ),
             };
-            let neighbours = NeighbourTable::new(&layout.neighbours(), layout.len(), &device);
-            let rows = stage.blocks.len().min(n_orders);
-            let windows: Vec<AttentionWindows> = (0..rows)
-                .map(|row| {
-                    let (gather, scatter) = layout.attention_indices(row);
-                    AttentionWindows::new(&gather, &scatter, layout.patch_size, &device)
-                })
-                .collect();
-            let mut traces = Vec::new();
-            for (i, block) in stage.blocks.iter().enumerate() {
-                let w = &windows[i % n_orders];
-                if record {
-                    let t = block.forward_traced(x, &neighbours, w);
-                    x = t.out.clone();
-                    traces.push(t);
-                } else {
-                    x = block.forward(x, &neighbours, w);
-                }
-            }
+            let (out, traces) = self.stage_blocks(stage, &layout, x, record, &device);
+            x = out;
             stages.push(StageOutput {
                 layout,
                 pooled,
@@ -446,6 +429,39 @@ impl Sonata {
             stages,
             voxel_features,
         })
+    }
+
+    /// A stage's blocks over `x` `[N_s, C_s]` on `layout`, each attending in the windows of its
+    /// serialization order; with `record`, every block's trace.
+    fn stage_blocks(
+        &self,
+        stage: &EncoderStage,
+        layout: &StageLayout,
+        mut x: Tensor<2>,
+        record: bool,
+        device: &Device,
+    ) -> (Tensor<2>, Vec<BlockTrace>) {
+        let n_orders = self.order.len();
+        let neighbours = NeighbourTable::new(&layout.neighbours(), layout.len(), device);
+        let rows = stage.blocks.len().min(n_orders);
+        let windows: Vec<AttentionWindows> = (0..rows)
+            .map(|row| {
+                let (gather, scatter) = layout.attention_indices(row);
+                AttentionWindows::new(&gather, &scatter, layout.patch_size, device)
+            })
+            .collect();
+        let mut traces = Vec::new();
+        for (i, block) in stage.blocks.iter().enumerate() {
+            let w = &windows[i % n_orders];
+            if record {
+                let t = block.forward_traced(x, &neighbours, w);
+                x = t.out.clone();
+                traces.push(t);
+            } else {
+                x = block.forward(x, &neighbours, w);
+            }
+        }
+        (x, traces)
     }
 
     /// OPT-Pose's `_upcast_point_features`: from the deepest stage, `upcast_levels` levels of

@@ -298,6 +298,14 @@ pub struct ModelSection {
     /// folder's config.toml records, so a run and its checkpoints do not depend on that file.
     #[serde(default)]
     pub vggt: Option<VggtSizes>,
+    /// The aggregator layers the NOCS visual extractor reads (the reference's
+    /// `nocs_kwargs.intermediate_layer_idx`); the depth head's when absent.
+    #[serde(default)]
+    pub visual_layer_idx: Option<[usize; 4]>,
+    /// The NOCS visual extractor's projection widths (`nocs_kwargs.out_channels`); the depth
+    /// head's when absent.
+    #[serde(default)]
+    pub visual_out_channels: Option<[usize; 4]>,
 }
 
 /// `model.vggt`: a model-config file, or the sizes read from it.
