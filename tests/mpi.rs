@@ -12,7 +12,7 @@ use burn::module::{ModuleVisitor, Param};
 use burn::tensor::{Device, Tensor};
 
 mod common;
-use common::{logged_objectives as objectives, tiny_run};
+use common::{copy_tree, exit_within, logged_objectives as objectives, send_signal, tiny_run};
 
 /// `mpirun -np {np} opt {args}`, each rank on one core. Fails with a clear message where no
 /// MPI is installed.
@@ -115,16 +115,29 @@ fn rank_pid(launcher: u32, rank: usize) -> Option<u32> {
     })
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let target = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_dir(&p, &target);
-        } else {
-            std::fs::copy(&p, &target).unwrap();
+/// The pid of rank 1 of the `mpirun` job once `run` holds the checkpoint of `step` (at most five
+/// minutes; the job ending first fails the test with its log).
+fn rank_1_after_checkpoint(
+    job: &mut std::process::Child,
+    run: &Path,
+    step: usize,
+    log: &Path,
+) -> u32 {
+    let started = Instant::now();
+    let checkpoint = run.join(format!("checkpoints/step_{step:08}"));
+    loop {
+        assert!(
+            started.elapsed() < Duration::from_secs(300),
+            "no checkpoint of step {step} in 300 s: {}",
+            std::fs::read_to_string(log).unwrap_or_default()
+        );
+        assert!(job.try_wait().unwrap().is_none(), "the job ended early");
+        if let Some(pid) = rank_pid(job.id(), 1)
+            && checkpoint.is_dir()
+        {
+            return pid;
         }
+        std::thread::sleep(Duration::from_millis(100));
     }
 }
 
@@ -228,7 +241,7 @@ fn two_ranks_compute_what_one_process_computes_with_two_shards() {
     // Two ranks resumed mid-run (from step 3: each rank restarts its own slice of the data
     // stream there) end where the uninterrupted run ended.
     let resumed = dir.path().join("resumed");
-    copy_dir(&two, &resumed);
+    copy_tree(&two, &resumed);
     let state = std::fs::read_to_string(resumed.join("checkpoints/step_00000003/state.json"));
     assert!(
         state.unwrap().contains("\"position\": 1"),
@@ -270,39 +283,11 @@ fn a_killed_rank_stops_the_job_and_the_run_resumes_on_two_ranks_and_on_one() {
         .spawn()
         .unwrap();
     // Kill rank 1 once the run has a checkpoint of step 3.
-    let started = Instant::now();
-    let pid = loop {
-        assert!(
-            started.elapsed() < Duration::from_secs(300),
-            "no checkpoint of step 3 in 300 s: {}",
-            std::fs::read_to_string(&log).unwrap_or_default()
-        );
-        assert!(job.try_wait().unwrap().is_none(), "the job ended early");
-        if let Some(pid) = rank_pid(job.id(), 1)
-            && run.join("checkpoints/step_00000003").is_dir()
-        {
-            break pid.to_string();
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let pid = rank_1_after_checkpoint(&mut job, &run, 3, &log);
     let killed_at = Instant::now();
-    assert!(
-        Command::new("kill")
-            .args(["-9", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
-    let status = loop {
-        if let Some(status) = job.try_wait().unwrap() {
-            break status;
-        }
-        if killed_at.elapsed() > Duration::from_secs(90) {
-            let _ = job.kill();
-            panic!("rank 0 still runs 90 s after rank 1 was killed");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    send_signal(pid, "9");
+    let status = exit_within(&mut job, Duration::from_secs(90))
+        .expect("rank 0 still runs 90 s after rank 1 was killed");
     let stderr = std::fs::read_to_string(&log).unwrap();
     assert!(!status.success(), "{stderr}");
     assert!(
@@ -374,41 +359,12 @@ fn a_signal_to_one_rank_stops_every_rank_at_one_step_with_a_checkpoint() {
         .stderr(std::fs::File::create(&log).unwrap())
         .spawn()
         .unwrap();
-    let started = Instant::now();
-    let pid = loop {
-        assert!(
-            started.elapsed() < Duration::from_secs(300),
-            "no checkpoint of step 2 in 300 s: {}",
-            std::fs::read_to_string(&log).unwrap_or_default()
-        );
-        assert!(job.try_wait().unwrap().is_none(), "the job ended early");
-        if let Some(pid) = rank_pid(job.id(), 1)
-            && run.join("checkpoints/step_00000002").is_dir()
-        {
-            break pid.to_string();
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let pid = rank_1_after_checkpoint(&mut job, &run, 2, &log);
     // Rank 1 alone receives it (a node's share of a preempted job): rank 0 must stop with it
     // and write the checkpoint.
-    assert!(
-        Command::new("kill")
-            .args(["-USR1", &pid])
-            .status()
-            .unwrap()
-            .success()
-    );
-    let signalled = Instant::now();
-    let status = loop {
-        if let Some(status) = job.try_wait().unwrap() {
-            break status;
-        }
-        if signalled.elapsed() > Duration::from_secs(120) {
-            let _ = job.kill();
-            panic!("the job still runs 120 s after the signal");
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    send_signal(pid, "USR1");
+    let status = exit_within(&mut job, Duration::from_secs(120))
+        .expect("the job still runs 120 s after the signal");
     let stderr = std::fs::read_to_string(&log).unwrap();
     assert_eq!(status.code(), Some(75), "{stderr}");
     assert!(stderr.contains("stopped by SIGUSR1 at step"), "{stderr}");

@@ -36,8 +36,8 @@ pub struct SynthArgs {
     #[arg(long, default_value_t = 2)]
     distractors: usize,
     /// Object families to draw from (comma-separated NOCS names); all six by default.
-    #[arg(long, value_delimiter = ',')]
-    families: Vec<String>,
+    #[arg(long, value_delimiter = ',', value_parser = parse_family)]
+    families: Vec<Family>,
     /// Depth noise at 1 m (m, grows with z²); 0 = exact depth.
     #[arg(long, default_value_t = 0.0)]
     depth_noise: f64,
@@ -57,18 +57,11 @@ pub fn scene_seed(seed: u64, index: usize) -> u64 {
     seed.wrapping_mul(1_000_003).wrapping_add(index as u64)
 }
 
-pub fn families(names: &[String]) -> Result<Vec<Family>> {
-    if names.is_empty() {
-        return Ok(Family::CATEGORIES.to_vec());
-    }
-    names
-        .iter()
-        .map(|n| {
-            Family::from_name(n.trim()).with_context(|| {
-                format!("unknown family '{n}' (known: bottle, bowl, camera, can, laptop, mug)")
-            })
-        })
-        .collect()
+/// `--families`: a NOCS category name.
+fn parse_family(name: &str) -> Result<Family, String> {
+    Family::from_name(name.trim()).ok_or_else(|| {
+        format!("unknown family '{name}' (known: bottle, bowl, camera, can, laptop, mug)")
+    })
 }
 
 /// `synth.json`: what generated the scenes, with every scene's seed.
@@ -162,7 +155,11 @@ pub fn run(args: SynthArgs) -> Result<()> {
         size: ImageSize::new(args.height, args.width),
         views: args.views,
         distractors: args.distractors,
-        families: families(&args.families)?,
+        families: if args.families.is_empty() {
+            Family::CATEGORIES.to_vec()
+        } else {
+            args.families.clone()
+        },
         sensor: SensorEffects {
             depth_noise_at_1m: args.depth_noise,
             grazing_cosine: args.grazing_holes,

@@ -1,16 +1,7 @@
 //! `opt train`, `opt finetune` and `opt export`: a run, its resume, fine-tuning, export, and
 //! the multi-stage command.
 
-use crate::common::{opt, run_opt, tiny_run};
-
-fn metric_steps(run: &std::path::Path) -> Vec<(u64, f64)> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
-        .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
-        .collect()
-}
+use crate::common::{logged_objectives, opt, run_opt, tiny_run};
 
 #[test]
 fn train_resumes_finetunes_and_exports() {
@@ -65,7 +56,7 @@ fn train_resumes_finetunes_and_exports() {
     ];
     args.extend(["--set".to_string(), "run.steps=4".into()]);
     run_opt(&args);
-    let steps: Vec<u64> = metric_steps(&run).iter().map(|s| s.0).collect();
+    let steps: Vec<u64> = logged_objectives(&run).iter().map(|s| s.0).collect();
     assert_eq!(steps, [1, 2, 3, 4], "the resumed run continues at step 3");
     let kept: Vec<_> = std::fs::read_dir(run.join("checkpoints"))
         .unwrap()

@@ -1,6 +1,7 @@
 //! A shared cluster: one process per run folder, stop signals, damaged checkpoints.
 
 use super::*;
+use crate::common::send_signal;
 use crate::runs::train_tiny;
 
 /// `opt train` on the quickstart shrunk to `steps` steps into `run`, started in the background
@@ -50,15 +51,6 @@ pub(crate) fn wait_for_first_step(run: &Path, child: &mut std::process::Child, l
         );
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
-}
-
-/// Sends `signal` (`TERM`, `USR1`, ...) to a process.
-pub(crate) fn send_signal(pid: u32, signal: &str) {
-    let sent = std::process::Command::new("kill")
-        .args([format!("-{signal}"), pid.to_string()])
-        .status()
-        .unwrap();
-    assert!(sent.success(), "kill -{signal} {pid}");
 }
 
 #[test]

@@ -1,6 +1,7 @@
 //! Nothing accepted silently: missing files, boxes, classes, sizes and values.
 
 use super::*;
+use crate::common::{copy_tree, exit_within};
 use crate::pickles::{Py, f64_array, i64_array, pickle};
 use crate::runs::{opt_owned, train_tiny};
 
@@ -20,20 +21,6 @@ fn a_frame_missing_its_colour_image_or_nocs_map_is_named() {
             "test",
         ]);
         assert_clear_failure(&out, &[missing, "1 of 2 frames could not be loaded"]);
-    }
-}
-
-/// A copy of the folder tree `from` under `to`.
-pub(crate) fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let p = e.unwrap().path();
-        let dst = to.join(p.file_name().unwrap());
-        if p.is_dir() {
-            copy_tree(&p, &dst);
-        } else {
-            std::fs::copy(&p, &dst).unwrap();
-        }
     }
 }
 
@@ -296,18 +283,7 @@ fn no_integer_value_aborts_or_panics_a_run() {
                 .unwrap();
             // A value that only makes the run long (run.steps = 10¹⁵) is no failure: stopped
             // after a while, as a user would.
-            let deadline = std::time::Instant::now() + std::time::Duration::from_secs(15);
-            let status = loop {
-                if let Some(status) = child.try_wait().unwrap() {
-                    break Some(status);
-                }
-                if std::time::Instant::now() > deadline {
-                    child.kill().unwrap();
-                    child.wait().unwrap();
-                    break None;
-                }
-                std::thread::sleep(std::time::Duration::from_millis(50));
-            };
+            let status = exit_within(&mut child, std::time::Duration::from_secs(15));
             let log = std::fs::read_to_string(dir.path().join("case.log")).unwrap();
             let case = format!("{key}={value}");
             assert!(
