@@ -58,6 +58,10 @@ pub struct EvalArgs {
     /// Relative pose: `across-scenes` (NOCS default) or `same-scene` (BOP and others).
     #[arg(long, value_enum, requires = "relative")]
     pair_rule: Option<crate::commands::eval_relative::PairRuleChoice>,
+    /// Relative pose: the route the headline table scores (every route is in the JSON).
+    /// `point_map`, `canonical`, `canonical_composed`, `pose_head` or `auto`.
+    #[arg(long, default_value = "auto")]
+    route: opt_train::relative::RelativeRoute,
     /// Relative pose, same-scene rule: the query's image id is at least this much above the
     /// anchor's (BOP default 10, others 1).
     #[arg(long, requires = "relative")]
@@ -187,6 +191,7 @@ fn run_relative(
         json: args.json.clone(),
         oracle: args.oracle,
         predictions: args.predictions.clone(),
+        route: args.route,
     };
     crate::commands::eval_relative::run(config, sources, model.as_ref(), &opts, device)
 }

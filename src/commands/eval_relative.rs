@@ -19,6 +19,7 @@ use opt_eval::relative::{
     format_pair_list, gt_correspondences, read_pair_list, score,
 };
 use opt_model::opt_pose::{ForwardMode, OptPose};
+use opt_train::relative::{RelativeRoute, SensorViews, relative_poses_by_route};
 use opt_train::{TrainConfig, model_input};
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -36,6 +37,9 @@ pub struct RelativeOptions {
     pub oracle: bool,
     /// Score another method's predicted relative poses (an Oryon prediction file).
     pub predictions: Option<PathBuf>,
+    /// Which of the model's relative poses the headline table scores (every route is in the
+    /// JSON).
+    pub route: RelativeRoute,
 }
 
 /// `--pair-rule`: which anchor/query pairs are drawn.
@@ -85,6 +89,12 @@ fn object_points(frame: &opt_data::record::FrameRecord, instance: u32) -> Vec<Ve
 }
 
 type Rigid = (Matrix3<f64>, Vector3<f64>);
+
+/// A pair's relative pose by each route (`None` where the route's fit failed).
+type RoutePoses = Vec<(RelativeRoute, Option<Rigid>)>;
+
+/// A pair's score by each route.
+type RouteScores = Vec<(RelativeRoute, PairScore)>;
 
 fn pose_of(frame: &opt_data::record::FrameRecord, key: &str) -> Option<(Rigid, u32)> {
     frame
@@ -311,17 +321,27 @@ pub fn run(
             (Some(model), None) => Predictor::Model(model),
             (None, None) => bail!("no model and no --predictions to score"),
         },
+        route: opts.route,
         device,
     };
-    let mut scores: Vec<PairScore> = Vec::new();
+    let mut routes: BTreeMap<RelativeRoute, Vec<PairScore>> = BTreeMap::new();
     // How far the object turns between anchor and query: the error of guessing "no motion".
     let mut gt_motion_deg: Vec<f64> = Vec::new();
     for sp in &selected {
-        for (score, motion) in scoring.score_source(sp)? {
-            scores.push(score);
+        for (scored, motion) in scoring.score_source(sp)? {
+            for (route, score) in scored {
+                routes.entry(route).or_default().push(score);
+            }
             gt_motion_deg.push(motion);
         }
     }
+    // The oracle and a predictions file give one pose per pair, filed under the headline route.
+    let headline = if routes.contains_key(&opts.route) {
+        opts.route
+    } else {
+        *routes.keys().next().expect("a scored pair")
+    };
+    let scores = routes.remove(&headline).expect("the headline route");
     let failed = scores.iter().filter(|s| s.recalls.is_none()).count();
     if failed > 0 {
         println!(
@@ -337,7 +357,54 @@ pub fn run(
     let mut json = serde_json::Map::new();
     json.insert("protocol".into(), "relative".into());
     json.insert("gt_relative_rotation_deg".into(), motion.into());
+    if !routes.is_empty() {
+        json.insert("route".into(), headline.name().into());
+        routes.insert(headline, scores.clone());
+        print_routes(&routes, &mut json);
+        routes.remove(&headline);
+    }
     crate::commands::metrics::print_relative(&scores, json, opts.json.as_deref())
+}
+
+/// One line per route of the model (mean over pairs), and each route's figures into `json` as
+/// `routes/<route>/<figure>`.
+fn print_routes(
+    routes: &BTreeMap<RelativeRoute, Vec<PairScore>>,
+    json: &mut serde_json::Map<String, serde_json::Value>,
+) {
+    let columns = [
+        ("add_s_0.1d", "ADD(S)-0.1d"),
+        ("ar", "AR"),
+        ("recall_5deg10cm", "5°10cm"),
+        ("rotation_error_deg", "rot °"),
+        ("translation_error_cm", "trans cm"),
+    ];
+    let mut header = format!("{:<22}", "route (mean, %)");
+    for (_, title) in columns {
+        header += &format!("{title:>13}");
+    }
+    println!("{header}");
+    for (route, scores) in routes {
+        let figures = opt_eval::relative::summarise(&scores.iter().collect::<Vec<_>>());
+        let mut row = format!("{:<22}", route.name());
+        for (key, _) in columns {
+            let v = figures.iter().find(|(n, _)| n == key).and_then(|(_, v)| *v);
+            row += &format!("{:>13}", v.map_or("-".into(), |x| format!("{x:.1}")));
+        }
+        println!("{row}");
+        for (k, v) in figures {
+            json.insert(format!("routes/{}/{k}", route.name()), serde_json::json!(v));
+        }
+        let keys: std::collections::BTreeSet<&str> =
+            scores.iter().map(|s| s.key.as_str()).collect();
+        for key in keys {
+            let of_key: Vec<&PairScore> = scores.iter().filter(|s| s.key == key).collect();
+            for (k, v) in opt_eval::relative::summarise(&of_key) {
+                let name = format!("routes/{}/{key}/{k}", route.name());
+                json.insert(name, serde_json::json!(v));
+            }
+        }
+    }
 }
 
 /// Where a pair's predicted relative pose comes from.
@@ -358,13 +425,15 @@ struct PairScoring<'a> {
     config: &'a TrainConfig,
     crop: CropConfig,
     predictor: Predictor<'a>,
+    /// The headline route, under which the oracle's and a file's poses are filed.
+    route: RelativeRoute,
     device: &'a Device,
 }
 
 impl PairScoring<'_> {
-    /// Each pair of one source: its score and how far the object turns between the views
-    /// (degrees).
-    fn score_source(&self, sp: &SourcePairs) -> Result<Vec<(PairScore, f64)>> {
+    /// Each pair of one source: its score by every route (one for the oracle and a predictions
+    /// file) and how far the object turns between the views (degrees).
+    fn score_source(&self, sp: &SourcePairs) -> Result<Vec<(RouteScores, f64)>> {
         let config = self.config;
         let groups: Vec<ViewGroup> = sp
             .pairs
@@ -404,55 +473,78 @@ impl PairScoring<'_> {
                 let gq = &item.views[1].object;
                 let (gt_anchor, gt_query) =
                     ((ga.rotation, ga.translation), (gq.rotation, gq.translation));
-                let predicted = match &self.predictor {
-                    Predictor::Oracle => Some(gt_relative(&gt_anchor, &gt_query)),
-                    Predictor::File { predictions, path } => {
-                        Some(predicted_in_file(sp, pair, predictions, path)?)
+                let predicted: Vec<(RelativeRoute, Option<Rigid>)> = match &self.predictor {
+                    Predictor::Oracle => {
+                        vec![(self.route, Some(gt_relative(&gt_anchor, &gt_query)))]
                     }
-                    Predictor::Model(_) => relative.as_ref().expect("the model ran")[b][0]
-                        .as_ref()
-                        .ok()
-                        .map(|r| (r.relative.rotation, r.relative.translation)),
+                    Predictor::File { predictions, path } => vec![(
+                        self.route,
+                        Some(predicted_in_file(sp, pair, predictions, path)?),
+                    )],
+                    Predictor::Model(_) => relative.as_ref().expect("the model ran")[b].clone(),
                 };
                 let motion = gt_relative(&gt_anchor, &gt_query);
                 let motion_deg =
                     opt_geometry::geodesic_angle(&motion.0, &Matrix3::identity()).to_degrees();
                 let query = sp.source.load(pair.1)?;
-                let scored = score(&PairInput {
-                    key: key.clone(),
-                    predicted_relative: predicted,
-                    gt_anchor,
-                    gt_query,
-                    intrinsics: query.intrinsics,
-                    image_size: (query.width, query.height),
-                    depth: query
-                        .depth
-                        .as_ref()
-                        .map(|d| d.iter().map(|&z| z as f64 * 1000.0).collect()),
-                    model: &models[key],
-                });
+                let depth: Option<Vec<f64>> = query
+                    .depth
+                    .as_ref()
+                    .map(|d| d.iter().map(|&z| z as f64 * 1000.0).collect());
+                let scored = predicted
+                    .into_iter()
+                    .map(|(route, predicted_relative)| {
+                        let input = PairInput {
+                            key: key.clone(),
+                            predicted_relative,
+                            gt_anchor,
+                            gt_query,
+                            intrinsics: query.intrinsics,
+                            image_size: (query.width, query.height),
+                            depth: depth.clone(),
+                            model: &models[key],
+                        };
+                        (route, score(&input))
+                    })
+                    .collect();
                 out.push((scored, motion_deg));
             }
         }
         Ok(out)
     }
 
-    /// The model's relative pose of each pair of `items` (`None` unless the model predicts).
+    /// The model's relative pose of each pair of `items` by every route (`None` unless the
+    /// model predicts); a route whose fit failed gives no pose.
     fn model_relative_poses(
         &self,
         items: &[opt_data::pipeline::MultiViewItem],
-    ) -> Option<Vec<Vec<Result<opt_geometry::RelativePose, opt_geometry::GeometryError>>>> {
+    ) -> Option<Vec<RoutePoses>> {
         let Predictor::Model(model) = self.predictor else {
             return None;
         };
         let batch = OptPoseBatcher.batch(items.to_vec(), self.device);
         let out = model.forward(model_input(&batch), ForwardMode::Eval { seed: 0 });
-        Some(out.relative_poses_rgbd(
-            batch.depth.clone(),
-            batch.intrinsics.clone(),
-            batch.masks.clone(),
-            &opt_geometry::RelativeRansac::default(),
-        ))
+        // One symmetry per sample: the anchor view's.
+        let views = items.first().map_or(1, |i| i.views.len());
+        let symmetry: Vec<_> = batch.symmetry.iter().step_by(views).copied().collect();
+        let sensor = SensorViews {
+            depth: batch.depth.clone(),
+            intrinsics: batch.intrinsics.clone(),
+            masks: batch.masks.clone(),
+            symmetry: &symmetry,
+        };
+        let routes = relative_poses_by_route(&out, Some(&sensor), self.config.model.point_source);
+        Some(
+            routes
+                .into_iter()
+                .map(|pair| {
+                    pair[0]
+                        .iter()
+                        .map(|(route, pose)| (*route, pose.map(|p| (p.rotation, p.translation))))
+                        .collect()
+                })
+                .collect(),
+        )
     }
 }
 

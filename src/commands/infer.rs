@@ -26,6 +26,7 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 use opt_train::load_model;
+use opt_train::relative::{RelativeRoute, SensorViews, relative_poses_by_route};
 
 #[derive(Args, Debug)]
 pub struct InferArgs {
@@ -61,6 +62,11 @@ pub struct InferArgs {
     /// Also write each view's point map (object pixels, frame 0's camera frame) as PLY.
     #[arg(long)]
     ply: bool,
+    /// The relative pose reported first: `point_map`, `canonical`, `canonical_composed`,
+    /// `pose_head` or `auto` (every route is in `result.json`; without depth only the pose
+    /// head's).
+    #[arg(long, default_value = "auto")]
+    route: RelativeRoute,
 }
 
 /// A finite number above zero (clap value parser).
@@ -383,7 +389,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
         .enumerate()
         .map(|(i, view)| writer.write(i, view, &poses[i]))
         .collect::<Result<Vec<_>>>()?;
-    let relative = relative_poses_json(&args, &out, &batch, &poses);
+    let relative = relative_poses_json(&args, &out, &batch, mcfg.point_source);
     let result = json!({
         "checkpoint": dir.display().to_string(),
         "point_source": format!("{:?}", mcfg.point_source),
@@ -482,33 +488,53 @@ impl FrameWriter<'_> {
     }
 }
 
-/// The relative pose of the object between frame 0 and every frame s: with depth the paper's
-/// two-step weighted Umeyama (point map → sensor depth, RANSAC as the reference evaluates it),
-/// else the rigid part of T_s · T_0⁻¹ of the absolute poses.
+/// The relative pose of the object between frame 0 and every frame s by every route
+/// (`opt_train::relative`; the object is unknown, so no symmetry is assumed): `--route`'s as
+/// `rotation`/`translation`, all of them under `routes`. Without depth only the pose head's
+/// route (the rigid part of T_s · T_0⁻¹ of the absolute poses).
 fn relative_poses_json(
     args: &InferArgs,
     out: &OptPoseOutput,
     batch: &OptPoseBatch,
-    poses: &[Sa3],
+    point_source: PointSource,
 ) -> Vec<serde_json::Value> {
-    let two_step = (!args.depth.is_empty()).then(|| {
-        out.relative_poses_rgbd(
-            batch.depth.clone(),
-            batch.intrinsics.clone(),
-            batch.masks.clone(),
-            &opt_geometry::RelativeRansac::default(),
-        )
+    let symmetry = vec![opt_geometry::SymmetryCodes::NONE];
+    let sensor = (!args.depth.is_empty()).then(|| SensorViews {
+        depth: batch.depth.clone(),
+        intrinsics: batch.intrinsics.clone(),
+        masks: batch.masks.clone(),
+        symmetry: &symmetry,
     });
-    (1..poses.len())
-        .map(|s| {
-            if let Some(Ok(r)) = two_step.as_ref().map(|p| &p[0][s - 1]) {
-                return json!({"from": 0, "to": s, "method": "two-step umeyama (point map, sensor depth)",
-                    "rotation": mat3_json(&r.relative.rotation), "translation": vec3_json(&r.relative.translation)});
+    let routes = relative_poses_by_route(out, sensor.as_ref(), point_source);
+    let pose_json = |p: &Option<opt_geometry::Se3>| match p {
+        Some(p) => {
+            json!({"rotation": mat3_json(&p.rotation), "translation": vec3_json(&p.translation)})
+        }
+        None => serde_json::Value::Null,
+    };
+    routes[0]
+        .iter()
+        .enumerate()
+        .map(|(f, by_route)| {
+            let all: serde_json::Map<String, serde_json::Value> = by_route
+                .iter()
+                .map(|(route, pose)| (route.name().to_string(), pose_json(pose)))
+                .collect();
+            let (route, pose) = by_route
+                .iter()
+                .find(|(route, pose)| *route == args.route && pose.is_some())
+                .or_else(|| {
+                    by_route
+                        .iter()
+                        .find(|(route, _)| *route == RelativeRoute::Auto)
+                })
+                .expect("auto is always there");
+            let mut line = json!({"from": 0, "to": f + 1, "route": route.name(), "routes": all});
+            if let Some(p) = pose {
+                line["rotation"] = mat3_json(&p.rotation);
+                line["translation"] = vec3_json(&p.translation);
             }
-            let (a, b) = (&poses[0], &poses[s]);
-            let rotation = b.rotation * a.rotation.transpose();
-            let translation = b.translation - rotation * a.translation;
-            json!({"from": 0, "to": s, "method": "absolute poses", "rotation": mat3_json(&rotation), "translation": vec3_json(&translation)})
+            line
         })
         .collect()
 }

@@ -171,6 +171,51 @@ pub(crate) fn relative_eval_on_synthetic_and_bop(ckpt: &std::path::Path, dir: &s
     assert_eq!(model["pairs"].as_f64(), Some(n));
     let ar = model["ar"].as_f64().unwrap();
     assert!((0.0..=100.0).contains(&ar), "{model}");
+    // Every route of the model is scored; the headline is `auto` unless `--route` says.
+    assert_eq!(model["route"], "auto");
+    for route in [
+        "point_map",
+        "canonical",
+        "canonical_composed",
+        "pose_head",
+        "auto",
+    ] {
+        let pairs = model[format!("routes/{route}/pairs")].as_f64();
+        assert_eq!(pairs, Some(n), "{route}: {model}");
+        let add = model[format!("routes/{route}/add_s_0.1d")]
+            .as_f64()
+            .unwrap();
+        assert!((0.0..=100.0).contains(&add), "{route}: {model}");
+    }
+    assert_eq!(model["ar"], model["routes/auto/ar"]);
+    let canonical = relative(
+        "configs/quickstart.toml",
+        &[
+            "--pairs".into(),
+            pairs.display().to_string(),
+            "--route".into(),
+            "canonical".into(),
+        ],
+        &sets,
+    );
+    assert_eq!(canonical["route"], "canonical");
+    for key in ["ar", "add_s_0.1d", "rotation_error_deg"] {
+        assert_eq!(
+            canonical[key],
+            model[format!("routes/canonical/{key}")],
+            "{key}"
+        );
+    }
+    let bad = opt(&[
+        "eval",
+        "--config",
+        "configs/quickstart.toml",
+        "--relative",
+        "--route",
+        "best",
+    ]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("one of: point_map"));
 
     // Scenes on disk in the NOCS layout: the models are the `obj_models/<split>/<name>.obj`
     // meshes (NOCS coordinates) times each object's NOCS scale.

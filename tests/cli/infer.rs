@@ -27,12 +27,19 @@ pub(crate) fn infer_on_a_synthetic_scene(ckpt: &std::path::Path, dir: &std::path
         assert!(out.join(format!("points_{i}.ply")).is_file());
     }
     assert_eq!(result["relative_poses"].as_array().unwrap().len(), 1);
-    // With depth, the paper's two-step relative pose: a rotation matrix, metres.
+    // With depth every route; `auto` first: a rotation matrix, metres.
     let rel = &result["relative_poses"][0];
-    assert!(
-        rel["method"].as_str().unwrap().starts_with("two-step"),
-        "{rel}"
-    );
+    assert_eq!(rel["route"], "auto", "{rel}");
+    for route in [
+        "point_map",
+        "canonical",
+        "canonical_composed",
+        "pose_head",
+        "auto",
+    ] {
+        assert!(rel["routes"].get(route).is_some(), "{route}: {rel}");
+    }
+    assert_eq!(rel["rotation"], rel["routes"]["auto"]["rotation"]);
     let r: Vec<Vec<f64>> = serde_json::from_value(rel["rotation"].clone()).unwrap();
     let r = nalgebra::Matrix3::from_fn(|i, j| r[i][j]);
     assert!(

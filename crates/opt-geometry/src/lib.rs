@@ -8,6 +8,7 @@
 
 pub mod batched;
 pub mod camera;
+pub mod canonical;
 pub mod error;
 pub mod relative;
 pub mod resample;
@@ -20,6 +21,9 @@ pub mod umeyama;
 pub use camera::{
     ImageSize, Intrinsics, PointMap, PoseEncoding, back_project_depth, decode_pose, encode_pose,
     normals_from_point_map,
+};
+pub use canonical::{
+    CanonicalFit, CanonicalRelative, CanonicalView, canonical_relative_pose, relative_between,
 };
 pub use error::{GeometryError, Result};
 pub use relative::{

@@ -21,6 +21,7 @@ pub mod objective;
 pub mod open;
 pub mod plan;
 pub mod plots;
+pub mod relative;
 pub mod run_lock;
 mod run_log;
 pub mod schedule;

@@ -6,7 +6,8 @@ use burn::tensor::Tensor;
 use nalgebra::{Matrix3, Vector3};
 use opt_geometry::batched::{depth_to_camera_points, homogeneous};
 use opt_geometry::{
-    GeometryError, RelativePose, RelativeRansac, Sa3, ViewCorrespondences, two_step_relative_pose,
+    CanonicalFit, CanonicalRelative, CanonicalView, GeometryError, RelativePose, RelativeRansac,
+    Sa3, SymmetryCodes, ViewCorrespondences, canonical_relative_pose, two_step_relative_pose,
     two_step_relative_pose_ransac,
 };
 use opt_kernels::reduce::Reductions;
@@ -198,6 +199,77 @@ impl OptPoseOutput {
             Some(&keep),
             |a, q| two_step_relative_pose_ransac(a, q, ransac),
         )
+    }
+
+    /// The relative SE(3) pose of the object from frame 0 to every other frame through its
+    /// canonical frame (`opt_geometry::canonical`): each view's predicted keypoint NOCS against
+    /// the keypoints in that view's camera frame — the keypoint detector's heat map over the
+    /// sampled pixels' **sensor** depth points (`sensor_depth` `[B, S, H, W]`, metres;
+    /// `intrinsics` `[B, S, 3, 3]` of the crops), pixels without depth left out and each
+    /// keypoint weighted by the heat it keeps. `symmetry` (one per sample) makes the relative
+    /// rotation the smallest the object's symmetry allows. `[B][S − 1]`; an error names the
+    /// degenerate frame.
+    pub fn relative_poses_canonical(
+        &self,
+        sensor_depth: Tensor<4>,
+        intrinsics: Tensor<4>,
+        symmetry: &[SymmetryCodes],
+        fit: CanonicalFit,
+    ) -> Vec<Vec<Result<CanonicalRelative, GeometryError>>> {
+        let cam = gather_pixels(
+            depth_to_camera_points(sensor_depth, intrinsics),
+            self.points.choose.clone(),
+        );
+        let [b, s, m, k] = self.object.heat_map.dims();
+        let (cam, heat, nocs) = (
+            host_f64(cam),
+            host_f64(self.object.heat_map.clone()),
+            host_f64(self.object.nocs.clone()),
+        );
+        let view = |i: usize, f: usize| {
+            let frame = i * s + f;
+            let points = &cam[frame * k * 3..(frame + 1) * k * 3];
+            let valid = |p: usize| points[p * 3 + 2] > 0.0 && points[p * 3 + 2].is_finite();
+            let mut camera_points = Vec::with_capacity(m);
+            let mut weights = Vec::with_capacity(m);
+            for key in 0..m {
+                let h = &heat[(frame * m + key) * k..(frame * m + key + 1) * k];
+                let (mut sum, mut mass) = (Vector3::zeros(), 0.0);
+                for p in (0..k).filter(|&p| valid(p)) {
+                    sum += Vector3::new(points[p * 3], points[p * 3 + 1], points[p * 3 + 2]) * h[p];
+                    mass += h[p];
+                }
+                camera_points.push(if mass > 0.0 { sum / mass } else { sum });
+                weights.push(mass);
+            }
+            let c = &nocs[frame * m * 3..(frame + 1) * m * 3];
+            let nocs: Vec<Vector3<f64>> = (0..m)
+                .map(|key| Vector3::new(c[key * 3], c[key * 3 + 1], c[key * 3 + 2]))
+                .collect();
+            (nocs, camera_points, weights)
+        };
+        (0..b)
+            .map(|i| {
+                let (n0, x0, w0) = view(i, 0);
+                let anchor = CanonicalView {
+                    nocs: &n0,
+                    camera_points: &x0,
+                    weights: Some(&w0),
+                };
+                let codes = symmetry.get(i).copied().unwrap_or(SymmetryCodes::NONE);
+                (1..s)
+                    .map(|f| {
+                        let (nq, xq, wq) = view(i, f);
+                        let query = CanonicalView {
+                            nocs: &nq,
+                            camera_points: &xq,
+                            weights: Some(&wq),
+                        };
+                        canonical_relative_pose(anchor, query, fit, codes)
+                    })
+                    .collect()
+            })
+            .collect()
     }
 
     /// The relative SE(3) pose of the object from frame 0 to every other frame by the paper's
