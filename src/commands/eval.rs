@@ -35,9 +35,9 @@ pub struct EvalArgs {
     /// Evaluate at most this many samples (default: all).
     #[arg(long)]
     samples: Option<usize>,
-    /// Protocol: `nocs`, `housecat6d` or `omni6dpose` (default: from the category names).
-    #[arg(long)]
-    protocol: Option<String>,
+    /// Protocol (default: from the category names).
+    #[arg(long, value_enum)]
+    protocol: Option<EvalProtocol>,
     /// Which 3-D IoU.
     #[arg(long, value_enum, default_value_t = IouChoice::Both)]
     iou: IouChoice,
@@ -140,7 +140,7 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
         bail!("give --checkpoint (--predictions is for --relative)");
     };
     let (mcfg, model) = trained_model(checkpoint, &args.config, device)?;
-    let mut collected = Collected::new(args.protocol.clone());
+    let mut collected = Collected::new(args.protocol);
     let views = config.data.views;
     let score = |items: Vec<MultiViewItem>, collected: &mut Collected| {
         if items.is_empty() {
@@ -196,11 +196,35 @@ fn run_relative(
     crate::commands::eval_relative::run(config, sources, model.as_ref(), &opts, device)
 }
 
+/// `--protocol`: the absolute-pose protocol an evaluation is scored with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalProtocol {
+    /// NOCS / REAL275 mAP (the NOCS categories).
+    Nocs,
+    /// HouseCat6D's variant of the NOCS mAP (its ten categories).
+    Housecat6d,
+    /// Omni6DPose's symmetry-calibrated metrics (any category).
+    Omni6dpose,
+}
+
+impl EvalProtocol {
+    /// The protocol of a category: NOCS's, HouseCat6D's, else Omni6DPose's.
+    fn of_category(name: &str) -> Self {
+        if opt_data::NOCS.by_name(name).is_some() {
+            EvalProtocol::Nocs
+        } else if opt_data::HOUSECAT6D.by_name(name).is_some() {
+            EvalProtocol::Housecat6d
+        } else {
+            EvalProtocol::Omni6dpose
+        }
+    }
+}
+
 /// The predictions of an evaluation, gathered for the protocol: one result per source frame,
 /// each (frame, instance) scored once.
 struct Collected {
     /// The protocol (`--protocol`, else guessed from the first object's category).
-    protocol: Option<String>,
+    protocol: Option<EvalProtocol>,
     images: Vec<(PathBuf, ImageResult)>,
     seen: HashSet<(PathBuf, String)>,
     omni_pairs: Vec<opt_eval::omni6dpose::MatchedPair>,
@@ -209,7 +233,7 @@ struct Collected {
 }
 
 impl Collected {
-    fn new(protocol: Option<String>) -> Self {
+    fn new(protocol: Option<EvalProtocol>) -> Self {
         Self {
             protocol,
             images: Vec::new(),
@@ -227,17 +251,11 @@ impl Collected {
                 if !self.seen.insert((file.clone(), item.instance_key.clone())) {
                     continue;
                 }
-                let name = self.protocol.get_or_insert_with(|| {
-                    if opt_data::NOCS.by_name(&item.category).is_some() {
-                        "nocs".into()
-                    } else if opt_data::HOUSECAT6D.by_name(&item.category).is_some() {
-                        "housecat6d".into()
-                    } else {
-                        "omni6dpose".into()
-                    }
-                });
+                let protocol = *self
+                    .protocol
+                    .get_or_insert_with(|| EvalProtocol::of_category(&item.category));
                 let (object, pose) = (&crop.object, &poses[b * views + v]);
-                if name == "omni6dpose" {
+                if protocol == EvalProtocol::Omni6dpose {
                     self.omni_pairs.push(opt_eval::omni6dpose::MatchedPair {
                         class: item.category.clone(),
                         symmetry: object.symmetry,
@@ -247,7 +265,7 @@ impl Collected {
                     });
                     continue;
                 }
-                let table = if name == "housecat6d" {
+                let table = if protocol == EvalProtocol::Housecat6d {
                     opt_data::HOUSECAT6D
                 } else {
                     opt_data::NOCS
@@ -301,16 +319,15 @@ impl Collected {
 
     /// Scores what was collected with the protocol and prints (and writes) the tables.
     fn report(self, args: &EvalArgs, config: &TrainConfig, samples: usize) -> Result<()> {
-        if self.protocol.as_deref() == Some("omni6dpose") {
+        if self.protocol == Some(EvalProtocol::Omni6dpose) {
             println!("{samples} samples of {} view(s)", config.data.views);
             let report = opt_eval::omni6dpose::evaluate(&self.omni_pairs)
                 .context("the evaluation matched no object")?;
             return print_omni(&report, args.json.as_deref());
         }
-        let protocol = match self.protocol.as_deref() {
-            Some("housecat6d") => Protocol::housecat6d(),
-            Some("nocs") | None => Protocol::nocs(),
-            Some(other) => bail!("--protocol {other}: expected nocs, housecat6d or omni6dpose"),
+        let protocol = match self.protocol {
+            Some(EvalProtocol::Housecat6d) => Protocol::housecat6d(),
+            _ => Protocol::nocs(),
         };
         let results: Vec<ImageResult> = self.images.into_iter().map(|(_, r)| r).collect();
         println!(

@@ -10,6 +10,7 @@
 
 pub mod average_precision;
 pub mod bop;
+pub mod error;
 pub mod nocs;
 pub mod omni6dpose;
 pub mod pose_error;

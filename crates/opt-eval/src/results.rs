@@ -7,24 +7,10 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix4, Vector3};
 use opt_data::pickle::{PickleValue, read_pickle};
-use thiserror::Error;
 
 use crate::nocs::ImageResult;
 
-/// A result file that cannot be used.
-#[derive(Debug, Error)]
-pub enum ResultsError {
-    /// The file or folder cannot be read.
-    #[error("{path}: {message}")]
-    Read { path: PathBuf, message: String },
-    /// A field is missing or has the wrong shape or type.
-    #[error("{path}: field '{field}': {message}")]
-    Field {
-        path: PathBuf,
-        field: String,
-        message: String,
-    },
-}
+pub use crate::error::ResultsError;
 
 /// Values and shape of a numeric field (an array, a list of numbers or of arrays).
 fn numbers(v: &PickleValue) -> Option<(Vec<f64>, Vec<usize>)> {

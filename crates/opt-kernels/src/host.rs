@@ -14,6 +14,22 @@ pub fn device_for(device: &Device) -> Device {
     Device::flex().with_autodiff_context_from(device)
 }
 
+/// A float tensor's values on the host, row-major, as `f32` (any float dtype is converted).
+///
+/// # Panics
+/// If the tensor's data cannot be read back as floats (a backend error).
+pub fn values_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("float tensor data")
+}
+
+/// [`values_f32`] widened to `f64`, for host geometry.
+pub fn values_f64<const D: usize>(t: Tensor<D>) -> Vec<f64> {
+    values_f32(t).into_iter().map(f64::from).collect()
+}
+
 /// Seeds the host's RNG and `device`'s own (for anything a backend draws by itself).
 pub fn seed(device: &Device, seed: u64) {
     Device::flex().seed(seed);

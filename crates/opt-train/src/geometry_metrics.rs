@@ -6,6 +6,7 @@
 
 use burn::tensor::{Bool, Tensor};
 use opt_data::pipeline::OptPoseBatch;
+use opt_kernels::host::values_f64 as host;
 use opt_losses::{NormalizedGroundTruth, normalize_vggt_ground_truth};
 
 /// The ground truth the geometry losses compare with, and its valid pixels (`depth > 0`)
@@ -171,17 +172,6 @@ fn host_bool<const D: usize>(t: Tensor<D, Bool>) -> Vec<bool> {
         .convert::<bool>()
         .try_to_vec::<bool>()
         .expect("bool data")
-}
-
-/// A tensor's values on the host, in f64.
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f64> {
-    t.into_data()
-        .convert::<f32>()
-        .try_to_vec::<f32>()
-        .expect("float data")
-        .into_iter()
-        .map(f64::from)
-        .collect()
 }
 
 /// The validation's geometry accumulators.

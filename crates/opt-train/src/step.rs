@@ -22,6 +22,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use opt_data::pipeline::OptPoseBatch;
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
+use opt_kernels::host::values_f32 as host;
 use opt_losses::{GatheredLatents, Objective};
 use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput};
 use serde::{Deserialize, Serialize};
@@ -109,13 +110,6 @@ fn mismatch(c: &dyn Collective, operation: &str, message: String) -> CollectiveE
         operation: operation.into(),
         message,
     }
-}
-
-fn host(t: Tensor<2>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("f32 tensor")
 }
 
 /// What every step of a run shares: the plan, this rank's shards, the device, the optimizer

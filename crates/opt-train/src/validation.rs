@@ -2,7 +2,7 @@
 //! pass over the held-out samples (pose, depth and camera accuracy).
 
 use burn::data::dataloader::batcher::Batcher;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use nalgebra::{Matrix3, Vector3};
 use opt_data::pipeline::{MultiViewDataset, MultiViewItem, OptPoseBatch, OptPoseBatcher};
 use opt_eval::{PoseAccuracy, rotation_error_deg, translation_error_cm};
@@ -18,15 +18,7 @@ use crate::objective::model_input;
 /// carried to every frame by the predicted cameras, in metres where a metric scale is
 /// predicted (normalised units otherwise).
 pub fn predicted_sa3(out: &OptPoseOutput, point_source: PointSource) -> Vec<opt_geometry::Sa3> {
-    let host = |t: Tensor<3>| -> Vec<f64> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("f32 tensor")
-            .into_iter()
-            .map(f64::from)
-            .collect()
-    };
+    let host = opt_kernels::host::values_f64::<3>;
     match point_source {
         PointSource::SensorDepth => {
             let [b, s, _, _] = out.object.pose.rotation.dims();

@@ -13,7 +13,7 @@ mod boxes;
 pub use boxes::{ClassBox, IouVariant, box_iou, rt_errors, symmetric_box_iou};
 
 use crate::average_precision::voc_average_precision;
-use crate::results::ResultsError;
+use crate::error::ResultsError;
 
 /// The ground truth and predictions of one image, as a NOCS result pickle holds them.
 #[derive(Debug, Clone, Default, PartialEq)]

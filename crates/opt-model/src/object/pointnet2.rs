@@ -320,12 +320,7 @@ impl PointNet2MsgConfig {
 
 /// Host copy of a float tensor.
 fn host(t: &Tensor<3>) -> Vec<f32> {
-    t.clone()
-        .detach()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("float values")
+    opt_kernels::host::values_f32(t.clone().detach())
 }
 
 /// A geometric point encoder of the object branch: per-point features from positions and

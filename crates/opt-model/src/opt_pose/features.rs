@@ -109,10 +109,7 @@ impl SonataBackbone {
     ) -> (Tensor<3>, SonataOutput) {
         let [f, k, _] = points.dims();
         let host = |t: Tensor<3>| -> Vec<[f32; 3]> {
-            t.into_data()
-                .convert::<f32>()
-                .try_to_vec::<f32>()
-                .expect("float data")
+            opt_kernels::host::values_f32(t)
                 .chunks_exact(3)
                 .map(|c| [c[0], c[1], c[2]])
                 .collect()

@@ -15,16 +15,7 @@ use opt_kernels::reduce::Reductions;
 use super::OptPoseOutput;
 use crate::object::gather_pixels;
 
-/// A tensor's values on the host, as `f64`.
-fn host_f64<const D: usize>(t: Tensor<D>) -> Vec<f64> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("f32 tensor data")
-        .into_iter()
-        .map(f64::from)
-        .collect()
-}
+use opt_kernels::host::values_f64 as host_f64;
 
 /// The two-step relative pose frame 0 → s of every sample from the point map `pm` and the
 /// camera-frame depth points `cam` (`[B, S, N, 3]`) of the same pixels, weighted by `conf`
