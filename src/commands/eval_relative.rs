@@ -335,13 +335,10 @@ pub fn run(
             gt_motion_deg.push(motion);
         }
     }
-    // The oracle and a predictions file give one pose per pair, filed under the headline route.
-    let headline = if routes.contains_key(&opts.route) {
-        opts.route
-    } else {
-        *routes.keys().next().expect("a scored pair")
+    // The oracle and a predictions file give one pose per pair, filed under `--route`.
+    let Some(scores) = routes.get(&opts.route).cloned() else {
+        bail!("no pair was scored by the route {}", opts.route.name());
     };
-    let scores = routes.remove(&headline).expect("the headline route");
     let failed = scores.iter().filter(|s| s.recalls.is_none()).count();
     if failed > 0 {
         println!(
@@ -357,11 +354,9 @@ pub fn run(
     let mut json = serde_json::Map::new();
     json.insert("protocol".into(), "relative".into());
     json.insert("gt_relative_rotation_deg".into(), motion.into());
-    if !routes.is_empty() {
-        json.insert("route".into(), headline.name().into());
-        routes.insert(headline, scores.clone());
+    if routes.len() > 1 {
+        json.insert("route".into(), opts.route.name().into());
         print_routes(&routes, &mut json);
-        routes.remove(&headline);
     }
     crate::commands::metrics::print_relative(&scores, json, opts.json.as_deref())
 }

@@ -1,7 +1,7 @@
 //! `opt eval` and `opt metrics`: the dataset protocols from result files and the relative-pose
 //! evaluation of a checkpoint.
 
-use crate::common::{opt, run_opt, tiny_run};
+use crate::common::{assert_succeeded, opt, run_opt, tiny_run};
 
 #[test]
 fn metrics_reads_nocs_result_pickles() {
@@ -17,11 +17,7 @@ fn metrics_reads_nocs_result_pickles() {
         "--json",
         json.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         stdout.contains("legacy IoU") && stdout.contains("corrected IoU"),
@@ -58,11 +54,7 @@ fn metrics_reads_nocs_result_pickles() {
         "--iou",
         "legacy",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let bad = dir.path().join("bad.pkl");
     std::fs::write(&bad, b"not a pickle").unwrap();
     let out = opt(&[
@@ -106,11 +98,7 @@ fn metrics_reads_nocs_result_pickles() {
         "--json",
         json.to_str().unwrap(),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let figures: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert!(

@@ -8,16 +8,12 @@ mod eval;
 mod infer;
 mod train;
 
-use common::opt;
+use common::{assert_succeeded, opt};
 
 #[test]
 fn devices_lists_the_compiled_backends() {
     let out = opt(&["devices"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("compiled backends:"), "{stdout}");
     assert!(stdout.contains("selected device:"), "{stdout}");
@@ -35,11 +31,7 @@ fn an_unknown_backend_is_a_clear_error() {
 #[test]
 fn umeyama_benchmark_recovers_its_transforms() {
     let out = opt(&["bench", "umeyama", "--fits", "200", "--points", "64"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     let worst: f64 = stdout
         .split("worst rotation error ")
@@ -64,11 +56,7 @@ fn metrics_benchmark_runs_every_protocol() {
         "--ransac-points",
         "300",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     for line in [
         "NOCS mAP: 6 images",
@@ -92,11 +80,7 @@ fn block_benchmark_runs_a_tiny_step() {
     let out = opt(&[
         "bench", "block", "--dim", "32", "--heads", "4", "--tokens", "16", "--steps", "1",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     assert!(String::from_utf8_lossy(&out.stdout).contains("ms/step"));
     let bad = opt(&["bench", "block", "--dim", "30", "--heads", "4"]);
     assert!(!bad.status.success());
@@ -113,11 +97,7 @@ fn synth_writes_the_nocs_layout_and_refuses_to_clobber() {
         "48", "--seed", "3",
     ];
     let run = opt(&args);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_succeeded(&run);
     for scene in ["scene_0", "scene_1"] {
         for frame in ["0000", "0001"] {
             for suffix in [
@@ -174,11 +154,7 @@ fn geometry_reproduces_the_reference_outputs_of_the_fixture() {
         "--output",
         out.to_str().unwrap(),
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_succeeded(&run);
     let ours = opt_fixtures::TensorFile::open(&out);
     let reference = opt_fixtures::TensorFile::open(&fixture.join("io.safetensors"));
     let mut keys = 0;
@@ -221,11 +197,7 @@ fn geometry_preprocesses_image_files_and_names_bad_inputs() {
     ];
     args.extend(frames.iter().map(|p| p.to_str().unwrap()));
     let run = opt(&args);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_succeeded(&run);
     // 240 · 518/320 = 388.5 → 392 rows after rounding to a multiple of 14.
     assert_eq!(
         opt_fixtures::TensorFile::open(&out).shape("depth"),
@@ -262,11 +234,7 @@ fn data_check_counts_a_fixture_dataset_and_names_bad_files() {
         "--split",
         "test",
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("2 frames loaded, 6 objects"), "{stdout}");
     assert!(stdout.contains("laptop"), "{stdout}");

@@ -15,6 +15,15 @@ pub fn opt(args: &[&str]) -> Output {
         .expect("run opt")
 }
 
+/// Fails the test, with the command's stderr, unless it succeeded.
+pub fn assert_succeeded(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// Runs `opt` as [`opt`] does and fails the test, with its stderr, unless it succeeds.
 pub fn run_opt(args: &[String]) -> Output {
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();

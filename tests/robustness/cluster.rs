@@ -83,11 +83,7 @@ fn two_processes_never_share_a_run_folder() {
     unique.dedup();
     assert_eq!(steps, unique, "two runs logged into one metrics.jsonl");
     let out = train_tiny(&run, 5, &["--overwrite"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
 }
 
 #[test]
@@ -103,11 +99,7 @@ fn a_stop_signal_saves_a_checkpoint_and_the_resume_is_exact() {
     ];
     let whole = dir.path().join("whole");
     let out = train_tiny(&whole, steps, &sparse);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     for (signal, name) in [("USR1", "SIGUSR1"), ("TERM", "SIGTERM")] {
         let run = dir.path().join(format!("stopped_{signal}"));
         let (mut child, log) = spawn_train_tiny(&run, steps, &sparse);
@@ -133,11 +125,7 @@ fn a_stop_signal_saves_a_checkpoint_and_the_resume_is_exact() {
         let ckpt = run.join(format!("checkpoints/step_{at:08}"));
         assert!(ckpt.join("SHA256SUMS").is_file(), "{record}");
         let out = opt(&["train", "--resume", run.to_str().unwrap()]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert_succeeded(&out);
         // The resumed run is the uninterrupted one: every logged loss, the same validations
         // (none repeated at the resumed step) and the final weights bit for bit.
         assert_eq!(logged_objectives(&run), logged_objectives(&whole));
@@ -175,11 +163,7 @@ fn a_damaged_checkpoint_is_refused_naming_the_file() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = train_tiny(&run, 2, &["--set", "run.keep_last=3"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     // 4,000 flipped bytes in the middle of the newest model.bpk: the file keeps its size and
     // still parses, only the checksum sees it.
     let newest = run.join("checkpoints/step_00000002");
@@ -257,11 +241,7 @@ fn an_empty_output_dir_and_a_state_past_the_run_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = train_tiny(&run, 1, &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let state_path = run.join("checkpoints/step_00000001/state.json");
     let mut state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&state_path).unwrap()).unwrap();

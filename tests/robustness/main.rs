@@ -20,7 +20,7 @@ mod pickles;
 mod runs;
 mod silent;
 
-use common::{logged_objectives, nocs_copy, opt, tiny_run};
+use common::{assert_succeeded, logged_objectives, nocs_copy, opt, tiny_run};
 
 /// The command failed with a message containing every one of `needles`, without a panic.
 fn assert_clear_failure(out: &Output, needles: &[&str]) {

@@ -39,11 +39,7 @@ fn a_state_position_past_the_epoch_is_a_clear_error_on_resume() {
     ];
     args.extend(tiny_run(&run, 1));
     let out = opt_owned(&args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let ckpt = std::fs::read_dir(run.join("checkpoints"))
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -104,26 +100,12 @@ fn a_new_run_refuses_a_folder_that_holds_a_run_unless_told_to_overwrite() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = train_tiny(&run, 1, &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let out = train_tiny(&run, 1, &[]);
     assert_clear_failure(&out, &["already holds a run", "--overwrite"]);
     let out = train_tiny(&run, 2, &["--overwrite"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let steps: Vec<u64> = std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter(|v| v.get("objective").is_some())
-        .filter_map(|v| v["step"].as_u64())
-        .collect();
+    assert_succeeded(&out);
+    let steps: Vec<u64> = logged_objectives(&run).iter().map(|(s, _)| *s).collect();
     assert_eq!(steps, vec![1, 2], "only the new run's steps");
 }
 
@@ -132,11 +114,7 @@ fn a_failed_resume_leaves_the_run_resumable() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = train_tiny(&run, 1, &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let config = std::fs::read_to_string(run.join("config.toml")).unwrap();
     let run_s = run.to_str().unwrap();
     let out = opt(&[
@@ -158,11 +136,7 @@ fn a_failed_resume_leaves_the_run_resumable() {
     bytes.extend(b"{\"step\": 1, \"obj");
     std::fs::write(&metrics, bytes).unwrap();
     let out = opt(&["train", "--resume", run_s, "--set", "run.steps=2"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     // Resume drops the torn line (and anything past the checkpoint) before appending.
     let text = std::fs::read_to_string(&metrics).unwrap();
     for line in text.lines() {
@@ -185,11 +159,7 @@ fn resume_falls_back_past_an_unreadable_checkpoint_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = train_tiny(&run, 2, &["--set", "run.keep_last=3"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let newest = run.join("checkpoints/step_00000002/model.bpk");
     let bytes = std::fs::read(&newest).unwrap();
     std::fs::write(&newest, &bytes[..bytes.len() / 3]).unwrap();
@@ -216,11 +186,7 @@ fn plots_skip_a_torn_or_corrupted_metrics_line() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = train_tiny(&run, 2, &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let metrics = run.join("metrics.jsonl");
     let mut bytes = std::fs::read(&metrics).unwrap();
     bytes.extend(b"\xff\xfe not utf-8\n{\"step\": 3, \"objec");
@@ -240,11 +206,7 @@ fn an_optimizer_state_of_another_model_is_refused_naming_the_file() {
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     for (run, extra) in [(&a, vec![]), (&b, vec!["--set", "model.num_keypoints=16"])] {
         let out = train_tiny(run, 1, &extra);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert_succeeded(&out);
     }
     let ckpt = |run: &Path| run.join("checkpoints/step_00000001");
     std::fs::copy(

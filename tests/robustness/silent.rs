@@ -97,11 +97,7 @@ fn metrics_over_unknown_classes_or_nothing_are_errors() {
     };
     std::fs::write(&file, nocs_results_pickle(&[1, 2], &[1, 2])).unwrap();
     let out = metrics("nocs", &file);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     std::fs::write(&file, nocs_results_pickle(&[1, 2], &[1, 1000])).unwrap();
     assert_clear_failure(
         &metrics("nocs", &file),
@@ -120,11 +116,7 @@ fn infer_on_a_zero_depth_map_and_an_unwritable_export_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let out = train_tiny(&run, 1, &[]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let (scene, intrinsics) = common::synthetic_scene(dir.path());
     let zero = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(
         image::image_dimensions(common::scene_file(&scene, 0, "depth"))
@@ -255,11 +247,7 @@ fn no_integer_value_aborts_or_panics_a_run() {
     args.extend(tiny_run(&run, 1));
     args.extend(["--set".into(), "run.max_memory=\"2GiB\"".into()]);
     let out = opt_owned(&args);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_succeeded(&out);
     let resolved: toml::Value =
         toml::from_str(&std::fs::read_to_string(run.join("config.toml")).unwrap()).unwrap();
     let mut keys = Vec::new();

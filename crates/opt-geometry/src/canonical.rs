@@ -24,7 +24,7 @@ use nalgebra::{Matrix3, Vector3};
 use crate::error::{GeometryError, Result};
 use crate::symmetry::SymmetryCodes;
 use crate::transform::{Se3, Sim3};
-use crate::umeyama::umeyama_sim3;
+use crate::umeyama::{Moments, moments, umeyama_sim3};
 
 /// One view's canonical correspondences.
 #[derive(Debug, Clone, Copy)]
@@ -71,17 +71,22 @@ pub fn canonical_relative_pose(
     let mut a = umeyama_sim3(anchor.nocs, anchor.camera_points, anchor.weights)?;
     let mut q = umeyama_sim3(query.nocs, query.camera_points, query.weights)?;
     if fit == CanonicalFit::Joint {
-        let (ma, mq) = (Moments::of(&anchor), Moments::of(&query));
+        let ma = moments(anchor.nocs, anchor.camera_points, anchor.weights)?;
+        let mq = moments(query.nocs, query.camera_points, query.weights)?;
         // Umeyama's scale is tr(DS)/σ²_c: the shared scale weighs each view's by W σ²_c.
-        let (wa, wq) = (ma.weight * ma.var_c, mq.weight * mq.var_c);
+        let (wa, wq) = (ma.total * ma.var_x, mq.total * mq.var_x);
         let scale = (a.scale * wa + q.scale * wq) / (wa + wq);
         if !(scale.is_finite() && scale > 0.0) {
             return Err(GeometryError::Degenerate {
                 reason: "shared scale is not positive",
             });
         }
-        a = ma.with_scale(a.rotation, scale);
-        q = mq.with_scale(q.rotation, scale);
+        // Each view keeps its rotation; the translation maps the canonical mean to the
+        // camera mean.
+        let with_scale =
+            |m: &Moments, r: Matrix3<f64>| Sim3::new(r, m.mu_y - scale * (r * m.mu_x), scale);
+        a = with_scale(&ma, a.rotation);
+        q = with_scale(&mq, q.rotation);
     }
     // The fits' own residual: a symmetric turn of a view's frame moves its correspondences.
     let residual = rms_residual(&[(&anchor, &a), (&query, &q)]);
@@ -109,41 +114,6 @@ pub fn relative_between(anchor: &Se3, query: &Se3, symmetry: SymmetryCodes) -> S
     let spin = nearest_symmetric(&anchor.rotation, &query.rotation, symmetry);
     let rotation = query.rotation * spin * anchor.rotation.transpose();
     Se3::new(rotation, query.translation - rotation * anchor.translation)
-}
-
-/// Weighted means and canonical variance of one view.
-struct Moments {
-    weight: f64,
-    mu_c: Vector3<f64>,
-    mu_x: Vector3<f64>,
-    /// `Σ w ‖C − μ_C‖² / Σ w`.
-    var_c: f64,
-}
-
-impl Moments {
-    fn of(view: &CanonicalView<'_>) -> Self {
-        let w = |i: usize| view.weights.map_or(1.0, |w| w[i].max(0.0));
-        let n = view.nocs.len();
-        let weight: f64 = (0..n).map(w).sum();
-        let mean = |p: &[Vector3<f64>]| (0..n).map(|i| p[i] * w(i)).sum::<Vector3<f64>>() / weight;
-        let (mu_c, mu_x) = (mean(view.nocs), mean(view.camera_points));
-        let var_c = (0..n)
-            .map(|i| (view.nocs[i] - mu_c).norm_squared() * w(i))
-            .sum::<f64>()
-            / weight;
-        Moments {
-            weight,
-            mu_c,
-            mu_x,
-            var_c,
-        }
-    }
-
-    /// The view's similarity with `rotation` and `scale` fixed: the translation that maps the
-    /// canonical mean to the camera mean.
-    fn with_scale(&self, rotation: Matrix3<f64>, scale: f64) -> Sim3 {
-        Sim3::new(rotation, self.mu_x - scale * (rotation * self.mu_c), scale)
-    }
 }
 
 /// The symmetry `S` of the canonical frame that brings `query · S` nearest `anchor` (maximal

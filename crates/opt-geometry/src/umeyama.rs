@@ -70,18 +70,22 @@ fn validate(
 }
 
 /// Weighted first and second moments of a correspondence set.
-struct Moments {
-    mu_x: Vector3<f64>,
-    mu_y: Vector3<f64>,
+pub(crate) struct Moments {
+    /// Weighted mean of the source.
+    pub(crate) mu_x: Vector3<f64>,
+    /// Weighted mean of the target.
+    pub(crate) mu_y: Vector3<f64>,
     /// `Σ w (y − μy)(x − μx)ᵀ / Σ w`.
-    cov_xy: Matrix3<f64>,
+    pub(crate) cov_xy: Matrix3<f64>,
     /// `tr Σxx`.
-    var_x: f64,
+    pub(crate) var_x: f64,
+    /// `Σ w`.
+    pub(crate) total: f64,
 }
 
 /// The moments of validated input; too few positive weights, a bad weight sum or degenerate
 /// points are errors.
-fn moments(
+pub(crate) fn moments(
     source: &[Vector3<f64>],
     target: &[Vector3<f64>],
     weights: Option<&[f64]>,
@@ -150,6 +154,7 @@ fn moments(
         mu_y,
         cov_xy,
         var_x,
+        total,
     })
 }
 
@@ -165,6 +170,7 @@ fn solve(
         mu_y,
         cov_xy,
         var_x,
+        ..
     } = moments(source, target, weights)?;
     let svd = cov_xy.svd(true, true);
     let (u, v_t) = match (svd.u, svd.v_t) {
