@@ -12,6 +12,7 @@ use clap::Args;
 use nalgebra::{Matrix3, Matrix4, Vector3};
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
 use opt_eval::nocs::{ImageResult, Protocol};
+use opt_eval::{ClassPoseAccuracy, rotation_error_deg, translation_error_cm};
 use opt_geometry::{Sa3, SymmetryCodes};
 use opt_model::opt_pose::ForwardMode;
 use opt_train::{TrainConfig, model_input, predicted_sa3};
@@ -132,8 +133,8 @@ pub fn run(args: EvalArgs, device: &Device) -> Result<()> {
     if args.relative {
         return run_relative(&args, &config, &opener, device);
     }
-    let data = opt_train::run_data(&config, &opener).context("cannot prepare the data")?;
-    let Some(val) = data.validation() else {
+    let val = opt_train::validation_data(&config, &opener).context("cannot prepare the data")?;
+    let Some(val) = val else {
         return Err(no_held_out_data(&args.config));
     };
     let Some(checkpoint) = &args.checkpoint else {
@@ -228,6 +229,8 @@ struct Collected {
     images: Vec<(PathBuf, ImageResult)>,
     seen: HashSet<(PathBuf, String)>,
     omni_pairs: Vec<opt_eval::omni6dpose::MatchedPair>,
+    /// Every object's pose error, by class.
+    accuracy: ClassPoseAccuracy,
     /// Objects of classes outside the protocol's table.
     skipped: usize,
 }
@@ -239,6 +242,7 @@ impl Collected {
             images: Vec::new(),
             seen: HashSet::new(),
             omni_pairs: Vec::new(),
+            accuracy: ClassPoseAccuracy::new(),
             skipped: 0,
         }
     }
@@ -255,6 +259,15 @@ impl Collected {
                     .protocol
                     .get_or_insert_with(|| EvalProtocol::of_category(&item.category));
                 let (object, pose) = (&crop.object, &poses[b * views + v]);
+                self.accuracy.add(
+                    &item.category,
+                    rotation_error_deg(
+                        &pose.rotation,
+                        &object.rotation,
+                        object.symmetry == SymmetryCodes::CONTINUOUS_Y,
+                    ),
+                    translation_error_cm(&pose.translation, &object.translation),
+                );
                 if protocol == EvalProtocol::Omni6dpose {
                     self.omni_pairs.push(opt_eval::omni6dpose::MatchedPair {
                         class: item.category.clone(),
@@ -319,11 +332,29 @@ impl Collected {
 
     /// Scores what was collected with the protocol and prints (and writes) the tables.
     fn report(self, args: &EvalArgs, config: &TrainConfig, samples: usize) -> Result<()> {
+        let mut json = serde_json::Map::new();
+        json.insert("views".into(), config.data.views.into());
+        if !self.accuracy.is_empty() {
+            println!(
+                "pose accuracy per class (ground-truth masks and classes; means in ° and cm, \
+                 accuracies in %)\n{}\n",
+                self.accuracy.table()
+            );
+            let summary: serde_json::Map<String, serde_json::Value> = (self.accuracy.summary())
+                .into_iter()
+                .map(|(k, v)| (k, serde_json::json!(v.is_finite().then_some(v))))
+                .collect();
+            json.insert("pose_accuracy".into(), summary.into());
+            json.insert(
+                "pose_accuracy_per_class".into(),
+                self.accuracy.per_class_json(),
+            );
+        }
         if self.protocol == Some(EvalProtocol::Omni6dpose) {
             println!("{samples} samples of {} view(s)", config.data.views);
             let report = opt_eval::omni6dpose::evaluate(&self.omni_pairs)
                 .context("the evaluation matched no object")?;
-            return print_omni(&report, args.json.as_deref());
+            return print_omni(&report, json, args.json.as_deref());
         }
         let protocol = match self.protocol {
             Some(EvalProtocol::Housecat6d) => Protocol::housecat6d(),
@@ -344,9 +375,7 @@ impl Collected {
                 String::new()
             }
         );
-        let mut json = serde_json::Map::new();
         json.insert("protocol".into(), protocol.name.into());
-        json.insert("views".into(), config.data.views.into());
         println!();
         report_map(&results, &protocol, args.iou, json, args.json.as_deref())
     }

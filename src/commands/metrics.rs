@@ -197,12 +197,13 @@ fn run_omni6dpose(args: &MetricsArgs) -> Result<()> {
     let report =
         opt_eval::omni6dpose::evaluate_detections(&results.pairs, results.gt_n_objects.as_ref())
             .with_context(|| format!("{}", args.results.display()))?;
-    print_omni(&report, args.json.as_deref())
+    print_omni(&report, serde_json::Map::new(), args.json.as_deref())
 }
 
 /// Prints the Omni6DPose table (and writes its JSON).
 pub fn print_omni(
     report: &opt_eval::omni6dpose::OmniReport,
+    mut json: serde_json::Map<String, serde_json::Value>,
     json_path: Option<&std::path::Path>,
 ) -> Result<()> {
     let figures = report.figures();
@@ -235,17 +236,12 @@ pub fn print_omni(
         print!("{:>13.2}", value(k));
     }
     println!("  mean");
-    if let Some(path) = json_path {
-        let mut json = serde_json::Map::new();
-        json.insert("protocol".into(), "omni6dpose".into());
-        json.insert("pairs".into(), report.pairs.into());
-        for (k, v) in figures {
-            json.insert(k, serde_json::json!(v.is_finite().then_some(v)));
-        }
-        std::fs::write(path, serde_json::to_string_pretty(&json)?)
-            .with_context(|| format!("writing {}", path.display()))?;
+    json.insert("protocol".into(), "omni6dpose".into());
+    json.insert("pairs".into(), report.pairs.into());
+    for (k, v) in figures {
+        json.insert(k, serde_json::json!(v.is_finite().then_some(v)));
     }
-    Ok(())
+    write_json(&json, json_path)
 }
 
 fn run_bop(args: &MetricsArgs) -> Result<()> {

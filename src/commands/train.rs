@@ -353,8 +353,8 @@ impl Progress {
         if let Some(obj) = line["objective"].as_f64() {
             self.on_step(line, obj);
         }
-        if let Some(eval) = line.get("eval") {
-            self.say(format!("step {}: validation {eval}", line["step"]));
+        if line.get("eval").is_some() {
+            self.say(validation_text(line));
         }
         if let Some(reason) = line.get("skipped") {
             self.say(format!("step {}: skipped ({reason})", line["step"]));
@@ -420,6 +420,29 @@ impl Progress {
             );
         }
     }
+}
+
+/// What a person reads of a validation line: the geometry's headline figures and the per-class
+/// pose table (every figure is in metrics.jsonl).
+fn validation_text(line: &serde_json::Value) -> String {
+    let eval = &line["eval"];
+    let headline = [
+        ("camera_rot_deg", "camera rotation", 1, "°"),
+        ("depth_delta_1.25", "depth δ<1.25", 1, " %"),
+        ("depth_abs_rel", "depth AbsRel", 3, ""),
+    ]
+    .iter()
+    .filter_map(|&(key, name, precision, unit)| {
+        Some(format!("{name} {:.precision$}{unit}", eval[key].as_f64()?))
+    })
+    .collect::<Vec<_>>()
+    .join(", ");
+    let mut text = format!("step {}: validation: {headline}", line["step"]);
+    if let Some(table) = opt_eval::class_accuracy::table_from_json(&line["per_class"], eval) {
+        text.push('\n');
+        text.push_str(&table);
+    }
+    text
 }
 
 /// The run folder, the validation before and after, and the last checkpoint, on stdout.

@@ -88,6 +88,54 @@ fn block_benchmark_runs_a_tiny_step() {
 }
 
 #[test]
+fn train_step_benchmark_breaks_a_step_into_its_parts() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut args = ["bench", "train-step", "--steps", "2", "--warmup", "1"]
+        .map(String::from)
+        .to_vec();
+    // The tiny run's sizes; its output folder is replaced by the benchmark's own.
+    args.extend(crate::common::tiny_run(&dir.path().join("unused"), 1));
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    assert_succeeded(&out);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("s/step"), "{stdout}");
+    let share = |part: &str| -> f64 {
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(part))
+            .unwrap_or_else(|| panic!("no {part} row: {stdout}"));
+        line.split_whitespace()
+            .last()
+            .unwrap()
+            .trim_end_matches('%')
+            .parse()
+            .unwrap()
+    };
+    let parts = [
+        "data loading",
+        "forward: backbone (VGGT)",
+        "forward: point encoder and fusion",
+        "forward: object heads",
+        "losses",
+        "backward",
+        "optimizer (AdamW)",
+    ];
+    for part in parts {
+        assert!(share(part) >= 0.0, "{part}");
+    }
+    let rest = share("rest");
+    assert!(
+        (0.0..=20.0).contains(&rest),
+        "the parts cover the step: {stdout}"
+    );
+    assert!(
+        !dir.path().join("unused").exists(),
+        "the benchmark's run folder is its own"
+    );
+}
+
+#[test]
 fn synth_writes_the_nocs_layout_and_refuses_to_clobber() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("synth");

@@ -37,8 +37,29 @@ fn train_resumes_finetunes_and_exports() {
             "{key} missing: {evals:?}"
         );
     }
+    // ... and the per-class pose accuracy, whose objects add up to the line's count.
+    for e in &evals {
+        let classes = e["per_class"].as_object().expect("per_class record");
+        let counted: u64 = classes
+            .values()
+            .map(|c| c["objects"].as_u64().unwrap())
+            .sum();
+        assert_eq!(Some(counted), e["objects"].as_u64(), "{e}");
+        assert!(e["eval"]["class_mean_10deg5cm"].as_f64().is_some(), "{e}");
+    }
     // stderr is a pipe here, not a terminal: plain progress lines instead of the bar.
     let progress = String::from_utf8_lossy(&out.stderr);
+    // The validation a person reads: the geometry's headline and the short per-class table.
+    assert!(
+        progress.contains("validation: camera rotation")
+            && progress.contains("class        objects")
+            && progress.contains("class mean"),
+        "{progress}"
+    );
+    assert!(
+        progress.contains("objects: an accuracy near 50 % is known to"),
+        "a validation of few objects says so: {progress}"
+    );
     for step in 1..=2 {
         assert!(
             progress.contains(&format!("step {step}/2  loss ")),
@@ -159,6 +180,22 @@ fn train_resumes_finetunes_and_exports() {
     let figures: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(figures["protocol"], "nocs");
+    // Every protocol starts with the per-class pose accuracy (ground-truth masks and classes).
+    assert!(
+        stdout.contains("pose accuracy per class") && stdout.contains("class mean"),
+        "{stdout}"
+    );
+    let scored = figures["pose_accuracy_per_class"]
+        .as_object()
+        .expect("per-class record")
+        .values()
+        .map(|c| c["objects"].as_u64().unwrap())
+        .sum::<u64>();
+    assert!(scored > 0, "{figures}");
+    assert!(
+        figures["pose_accuracy"]["rot_deg"].as_f64().is_some(),
+        "{figures}"
+    );
     for key in ["iou25", "5deg2cm", "10deg5cm"] {
         assert!(figures["corrected"].get(key).is_some(), "{key}: {figures}");
     }

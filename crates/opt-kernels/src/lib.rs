@@ -16,6 +16,7 @@
 //! - [`rope::rope_2d`]: VGGT's 2-D rotary embedding as one op;
 //! - [`reduce`]: means and sums that avoid a CubeCL reduction bug on strided views;
 //! - [`host`]: where random values are drawn (one seed, one model on every backend);
+//! - [`profile`]: wall-time spans of a step's parts, for the training-step benchmark;
 //! - [`self_attention::self_attention`]: a block's attention core from the fused `qkv` to the
 //!   merged heads (q/k norms and RoPE included), one op.
 
@@ -30,6 +31,7 @@ pub mod host;
 pub mod interpolate;
 pub mod layer_norm;
 pub mod linear;
+pub mod profile;
 pub mod reduce;
 pub mod rope;
 pub mod self_attention;

@@ -105,6 +105,40 @@ pub fn validation_sources(
     Ok(out)
 }
 
+fn crop_config(config: &TrainConfig) -> CropConfig {
+    CropConfig {
+        size: config.data.image_size,
+        ..CropConfig::default()
+    }
+}
+
+/// The validation samples of a configuration alone (`opt eval` renders no training scene):
+/// the first `data.eval_samples` groups of `data.views` frames of its held-out sources, `None`
+/// without any.
+pub fn validation_data(
+    config: &TrainConfig,
+    open_source: &SourceOpener,
+) -> Result<Option<Arc<MultiViewDataset>>, TrainError> {
+    let val_sources: Vec<Arc<dyn FrameSource>> = validation_sources(config, open_source)?
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect();
+    if val_sources.is_empty() {
+        return Ok(None);
+    }
+    let concat = ConcatSource::new(val_sources);
+    let mut groups = group_consecutive(&concat, config.data.views)?;
+    groups.truncate(config.data.eval_samples.max(1));
+    Ok(Some(Arc::new(MultiViewDataset::new(
+        Arc::new(concat),
+        groups,
+        crop_config(config),
+        config.data.points,
+        None,
+        config.run.seed.wrapping_add(7),
+    ))))
+}
+
 /// Builds the datasets of a configuration (`open_source` opens a dataset on disk).
 pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunData, TrainError> {
     let mut sources: Vec<(Arc<dyn FrameSource>, f64)> = Vec::new();
@@ -120,14 +154,9 @@ pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunD
             sources.push((open_source(src, &src.split)?, src.weight));
         }
     }
-    let val_sources: Vec<Arc<dyn FrameSource>> = validation_sources(config, open_source)?
-        .into_iter()
-        .map(|(s, _)| s)
-        .collect();
-    let crop = CropConfig {
-        size: config.data.image_size,
-        ..CropConfig::default()
-    };
+    // The held-out data first: a bad validation source fails before the training scenes render.
+    let val = validation_data(config, open_source)?;
+    let crop = crop_config(config);
     let concat = ConcatSource::new(sources.iter().map(|(s, _)| s.clone()).collect());
     let groups = group_consecutive(&concat, training_views(config))?;
     if groups.is_empty() {
@@ -144,26 +173,11 @@ pub fn run_data(config: &TrainConfig, open_source: &SourceOpener) -> Result<RunD
     let train = Arc::new(MultiViewDataset::new(
         Arc::new(concat),
         groups,
-        crop.clone(),
+        crop,
         config.data.points,
         aug,
         config.run.seed,
     ));
-    let val = if val_sources.is_empty() {
-        None
-    } else {
-        let concat = ConcatSource::new(val_sources);
-        let mut groups = group_consecutive(&concat, config.data.views)?;
-        groups.truncate(config.data.eval_samples.max(1));
-        Some(Arc::new(MultiViewDataset::new(
-            Arc::new(concat),
-            groups,
-            crop,
-            config.data.points,
-            None,
-            config.run.seed.wrapping_add(7),
-        )))
-    };
     Ok(RunData {
         train,
         weights,

@@ -23,6 +23,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use opt_data::pipeline::OptPoseBatch;
 use opt_data::pipeline::{MultiViewItem, OptPoseBatcher};
 use opt_kernels::host::values_f32 as host;
+use opt_kernels::profile::span;
 use opt_losses::{GatheredLatents, Objective};
 use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput};
 use serde::{Deserialize, Serialize};
@@ -148,18 +149,27 @@ pub fn step_gradients(
         // VGGT alone: no latents to exchange.
         let mut objectives = Vec::with_capacity(shards.len());
         for (shard, index) in shards.into_iter().zip(plan.local.clone()) {
-            let batch = OptPoseBatcher.batch(shard, device);
+            let batch = span("batch to the device", device, || {
+                OptPoseBatcher.batch(shard, device)
+            });
             opt_kernels::host::seed(device, seed.wrapping_add(index as u64));
-            let out = model.forward_geometry(&model_input(&batch));
+            let out = span("forward: backbone (VGGT)", device, || {
+                model.forward_geometry(&model_input(&batch))
+            });
             let share = plan.sizes[index] as f32 / total_items as f32;
-            objectives.push((geometry_objective(&out, &batch, config), share));
+            let objective = span("losses", device, || {
+                geometry_objective(&out, &batch, config)
+            });
+            objectives.push((objective, share));
         }
         return reduce_step(model, objectives, ctx);
     }
     // Forward every shard first: each shard's InfoNCE needs every shard's latents.
     let mut runs = Vec::with_capacity(shards.len());
     for (shard, index) in shards.into_iter().zip(plan.local.clone()) {
-        let batch = OptPoseBatcher.batch(shard, device);
+        let batch = span("batch to the device", device, || {
+            OptPoseBatcher.batch(shard, device)
+        });
         let shard_seed = seed.wrapping_add(index as u64);
         opt_kernels::host::seed(device, shard_seed);
         let out = model.forward(model_input(&batch), ForwardMode::Train { seed: shard_seed });
@@ -169,7 +179,9 @@ pub fn step_gradients(
     let mut objectives = Vec::with_capacity(runs.len());
     for (i, (shard, (batch, out))) in plan.local.clone().zip(runs.iter()).enumerate() {
         let latents = gathered.as_ref().map(|g| g.for_shard(i));
-        let objective = objective_with(out, batch, ctx.run, latents);
+        let objective = span("losses", device, || {
+            objective_with(out, batch, ctx.run, latents)
+        });
         let share = plan.sizes[shard] as f32 / total_items as f32;
         objectives.push((objective, share));
     }
@@ -315,7 +327,7 @@ fn reduce_step(
     let (device, collective) = (ctx.device, ctx.collective);
     let (head_ids, backbone_ids) = ctx.groups;
     // Every rank learns whether every shard is finite, and the batch's logged terms.
-    let mine = {
+    let mine = span("losses", device, || {
         let finite = objectives.iter().all(|(o, _)| o.is_finite());
         let mut value = 0.0f32;
         let mut scalars: Vec<(String, f32)> = Vec::new();
@@ -331,7 +343,7 @@ fn reduce_step(
             }
         }
         (finite, value, scalars)
-    };
+    });
     let (finite, value, scalars) = if collective.world_size() > 1 {
         const OP: &str = "all-gather of the shard objectives";
         let shared = SharedObjective {
@@ -366,10 +378,13 @@ fn reduce_step(
     let mut heads: Option<GradientsParams> = None;
     let mut backbone: Option<GradientsParams> = None;
     for (objective, share) in &objectives {
-        let total = objective.total().expect("terms") * *share;
-        let mut grads = total.backward();
-        let h = GradientsParams::from_params(&mut grads, model, head_ids);
-        let b = GradientsParams::from_params(&mut grads, model, backbone_ids);
+        let (h, b) = span("backward", device, || {
+            let total = objective.total().expect("terms") * *share;
+            let mut grads = total.backward();
+            let h = GradientsParams::from_params(&mut grads, model, head_ids);
+            let b = GradientsParams::from_params(&mut grads, model, backbone_ids);
+            (h, b)
+        });
         match (&mut heads, &mut backbone) {
             (Some(heads), Some(backbone)) => {
                 accumulate(heads, h, model);

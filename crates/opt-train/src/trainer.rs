@@ -15,6 +15,7 @@ use burn::module::{Module, ParamId};
 use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
 use opt_data::pipeline::MultiViewItem;
+use opt_kernels::profile::span;
 use opt_model::opt_pose::{OptPose, OptPoseConfig};
 
 use crate::checkpoint::{
@@ -450,7 +451,9 @@ impl<'a> Trainer<'a> {
     pub fn step(&mut self) -> Result<(), TrainError> {
         let step_started = Instant::now();
         let in_collectives = self.collective.seconds_in_collectives();
-        let local = self.next_local_batch()?;
+        let local = span("data loading", &self.device.clone(), || {
+            self.next_local_batch()
+        })?;
         let views = local.first().map_or(0, |item| item.views.len());
         let seed =
             self.run.config.run.seed ^ (self.state.step as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
@@ -476,15 +479,17 @@ impl<'a> Trainer<'a> {
             return self.skip("non-finite loss");
         };
         self.state.bad_steps = 0;
-        let norms = self
-            .clip_groups
-            .clip(&self.model, &mut [&mut head_grads, &mut backbone_grads]);
+        let norms = span("clipping", &self.device, || {
+            self.clip_groups
+                .clip(&self.model, &mut [&mut head_grads, &mut backbone_grads])
+        });
         if !norms.iter().all(|n| n.is_finite()) {
             return self.skip("non-finite gradient");
         }
-        let model = self.model.clone();
-        let model = self.heads.step(lr_h, model, head_grads);
-        self.model = self.backbone.step(lr_b, model, backbone_grads);
+        self.model = span("optimizer (AdamW)", &self.device.clone(), || {
+            let model = self.heads.step(lr_h, self.model.clone(), head_grads);
+            self.backbone.step(lr_b, model, backbone_grads)
+        });
         self.state.step += 1;
         self.losses.push(value);
         let world = self.collective.world_size();
@@ -644,6 +649,9 @@ impl<'a> Trainer<'a> {
             .collect();
         let mut line =
             serde_json::json!({"step": self.state.step, "eval": fields, "objects": acc.len()});
+        if !acc.is_empty() {
+            line["per_class"] = acc.per_class_json();
+        }
         if let Some(first) = skipped.first() {
             // Unreadable validation samples shrink what the figures average over: say so.
             line["unreadable_samples"] = serde_json::json!(skipped.len());

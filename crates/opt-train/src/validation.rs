@@ -5,7 +5,7 @@ use burn::data::dataloader::batcher::Batcher;
 use burn::tensor::Device;
 use nalgebra::{Matrix3, Vector3};
 use opt_data::pipeline::{MultiViewDataset, MultiViewItem, OptPoseBatch, OptPoseBatcher};
-use opt_eval::{PoseAccuracy, rotation_error_deg, translation_error_cm};
+use opt_eval::{ClassPoseAccuracy, PoseAccuracy, rotation_error_deg, translation_error_cm};
 use opt_geometry::SymmetryCodes;
 use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseOutput, PointSource};
 
@@ -54,29 +54,40 @@ pub fn predicted_poses(
         .collect()
 }
 
-/// Pose errors of every view against the batch's ground truth.
+/// (rotation °, translation cm) error of every view against the batch's ground truth, sample
+/// by sample and view 0 first.
+pub fn pose_errors(
+    out: &OptPoseOutput,
+    batch: &OptPoseBatch,
+    point_source: PointSource,
+) -> Vec<(f64, f64)> {
+    let gt = opt_kernels::host::values_f32(batch.abs_extrinsics.clone());
+    predicted_poses(out, point_source)
+        .into_iter()
+        .enumerate()
+        .map(|(i, (r, t))| {
+            let g = &gt[i * 12..i * 12 + 12];
+            let rg =
+                Matrix3::new(g[0], g[1], g[2], g[4], g[5], g[6], g[8], g[9], g[10]).cast::<f64>();
+            let tg = Vector3::new(g[3], g[7], g[11]).cast::<f64>();
+            let y_sym = batch.symmetry[i] == SymmetryCodes::CONTINUOUS_Y;
+            (
+                rotation_error_deg(&r, &rg, y_sym),
+                translation_error_cm(&t, &tg),
+            )
+        })
+        .collect()
+}
+
+/// [`pose_errors`] into one accumulator over every view.
 pub fn pose_accuracy(
     out: &OptPoseOutput,
     batch: &OptPoseBatch,
     point_source: PointSource,
     acc: &mut PoseAccuracy,
 ) {
-    let gt = batch
-        .abs_extrinsics
-        .clone()
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("poses");
-    for (i, (r, t)) in predicted_poses(out, point_source).into_iter().enumerate() {
-        let g = &gt[i * 12..i * 12 + 12];
-        let rg = Matrix3::new(g[0], g[1], g[2], g[4], g[5], g[6], g[8], g[9], g[10]).cast::<f64>();
-        let tg = Vector3::new(g[3], g[7], g[11]).cast::<f64>();
-        let y_sym = batch.symmetry[i] == SymmetryCodes::CONTINUOUS_Y;
-        acc.add(
-            rotation_error_deg(&r, &rg, y_sym),
-            translation_error_cm(&t, &tg),
-        );
+    for (degrees, centimetres) in pose_errors(out, batch, point_source) {
+        acc.add(degrees, centimetres);
     }
 }
 
@@ -89,22 +100,31 @@ pub fn evaluate(
     point_source: PointSource,
     geometry_only: bool,
     device: &Device,
-) -> Result<(PoseAccuracy, GeometryAccuracy, Vec<String>), TrainError> {
-    let mut acc = PoseAccuracy::new();
+) -> Result<(ClassPoseAccuracy, GeometryAccuracy, Vec<String>), TrainError> {
+    let mut acc = ClassPoseAccuracy::new();
     let mut geometry = GeometryAccuracy::default();
     let mut skipped = Vec::new();
     let mut items: Vec<MultiViewItem> = Vec::new();
-    let mut flush = |items: &mut Vec<MultiViewItem>, acc: &mut PoseAccuracy| {
+    let mut flush = |items: &mut Vec<MultiViewItem>, acc: &mut ClassPoseAccuracy| {
         if items.is_empty() {
             return;
         }
-        let batch = OptPoseBatcher.batch(std::mem::take(items), device);
+        let items = std::mem::take(items);
+        let classes: Vec<String> = items
+            .iter()
+            .flat_map(|item| vec![item.category.clone(); item.views.len()])
+            .collect();
+        let batch = OptPoseBatcher.batch(items, device);
         let input = model_input(&batch);
         let out = if geometry_only {
             model.forward_geometry(&input)
         } else {
             let out = model.forward(input, ForwardMode::Eval { seed: 0 });
-            pose_accuracy(&out, &batch, point_source, acc);
+            for (class, (degrees, centimetres)) in
+                classes.iter().zip(pose_errors(&out, &batch, point_source))
+            {
+                acc.add(class, degrees, centimetres);
+            }
             out.geometry
         };
         let (norm, valid) = crate::geometry_metrics::normalised_ground_truth(&batch);

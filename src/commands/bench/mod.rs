@@ -7,6 +7,7 @@ mod geometry;
 mod kernels;
 mod metrics;
 mod model;
+mod train_step;
 
 use std::time::Instant;
 
@@ -36,6 +37,10 @@ pub enum BenchCommand {
     /// The Sonata point encoder: forward and forward+backward on object-sized point clouds
     /// (the paper's K = 1024 points × 4 frames by default), tiny or base sizes.
     Sonata(model::SonataBenchArgs),
+    /// Whole optimizer steps of a training configuration (the quickstart's by default) through
+    /// the trainer, with each part's time: data loading, forward (backbone, points, point
+    /// encoder, object heads), losses, backward, clipping, AdamW.
+    TrainStep(train_step::TrainStepArgs),
     /// Float32 matrix product `[m, k] · [k, n]` on the device (GFLOP/s; the context for every
     /// other figure: the linears and attention are matrix products).
     Matmul(kernels::MatmulArgs),
@@ -52,6 +57,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
         BenchCommand::Metrics(args) => metrics::metrics(args),
         BenchCommand::Matmul(args) => kernels::matmul(args, device),
         BenchCommand::Sonata(args) => model::sonata(args, device),
+        BenchCommand::TrainStep(args) => train_step::train_step(args, device),
     }
 }
 

@@ -35,6 +35,7 @@ mod weights;
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::tensor::Device;
+use opt_kernels::profile::span;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -178,24 +179,36 @@ impl OptPose {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F0B_7EC7);
         let training = mode.is_training();
 
-        let geometry = self.forward_geometry(&input);
-        let points = self.branch_points(&input, &geometry, seed);
-        let features = self.point_features(&input, &geometry, &points, seed);
-        let object = self.object_prediction(
-            &input,
-            &points,
-            &features,
-            (training && self.keypoint_augmentation).then_some(&mut rng),
-        );
-        let absolute_scale = self.absolute_scale(
-            &input,
-            &geometry,
-            &points,
-            &features,
-            &object,
-            training.then_some(&mut rng),
-        );
-        let relative_scale = self.relative_scale(&input, &geometry, &features, &object);
+        // The parts of `opt bench train-step`'s breakdown (opt_kernels::profile; off: no cost).
+        let device = input.images.device();
+        let geometry = span("forward: backbone (VGGT)", &device, || {
+            self.forward_geometry(&input)
+        });
+        let points = span("forward: sampled pixels and points", &device, || {
+            self.branch_points(&input, &geometry, seed)
+        });
+        let features = span("forward: point encoder and fusion", &device, || {
+            self.point_features(&input, &geometry, &points, seed)
+        });
+        let (object, absolute_scale, relative_scale) =
+            span("forward: object heads", &device, || {
+                let object = self.object_prediction(
+                    &input,
+                    &points,
+                    &features,
+                    (training && self.keypoint_augmentation).then_some(&mut rng),
+                );
+                let absolute_scale = self.absolute_scale(
+                    &input,
+                    &geometry,
+                    &points,
+                    &features,
+                    &object,
+                    training.then_some(&mut rng),
+                );
+                let relative_scale = self.relative_scale(&input, &geometry, &features, &object);
+                (object, absolute_scale, relative_scale)
+            });
         OptPoseOutput {
             geometry,
             points,

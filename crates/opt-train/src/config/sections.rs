@@ -450,7 +450,7 @@ pub struct DataSection {
     /// Datasets on disk.
     #[serde(default)]
     pub sources: Vec<SourceSection>,
-    /// Validation samples per evaluation.
+    /// Validation samples per evaluation (default 128).
     #[serde(default = "default_eval_samples")]
     pub eval_samples: usize,
 }
@@ -461,8 +461,9 @@ fn default_workers() -> usize {
 fn default_true() -> bool {
     true
 }
+/// 128 samples of two views are 256 scored objects (`opt_eval::class_accuracy::RESOLVING_OBJECTS`).
 fn default_eval_samples() -> usize {
-    16
+    128
 }
 
 /// Optimizer groups (docs/design.md §6: heads 5e-4 / 1e-2, the rest 5e-7 / 0.05).
