@@ -8,13 +8,13 @@
 #                                     # (carry target/gpu-check.tar.xz to the GPU machine)
 #
 # `run` does, each step timed: `opt devices`; the parity tests on the GPU (OPT_DEVICE=$DEVICE);
-# `opt bench block`, `vggt` and `model` on the GPU and on flex; $STEPS quickstart steps on the
+# `opt bench block`, `vggt`, `model` and `train-step` on the GPU and on flex; $STEPS quickstart steps on the
 # GPU (the objective's first and last logged values, s/step); and prints one Markdown table
 # (docs/benchmarks.md, "GPU check"). It stops each step at its share of $BUDGET_S seconds.
 #
 # Environment: DEVICE (wgpu; vulkan or cuda where built in), STEPS (300), BUDGET_S (540),
 # OUT (target/gpu-check/out), and the benchmarks' arguments BLOCK_ARGS, VGGT_ARGS (VGGT-1B at
-# 518² by default), MODEL_ARGS — smaller on the software device, whose shaders run on the CPU.
+# 518² by default), MODEL_ARGS, TRAIN_STEP_ARGS — smaller on the software device, whose shaders run on the CPU.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
@@ -61,9 +61,10 @@ timed() {
   esac
 }
 
-# A log's summary: its last line, without the device's long name.
+# A log's summary: its last line (or its first matching PATTERN), without the device's long name.
 figure() {
-  grep -v '^[[:space:]]*$' "$out/$1.log" | tail -1 | sed -E 's/Device<[^>]*>+//; s/^[[:space:]]+//' \
+  local pattern=${2:-.}
+  grep -v '^[[:space:]]*$' "$out/$1.log" | grep -E "$pattern" | { [ "$pattern" = . ] && tail -1 || head -1; } | sed -E 's/Device<[^>]*>+//; s/^[[:space:]]+//' \
     | cut -c1-110
 }
 
@@ -84,12 +85,14 @@ run() {
       rows+=("| parity \`$t\` on $device | ${r%%|*} | ${r##*|} | $(grep -m1 -E '^test result' "$out/$t.log") |")
     fi
   done
-  for b in "block ${BLOCK_ARGS:-}" "vggt ${VGGT_ARGS:-}" "model ${MODEL_ARGS:-}"; do
+  for b in "block ${BLOCK_ARGS:-}" "vggt ${VGGT_ARGS:-}" "model ${MODEL_ARGS:-}" \
+    "train-step ${TRAIN_STEP_ARGS:-}"; do
     name=${b%% *}
     for d in "$device" flex; do
       # shellcheck disable=SC2086
       r=$(timed "bench-$name-$d" "$share" "$opt" --device "$d" bench $b)
-      rows+=("| \`opt bench $name\` on $d | ${r%%|*} | ${r##*|} | $(figure "bench-$name-$d") |")
+      # train-step's summary is its first line, the parts' table follows.
+      rows+=("| \`opt bench $name\` on $d | ${r%%|*} | ${r##*|} | $(figure "bench-$name-$d" "$([ "$name" = train-step ] && echo median || echo .)") |")
     done
   done
   local run_dir=$out/quickstart
