@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The check for a GPU machine: the GPU backend beside flex on the same machine, in one table.
 #
-#   scripts/gpu-check.sh prepare      # here: build `opt` and the parity tests with --features wgpu
+#   scripts/gpu-check.sh prepare      # here: build `opt` (release) and the parity tests (the test
+#                                     # profile) with --features wgpu
 #                                     # into target/gpu-check/ (a machine without network cannot
 #                                     # fetch crates, so the binaries travel there)
 #   scripts/gpu-check.sh run          # there (or here, on the software Vulkan device): the table
@@ -30,16 +31,21 @@ prepare() {
   cargo build --release --locked --features wgpu --bin opt || exit 1
   cp "${CARGO_TARGET_DIR:-target}/release/opt" "$dir/opt"
   local listing
-  listing=$(cargo test --release --locked --workspace --features wgpu --no-run \
+  # The test profile (optimised, as the README's test command builds it): the same artifacts,
+  # so a machine that has run the tests builds nothing more.
+  listing=$(cargo test --locked --workspace --features wgpu --no-run \
     --message-format=json "${parity_tests[@]/#/--test=}" 2>/dev/null) || exit 1
   for t in "${parity_tests[@]}"; do
     exe=$(grep -o "\"executable\":\"[^\"]*/$t-[0-9a-f]*\"" <<<"$listing" | head -1 | cut -d'"' -f4)
     [ -n "$exe" ] && cp "$exe" "$dir/tests/$t"
   done
   # The binaries travel to the GPU machine (64 MiB in all): without their debug sections, in
-  # one xz archive that `run` unpacks.
+  # one xz archive that `run` unpacks. They share most of their code (Burn, CubeCL, wgpu), which
+  # a dictionary as large as the archive's contents finds: ~500 MB → ~50 MB (~6 min, 5 GB of
+  # memory, single-threaded; the default 8 MiB dictionary gives ~80 MB).
   strip "$dir/opt" "$dir"/tests/* 2>/dev/null || true
-  tar -C "$dir" -cJf target/gpu-check.tar.xz opt tests
+  tar -C "$dir" -cf - opt tests | xz -T1 --lzma2=preset=6,dict=512MiB >target/gpu-check.tar.xz \
+    || exit 1
   du -sh "$dir" target/gpu-check.tar.xz
 }
 

@@ -14,7 +14,7 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// returned pages come back zero-filled by the kernel on first touch (docs/benchmarks.md).
 /// `MIMALLOC_PURGE_DELAY` (milliseconds, -1 = never) overrides it.
 fn keep_freed_memory() {
-    // mimalloc v2's `mi_option_purge_delay`.
+    // `mi_option_purge_delay`, at the same index in mimalloc v2 and v3 (v3 is linked).
     const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         // SAFETY: setting an option is thread-safe and takes effect at the next purge decision.

@@ -124,8 +124,8 @@ pub fn table_from_json(per_class: &serde_json::Value, all: &serde_json::Value) -
         .map(|(name, row)| TableRow::of(name, count(row), &read(row)))
         .collect();
     let total: usize = rows.iter().filter_map(|r| r.objects).sum();
-    rows.push(TableRow::of("all", Some(total), &read(all)));
     let figures = read(all);
+    rows.push(TableRow::of("all", Some(total), &figures));
     let mean: Vec<(String, f64)> = ["rot_deg", "10deg5cm"]
         .iter()
         .filter_map(|k| Some((k.to_string(), figure(&figures, &format!("class_mean_{k}"))?)))

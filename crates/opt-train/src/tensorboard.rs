@@ -75,7 +75,7 @@ impl EventWriter {
 }
 
 /// The scalars of a metrics.jsonl line under TensorBoard tags: validation metrics as
-/// `eval/<name>`, training terms as they are logged (`loss_camera`, `lr_heads`, ...).
+/// `eval/<name>` and, per class, `eval_per_class/<class>/<name>`, training terms as they are logged (`loss_camera`, `lr_heads`, ...).
 pub fn scalars_of_line(line: &serde_json::Value) -> Vec<(String, f64)> {
     let mut out = Vec::new();
     let Some(map) = line.as_object() else {
@@ -88,6 +88,15 @@ pub fn scalars_of_line(line: &serde_json::Value) -> Vec<(String, f64)> {
                 for (k, v) in eval {
                     if let Some(x) = v.as_f64() {
                         out.push((format!("eval/{k}"), x));
+                    }
+                }
+            }
+            ("per_class", serde_json::Value::Object(classes)) => {
+                for (class, row) in classes {
+                    for (k, v) in row.as_object().into_iter().flatten() {
+                        if let Some(x) = v.as_f64() {
+                            out.push((format!("eval_per_class/{class}/{k}"), x));
+                        }
                     }
                 }
             }
@@ -262,7 +271,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut w = EventWriter::create(dir.path()).unwrap();
         let line = serde_json::json!({"step": 300, "objective": 1.5, "eta_s": 3.0,
-            "eval": {"rot_deg": 12.25, "10deg5cm": 50.0}});
+            "eval": {"rot_deg": 12.25, "10deg5cm": 50.0},
+            "per_class": {"mug": {"objects": 3, "rot_deg": 20.5}}});
         let scalars = scalars_of_line(&line);
         w.scalars(300, &scalars).unwrap();
         w.scalars(301, &[("lr_heads".into(), 5e-4)]).unwrap();
@@ -278,6 +288,8 @@ mod tests {
             [
                 ("eval/10deg5cm".to_string(), 50.0),
                 ("eval/rot_deg".to_string(), 12.25),
+                ("eval_per_class/mug/objects".to_string(), 3.0),
+                ("eval_per_class/mug/rot_deg".to_string(), 20.5),
                 ("objective".to_string(), 1.5),
             ]
         );
