@@ -340,11 +340,7 @@ impl Collected {
                  accuracies in %)\n{}\n",
                 self.accuracy.table()
             );
-            let summary: serde_json::Map<String, serde_json::Value> = (self.accuracy.summary())
-                .into_iter()
-                .map(|(k, v)| (k, serde_json::json!(v.is_finite().then_some(v))))
-                .collect();
-            json.insert("pose_accuracy".into(), summary.into());
+            json.insert("pose_accuracy".into(), self.accuracy.summary_json());
             json.insert(
                 "pose_accuracy_per_class".into(),
                 self.accuracy.per_class_json(),

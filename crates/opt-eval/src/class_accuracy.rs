@@ -78,6 +78,16 @@ impl ClassPoseAccuracy {
         out
     }
 
+    /// [`Self::summary`] as a JSON object (a figure that is not finite is `null`).
+    pub fn summary_json(&self) -> serde_json::Value {
+        let map: serde_json::Map<String, serde_json::Value> = self
+            .summary()
+            .into_iter()
+            .map(|(k, v)| (k, serde_json::json!(v)))
+            .collect();
+        map.into()
+    }
+
     /// Each class's figures with its object count: `{class: {"objects": n, "rot_deg": …}}`.
     pub fn per_class_json(&self) -> serde_json::Value {
         let map: serde_json::Map<String, serde_json::Value> = self
@@ -98,12 +108,7 @@ impl ClassPoseAccuracy {
     /// The short table: one row per class, then every object and the class mean (what
     /// [`table_from_json`] renders of the same figures read back from a metrics line).
     pub fn table(&self) -> String {
-        let all: serde_json::Map<String, serde_json::Value> = self
-            .summary()
-            .into_iter()
-            .map(|(k, v)| (k, serde_json::json!(v)))
-            .collect();
-        table_from_json(&self.per_class_json(), &all.into()).unwrap_or_default()
+        table_from_json(&self.per_class_json(), &self.summary_json()).unwrap_or_default()
     }
 }
 

@@ -75,7 +75,8 @@ impl EventWriter {
 }
 
 /// The scalars of a metrics.jsonl line under TensorBoard tags: validation metrics as
-/// `eval/<name>` and, per class, `eval_per_class/<class>/<name>`, training terms as they are logged (`loss_camera`, `lr_heads`, ...).
+/// `eval/<name>` and, per class, `eval_per_class/<class>/<name>`, training terms as they are
+/// logged (`loss_camera`, `lr_heads`, ...).
 pub fn scalars_of_line(line: &serde_json::Value) -> Vec<(String, f64)> {
     let mut out = Vec::new();
     let Some(map) = line.as_object() else {
