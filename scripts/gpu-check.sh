@@ -9,11 +9,13 @@
 #                                     # (carry target/gpu-check.tar.xz to the GPU machine)
 #
 # `run` does, each step timed: `opt devices`; the parity tests on the GPU (OPT_DEVICE=$DEVICE);
-# `opt bench block`, `vggt`, `model` and `train-step` on the GPU and on flex; $STEPS quickstart steps on the
+# `opt bench block`, `vggt`, `model` and `train-step` on the GPU and on flex, `train-step` on the
+# GPU in each of $PRECISIONS (mixed precision, default f16); $STEPS quickstart steps on the
 # GPU (the objective's first and last logged values, s/step); and prints one Markdown table
 # (docs/benchmarks.md, "GPU check"). It stops each step at its share of $BUDGET_S seconds.
 #
 # Environment: DEVICE (wgpu; vulkan or cuda where built in), STEPS (300), BUDGET_S (540),
+# PRECISIONS ("f16"; "f16 bf16" on CUDA),
 # OUT (target/gpu-check/out), and the benchmarks' arguments BLOCK_ARGS, VGGT_ARGS (VGGT-1B at
 # 518² by default), MODEL_ARGS, TRAIN_STEP_ARGS — smaller on the software device, whose shaders run on the CPU.
 set -uo pipefail
@@ -100,6 +102,13 @@ run() {
       # train-step's summary is its first line, the parts' table follows.
       rows+=("| \`opt bench $name\` on $d | ${r%%|*} | ${r##*|} | $(figure "bench-$name-$d" "$([ "$name" = train-step ] && echo median || echo .)") |")
     done
+  done
+  # The training step in mixed precision (run.precision), beside the float32 rows above.
+  for p in ${PRECISIONS:-f16}; do
+    # shellcheck disable=SC2086
+    r=$(timed "bench-train-step-$device-$p" "$share" "$opt" --device "$device" bench train-step \
+      ${TRAIN_STEP_ARGS:-} --set "run.precision=\"$p\"")
+    rows+=("| \`opt bench train-step\` on $device, $p | ${r%%|*} | ${r##*|} | $(figure "bench-train-step-$device-$p" median) |")
   done
   local run_dir=$out/quickstart
   rm -rf "$run_dir"

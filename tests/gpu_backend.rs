@@ -22,6 +22,10 @@ fn run_ok(args: &[String]) -> String {
 }
 
 fn train(run: &Path, device: &str, steps: usize) {
+    train_with(run, device, steps, &[]);
+}
+
+fn train_with(run: &Path, device: &str, steps: usize, sets: &[&str]) {
     let mut args: Vec<String> = [
         "train",
         "--device",
@@ -32,6 +36,9 @@ fn train(run: &Path, device: &str, steps: usize) {
     .map(String::from)
     .to_vec();
     args.extend(tiny_run(run, steps));
+    for set in sets {
+        args.extend(["--set".to_string(), set.to_string()]);
+    }
     run_ok(&args);
 }
 
@@ -50,11 +57,24 @@ fn resume(run: &Path, device: &str, steps: usize) {
     run_ok(&args);
 }
 
+/// The first step's objective of a float16 run against float32's, relative: the routed products
+/// round to float16's 11-bit significand (2⁻¹¹ ≈ 4.9e-4 relative per product), and a step's
+/// forward chains a few dozen of them. Measured on llvmpipe: see the test's output.
+const F16_RTOL: f64 = 2e-2;
+
 fn assert_near(what: &str, a: f64, b: f64, rtol: f64) {
     assert!(
         (a - b).abs() <= rtol * a.abs().max(b.abs()),
         "{what}: {a} against {b} (relative tolerance {rtol})"
     );
+}
+
+fn metrics(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
 }
 
 fn checkpoint(run: &Path, step: usize) -> PathBuf {
@@ -131,4 +151,70 @@ fn wgpu_trains_as_flex_does_and_checkpoints_cross_backends() {
         let t: Vec<f64> = serde_json::from_value(frame["pose"]["translation"].clone()).unwrap();
         assert!(t.iter().all(|v| v.is_finite()), "{frame}");
     }
+}
+
+#[test]
+fn wgpu_trains_in_float16_with_float32_master_weights_and_a_loss_scale() {
+    let dir = tempfile::tempdir().unwrap();
+    let (f32_run, f16_run) = (dir.path().join("f32"), dir.path().join("f16"));
+    train(&f32_run, "flex", 1);
+    train_with(&f16_run, "wgpu", 8, &["run.precision=\"f16\""]);
+    let lines: Vec<serde_json::Value> = metrics(&f16_run)
+        .into_iter()
+        .filter(|l| l.get("objective").is_some())
+        .collect();
+    for l in &lines {
+        eprintln!("f16: {l}");
+    }
+    let value = |l: &serde_json::Value, k: &str| l[k].as_f64().unwrap();
+    // The first step's objective (the initial weights, the first batch) against float32's:
+    // logged whether the step was kept or skipped for an overflow.
+    let f32_first = metrics(&f32_run)
+        .into_iter()
+        .find(|l| l["step"] == 1 && l.get("objective").is_some())
+        .expect("the float32 run's step");
+    let (fa, fb) = (
+        value(&f32_first, "objective"),
+        value(&lines[0], "objective"),
+    );
+    eprintln!("first objective: f32 {fa}, f16 {fb}");
+    assert_near("f16 objective", fb, fa, F16_RTOL);
+    // The products did run in float16: float32 on wgpu matches flex to ~1e-6 (above).
+    assert!(
+        (fa - fb).abs() > 1e-6 * fa.abs(),
+        "f16 {fb} equals f32 {fa}"
+    );
+    // GradScaler's rule: overflows halve the scale from 2^16 and are skipped; the others train.
+    let mut scale = 65536.0;
+    let mut trained = 0;
+    for l in &lines {
+        let logged = value(l, "loss_scale");
+        match l.get("skipped") {
+            Some(_) => assert_eq!(logged, scale / 2.0, "{l}"),
+            None => {
+                assert_eq!(logged, scale, "{l}");
+                assert!(value(l, "grad_norm").is_finite(), "{l}");
+                trained += 1;
+            }
+        }
+        scale = logged;
+    }
+    assert!(trained >= 2, "{trained} of {} steps trained", lines.len());
+    // The scale is in the checkpoint, and the run resumes with it.
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(checkpoint(&f16_run, 8).join("state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        state["loss_scale"]["log2"].as_f64().map(f64::exp2),
+        Some(scale),
+        "{state}"
+    );
+    resume(&f16_run, "wgpu", 9);
+    let last = metrics(&f16_run)
+        .into_iter()
+        .rfind(|l| l.get("objective").is_some())
+        .unwrap();
+    assert_eq!(last["step"].as_u64().map(|s| s >= 8), Some(true), "{last}");
+    assert!(value(&last, "objective").is_finite(), "{last}");
 }

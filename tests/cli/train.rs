@@ -260,6 +260,31 @@ fn train_names_a_bad_config_key() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no/such.toml"));
 }
 
+#[test]
+fn mixed_precision_on_the_cpu_backend_is_refused_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut args = [
+        "train",
+        "--device",
+        "flex",
+        "--config",
+        "configs/quickstart.toml",
+    ]
+    .map(String::from)
+    .to_vec();
+    args.extend(tiny_run(dir.path(), 1));
+    args.extend(["--set".to_string(), "run.precision=\"f16\"".into()]);
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    let out = opt(&refs);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("run.precision = \"f16\"") && err.contains("float32 only"),
+        "{err}"
+    );
+    assert!(!dir.path().join("checkpoints").exists(), "nothing trained");
+}
+
 #[cfg(not(feature = "mpi"))]
 #[test]
 fn an_mpi_launch_of_a_build_without_mpi_is_refused() {

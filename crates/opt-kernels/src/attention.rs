@@ -22,6 +22,7 @@ use burn_dispatch::{DispatchKindConversion, DispatchTensor};
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
+use crate::autocast;
 use crate::bridge::{self, Route};
 use crate::math;
 use crate::matmul::{self, Mat, Out};
@@ -30,8 +31,14 @@ use crate::matmul::{self, Mat, Out};
 ///
 /// Shapes: `q` `[B, H, Nq, d]`, `k` `[B, H, Nk, d]`, `v` `[B, H, Nk, dv]` → `[B, H, Nq, dv]`.
 /// No mask, no bias. On flex (float32) it runs this module's kernels, with their own backward
-/// under autodiff; elsewhere Burn's `attention`.
+/// under autodiff; elsewhere Burn's `attention`, in the compute type of [`autocast`] when it is
+/// on.
 pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
+    if autocast::on() {
+        let (q, k, v) = (autocast::down(q), autocast::down(k), autocast::down(v));
+        let options = AttentionModuleOptions::default();
+        return autocast::up(burn_attention(q, k, v, None, None, options));
+    }
     let route = bridge::common_route(&[bridge::route(&q), bridge::route(&k), bridge::route(&v)]);
     match route {
         Route::Flex => {

@@ -23,6 +23,7 @@ use burn_dispatch::{DispatchKindConversion, DispatchTensor};
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
+use crate::autocast;
 use crate::bridge::{self, Route, SharedOut};
 use crate::matmul::{self, Mat, Out};
 
@@ -33,7 +34,7 @@ const TILE_ELEMS: usize = 1 << 20;
 ///
 /// Shapes: `x` `[B, C_in, H, W]`, `weight` `[C_out, C_in, kh, kw]`, `bias` `[C_out]` →
 /// `[B, C_out, H_out, W_out]`. On flex (float32, with or without autodiff) this module's kernels
-/// run; elsewhere Burn's `conv2d`.
+/// run; elsewhere Burn's `conv2d`, in the compute type of [`autocast`] when it is on.
 pub fn conv2d(
     x: Tensor<4>,
     weight: Tensor<4>,
@@ -41,6 +42,15 @@ pub fn conv2d(
     stride: [usize; 2],
     padding: [usize; 2],
 ) -> Tensor<4> {
+    let options = ConvOptions::new(stride, padding, [1, 1], 1);
+    if autocast::on() {
+        let (x, weight, bias) = (
+            autocast::down(x),
+            autocast::down(weight),
+            bias.map(autocast::down),
+        );
+        return autocast::up(burn_conv2d(x, weight, bias, options));
+    }
     let mut routes = vec![bridge::route(&x), bridge::route(&weight)];
     if let Some(b) = &bias {
         routes.push(bridge::route(b));
@@ -67,12 +77,7 @@ pub fn conv2d(
         }
         _ => {}
     }
-    burn_conv2d(
-        x,
-        weight,
-        bias,
-        ConvOptions::new(stride, padding, [1, 1], 1),
-    )
+    burn_conv2d(x, weight, bias, options)
 }
 
 /// Sizes of one convolution.

@@ -15,6 +15,8 @@
 //! - [`conv2d`]: NCHW im2col convolution for inference (Burn's under autodiff);
 //! - [`rope::rope_2d`]: VGGT's 2-D rotary embedding as one op;
 //! - [`reduce`]: means and sums that avoid a CubeCL reduction bug on strided views;
+//! - [`autocast`]: the routed products in float16/bfloat16 on the GPU backends (mixed
+//!   precision, float32 master weights);
 //! - [`host`]: where random values are drawn (one seed, one model on every backend);
 //! - [`profile`]: wall-time spans of a step's parts, for the training-step benchmark;
 //! - [`self_attention::self_attention`]: a block's attention core from the fused `qkv` to the
@@ -25,6 +27,7 @@ mod math;
 mod matmul;
 
 pub mod attention;
+pub mod autocast;
 pub mod conv;
 pub mod gelu;
 pub mod host;

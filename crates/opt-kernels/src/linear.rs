@@ -18,17 +18,22 @@ use burn_dispatch::{DispatchKindConversion, DispatchTensor};
 use burn_flex::{Flex, FlexTensor};
 use rayon::prelude::*;
 
+use crate::autocast;
 use crate::bridge::{self, Route};
 use crate::matmul::{self, Mat, Out};
 
 /// `x·weight + bias` over the last axis: `x` `[..., d_in]`, `weight` `[d_in, d_out]` (Burn's
 /// layout), `bias` `[d_out]` → `[..., d_out]`. On flex (float32) one op with its own backward;
-/// elsewhere Burn's `linear`.
+/// elsewhere Burn's `linear`, in the compute type of [`autocast`] when it is on.
 pub fn linear<const D: usize>(
     x: Tensor<D>,
     weight: Tensor<2>,
     bias: Option<Tensor<1>>,
 ) -> Tensor<D> {
+    if autocast::on() {
+        let bias = bias.map(autocast::down);
+        return autocast::up(burn_linear(autocast::down(x), autocast::down(weight), bias));
+    }
     let mut routes = vec![bridge::route(&x), bridge::route(&weight)];
     if let Some(b) = &bias {
         routes.push(bridge::route(b));

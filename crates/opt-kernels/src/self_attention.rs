@@ -67,7 +67,8 @@ pub fn self_attention(
         routes.push(bridge::route(&nm.gamma));
         routes.push(bridge::route(&nm.beta));
     }
-    if !fits {
+    // Under autocast the composed path's products take the compute type (crate::autocast).
+    if !fits || crate::autocast::on() {
         return composed(qkv);
     }
     let spec = Spec {

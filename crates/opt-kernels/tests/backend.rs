@@ -75,3 +75,71 @@ fn bilinear_resizing_gives_the_flex_kernels_values_and_gradients() {
         );
     }
 }
+
+/// `(relative L2 distance, whether any value differs)` of `a` from `b`.
+fn relative(a: &[f32], b: &[f32]) -> (f32, bool) {
+    assert_eq!(a.len(), b.len());
+    let (mut d, mut n) = (0.0f64, 0.0f64);
+    for (p, q) in a.iter().zip(b) {
+        d += f64::from(p - q).powi(2);
+        n += f64::from(*q).powi(2);
+    }
+    ((d / n.max(1e-30)).sqrt() as f32, a != b)
+}
+
+/// The routed products under float16 autocast against float32 on the device under test: values
+/// and gradients within float16's round-off, every result and gradient float32. On a device
+/// without float16 arithmetic (flex) autocast is refused, which is what that device must do.
+#[test]
+fn float16_autocast_products_follow_float32_with_float32_gradients() {
+    use burn::tensor::{DType, FloatDType};
+    use opt_kernels::autocast;
+    let device = opt_fixtures::device().autodiff();
+    if let Err(e) = autocast::check(&device, FloatDType::F16) {
+        assert_eq!(opt_fixtures::backend(), "flex", "{e}");
+        return;
+    }
+    let draw = |shape: [usize; 4], seed: u64| {
+        Device::flex().seed(seed);
+        let t = Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &Device::flex());
+        Tensor::<4>::from_data(t.into_data(), &device).require_grad()
+    };
+    // One graph through all three routed ops: a linear layer, attention over its output and a
+    // 3×3 convolution of the result.
+    let run = |half: bool| {
+        let x = draw([1, 2, 16, 8], 1);
+        let w = draw([1, 1, 8, 8], 2);
+        let conv_w = draw([4, 2, 3, 3], 3);
+        let compute = half.then_some(FloatDType::F16);
+        let y = autocast::with(compute, || {
+            let h = opt_kernels::linear(x.clone(), w.clone().reshape([8, 8]), None);
+            let a = opt_kernels::attention(h.clone(), h.clone(), h);
+            opt_kernels::conv2d(a, conv_w.clone(), None, [1, 1], [1, 1])
+        });
+        assert_eq!(y.dtype(), DType::F32);
+        let grads = (y.clone() * y.clone()).sum().backward();
+        let g = |t: &Tensor<4>| {
+            let g = t.grad(&grads).expect("a gradient");
+            assert_eq!(g.dtype(), DType::F32);
+            host(&g)
+        };
+        (host(&y), g(&x), g(&w), g(&conv_w))
+    };
+    let (full, half) = (run(false), run(true));
+    for (name, a, b) in [
+        ("output", &half.0, &full.0),
+        ("input gradient", &half.1, &full.1),
+        ("linear weight gradient", &half.2, &full.2),
+        ("convolution weight gradient", &half.3, &full.3),
+    ] {
+        let (rel, differs) = relative(a, b);
+        eprintln!("float16 {name}: relative L2 {rel:.2e} from float32");
+        // 11-bit significands through three products and the attention's float16 softmax:
+        // measured on llvmpipe 1.6e-3 (output) to 7.4e-3 (input gradient).
+        assert!(rel < 2e-2, "{name}: {rel}");
+        assert!(
+            differs,
+            "{name}: identical to float32, so autocast did not engage"
+        );
+    }
+}

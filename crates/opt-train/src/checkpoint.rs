@@ -10,6 +10,7 @@ use opt_model::opt_pose::OptPose;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{TrainError, io_err};
+use crate::loss_scale::LossScale;
 
 /// The state a checkpoint restores besides the weights and optimizers.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -28,6 +29,9 @@ pub struct LoopState {
     /// Shards the global batch was split into ([`crate::step::ShardPlan`]; 0: unknown).
     #[serde(default)]
     pub shards: usize,
+    /// The loss scale of a `run.precision = "f16"` run (absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub loss_scale: Option<LossScale>,
 }
 
 /// The checksum manifest of a checkpoint folder, in `sha256sum`'s format (`sha256sum -c

@@ -14,6 +14,7 @@ pub mod config;
 pub mod data;
 pub mod error;
 pub mod geometry_metrics;
+pub mod loss_scale;
 pub mod memory;
 #[cfg(feature = "mpi")]
 pub mod mpi_collective;

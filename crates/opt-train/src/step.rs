@@ -126,12 +126,28 @@ pub struct StepContext<'a> {
     pub groups: (&'a [ParamId], &'a [ParamId]),
     /// The ranks.
     pub collective: &'a dyn Collective,
+    /// The objective's factor before the backward, divided out of the gradients (float16's
+    /// loss scale, [`crate::loss_scale`]; `None`: 1).
+    pub loss_scale: Option<f32>,
 }
 
 /// Forward, objective and backward of this rank's shards of a step's global batch (`items`
 /// are this rank's, [`ShardPlan::items`]), then the gradients summed over every rank. `None`
 /// when an objective of any shard is not finite (every rank skips the step).
 pub fn step_gradients(
+    model: &OptPose,
+    items: Vec<MultiViewItem>,
+    seed: u64,
+    ctx: &StepContext<'_>,
+) -> Result<Option<StepGradients>, CollectiveError> {
+    // The forwards under the run's precision (the backward replays their casts).
+    let compute = ctx.run.config.run.precision.compute_dtype();
+    opt_kernels::autocast::with(compute, || {
+        shards_forward_and_backward(model, items, seed, ctx)
+    })
+}
+
+fn shards_forward_and_backward(
     model: &OptPose,
     items: Vec<MultiViewItem>,
     seed: u64,
@@ -377,12 +393,17 @@ fn reduce_step(
     }
     let mut heads: Option<GradientsParams> = None;
     let mut backbone: Option<GradientsParams> = None;
+    let scale = ctx.loss_scale.unwrap_or(1.0);
     for (objective, share) in &objectives {
         let (h, b) = span("backward", device, || {
-            let total = objective.total().expect("terms") * *share;
+            let total = objective.total().expect("terms") * (*share * scale);
             let mut grads = total.backward();
-            let h = GradientsParams::from_params(&mut grads, model, head_ids);
-            let b = GradientsParams::from_params(&mut grads, model, backbone_ids);
+            let mut h = GradientsParams::from_params(&mut grads, model, head_ids);
+            let mut b = GradientsParams::from_params(&mut grads, model, backbone_ids);
+            if scale != 1.0 {
+                unscale(&mut h, model, scale);
+                unscale(&mut b, model, scale);
+            }
             (h, b)
         });
         match (&mut heads, &mut backbone) {
@@ -404,6 +425,25 @@ fn reduce_step(
         objective: value,
         scalars,
     }))
+}
+
+/// Each gradient divided by the loss scale (a power of two: exact unless it underflows).
+fn unscale<M: Module>(grads: &mut GradientsParams, model: &M, scale: f32) {
+    struct Unscale<'a> {
+        grads: &'a mut GradientsParams,
+        inverse: f32,
+    }
+    impl ModuleVisitor for Unscale<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if let Some(g) = self.grads.remove::<D>(param.id) {
+                self.grads.register(param.id, g * self.inverse);
+            }
+        }
+    }
+    model.visit(&mut Unscale {
+        grads,
+        inverse: 1.0 / scale,
+    });
 }
 
 /// `into += from`, parameter by parameter.

@@ -275,6 +275,17 @@ fn refuse_a_step_past_the_run(
     ))
 }
 
+/// A mixed-precision run on a device that computes its type (`opt_kernels::autocast::check`).
+fn check_precision(config: &TrainConfig, device: &Device) -> Result<(), TrainError> {
+    let precision = config.run.precision;
+    match precision.compute_dtype() {
+        Some(dtype) => opt_kernels::autocast::check(device, dtype).map_err(|e| {
+            TrainError::Setup(format!("run.precision = \"{}\": {e}", precision.name()))
+        }),
+        None => Ok(()),
+    }
+}
+
 /// The gradient-clipping groups: `optim.clip`'s modules, each with its own norm, and the rest
 /// under `optim.clip_norm`.
 fn clip_groups(config: &TrainConfig, model: &OptPose) -> Result<ClipGroups, TrainError> {
@@ -341,6 +352,7 @@ impl<'a> Trainer<'a> {
         on_log: &'a mut dyn FnMut(&serde_json::Value),
     ) -> Result<Self, TrainError> {
         let (rank, world) = (collective.rank(), collective.world_size());
+        check_precision(config, device)?;
         collective.set_timeout(config.run.collective_timeout_s);
         let run_dir = config.run.output_dir.clone();
         let resume = start == Start::Resume;
@@ -376,6 +388,11 @@ impl<'a> Trainer<'a> {
             state = loop_state;
             resumed_from = Some(ckpt);
         }
+        // A float16 run keeps its loss scale across a resume and starts one after an f32 run.
+        state.loss_scale = match config.run.precision.scales_the_loss() {
+            true => Some(state.loss_scale.unwrap_or_default()),
+            false => None,
+        };
         let shards = shard_count(config, &state, world)?;
         let resumed_shape = (state.ranks, state.shards);
         state.ranks = world;
@@ -463,6 +480,7 @@ impl<'a> Trainer<'a> {
             device: &self.device,
             groups: (&self.head_ids, &self.backbone_ids),
             collective: self.collective,
+            loss_scale: self.state.loss_scale.map(|s| s.factor()),
         };
         let step = step_gradients(&self.model, local, seed, &ctx)?;
         let (lr_h, lr_b) = (
@@ -484,7 +502,15 @@ impl<'a> Trainer<'a> {
                 .clip(&self.model, &mut [&mut head_grads, &mut backbone_grads])
         });
         if !norms.iter().all(|n| n.is_finite()) {
+            if let Some(scale) = &mut self.state.loss_scale
+                && scale.back_off()
+            {
+                return self.skip_overflow(value);
+            }
             return self.skip("non-finite gradient");
+        }
+        if let Some(scale) = &mut self.state.loss_scale {
+            scale.after_finite_step();
         }
         self.model = span("optimizer (AdamW)", &self.device.clone(), || {
             let model = self.heads.step(lr_h, self.model.clone(), head_grads);
@@ -571,6 +597,9 @@ impl<'a> Trainer<'a> {
         for (k, v) in scalars {
             line.insert(k, serde_json::json!(v));
         }
+        if let Some(scale) = self.state.loss_scale {
+            line.insert("loss_scale".into(), serde_json::json!(scale.factor()));
+        }
         let done = (self.state.step - self.start_step) as f64;
         let eta =
             self.started.elapsed().as_secs_f64() / done * (self.steps - self.state.step) as f64;
@@ -579,6 +608,22 @@ impl<'a> Trainer<'a> {
             line.insert("collective_fraction".into(), serde_json::json!(fraction));
         }
         serde_json::Value::Object(line)
+    }
+
+    /// A float16 step whose scaled gradients overflowed: skipped with the scale halved (as
+    /// PyTorch's `GradScaler` does), not counted as a non-finite step. Its line keeps the
+    /// step's (finite) objective and the new scale.
+    fn skip_overflow(&mut self, objective: f32) -> Result<(), TrainError> {
+        let scale = self.state.loss_scale.map_or(1.0, |s| s.factor());
+        let line = serde_json::json!({
+            "step": self.state.step,
+            "skipped": "float16 gradient overflow",
+            "objective": objective,
+            "loss_scale": scale,
+        });
+        self.write_log(line)?;
+        self.state.step += 1;
+        Ok(())
     }
 
     fn skip(&mut self, reason: &str) -> Result<(), TrainError> {

@@ -51,6 +51,7 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
         device: &device,
         groups: (&heads, &backbone),
         collective: &SingleProcess,
+        loss_scale: None,
     };
     let dp = step_gradients(&model, items.clone(), seed, &ctx)
         .unwrap()
@@ -152,6 +153,33 @@ fn per_device_gradients_sum_to_the_batch_gradient() {
     model.visit(&mut c);
     assert!(c.compared > 50, "{} head gradients compared", c.compared);
     assert!(c.worst < 1e-3, "relative difference {}", c.worst);
+
+    // A loss scale (float16's, here in float32) multiplies the objective by a power of two and
+    // divides it out of the gradients: the same gradients (exactly, but for subnormals).
+    let scaled_ctx = StepContext {
+        loss_scale: Some(1024.0),
+        ..ctx
+    };
+    let scaled = step_gradients(&model, items, seed, &scaled_ctx)
+        .unwrap()
+        .expect("finite");
+    assert_eq!(
+        scaled.objective, dp.objective,
+        "the logged objective is unscaled"
+    );
+    let mut c = Compare {
+        a: &dp.heads,
+        b: &scaled.heads,
+        compared: 0,
+        worst: 0.0,
+    };
+    model.visit(&mut c);
+    assert!(c.compared > 50, "{} head gradients compared", c.compared);
+    assert!(
+        c.worst < 1e-6,
+        "loss-scaled gradients differ by {}",
+        c.worst
+    );
 }
 
 fn the_loop_trains_over_two_shards() {

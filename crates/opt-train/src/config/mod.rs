@@ -270,10 +270,15 @@ val_scenes = 2
                 .to_string();
             assert!(e.contains(key), "{e}");
         }
-        let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.precision=\"bf16\"".into()])
+        for (value, precision) in [("f16", Precision::F16), ("bf16", Precision::Bf16)] {
+            let set = format!("run.precision=\"{value}\"");
+            let c = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &[set]).unwrap();
+            assert_eq!(c.run.precision, precision);
+        }
+        let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.precision=\"f8\"".into()])
             .unwrap_err()
             .to_string();
-        assert!(e.contains("run.precision") && e.contains("autocast"), "{e}");
+        assert!(e.contains("precision"), "{e}");
         let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.epochs=2".into()])
             .unwrap_err()
             .to_string();

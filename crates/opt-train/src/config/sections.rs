@@ -22,17 +22,44 @@ pub enum Stage {
     Geometry,
 }
 
-/// Floating-point precision of training.
+/// Floating-point precision of training (docs/training.md#mixed-precision).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Precision {
-    /// 32-bit floats: the only precision available (validation refuses the others).
+    /// Everything in 32-bit floats.
     #[default]
     F32,
-    /// bfloat16 (not available: needs f32 master weights and autocast).
+    /// Mixed: the routed matrix products (`opt_kernels::autocast`) in bfloat16, parameters,
+    /// gradients, optimizer and the rest in float32. A GPU backend with bfloat16 (CUDA).
     Bf16,
-    /// float16 (not available: needs f32 master weights and loss scaling).
+    /// Mixed: the routed matrix products in float16 with dynamic loss scaling
+    /// (`crate::loss_scale`), the rest in float32. A GPU backend with float16.
     F16,
+}
+
+impl Precision {
+    /// The compute type of the routed products (`None`: float32 throughout).
+    pub fn compute_dtype(self) -> Option<burn::tensor::FloatDType> {
+        match self {
+            Precision::F32 => None,
+            Precision::Bf16 => Some(burn::tensor::FloatDType::BF16),
+            Precision::F16 => Some(burn::tensor::FloatDType::F16),
+        }
+    }
+
+    /// Whether the objective is loss-scaled (float16's narrow exponent range).
+    pub fn scales_the_loss(self) -> bool {
+        self == Precision::F16
+    }
+
+    /// The name in the configuration file.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+            Precision::F16 => "f16",
+        }
+    }
 }
 
 /// The model preset a run starts from.
@@ -184,8 +211,8 @@ pub struct RunConfig {
     /// Passes over the training samples (give this or `steps`).
     #[serde(default)]
     pub epochs: usize,
-    /// Floating-point precision of training: `f32` (the only one available, see
-    /// docs/training.md).
+    /// Floating-point precision of training: `f32`, or mixed `bf16` / `f16` on a GPU backend
+    /// (docs/training.md#mixed-precision).
     #[serde(default)]
     pub precision: Precision,
     /// Samples per step.

@@ -3,8 +3,7 @@
 use opt_model::opt_pose::PointSource;
 
 use super::{
-    ConfigError, DataSection, ModelSection, OptimSection, Precision, RunConfig, TrainConfig,
-    VggtSizes,
+    ConfigError, DataSection, ModelSection, OptimSection, RunConfig, TrainConfig, VggtSizes,
 };
 
 /// Smallest side of a generated synthetic view: below it no object is visible.
@@ -45,14 +44,6 @@ fn check_run(run: &RunConfig) -> Check {
         return bad(
             "run.steps",
             "give exactly one of run.steps and run.epochs (at least 1)",
-        );
-    }
-    if run.precision != Precision::F32 {
-        return bad(
-            "run.precision",
-            "only \"f32\" is available: Burn 0.22 has no mixed-precision autocast, and \
-             training in bf16/f16 needs f32 master weights and loss scaling, which opt-train \
-             does not implement (docs/training.md)",
         );
     }
     if run.batch_size == 0 {
