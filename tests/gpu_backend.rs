@@ -8,7 +8,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::{logged_objectives, run_opt, tiny_run};
+use common::{logged_objectives, metric_lines as metrics, run_opt, tiny_run};
 
 /// How far a wgpu step's objective may be from flex's, relative. Measured on llvmpipe: 3.5e-7
 /// at step 1, 7e-7 at step 2, 2e-7 between the two step-3 resumes across backends (f32 round-off:
@@ -67,14 +67,6 @@ fn assert_near(what: &str, a: f64, b: f64, rtol: f64) {
         (a - b).abs() <= rtol * a.abs().max(b.abs()),
         "{what}: {a} against {b} (relative tolerance {rtol})"
     );
-}
-
-fn metrics(run: &Path) -> Vec<serde_json::Value> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect()
 }
 
 fn checkpoint(run: &Path, step: usize) -> PathBuf {

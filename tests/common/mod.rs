@@ -73,14 +73,22 @@ pub fn nocs_copy() -> tempfile::TempDir {
     dir
 }
 
-/// (step, objective) of every logged step of a run folder's metrics.jsonl (torn or unreadable
-/// lines skipped, as the trainer's readers do).
+/// Every line of a run folder's metrics.jsonl (torn or unreadable lines skipped, as the
+/// trainer's readers do).
 #[allow(dead_code)]
-pub fn logged_objectives(run: &std::path::Path) -> Vec<(u64, f64)> {
+pub fn metric_lines(run: &std::path::Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
         .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// (step, objective) of every logged step of a run folder's metrics.jsonl.
+#[allow(dead_code)]
+pub fn logged_objectives(run: &std::path::Path) -> Vec<(u64, f64)> {
+    metric_lines(run)
+        .into_iter()
         .filter_map(|v| Some((v["step"].as_u64()?, v["objective"].as_f64()?)))
         .collect()
 }
