@@ -1,7 +1,7 @@
 //! A shared cluster: one process per run folder, stop signals, damaged checkpoints.
 
 use super::*;
-use crate::common::send_signal;
+use crate::common::{exit_within, send_signal};
 use crate::runs::train_tiny;
 
 /// `opt train` on the quickstart shrunk to `steps` steps into `run`, started in the background
@@ -100,7 +100,7 @@ fn a_stop_signal_saves_a_checkpoint_and_the_resume_is_exact() {
     let whole = dir.path().join("whole");
     let out = train_tiny(&whole, steps, &sparse);
     assert_succeeded(&out);
-    for (signal, name) in [("USR1", "SIGUSR1"), ("TERM", "SIGTERM")] {
+    for (signal, name) in [("USR1", "SIGUSR1"), ("TERM", "SIGTERM"), ("INT", "SIGINT")] {
         let run = dir.path().join(format!("stopped_{signal}"));
         let (mut child, log) = spawn_train_tiny(&run, steps, &sparse);
         wait_for_first_step(&run, &mut child, &log);
@@ -144,6 +144,37 @@ fn a_stop_signal_saves_a_checkpoint_and_the_resume_is_exact() {
             "the final weights differ after a stop by {name}"
         );
     }
+}
+
+#[test]
+fn a_second_stop_signal_exits_at_once_without_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let (mut child, log) = spawn_train_tiny(&run, 100_000, &["--set", "run.checkpoint_every=0"]);
+    wait_for_first_step(&run, &mut child, &log);
+    // Both signals pending while the process is stopped: on SIGCONT the first is the stop
+    // request and the second finds one already made, whatever the step is doing then.
+    send_signal(child.id(), "STOP");
+    send_signal(child.id(), "TERM");
+    send_signal(child.id(), "INT");
+    send_signal(child.id(), "CONT");
+    let status = exit_within(&mut child, std::time::Duration::from_secs(20))
+        .expect("the run still ran 20 s after a second signal");
+    let stderr = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        [Some(128 + 2), Some(128 + 15)].contains(&status.code()),
+        "{status}: {stderr}"
+    );
+    assert!(
+        stderr.contains("stop requested") && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+    assert!(
+        opt_train::list_checkpoints(&run).is_empty(),
+        "a checkpoint was written after the second signal"
+    );
+    let metrics = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert!(!metrics.contains("stopped_by"), "{metrics}");
 }
 
 /// Every tensor of a `model.bpk`, by name, as raw bytes (the file's parameter ids differ

@@ -1,6 +1,7 @@
 //! What a run will allocate, checked before anything is: an estimate of a training step's memory
 //! from the configuration's sizes (the model's parameters and optimizer state, the activations
-//! the backward keeps, the batches in flight, the sample index), refused with the estimate and
+//! the backward keeps, the batches in flight, the sample index, the rendered synthetic scenes
+//! the run keeps), refused with the estimate and
 //! the key that dominates it when it exceeds the memory the process may use — `run.max_memory`,
 //! else the least of the machine's available memory, the cgroup's limit and the address-space
 //! limit (docs/training.md, "On a shared cluster"). The worker threads are bounded by the
@@ -36,11 +37,14 @@ const BYTES_PER_SAMPLE: f64 = 96.0;
 /// Bytes per pixel of a rendered synthetic frame (colour, depth, instance mask, NOCS map and
 /// the renderer's buffers).
 const BYTES_PER_RENDERED_PIXEL: f64 = 48.0;
+/// Bytes per pixel of a synthetic frame once rendered and kept (colour 3, depth 4, mask 1, NOCS
+/// 12, and the allocator's share: measured 23–24 over 528 scenes at 160×120 and 320×240).
+const BYTES_PER_KEPT_PIXEL: f64 = 24.0;
 /// Each parameter's weight, gradient, AdamW's two moments and the update's temporary.
 const FLOATS_PER_PARAMETER: f64 = 5.0;
 /// The process itself: code, thread stacks, the allocator's caches, the validation pass
-/// (measured: the quickstart at a sixth of its sizes still peaks near this).
-const PROCESS_BYTES: f64 = 512.0 * 1024.0 * 1024.0;
+/// (measured: the quickstart with 16 synthetic scenes peaks at 419 MiB, ~250 of it this).
+const PROCESS_BYTES: f64 = 256.0 * 1024.0 * 1024.0;
 /// Worker threads allowed per core.
 pub const WORKERS_PER_CORE: usize = 4;
 
@@ -53,6 +57,8 @@ pub struct Part {
     pub keys: &'static [&'static str],
     /// Bytes.
     pub bytes: f64,
+    /// Allocated when the data is built ([`crate::run_data`]), before the trainer starts.
+    pub with_the_data: bool,
 }
 
 /// The estimated peak memory of a training run, by part.
@@ -81,6 +87,19 @@ pub struct MemoryBudget {
     pub bytes: u64,
     /// Where the figure comes from (`run.max_memory`, `/proc/meminfo MemAvailable`, ...).
     pub source: String,
+    /// The figure is what is free now (the machine's, the cgroup's, the address space's), so
+    /// what the process holds already is out of it; `run.max_memory` is a total.
+    pub free_now: bool,
+}
+
+/// When a check runs, which decides what of the estimate is still to come.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Moment {
+    /// Before [`crate::run_data`]: nothing of the run is allocated (the CLI's check).
+    BeforeTheData,
+    /// After it (the trainer's check): the parts allocated with the data are held already, so a
+    /// budget of what is free now no longer has them to give.
+    AfterTheData,
 }
 
 /// `1.5 GiB`.
@@ -108,11 +127,13 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
             what: "the process itself (code, threads, allocator caches, validation)",
             keys: &[],
             bytes: PROCESS_BYTES,
+            with_the_data: false,
         },
         Part {
             what: "parameters, gradients and AdamW state",
             keys: &["model.preset", "model.vggt", "model.num_keypoints"],
             bytes: parameters as f64 * FLOATS_PER_PARAMETER * F32,
+            with_the_data: false,
         },
         Part {
             what: "batches in flight (crops of every view)",
@@ -123,12 +144,13 @@ pub fn estimate(config: &TrainConfig, model: &OptPoseConfig, parameters: usize) 
                 "data.image_size",
             ],
             bytes: sizes.in_flight * sizes.frames * sizes.pixels * 8.0 * F32,
+            with_the_data: false,
         },
     ];
     parts.extend(backbone_parts(&model.vggt, &sizes));
     parts.extend(object_parts(config, model, &sizes));
     if let Some(s) = &config.data.synthetic {
-        parts.extend(synthetic_parts(s, &sizes));
+        parts.extend(synthetic_parts(s, &sizes, config.data.views));
     }
     MemoryEstimate { parts }
 }
@@ -184,16 +206,19 @@ fn backbone_parts(v: &VggtConfig, sizes: &StepSizes) -> [Part; 5] {
             what: "VGGT's token activations",
             keys: &["run.batch_size", "data.views", "data.image_size"],
             bytes: frames * tokens * v.embed_dim as f64 * blocks * FLOATS_PER_TOKEN_CHANNEL * F32,
+            with_the_data: false,
         },
         Part {
             what: "VGGT's frame-attention scores",
             keys: &["run.batch_size", "data.views", "data.image_size"],
             bytes: (v.depth + v.dino_depth) as f64 * frames * heads * tokens * tokens * 2.0 * F32,
+            with_the_data: false,
         },
         Part {
             what: "VGGT's global-attention scores",
             keys: &["run.batch_size", "data.views", "data.image_size"],
             bytes: v.depth as f64 * batch * heads * (views * tokens).powi(2) * 2.0 * F32,
+            with_the_data: false,
         },
         Part {
             what: "the camera head's refinement iterations",
@@ -204,6 +229,7 @@ fn backbone_parts(v: &VggtConfig, sizes: &StepSizes) -> [Part; 5] {
                 * (v.camera_trunk_depth * v.camera_iterations) as f64
                 * FLOATS_PER_TOKEN_CHANNEL
                 * F32,
+            with_the_data: false,
         },
         Part {
             what: "the depth and point-map heads",
@@ -214,6 +240,7 @@ fn backbone_parts(v: &VggtConfig, sizes: &StepSizes) -> [Part; 5] {
                 * pixels
                 * FLOATS_PER_DPT_PIXEL_CHANNEL
                 * F32,
+            with_the_data: false,
         },
     ]
 }
@@ -248,6 +275,7 @@ fn object_parts(config: &TrainConfig, model: &OptPoseConfig, sizes: &StepSizes) 
             what: "the object branch's points",
             keys: &["run.batch_size", "data.views", "data.points"],
             bytes: frames * points * (feature * FLOATS_PER_POINT_CHANNEL + encoder_width) * F32,
+            with_the_data: false,
         },
         Part {
             what: "the keypoints' attention over the points",
@@ -259,14 +287,19 @@ fn object_parts(config: &TrainConfig, model: &OptPoseConfig, sizes: &StepSizes) 
             ],
             bytes: frames * keypoints * points * model.num_heads as f64 * 2.0 * F32
                 + frames * keypoints * feature * FLOATS_PER_POINT_CHANNEL * F32,
+            with_the_data: false,
         },
     ]
 }
 
-/// The synthetic data's sample index and the frames being rendered.
-fn synthetic_parts(s: &SyntheticSection, sizes: &StepSizes) -> [Part; 2] {
+/// The synthetic data: its sample index, the scenes it renders once and keeps for the run
+/// (`SyntheticSource`: every training scene at the most training views, every validation scene
+/// at `data.views`) and the frames being rendered.
+fn synthetic_parts(s: &SyntheticSection, sizes: &StepSizes, val_views: usize) -> [Part; 3] {
     let scenes = (s.train_scenes + s.val_scenes) as f64;
     let objects = 1.0 + s.distractors as f64;
+    let pixels = (s.width * s.height) as f64;
+    let kept_frames = s.train_scenes as f64 * sizes.views + (s.val_scenes * val_views) as f64;
     [
         Part {
             what: "the index of the synthetic samples",
@@ -276,6 +309,19 @@ fn synthetic_parts(s: &SyntheticSection, sizes: &StepSizes) -> [Part; 2] {
                 "data.synthetic.distractors",
             ],
             bytes: scenes * objects * BYTES_PER_SAMPLE,
+            with_the_data: true,
+        },
+        Part {
+            what: "the rendered synthetic scenes the run keeps",
+            keys: &[
+                "data.synthetic.train_scenes",
+                "data.synthetic.val_scenes",
+                "data.views",
+                "data.synthetic.width",
+                "data.synthetic.height",
+            ],
+            bytes: kept_frames * pixels * BYTES_PER_KEPT_PIXEL,
+            with_the_data: true,
         },
         Part {
             what: "synthetic frames being rendered",
@@ -284,10 +330,8 @@ fn synthetic_parts(s: &SyntheticSection, sizes: &StepSizes) -> [Part; 2] {
                 "data.synthetic.width",
                 "data.synthetic.height",
             ],
-            bytes: sizes.in_flight
-                * sizes.views
-                * (s.width * s.height) as f64
-                * BYTES_PER_RENDERED_PIXEL,
+            bytes: sizes.in_flight * sizes.views * pixels * BYTES_PER_RENDERED_PIXEL,
+            with_the_data: false,
         },
     ]
 }
@@ -311,6 +355,7 @@ pub fn budget(config: &TrainConfig) -> Option<MemoryBudget> {
         return Some(MemoryBudget {
             bytes: bytes.0,
             source: "run.max_memory".into(),
+            free_now: false,
         });
     }
     let mut found: Vec<MemoryBudget> = Vec::new();
@@ -320,6 +365,7 @@ pub fn budget(config: &TrainConfig) -> Option<MemoryBudget> {
         found.push(MemoryBudget {
             bytes,
             source: "the machine's available memory (MemAvailable in /proc/meminfo)".into(),
+            free_now: true,
         });
     }
     if let Some(b) = cgroup_budget() {
@@ -348,6 +394,7 @@ fn cgroup_budget() -> Option<MemoryBudget> {
     Some(MemoryBudget {
         bytes: max.saturating_sub(current),
         source: format!("the cgroup's memory limit ({}/memory.max)", dir.display()),
+        free_now: true,
     })
 }
 
@@ -373,6 +420,7 @@ fn address_space_budget() -> Option<MemoryBudget> {
     Some(MemoryBudget {
         bytes: limit.rlim_cur.saturating_sub(mapped) / 2,
         source: "half the address space left under its limit (ulimit -v)".into(),
+        free_now: true,
     })
 }
 
@@ -383,6 +431,7 @@ pub fn check(
     config: &TrainConfig,
     model: &OptPoseConfig,
     parameters: usize,
+    moment: Moment,
 ) -> Result<(MemoryEstimate, Option<MemoryBudget>), TrainError> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let most = (WORKERS_PER_CORE * cores).max(8);
@@ -396,7 +445,7 @@ pub fn check(
     let estimate = estimate(config, model, parameters);
     let budget = budget(config);
     if let Some(b) = &budget
-        && estimate.total() > b.bytes as f64
+        && to_come(&estimate, b, moment) > b.bytes as f64
     {
         let largest = estimate.largest().expect("the estimate has parts");
         let keys: Vec<String> = largest
@@ -417,6 +466,17 @@ pub fn check(
         )));
     }
     Ok((estimate, budget))
+}
+
+/// The bytes of `estimate` that `budget` must still provide at `moment`.
+fn to_come(estimate: &MemoryEstimate, budget: &MemoryBudget, moment: Moment) -> f64 {
+    let held = moment == Moment::AfterTheData && budget.free_now;
+    estimate
+        .parts
+        .iter()
+        .filter(|p| !(held && p.with_the_data))
+        .map(|p| p.bytes)
+        .sum()
 }
 
 /// The value of a key the estimate names, as the resolved configuration writes it.
@@ -441,7 +501,7 @@ pub fn check_run(
     let parameters = model
         .init(&opt_kernels::host::device_for(device))
         .num_params();
-    check(config, &model, parameters)
+    check(config, &model, parameters, Moment::BeforeTheData)
 }
 
 #[cfg(test)]
@@ -479,7 +539,9 @@ mod tests {
     fn a_run_over_the_budget_is_refused_naming_the_key() {
         let c = config(&["data.image_size=14000", "run.max_memory=\"8GiB\""]);
         let m = crate::model_config(&c).unwrap();
-        let e = check(&c, &m, 1_000_000).unwrap_err().to_string();
+        let e = check(&c, &m, 1_000_000, Moment::BeforeTheData)
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("data.image_size = 14000")
                 && e.contains("run.max_memory")
@@ -488,13 +550,44 @@ mod tests {
         );
         let c = config(&["run.max_memory=\"64TiB\""]);
         let m = crate::model_config(&c).unwrap();
-        let (estimate, budget) = check(&c, &m, 1_000_000).unwrap();
+        let (estimate, budget) = check(&c, &m, 1_000_000, Moment::BeforeTheData).unwrap();
         assert_eq!(budget.unwrap().bytes, 64 << 40);
         assert!(estimate.total() < (64u64 << 40) as f64);
         let c = config(&["data.workers=100000"]);
         let m = crate::model_config(&c).unwrap();
-        let e = check(&c, &m, 1).unwrap_err().to_string();
+        let e = check(&c, &m, 1, Moment::BeforeTheData)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("data.workers = 100000"), "{e}");
+    }
+
+    #[test]
+    fn the_kept_scenes_count_before_the_data_and_not_after_it_against_free_memory() {
+        let c = config(&[]);
+        let m = crate::model_config(&c).unwrap();
+        let e = estimate(&c, &m, 1_000_000);
+        let kept = e
+            .parts
+            .iter()
+            .find(|p| p.what == "the rendered synthetic scenes the run keeps")
+            .expect("a synthetic configuration keeps its scenes");
+        let s = c.data.synthetic.as_ref().unwrap();
+        let frames = s.train_scenes * c.data.views + s.val_scenes * c.data.views;
+        assert_eq!(
+            kept.bytes,
+            (frames * s.width * s.height) as f64 * BYTES_PER_KEPT_PIXEL
+        );
+        let free = |free_now| MemoryBudget {
+            bytes: 0,
+            source: String::new(),
+            free_now,
+        };
+        let all = e.total();
+        assert_eq!(to_come(&e, &free(true), Moment::BeforeTheData), all);
+        let after = to_come(&e, &free(true), Moment::AfterTheData);
+        assert!(after < all - kept.bytes + 1.0, "{after} of {all}");
+        // run.max_memory is a total: everything counts, whenever the check runs.
+        assert_eq!(to_come(&e, &free(false), Moment::AfterTheData), all);
     }
 
     #[test]

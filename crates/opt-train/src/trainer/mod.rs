@@ -151,8 +151,13 @@ impl<'a> Trainer<'a> {
         let run = RunPlan::new(config)?;
         let mut model = initial_model(config, &run.model, device)?;
         // The step's memory, before the first step allocates it (callers of `run_data` check
-        // before the data, as the CLI does: `memory::check_run`).
-        crate::memory::check(config, &run.model, model.num_params())?;
+        // before the data too, as the CLI does: `memory::check_run`).
+        crate::memory::check(
+            config,
+            &run.model,
+            model.num_params(),
+            crate::memory::Moment::AfterTheData,
+        )?;
         // Resumed weights keep the parameter ids they were saved with (burn-store restores
         // them), and the optimizer state is keyed by those ids: load before the groups are
         // formed.
