@@ -17,6 +17,17 @@ use common::{logged_objectives, metric_lines as metrics, run_opt, tiny_run};
 const FIRST_STEP_RTOL: f64 = 1e-5;
 const LATER_STEP_RTOL: f64 = 1e-4;
 
+/// Held by each test while it runs `opt` on wgpu: one at a time, so that the second finds the
+/// first's kernels in Mesa's shader cache instead of compiling the same ones beside it (on a
+/// machine whose cache is empty, llvmpipe's LLVM compiles are most of this file's time).
+static ONE_WGPU_TEST: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_WGPU_TEST
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 fn run_ok(args: &[String]) -> String {
     String::from_utf8_lossy(&run_opt(args).stdout).into_owned()
 }
@@ -75,6 +86,7 @@ fn checkpoint(run: &Path, step: usize) -> PathBuf {
 
 #[test]
 fn wgpu_trains_as_flex_does_and_checkpoints_cross_backends() {
+    let _wgpu = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let (on_flex, on_wgpu) = (dir.path().join("flex"), dir.path().join("wgpu"));
     train(&on_flex, "flex", 2);
@@ -147,6 +159,7 @@ fn wgpu_trains_as_flex_does_and_checkpoints_cross_backends() {
 
 #[test]
 fn wgpu_trains_in_float16_with_float32_master_weights_and_a_loss_scale() {
+    let _wgpu = one_at_a_time();
     let dir = tempfile::tempdir().unwrap();
     let (f32_run, f16_run) = (dir.path().join("f32"), dir.path().join("f16"));
     train(&f32_run, "flex", 1);

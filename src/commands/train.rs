@@ -458,7 +458,11 @@ fn print_summary(config: &TrainConfig, summary: &opt_train::TrainSummary) {
             .unwrap_or_else(|| "no validation data".into())
     };
     println!("run: {}", config.run.output_dir.display());
-    println!("validation before: {}", show(&summary.first_eval));
+    match summary.resumed_at {
+        // The run validated there before it stopped (or was not told to): metrics.jsonl has it.
+        Some(step) => println!("validation before: not repeated (resumed at step {step})"),
+        None => println!("validation before: {}", show(&summary.first_eval)),
+    }
     println!("validation after:  {}", show(&summary.last_eval));
     if let Some(c) = &summary.checkpoint {
         println!("checkpoint: {}", c.display());

@@ -126,6 +126,13 @@ fn a_stop_signal_saves_a_checkpoint_and_the_resume_is_exact() {
         assert!(ckpt.join("SHA256SUMS").is_file(), "{record}");
         let out = opt(&["train", "--resume", run.to_str().unwrap()]);
         assert_succeeded(&out);
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            stdout.contains(&format!(
+                "validation before: not repeated (resumed at step {at})"
+            )),
+            "{stdout}"
+        );
         // The resumed run is the uninterrupted one: every logged loss, the same validations
         // (none repeated at the resumed step) and the final weights bit for bit.
         assert_eq!(logged_objectives(&run), logged_objectives(&whole));

@@ -65,8 +65,10 @@ pub fn optimizer_groups(
 pub struct TrainSummary {
     /// Steps done in total (including before a resume).
     pub steps: usize,
-    /// Validation at the start (step 0 or the resumed step) and at the end.
+    /// Validation at the start of a new run (a resumed run does not validate again).
     pub first_eval: Option<Vec<(String, f64)>>,
+    /// The step a resumed run continued from.
+    pub resumed_at: Option<usize>,
     /// Validation at the end.
     pub last_eval: Option<Vec<(String, f64)>>,
     /// Loss (objective) of every step run here.
@@ -527,6 +529,7 @@ impl<'a> Trainer<'a> {
     /// with a checkpoint and [`TrainError::Stopped`].
     pub fn run(mut self) -> Result<TrainSummary, TrainError> {
         let run = &self.run.config.run;
+        let resumed_at = self.resumed.then_some(self.state.step);
         let first_eval = match self.resumed {
             false => self.validate()?,
             true => None,
@@ -562,6 +565,7 @@ impl<'a> Trainer<'a> {
         Ok(TrainSummary {
             steps: self.state.step,
             first_eval,
+            resumed_at,
             last_eval,
             losses: self.losses,
             checkpoint: self.checkpoint,
