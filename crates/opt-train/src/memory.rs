@@ -1,11 +1,10 @@
 //! What a run will allocate, checked before anything is: an estimate of a training step's memory
 //! from the configuration's sizes (the model's parameters and optimizer state, the activations
 //! the backward keeps, the batches in flight, the sample index, the rendered synthetic scenes
-//! the run keeps), refused with the estimate and
-//! the key that dominates it when it exceeds the memory the process may use — `run.max_memory`,
-//! else the least of the machine's available memory, the cgroup's limit and the address-space
-//! limit (docs/training.md, "On a shared cluster"). The worker threads are bounded by the
-//! machine's cores.
+//! the run keeps), refused with the estimate and the key that dominates it when it exceeds the
+//! memory the process may use — `run.max_memory`, else the least of the machine's available
+//! memory, the cgroup's limit and the address-space limit (docs/training.md, "On a shared
+//! cluster"). The worker threads are bounded by the machine's cores.
 //!
 //! The estimate is an order of magnitude, calibrated against measured peaks (the table in
 //! docs/training.md): it exists to turn `memory allocation of N bytes failed` (an abort no
@@ -298,8 +297,8 @@ fn object_parts(config: &TrainConfig, model: &OptPoseConfig, sizes: &StepSizes) 
 fn synthetic_parts(s: &SyntheticSection, sizes: &StepSizes, val_views: usize) -> [Part; 3] {
     let scenes = (s.train_scenes + s.val_scenes) as f64;
     let objects = 1.0 + s.distractors as f64;
-    let pixels = (s.width * s.height) as f64;
-    let kept_frames = s.train_scenes as f64 * sizes.views + (s.val_scenes * val_views) as f64;
+    let pixels = s.width as f64 * s.height as f64;
+    let kept_frames = s.train_scenes as f64 * sizes.views + s.val_scenes as f64 * val_views as f64;
     [
         Part {
             what: "the index of the synthetic samples",
