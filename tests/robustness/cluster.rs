@@ -53,12 +53,19 @@ pub(crate) fn wait_for_first_step(run: &Path, child: &mut std::process::Child, l
     }
 }
 
+/// A run into `run` that would take hours, without periodic checkpoints, once it has logged its
+/// first step.
+fn spawn_a_long_run(run: &Path) -> (std::process::Child, PathBuf) {
+    let (mut child, log) = spawn_train_tiny(run, 100_000, &["--set", "run.checkpoint_every=0"]);
+    wait_for_first_step(run, &mut child, &log);
+    (child, log)
+}
+
 #[test]
 fn two_processes_never_share_a_run_folder() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let (mut child, log) = spawn_train_tiny(&run, 100_000, &["--set", "run.checkpoint_every=0"]);
-    wait_for_first_step(&run, &mut child, &log);
+    let (mut child, _log) = spawn_a_long_run(&run);
     let holder = format!("in use by pid {}", child.id());
     let run_s = run.to_str().unwrap();
     // The same run started again, another seed into the same folder, a resume and an overwrite
@@ -157,8 +164,7 @@ fn a_stop_signal_saves_a_checkpoint_and_the_resume_is_exact() {
 fn a_second_stop_signal_exits_at_once_without_a_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let (mut child, log) = spawn_train_tiny(&run, 100_000, &["--set", "run.checkpoint_every=0"]);
-    wait_for_first_step(&run, &mut child, &log);
+    let (mut child, log) = spawn_a_long_run(&run);
     // Both signals pending while the process is stopped: on SIGCONT the first is the stop
     // request and the second finds one already made, whatever the step is doing then.
     send_signal(child.id(), "STOP");
@@ -168,14 +174,13 @@ fn a_second_stop_signal_exits_at_once_without_a_checkpoint() {
     let status = exit_within(&mut child, std::time::Duration::from_secs(20))
         .expect("the run still ran 20 s after a second signal");
     let stderr = std::fs::read_to_string(&log).unwrap();
+    // An exit code at all says the handler ran (a process a signal kills has none); its notice
+    // may be lost, the second signal interrupting the first's handler before it writes.
     assert!(
         [Some(128 + 2), Some(128 + 15)].contains(&status.code()),
         "{status}: {stderr}"
     );
-    assert!(
-        stderr.contains("stop requested") && !stderr.contains("panicked"),
-        "{stderr}"
-    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(
         opt_train::list_checkpoints(&run).is_empty(),
         "a checkpoint was written after the second signal"

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use burn::module::{Module, ParamId};
-use burn::optim::{AdamWConfig, ModuleOptimizer};
+use burn::optim::ModuleOptimizer;
 use burn::tensor::Device;
 use opt_data::pipeline::MultiViewItem;
 use opt_kernels::profile::span;
@@ -33,8 +33,8 @@ use crate::validation::evaluate;
 
 mod setup;
 use setup::{
-    check_precision, clip_groups, initial_model, newest_readable_checkpoint, prepare_run_folder,
-    refuse_a_step_past_the_run, resumed_line, schedules, shard_count,
+    check_precision, clip_groups, initial_model, newest_readable_checkpoint, optimizers_and_state,
+    prepare_run_folder, refuse_a_step_past_the_run, resumed_line, schedules, shard_count,
 };
 
 /// Parameter ids of the head group (paths matching a head pattern) and of the rest.
@@ -172,25 +172,8 @@ impl<'a> Trainer<'a> {
         model = model.freeze(&names).map_err(TrainError::Setup)?;
         let (head_ids, backbone_ids) = optimizer_groups(&model, &config.optim.head_patterns)?;
         let clip_groups = clip_groups(config, &model)?;
-        let adamw = |decay: f64| AdamWConfig::new().with_weight_decay(decay as f32).init();
-        let mut heads = adamw(config.optim.heads_weight_decay);
-        let mut backbone = adamw(config.optim.backbone_weight_decay);
-        let mut state = LoopState {
-            ranks: world,
-            ..LoopState::default()
-        };
-        let mut resumed_from = None;
-        if let Some((heads_record, backbone_record, loop_state, ckpt)) = resumed {
-            heads = heads.load_record(heads_record);
-            backbone = backbone.load_record(backbone_record);
-            state = loop_state;
-            resumed_from = Some(ckpt);
-        }
-        // A float16 run keeps its loss scale across a resume and starts one after an f32 run.
-        state.loss_scale = match config.run.precision.scales_the_loss() {
-            true => Some(state.loss_scale.unwrap_or_default()),
-            false => None,
-        };
+        let (heads, backbone, mut state, resumed_from) =
+            optimizers_and_state(config, resumed, world);
         let shards = shard_count(config, &state, world)?;
         let resumed_shape = (state.ranks, state.shards);
         state.ranks = world;

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use burn::optim::OptimizerRecord;
+use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
 use opt_model::opt_pose::{OptPose, OptPoseConfig};
 
@@ -104,6 +104,35 @@ pub(super) fn newest_readable_checkpoint(
         run_dir.display(),
         unreadable.join("; ")
     )))
+}
+
+/// Both AdamW optimizers and the loop state: fresh, or those of the `resumed` checkpoint (with
+/// its folder). A float16 run keeps its loss scale across a resume and starts one after a
+/// float32 run.
+pub(super) fn optimizers_and_state(
+    config: &TrainConfig,
+    resumed: Option<Resumed>,
+    world: usize,
+) -> (ModuleOptimizer, ModuleOptimizer, LoopState, Option<PathBuf>) {
+    let adamw = |decay: f64| AdamWConfig::new().with_weight_decay(decay as f32).init();
+    let mut heads = adamw(config.optim.heads_weight_decay);
+    let mut backbone = adamw(config.optim.backbone_weight_decay);
+    let mut state = LoopState {
+        ranks: world,
+        ..LoopState::default()
+    };
+    let mut resumed_from = None;
+    if let Some((heads_record, backbone_record, loop_state, ckpt)) = resumed {
+        heads = heads.load_record(heads_record);
+        backbone = backbone.load_record(backbone_record);
+        state = loop_state;
+        resumed_from = Some(ckpt);
+    }
+    state.loss_scale = match config.run.precision.scales_the_loss() {
+        true => Some(state.loss_scale.unwrap_or_default()),
+        false => None,
+    };
+    (heads, backbone, state, resumed_from)
 }
 
 /// The shards of a step: the configuration's, else the resumed run's where this world size can
