@@ -31,8 +31,8 @@ use crate::matmul::{self, Mat, Out};
 ///
 /// Shapes: `q` `[B, H, Nq, d]`, `k` `[B, H, Nk, d]`, `v` `[B, H, Nk, dv]` → `[B, H, Nq, dv]`.
 /// No mask, no bias. On flex (float32) it runs this module's kernels, with their own backward
-/// under autodiff; elsewhere Burn's `attention`, in the compute type of [`autocast`] when it is
-/// on.
+/// under autodiff; at inference on a CubeCL backend burn-cubecl's flash kernel ([`flash`]);
+/// elsewhere Burn's `attention`, in the compute type of [`autocast`] when it is on.
 pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
     if autocast::on() {
         let (q, k, v) = (autocast::down(q), autocast::down(k), autocast::down(v));
@@ -52,8 +52,42 @@ pub fn attention(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>) -> Tensor<4> {
         }
         Route::FlexAutodiff => autodiff::<NoCheckpointing>(q, k, v),
         Route::FlexAutodiffBalanced => autodiff::<BalancedCheckpointing>(q, k, v),
-        Route::Other => burn_attention(q, k, v, None, None, AttentionModuleOptions::default()),
+        Route::Other => flash(&q, &k, &v).unwrap_or_else(|| {
+            burn_attention(q, k, v, None, None, AttentionModuleOptions::default())
+        }),
     }
+}
+
+/// burn-cubecl's flash attention (its unit-matmul variant, which needs no matrix units), for
+/// tensors of a CubeCL backend without autodiff: the scores live per tile, never as a
+/// `[B, H, Nq, Nk]` tensor. Burn's own `attention` reaches this kernel only through its
+/// autotune feature, which this workspace does not build, and composes the scores otherwise.
+/// Shapes as [`attention`]; `None` where the tensors are elsewhere or the kernel declines the
+/// problem.
+#[cfg(any(feature = "wgpu", feature = "vulkan", feature = "cuda"))]
+pub fn flash(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>) -> Option<Tensor<4>> {
+    use burn_cubecl::kernel::attention::{AttentionStrategy, attention as cubecl_attention};
+    use burn_dispatch::backends::Cube;
+    let primitive = |t: &Tensor<4>| t.clone().try_into_primitive::<Cube>().ok();
+    let (qp, kp, vp) = (primitive(q)?, primitive(k)?, primitive(v)?);
+    let options = AttentionModuleOptions::default();
+    cubecl_attention(
+        qp,
+        kp,
+        vp,
+        None,
+        None,
+        options,
+        AttentionStrategy::FlashUnit,
+    )
+    .ok()
+    .map(Tensor::from_primitive::<Cube>)
+}
+
+/// No CubeCL backend compiled in: Burn's `attention` everywhere off flex.
+#[cfg(not(any(feature = "wgpu", feature = "vulkan", feature = "cuda")))]
+pub fn flash(_q: &Tensor<4>, _k: &Tensor<4>, _v: &Tensor<4>) -> Option<Tensor<4>> {
+    None
 }
 
 /// Sizes of an attention: `heads` sequences (batch × heads) of `nq` queries and `nk` keys.

@@ -7,7 +7,8 @@
 //! calls Burn's own op, so GPU backends are unaffected.
 //!
 //! - [`attention`]: scaled dot-product attention whose backward recomputes scores per block
-//!   (no `[B, H, N, N]` tensor is saved);
+//!   (no `[B, H, N, N]` tensor is saved); at inference on the CubeCL backends, burn-cubecl's
+//!   flash kernel ([`attention::flash`]);
 //! - [`layer_norm`]: LayerNorm in one pass, saving only per-row statistics;
 //! - [`linear`]: `x·W + b` with the bias as the product's start and a copy-free backward;
 //! - [`gelu`]: exact GELU with a vectorised erf;

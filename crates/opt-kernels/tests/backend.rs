@@ -143,3 +143,34 @@ fn float16_autocast_products_follow_float32_with_float32_gradients() {
         );
     }
 }
+
+/// At inference the attention gives the explicit softmax's values on every backend: the flex
+/// kernel there, burn-cubecl's flash kernel on a CubeCL backend (which must take these shapes:
+/// a sequence that is no multiple of a tile, two head widths).
+#[test]
+fn attention_at_inference_is_the_softmax_attention() {
+    let device = opt_fixtures::device();
+    let cubecl = !matches!(device.as_dispatch(), burn_dispatch::DispatchDevice::Flex(_));
+    for [b, h, n, d] in [[1, 2, 21, 16], [2, 3, 37, 32]] {
+        Device::flex().seed(5);
+        let draw = || {
+            let t = Tensor::<4>::random(
+                [b, h, n, d],
+                Distribution::Normal(0.0, 1.0),
+                &Device::flex(),
+            );
+            Tensor::<4>::from_data(t.into_data(), &device)
+        };
+        let (q, k, v) = (draw(), draw(), draw());
+        let scores = q.clone().matmul(k.clone().swap_dims(2, 3)) / (d as f64).sqrt();
+        let expected = host(&burn::tensor::activation::softmax(scores, 3).matmul(v.clone()));
+        let got = host(&opt_kernels::attention(q.clone(), k.clone(), v.clone()));
+        let err = worst(&got, &expected);
+        assert!(err < 1e-5, "[{b}, {h}, {n}, {d}]: {err}");
+        if cubecl {
+            let flash = opt_kernels::attention::flash(&q, &k, &v)
+                .unwrap_or_else(|| panic!("no flash attention for [{b}, {h}, {n}, {d}]"));
+            assert_eq!(host(&flash), got, "the inference route is the flash kernel");
+        }
+    }
+}
