@@ -150,7 +150,10 @@ fn float16_autocast_products_follow_float32_with_float32_gradients() {
 #[test]
 fn attention_at_inference_is_the_softmax_attention() {
     let device = opt_fixtures::device();
-    let cubecl = !matches!(device.as_dispatch(), burn_dispatch::DispatchDevice::Flex(_));
+    #[cfg(any(feature = "wgpu", feature = "vulkan", feature = "cuda"))]
+    let cubecl = matches!(device.as_dispatch(), burn_dispatch::DispatchDevice::Cube(_));
+    #[cfg(not(any(feature = "wgpu", feature = "vulkan", feature = "cuda")))]
+    let cubecl = false;
     for [b, h, n, d] in [[1, 2, 21, 16], [2, 3, 37, 32]] {
         Device::flex().seed(5);
         let draw = || {
@@ -166,6 +169,7 @@ fn attention_at_inference_is_the_softmax_attention() {
         let expected = host(&burn::tensor::activation::softmax(scores, 3).matmul(v.clone()));
         let got = host(&opt_kernels::attention(q.clone(), k.clone(), v.clone()));
         let err = worst(&got, &expected);
+        eprintln!("attention at inference, [{b}, {h}, {n}, {d}]: worst difference {err:.1e}");
         assert!(err < 1e-5, "[{b}, {h}, {n}, {d}]: {err}");
         if cubecl {
             let flash = opt_kernels::attention::flash(&q, &k, &v)
