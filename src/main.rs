@@ -26,6 +26,20 @@ fn keep_freed_memory() {
 /// training step's reuse, short enough that a long forward (VGGT-1B) peaks below PyTorch.
 const PURGE_DELAY_MS: std::ffi::c_long = 1000;
 
+/// Runs `command` on a thread of rayon's global pool (`RAYON_NUM_THREADS` threads, default one
+/// per core), so the kernels' parallel loops start from inside the pool: an outside thread hands
+/// each loop to the pool and sleeps until it ends, two context switches per loop — thousands per
+/// training step at the quickstart's sizes, ~10 % of its time (docs/benchmarks.md). The pool's
+/// threads get the main thread's 8 MiB stack.
+fn on_a_worker_thread<T: Send>(command: impl FnOnce() -> T + Send) -> T {
+    const STACK_BYTES: usize = 8 << 20;
+    // Fails only when the pool already exists, which then serves as it is.
+    let _ = rayon::ThreadPoolBuilder::new()
+        .stack_size(STACK_BYTES)
+        .build_global();
+    rayon::scope(|_| command())
+}
+
 /// OPT-Pose (Object Pose Transformer) on Burn: train, evaluate and run category-level and
 /// relative object pose estimation.
 #[derive(Parser, Debug)]
@@ -73,7 +87,7 @@ enum Command {
 fn main() -> Result<()> {
     keep_freed_memory();
     let cli = Cli::parse();
-    let result = run(cli);
+    let result = on_a_worker_thread(move || run(cli));
     if let Err(error) = &result
         && commands::train::stopped_by_signal(error)
     {
