@@ -26,6 +26,7 @@ use rayon::prelude::*;
 use crate::autocast;
 use crate::bridge::{self, Route, SharedOut};
 use crate::matmul::{self, Mat, Out};
+use crate::scratch;
 
 /// Elements of an im2col tile (4 MiB of f32).
 const TILE_ELEMS: usize = 1 << 20;
@@ -124,6 +125,12 @@ impl Geometry {
         self.c_in * self.kh * self.kw
     }
 
+    /// A 1×1 convolution at stride 1 without padding: its im2col matrix is the image itself
+    /// (`[c_in, h·w]`, rows `h·w` apart), so no tile is copied.
+    fn pointwise(&self) -> bool {
+        (self.kh, self.kw, self.sh, self.sw, self.ph, self.pw) == (1, 1, 1, 1, 0, 0)
+    }
+
     /// Output rows per im2col tile.
     fn rows_per_tile(&self) -> usize {
         (TILE_ELEMS / (self.k() * self.ow).max(1)).clamp(1, self.oh.max(1))
@@ -138,8 +145,8 @@ impl Geometry {
     }
 
     /// im2col of output rows `r0..r0 + rows` of one image `[c_in, h, w]` into `col` `[k, n]`
-    /// (n = rows·ow): row (c, i, j) holds input (c, r·sh + i − ph, x·sw + j − pw). Only the
-    /// positions inside the image are written: `col` must come zero-filled (the padding).
+    /// (n = rows·ow): row (c, i, j) holds input (c, r·sh + i − ph, x·sw + j − pw), zero in the
+    /// padding. Every element of `col` is written.
     fn im2col(&self, img: &[f32], r0: usize, rows: usize, col: &mut [f32]) {
         let (h, w, ow) = (self.h, self.w, self.ow);
         let n = rows * ow;
@@ -149,24 +156,29 @@ impl Geometry {
                 for j in 0..self.kw {
                     let dst = &mut col[((c * self.kh + i) * self.kw + j) * n..][..n];
                     for r in 0..rows {
-                        let Some(iy) = ((r0 + r) * self.sh + i).checked_sub(self.ph) else {
+                        let drow = &mut dst[r * ow..][..ow];
+                        let iy = ((r0 + r) * self.sh + i)
+                            .checked_sub(self.ph)
+                            .filter(|&iy| iy < h);
+                        let Some(iy) = iy else {
+                            drow.fill(0.0);
                             continue;
                         };
-                        if iy >= h {
-                            continue;
-                        }
                         let src = &chan[iy * w..][..w];
-                        let drow = &mut dst[r * ow..][..ow];
                         if self.sw == 1 {
                             let (lo, hi) = self.run(j);
                             let s0 = lo + j - self.pw;
+                            drow[..lo].fill(0.0);
                             drow[lo..hi].copy_from_slice(&src[s0..s0 + (hi - lo)]);
+                            drow[hi..].fill(0.0);
                         } else {
                             for (xo, d) in drow.iter_mut().enumerate() {
                                 let ix = xo * self.sw + j;
-                                if ix >= self.pw && ix - self.pw < w {
-                                    *d = src[ix - self.pw];
-                                }
+                                *d = if ix >= self.pw && ix - self.pw < w {
+                                    src[ix - self.pw]
+                                } else {
+                                    0.0
+                                };
                             }
                         }
                     }
@@ -250,13 +262,17 @@ fn forward(
         let r0 = tile * rows_per_tile;
         let rows = rows_per_tile.min(g.oh - r0);
         let n = rows * g.ow;
-        let mut col = vec![0.0f32; k * n];
-        g.im2col(
-            &xs[bi * g.c_in * g.h * g.w..][..g.c_in * g.h * g.w],
-            r0,
-            rows,
-            &mut col,
-        );
+        let ximg = &xs[bi * g.c_in * g.h * g.w..][..g.c_in * g.h * g.w];
+        let mut tile = None;
+        // The tile [k, n] as (first element, row stride).
+        let (col, col_rs) = if g.pointwise() {
+            (&ximg[r0 * g.w..], plane)
+        } else {
+            let col = tile.insert(scratch::take(k * n));
+            g.im2col(ximg, r0, rows, col);
+            (&col[..], n)
+        };
+        assert!(k == 0 || (k - 1) * col_rs + n <= col.len());
         // out[bi, :, r0.., :] = W [c_out, k] · col [k, n], rows of the output plane-strided.
         let dst_offset = bi * g.c_out * plane + r0 * g.ow;
         assert!(g.c_out == 0 || dst_offset + (g.c_out - 1) * plane + n <= out_len);
@@ -277,7 +293,7 @@ fn forward(
                 k as isize,
                 col.as_ptr(),
                 1,
-                n as isize,
+                col_rs as isize,
                 1.0,
                 1.0,
                 false,
@@ -332,17 +348,42 @@ fn backward(
         for (co, d) in db.iter_mut().enumerate() {
             *d = dyimg[co * plane..][..plane].iter().sum();
         }
-        let mut col = vec![0.0f32; k * rows_per_tile * g.ow];
-        let mut dcol = vec![0.0f32; k * rows_per_tile * g.ow];
+        let pointwise = g.pointwise();
+        let tile_len = if pointwise {
+            0
+        } else {
+            k * rows_per_tile * g.ow
+        };
+        let (mut col, mut dcol) = (scratch::take(tile_len), scratch::take(tile_len));
         for r0 in (0..g.oh).step_by(rows_per_tile) {
             let rows = rows_per_tile.min(g.oh - r0);
             let n = rows * g.ow;
-            let (col, dcol) = (&mut col[..k * n], &mut dcol[..k * n]);
             let dy_t = &dyimg[r0 * g.ow..];
-            // The buffer is reused across tiles: clear the previous tile's values.
-            col.fill(0.0);
-            g.im2col(ximg, r0, rows, col);
             let par = gemm_parallelism(outer);
+            if pointwise {
+                // col is the image: dW += dY·xᵀ, and dx += Wᵀ·dY straight into the image
+                // gradient (zero so far, as col2im would add it).
+                let x_t = &ximg[r0 * g.w..];
+                matmul::gemm(
+                    [g.c_out, k, n],
+                    Out::new(dw, k, true),
+                    Mat::new(dy_t, (plane, 1)),
+                    Mat::new(x_t, (1, plane)),
+                    1.0,
+                    par,
+                );
+                matmul::gemm(
+                    [k, n, g.c_out],
+                    Out::new(&mut dximg[r0 * g.w..], plane, true),
+                    Mat::new(ws, (1, k)),
+                    Mat::new(dy_t, (plane, 1)),
+                    1.0,
+                    par,
+                );
+                continue;
+            }
+            let (col, dcol) = (&mut col[..k * n], &mut dcol[..k * n]);
+            g.im2col(ximg, r0, rows, col);
             // dW [c_out, k] += dY [c_out, n] · colᵀ [n, k] (dY rows are plane-strided)
             matmul::gemm(
                 [g.c_out, k, n],
@@ -496,6 +537,21 @@ mod tests {
                 "{c_in}->{c_out} {size:?} k{k:?} s{stride:?} p{pad:?}: {d}"
             );
         }
+    }
+
+    #[test]
+    fn stale_scratch_values_do_not_reach_the_padding() {
+        // Every thread's scratch buffers hold NaN from an earlier "call".
+        let poison = || scratch::take(1 << 16).fill(f32::NAN);
+        rayon::broadcast(|_| poison());
+        poison();
+        let device = Device::flex();
+        let x = Tensor::<4>::random([3, 4, 9, 11], Distribution::Normal(0.0, 1.0), &device);
+        let w = Tensor::<4>::random([5, 4, 3, 3], Distribution::Normal(0.0, 1.0), &device);
+        let ours = conv2d(x.clone(), w.clone(), None, [1, 1], [1, 1]);
+        let theirs = burn_conv2d(x, w, None, ConvOptions::new([1, 1], [1, 1], [1, 1], 1));
+        let d = (ours - theirs).abs().max().into_scalar::<f32>();
+        assert!(d < 1e-4, "{d}");
     }
 
     #[test]

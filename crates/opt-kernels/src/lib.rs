@@ -26,6 +26,7 @@
 mod bridge;
 mod math;
 mod matmul;
+mod scratch;
 
 pub mod attention;
 pub mod autocast;
