@@ -162,13 +162,11 @@ pub fn interpolation_weights(dist2: &[f32]) -> Vec<f32> {
 
 /// `values` `[B, N, C]` at per-batch indices (`[B · L]`) → `[B, L, C]`.
 fn gather_rows(values: Tensor<3>, indices: &[usize], per_batch: usize) -> Tensor<3> {
-    let [b, _, c] = values.dims();
+    let b = values.dims()[0];
     let device = values.device();
     let idx: Vec<i64> = indices.iter().map(|i| *i as i64).collect();
-    let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [b, per_batch]), &device)
-        .unsqueeze_dim::<3>(2)
-        .expand([b, per_batch, c]);
-    values.gather(1, idx)
+    let idx = Tensor::<2, Int>::from_data(TensorData::new(idx, [b, per_batch]), &device);
+    crate::layers::gather_rows(values, idx)
 }
 
 /// `Conv2d(1×1, no bias) → BatchNorm2d → ReLU` layers (the reference's `SharedMLP`, keys

@@ -35,11 +35,9 @@ pub fn sample_indices(masks: Tensor<4>, k: usize, seed: u64) -> Tensor<3, Int> {
 pub fn gather_pixels(map: Tensor<5>, indices: Tensor<3, Int>) -> Tensor<4> {
     let [b, s, h, w, c] = map.dims();
     let k = indices.dims()[2];
-    let idx = indices
-        .clamp(0, (h * w - 1) as i64)
-        .unsqueeze_dim::<4>(3)
-        .expand([b, s, k, c]);
-    map.reshape([b, s, h * w, c]).gather(2, idx)
+    let rows =
+        crate::layers::gather_rows(map.reshape([b * s, h * w, c]), indices.reshape([b * s, k]));
+    rows.reshape([b, s, k, c])
 }
 
 #[cfg(test)]

@@ -148,11 +148,7 @@ pub fn knn_indices(keypoints: Tensor<3>, points: Tensor<3>, k: usize) -> Tensor<
 pub fn gather_points(values: Tensor<3>, indices: Tensor<3, Int>) -> Tensor<4> {
     let [b, m, k] = indices.dims();
     let c = values.dims()[2];
-    let flat = indices
-        .reshape([b, m * k])
-        .unsqueeze_dim::<3>(2)
-        .expand([b, m * k, c]);
-    values.gather(1, flat).reshape([b, m, k, c])
+    crate::layers::gather_rows(values, indices.reshape([b, m * k])).reshape([b, m, k, c])
 }
 
 impl VisualGeoFusionBlock {
