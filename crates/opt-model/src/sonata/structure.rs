@@ -3,7 +3,9 @@
 //! convolution's neighbour table, and — for a pooled stage — the clusters of the parent's
 //! voxels.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
+
+use rustc_hash::FxHashMap;
 
 use super::SonataError;
 use super::serialization::{Serialization, SerializationOrder, serialize};
@@ -125,7 +127,8 @@ impl StageLayout {
     /// neighbouring voxel of the same frame, or `N` where there is none.
     pub fn neighbours(&self) -> Vec<usize> {
         let n = self.len();
-        let sites: HashMap<(usize, [i64; 3]), usize> = self
+        // Fx, not SipHash: 27 lookups per voxel per stage, of keys no adversary chooses.
+        let sites: FxHashMap<(usize, [i64; 3]), usize> = self
             .grid_coord
             .iter()
             .zip(&self.batch)
