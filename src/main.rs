@@ -143,9 +143,8 @@ mod tests {
 
     #[test]
     fn commands_run_on_a_thread_of_the_global_pool() {
-        let (index, pool_threads) = on_a_worker_thread(|| {
-            (rayon::current_thread_index(), rayon::current_num_threads())
-        });
+        let (index, pool_threads) =
+            on_a_worker_thread(|| (rayon::current_thread_index(), rayon::current_num_threads()));
         assert!(index.is_some(), "the command ran outside rayon's pool");
         assert_eq!(pool_threads, rayon::current_num_threads());
         // Parallel loops inside the command still use the whole pool.

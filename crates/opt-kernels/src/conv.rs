@@ -360,49 +360,40 @@ fn backward(
             let n = rows * g.ow;
             let dy_t = &dyimg[r0 * g.ow..];
             let par = gemm_parallelism(outer);
-            if pointwise {
-                // col is the image: dW += dY·xᵀ, and dx += Wᵀ·dY straight into the image
-                // gradient (zero so far, as col2im would add it).
-                let x_t = &ximg[r0 * g.w..];
-                matmul::gemm(
-                    [g.c_out, k, n],
-                    Out::new(dw, k, true),
-                    Mat::new(dy_t, (plane, 1)),
-                    Mat::new(x_t, (1, plane)),
-                    1.0,
-                    par,
-                );
-                matmul::gemm(
-                    [k, n, g.c_out],
-                    Out::new(&mut dximg[r0 * g.w..], plane, true),
-                    Mat::new(ws, (1, k)),
-                    Mat::new(dy_t, (plane, 1)),
-                    1.0,
-                    par,
-                );
-                continue;
-            }
-            let (col, dcol) = (&mut col[..k * n], &mut dcol[..k * n]);
-            g.im2col(ximg, r0, rows, col);
+            // The tile [k, n] as (first element, row stride): a 1×1 convolution's is the image.
+            let (tile, tile_rs) = if pointwise {
+                (&ximg[r0 * g.w..], plane)
+            } else {
+                g.im2col(ximg, r0, rows, &mut col[..k * n]);
+                (&col[..k * n], n)
+            };
             // dW [c_out, k] += dY [c_out, n] · colᵀ [n, k] (dY rows are plane-strided)
             matmul::gemm(
                 [g.c_out, k, n],
                 Out::new(dw, k, true),
                 Mat::new(dy_t, (plane, 1)),
-                Mat::new(col, (1, n)),
+                Mat::new(tile, (1, tile_rs)),
                 1.0,
                 par,
             );
-            // dcol [k, n] = Wᵀ [k, c_out] · dY [c_out, n]
+            // dcol [k, n] = Wᵀ [k, c_out] · dY [c_out, n]; a 1×1 convolution's dcol is its dx,
+            // added straight onto the image gradient (zero so far, as col2im would add it).
+            let (dcol_out, dcol_rs) = if pointwise {
+                (&mut dximg[r0 * g.w..], plane)
+            } else {
+                (&mut dcol[..k * n], n)
+            };
             matmul::gemm(
                 [k, n, g.c_out],
-                Out::new(dcol, n, false),
+                Out::new(dcol_out, dcol_rs, pointwise),
                 Mat::new(ws, (1, k)),
                 Mat::new(dy_t, (plane, 1)),
                 1.0,
                 par,
             );
-            g.col2im(dcol, r0, rows, dximg);
+            if !pointwise {
+                g.col2im(&dcol[..k * n], r0, rows, dximg);
+            }
         }
         acc
     };

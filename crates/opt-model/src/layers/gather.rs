@@ -74,7 +74,7 @@ mod tests {
             &device,
         );
         let i = Tensor::<2, Int>::from_data(TensorData::new(vec![5i64, 0], [2, 1]), &device);
-        let got = gather_rows(v, i).into_data().to_vec::<f32>().unwrap();
+        let got = gather_rows(v, i).into_data().try_to_vec::<f32>().unwrap();
         assert_eq!(got, vec![4.0, 5.0, 6.0, 7.0]);
     }
 }
