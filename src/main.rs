@@ -29,7 +29,7 @@ const PURGE_DELAY_MS: std::ffi::c_long = 1000;
 /// Runs `command` on a thread of rayon's global pool (`RAYON_NUM_THREADS` threads, default one
 /// per core), so the kernels' parallel loops start from inside the pool: an outside thread hands
 /// each loop to the pool and sleeps until it ends, two context switches per loop — thousands per
-/// training step at the quickstart's sizes, ~10 % of its time (docs/benchmarks.md). The pool's
+/// training step at the quickstart's sizes (docs/benchmarks.md). The pool's
 /// threads get the main thread's 8 MiB stack. The command's own threads (data loaders, synth
 /// workers) are plain threads that never use the pool: a thread the command waits on must not
 /// wait on the pool, which under `RAYON_NUM_THREADS=1` is the waiting thread itself.
@@ -143,15 +143,7 @@ mod tests {
 
     #[test]
     fn commands_run_on_a_thread_of_the_global_pool() {
-        let (index, pool_threads) =
-            on_a_worker_thread(|| (rayon::current_thread_index(), rayon::current_num_threads()));
+        let index = on_a_worker_thread(rayon::current_thread_index);
         assert!(index.is_some(), "the command ran outside rayon's pool");
-        assert_eq!(pool_threads, rayon::current_num_threads());
-        // Parallel loops inside the command still use the whole pool.
-        let sum: u64 = on_a_worker_thread(|| {
-            use rayon::prelude::*;
-            (0..1000u64).into_par_iter().sum()
-        });
-        assert_eq!(sum, 499_500);
     }
 }

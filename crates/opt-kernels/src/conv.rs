@@ -263,14 +263,14 @@ fn forward(
         let rows = rows_per_tile.min(g.oh - r0);
         let n = rows * g.ow;
         let ximg = &xs[bi * g.c_in * g.h * g.w..][..g.c_in * g.h * g.w];
-        let mut tile = None;
-        // The tile [k, n] as (first element, row stride).
-        let (col, col_rs) = if g.pointwise() {
+        let pointwise = g.pointwise();
+        let mut scratch_tile = scratch::take(if pointwise { 0 } else { k * n });
+        // The tile [k, n] as (first element, row stride): a 1×1 convolution's is the image.
+        let (col, col_rs) = if pointwise {
             (&ximg[r0 * g.w..], plane)
         } else {
-            let col = tile.insert(scratch::take(k * n));
-            g.im2col(ximg, r0, rows, col);
-            (&col[..], n)
+            g.im2col(ximg, r0, rows, &mut scratch_tile);
+            (&scratch_tile[..], n)
         };
         assert!(k == 0 || (k - 1) * col_rs + n <= col.len());
         // out[bi, :, r0.., :] = W [c_out, k] · col [k, n], rows of the output plane-strided.
