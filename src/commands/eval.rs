@@ -336,8 +336,8 @@ impl Collected {
         json.insert("views".into(), config.data.views.into());
         if !self.accuracy.is_empty() {
             println!(
-                "pose accuracy per class (ground-truth masks and classes; means in ° and cm, \
-                 accuracies in %)\n{}\n",
+                "pose accuracy per class (ground-truth masks and classes; mean and median \
+                 rotation in °, mean translation in cm, accuracies in %)\n{}\n",
                 self.accuracy.table()
             );
             json.insert("pose_accuracy".into(), self.accuracy.summary_json());

@@ -144,6 +144,7 @@ struct TableRow {
     name: String,
     objects: Option<usize>,
     rot_deg: f64,
+    rot_median_deg: f64,
     trans_cm: f64,
     accuracies: [f64; TABLE_THRESHOLDS.len()],
 }
@@ -155,6 +156,7 @@ impl TableRow {
             name: name.to_string(),
             objects,
             rot_deg: get("rot_deg"),
+            rot_median_deg: get("rot_median_deg"),
             trans_cm: get("trans_cm"),
             accuracies: TABLE_THRESHOLDS.map(|(d, c)| get(&format!("{d}deg{c}cm"))),
         }
@@ -171,8 +173,8 @@ fn render_table(rows: &[TableRow], objects: usize) -> String {
     let mut out = String::new();
     let _ = write!(
         out,
-        "{:<12}{:>8}{:>8}{:>8}",
-        "class", "objects", "rot°", "cm"
+        "{:<12}{:>8}{:>8}{:>8}{:>8}",
+        "class", "objects", "rot°", "median", "cm"
     );
     for (d, c) in TABLE_THRESHOLDS {
         let _ = write!(out, "{:>8}", format!("{d}°{c}cm"));
@@ -181,9 +183,10 @@ fn render_table(rows: &[TableRow], objects: usize) -> String {
         let objects = row.objects.map_or(String::new(), |n| n.to_string());
         let _ = write!(
             out,
-            "\n{:<12}{objects:>8}{}{}",
+            "\n{:<12}{objects:>8}{}{}{}",
             row.name,
             cell(row.rot_deg, 1),
+            cell(row.rot_median_deg, 1),
             cell(row.trans_cm, 2)
         );
         for a in row.accuracies {
@@ -250,20 +253,20 @@ mod tests {
                 .map(str::to_string)
                 .collect::<Vec<_>>()
         };
-        // name, objects, rot°, cm, 5°2cm, 10°5cm
+        // name, objects, rot°, median rot°, cm, 5°2cm, 10°5cm
         assert_eq!(
             row("camera"),
-            ["camera", "2", "19.5", "1.00", "0.0", "50.0"]
+            ["camera", "2", "19.5", "19.5", "1.00", "0.0", "50.0"]
         );
         assert_eq!(
             row("bottle"),
-            ["bottle", "4", "5.5", "2.75", "25.0", "75.0"]
+            ["bottle", "4", "5.5", "5.0", "2.75", "25.0", "75.0"]
         );
-        assert_eq!(row("all")[..2], ["all", "6"]);
-        assert_eq!(row("all")[5], "66.7");
+        assert_eq!(row("all")[..4], ["all", "6", "10.2", "7.0"]);
+        assert_eq!(row("all")[6], "66.7");
         assert_eq!(
             row("class mean"),
-            ["class", "mean", "12.5", "-", "-", "62.5"]
+            ["class", "mean", "12.5", "-", "-", "-", "62.5"]
         );
         assert!(
             table.contains("(6 objects"),

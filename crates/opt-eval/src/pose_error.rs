@@ -76,11 +76,32 @@ impl PoseAccuracy {
         (a / n, b / n)
     }
 
-    /// Every figure under stable keys (`rot_deg`, `trans_cm`, `5deg2cm`, `5deg5cm`, `10deg2cm`,
-    /// `10deg5cm`; accuracies in %).
+    /// Median rotation error (°; the mean of the two middle errors for an even count); NaN when
+    /// empty. Unlike the mean it is not moved by a few flipped objects, so the two together
+    /// tell a broad error from a bimodal one.
+    pub fn median_rotation(&self) -> f64 {
+        let mut r: Vec<f64> = self.errors.iter().map(|(d, _)| *d).collect();
+        if r.is_empty() {
+            return f64::NAN;
+        }
+        r.sort_by(f64::total_cmp);
+        let n = r.len();
+        if n % 2 == 1 {
+            r[n / 2]
+        } else {
+            0.5 * (r[n / 2 - 1] + r[n / 2])
+        }
+    }
+
+    /// Every figure under stable keys (`rot_deg`, `rot_median_deg`, `trans_cm`, `5deg2cm`,
+    /// `5deg5cm`, `10deg2cm`, `10deg5cm`; accuracies in %).
     pub fn summary(&self) -> Vec<(String, f64)> {
         let (r, t) = self.mean();
-        let mut out = vec![("rot_deg".to_string(), r), ("trans_cm".to_string(), t)];
+        let mut out = vec![
+            ("rot_deg".to_string(), r),
+            ("rot_median_deg".to_string(), self.median_rotation()),
+            ("trans_cm".to_string(), t),
+        ];
         for (d, c) in DEGREE_CM_THRESHOLDS {
             out.push((format!("{d}deg{c}cm"), 100.0 * self.within(d, c)));
         }
@@ -92,6 +113,19 @@ impl PoseAccuracy {
 mod tests {
     use super::*;
     use nalgebra::Rotation3;
+
+    #[test]
+    fn the_median_is_not_moved_by_a_flip() {
+        let mut acc = PoseAccuracy::new();
+        assert!(acc.median_rotation().is_nan());
+        for d in [3.0, 5.0, 178.0] {
+            acc.add(d, 1.0);
+        }
+        assert_eq!(acc.median_rotation(), 5.0);
+        assert!((acc.mean().0 - 62.0).abs() < 1e-12);
+        acc.add(7.0, 1.0);
+        assert_eq!(acc.median_rotation(), 6.0);
+    }
 
     #[test]
     fn known_offsets_and_the_symmetric_rule() {
