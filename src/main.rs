@@ -29,10 +29,10 @@ const PURGE_DELAY_MS: std::ffi::c_long = 1000;
 /// Runs `command` on a thread of rayon's global pool (`RAYON_NUM_THREADS` threads, default one
 /// per core), so the kernels' parallel loops start from inside the pool: an outside thread hands
 /// each loop to the pool and sleeps until it ends, two context switches per loop — thousands per
-/// training step at the quickstart's sizes (docs/benchmarks.md). The pool's
-/// threads get the main thread's 8 MiB stack. The command's own threads (data loaders, synth
-/// workers) are plain threads that never use the pool: a thread the command waits on must not
-/// wait on the pool, which under `RAYON_NUM_THREADS=1` is the waiting thread itself.
+/// training step at the quickstart's sizes (docs/benchmarks.md). The pool's threads get the main
+/// thread's 8 MiB stack. The command's own threads (data loaders, synth workers) are plain
+/// threads that never use the pool: a thread the command waits on must not wait on the pool,
+/// which under `RAYON_NUM_THREADS=1` is the waiting thread itself.
 fn on_a_worker_thread<T: Send>(command: impl FnOnce() -> T + Send) -> T {
     const STACK_BYTES: usize = 8 << 20;
     // Fails only when the pool already exists, which then serves as it is.

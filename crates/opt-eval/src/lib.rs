@@ -21,5 +21,5 @@ pub mod results;
 pub use average_precision::{ApError, voc_average_precision};
 pub use class_accuracy::ClassPoseAccuracy;
 pub use pose_error::{
-    DEGREE_CM_THRESHOLDS, PoseAccuracy, rotation_error_deg, translation_error_cm,
+    DEGREE_CM_THRESHOLDS, PoseAccuracy, median, rotation_error_deg, translation_error_cm,
 };

@@ -80,17 +80,7 @@ impl PoseAccuracy {
     /// empty. Unlike the mean it is not moved by a few flipped objects, so the two together
     /// tell a broad error from a bimodal one.
     pub fn median_rotation(&self) -> f64 {
-        let mut r: Vec<f64> = self.errors.iter().map(|(d, _)| *d).collect();
-        if r.is_empty() {
-            return f64::NAN;
-        }
-        r.sort_by(f64::total_cmp);
-        let n = r.len();
-        if n % 2 == 1 {
-            r[n / 2]
-        } else {
-            0.5 * (r[n / 2 - 1] + r[n / 2])
-        }
+        median(self.errors.iter().map(|(d, _)| *d).collect())
     }
 
     /// Every figure under stable keys (`rot_deg`, `rot_median_deg`, `trans_cm`, `5deg2cm`,
@@ -106,6 +96,20 @@ impl PoseAccuracy {
             out.push((format!("{d}deg{c}cm"), 100.0 * self.within(d, c)));
         }
         out
+    }
+}
+
+/// The median of `values` (the mean of the two middle values for an even count); NaN when empty.
+pub fn median(mut values: Vec<f64>) -> f64 {
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n.is_multiple_of(2) {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    } else {
+        values[n / 2]
     }
 }
 

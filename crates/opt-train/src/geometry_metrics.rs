@@ -6,6 +6,7 @@
 
 use burn::tensor::{Bool, Tensor};
 use opt_data::pipeline::OptPoseBatch;
+use opt_eval::median;
 use opt_kernels::host::values_f64 as host;
 use opt_losses::{NormalizedGroundTruth, normalize_vggt_ground_truth};
 
@@ -132,15 +133,6 @@ impl DepthAccuracy {
 /// `p`, `g` and `valid` are the batch's host values, `per_sample` of them per sample.
 fn median_aligned_abs_rel(p: &[f64], g: &[f64], valid: &[bool], per_sample: usize) -> f64 {
     let b = p.len() / per_sample;
-    let median = |mut v: Vec<f64>| -> f64 {
-        v.sort_by(f64::total_cmp);
-        let n = v.len();
-        if n.is_multiple_of(2) {
-            0.5 * (v[n / 2 - 1] + v[n / 2])
-        } else {
-            v[n / 2]
-        }
-    };
     let mut total = 0.0;
     for i in 0..b {
         let pixels: Vec<usize> = (i * per_sample..(i + 1) * per_sample)
