@@ -148,6 +148,14 @@ impl Geometry {
     /// (n = rows·ow): row (c, i, j) holds input (c, r·sh + i − ph, x·sw + j − pw), zero in the
     /// padding. Every element of `col` is written.
     fn im2col(&self, img: &[f32], r0: usize, rows: usize, col: &mut [f32]) {
+        if self.sw == 1 && self.ow == self.w && self.kw <= self.w {
+            return self.im2col_shifted(img, r0, rows, col);
+        }
+        self.im2col_rows(img, r0, rows, col);
+    }
+
+    /// [`Self::im2col`] one output row at a time (any stride and padding).
+    fn im2col_rows(&self, img: &[f32], r0: usize, rows: usize, col: &mut [f32]) {
         let (h, w, ow) = (self.h, self.w, self.ow);
         let n = rows * ow;
         for c in 0..self.c_in {
@@ -181,6 +189,56 @@ impl Geometry {
                                 };
                             }
                         }
+                    }
+                }
+            }
+        }
+    }
+
+    /// [`Self::im2col`] at column stride 1 when the output is as wide as the input (`ow = w`:
+    /// "same" padding, a kernel no wider than the image). Each output row then reads its input
+    /// row at the column offset `j − pw`, so a run of output rows that read consecutive input
+    /// rows is one copy (zeros written back into each row's padded columns), and the rows outside
+    /// the image are zeros: the values of [`Self::im2col_rows`] in a handful of calls instead of
+    /// one per output row.
+    fn im2col_shifted(&self, img: &[f32], r0: usize, rows: usize, col: &mut [f32]) {
+        let (h, w) = (self.h, self.w);
+        let n = rows * w;
+        for c in 0..self.c_in {
+            let chan = &img[c * h * w..][..h * w];
+            for i in 0..self.kh {
+                // Output rows r whose input row iy = r0 + r·sh + i − ph lies in the image; at row
+                // stride sh > 1 consecutive output rows are not consecutive input rows.
+                let valid = |r: usize| {
+                    ((r0 + r) * self.sh + i)
+                        .checked_sub(self.ph)
+                        .filter(|&iy| iy < h)
+                };
+                for j in 0..self.kw {
+                    let dst = &mut col[((c * self.kh + i) * self.kw + j) * n..][..n];
+                    let (lo, hi) = self.run(j);
+                    let mut r = 0;
+                    while r < rows {
+                        let Some(iy) = valid(r) else {
+                            dst[r * w..][..w].fill(0.0);
+                            r += 1;
+                            continue;
+                        };
+                        // The run of rows r.. that read consecutive input rows iy..
+                        let mut end = r + 1;
+                        while end < rows && self.sh == 1 && valid(end) == Some(iy + end - r) {
+                            end += 1;
+                        }
+                        let block = &mut dst[r * w..end * w];
+                        // Element x of output row r reads input (iy, x + j − pw): one offset.
+                        let start = iy * w + lo + j - self.pw;
+                        let len = (end - r) * w - lo - (w - hi);
+                        block[lo..lo + len].copy_from_slice(&chan[start..start + len]);
+                        for row in block.chunks_exact_mut(w) {
+                            row[..lo].fill(0.0);
+                            row[hi..].fill(0.0);
+                        }
+                        r = end;
                     }
                 }
             }
@@ -527,6 +585,43 @@ mod tests {
                 d < 1e-4,
                 "{c_in}->{c_out} {size:?} k{k:?} s{stride:?} p{pad:?}: {d}"
             );
+        }
+    }
+
+    #[test]
+    fn the_shifted_im2col_equals_the_row_by_row_one() {
+        // "Same" padding at column stride 1, row strides 1 and 2, tiles that start inside the
+        // image and tiles that reach into the padding.
+        for (c_in, [h, w], [kh, kw], [sh, ph, pw]) in [
+            (2, [7, 6], [3, 3], [1, 1, 1]),
+            (1, [9, 5], [5, 5], [1, 2, 2]),
+            (3, [8, 4], [3, 1], [2, 1, 0]),
+            (2, [6, 7], [1, 3], [1, 0, 1]),
+        ] {
+            let g = Geometry {
+                b: 1,
+                c_in,
+                h,
+                w,
+                c_out: 1,
+                kh,
+                kw,
+                sh,
+                sw: 1,
+                ph,
+                pw,
+                oh: (h + 2 * ph - kh) / sh + 1,
+                ow: (w + 2 * pw - kw) + 1,
+            };
+            assert_eq!(g.ow, w);
+            let img: Vec<f32> = (0..c_in * h * w).map(|v| v as f32 + 1.0).collect();
+            for (r0, rows) in [(0, g.oh), (1, g.oh - 1), (0, 1), (g.oh - 2, 2)] {
+                let len = g.k() * rows * g.ow;
+                let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
+                g.im2col_shifted(&img, r0, rows, &mut a);
+                g.im2col_rows(&img, r0, rows, &mut b);
+                assert_eq!(a, b, "{c_in} {h}x{w} k{kh}x{kw} sh{sh} p{ph},{pw} r0 {r0}");
+            }
         }
     }
 

@@ -18,7 +18,6 @@
 //! - [`reduce`]: means and sums that avoid a CubeCL reduction bug on strided views;
 //! - [`autocast`]: the routed products in float16/bfloat16 on the GPU backends (mixed
 //!   precision, float32 master weights);
-//! - [`concurrent::join`]: two independent branches of a model on two threads (flex);
 //! - [`host`]: where random values are drawn (one seed, one model on every backend);
 //! - [`profile`]: wall-time spans of a step's parts, for the training-step benchmark;
 //! - [`self_attention::self_attention`]: a block's attention core from the fused `qkv` to the
@@ -31,7 +30,6 @@ mod scratch;
 
 pub mod attention;
 pub mod autocast;
-pub mod concurrent;
 pub mod conv;
 pub mod gelu;
 pub mod host;

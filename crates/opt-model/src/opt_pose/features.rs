@@ -22,32 +22,8 @@ impl OptPose {
         points: &BranchPoints,
         seed: u64,
     ) -> PointFeatures {
-        let [_, _, _, h, w] = input.images.dims();
-        // The two features share no tensor: on flex they are computed at the same time.
-        let (visual, geometric) = opt_kernels::concurrent::join(
-            &input.images.device(),
-            || self.visual_features(geometry, points, (h, w)),
-            || self.geometric_features(input, points, seed),
-        );
-        let ((visual_feats, rgb_local), (geometric, sonata, pts_local)) = (visual, geometric);
-        PointFeatures {
-            visual_feats,
-            rgb_local,
-            geometric,
-            sonata,
-            pts_local,
-        }
-    }
-
-    /// The feature-only DPT's maps `[B, S, C, H, W]` and their projection at the K sampled
-    /// pixels `[B·S, D/2, K]`.
-    fn visual_features(
-        &self,
-        geometry: &VggtOutput,
-        points: &BranchPoints,
-        (h, w): (usize, usize),
-    ) -> (Tensor<5>, Tensor<3>) {
         let [b, s, k, _] = points.colors.dims();
+        let [_, _, _, h, w] = input.images.dims();
         let bs = b * s;
         let visual_feats = self.nocs_head.visual_extractor.features(
             &geometry.aggregated_tokens,
@@ -67,20 +43,6 @@ impl OptPose {
                 .reshape([bs, c_vis, h * w])
                 .gather(2, idx),
         );
-        (visual_feats, rgb_local)
-    }
-
-    /// The point encoder's features `[B·S, C, K]` of the centred points with their colours and
-    /// normals, Sonata's whole output (when it is the encoder) and their projection
-    /// `[B·S, D/2, K]`.
-    fn geometric_features(
-        &self,
-        input: &OptPoseInput,
-        points: &BranchPoints,
-        seed: u64,
-    ) -> (Tensor<3>, Option<SonataOutput>, Tensor<3>) {
-        let [b, s, k, _] = points.colors.dims();
-        let bs = b * s;
         let colors = points.colors.clone().reshape([bs, k, 3]);
         let normals = points.normals.clone().reshape([bs, k, 3]);
         let (geometric, sonata) = match (&self.geometric_encoder, &self.sonata_backbone) {
@@ -101,7 +63,13 @@ impl OptPose {
             (None, None) => unreachable!("OptPose is built with one geometric encoder"),
         };
         let pts_local = self.pts_projector.forward(geometric.clone());
-        (geometric, sonata, pts_local)
+        PointFeatures {
+            visual_feats,
+            rgb_local,
+            geometric,
+            sonata,
+            pts_local,
+        }
     }
 }
 
