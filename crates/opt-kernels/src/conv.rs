@@ -100,15 +100,29 @@ struct Geometry {
 }
 
 impl Geometry {
-    fn of(x: &FlexTensor, weight: &FlexTensor, [sh, sw]: [usize; 2], [ph, pw]: [usize; 2]) -> Self {
+    fn of(x: &FlexTensor, weight: &FlexTensor, stride: [usize; 2], padding: [usize; 2]) -> Self {
         let (xs, ws) = (x.shape(), weight.shape());
-        let (h, w, kh, kw) = (xs[2], xs[3], ws[2], ws[3]);
+        Self::new(
+            [xs[0], xs[1], xs[2], xs[3]],
+            [ws[0], ws[2], ws[3]],
+            stride,
+            padding,
+        )
+    }
+
+    /// Input `[b, c_in, h, w]`, kernel `[c_out, kh, kw]`.
+    fn new(
+        [b, c_in, h, w]: [usize; 4],
+        [c_out, kh, kw]: [usize; 3],
+        [sh, sw]: [usize; 2],
+        [ph, pw]: [usize; 2],
+    ) -> Self {
         Geometry {
-            b: xs[0],
-            c_in: xs[1],
+            b,
+            c_in,
             h,
             w,
-            c_out: ws[0],
+            c_out,
             kh,
             kw,
             sh,
@@ -598,21 +612,7 @@ mod tests {
             (3, [8, 4], [3, 1], [2, 1, 0]),
             (2, [6, 7], [1, 3], [1, 0, 1]),
         ] {
-            let g = Geometry {
-                b: 1,
-                c_in,
-                h,
-                w,
-                c_out: 1,
-                kh,
-                kw,
-                sh,
-                sw: 1,
-                ph,
-                pw,
-                oh: (h + 2 * ph - kh) / sh + 1,
-                ow: (w + 2 * pw - kw) + 1,
-            };
+            let g = Geometry::new([1, c_in, h, w], [1, kh, kw], [sh, 1], [ph, pw]);
             assert_eq!(g.ow, w);
             let img: Vec<f32> = (0..c_in * h * w).map(|v| v as f32 + 1.0).collect();
             for (r0, rows) in [(0, g.oh), (1, g.oh - 1), (0, 1), (g.oh - 2, 2)] {
