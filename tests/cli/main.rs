@@ -88,6 +88,32 @@ fn block_benchmark_runs_a_tiny_step() {
 }
 
 #[test]
+fn object_heads_benchmark_times_the_branch_at_the_papers_widths() {
+    let out = opt(&[
+        "bench",
+        "object-heads",
+        "--batch",
+        "1",
+        "--points",
+        "64",
+        "--keypoints",
+        "8",
+        "--runs",
+        "1",
+    ]);
+    assert_succeeded(&out);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    for line in ["s/forward", "forward+backward", "D 256"] {
+        assert!(stdout.contains(line), "{line}: {stdout}");
+    }
+    let bad = opt(&["bench", "object-heads", "--points", "5000"]);
+    assert!(!bad.status.success());
+    let stderr = String::from_utf8_lossy(&bad.stderr);
+    assert!(stderr.contains("--points must be between"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
 fn train_step_benchmark_breaks_a_step_into_its_parts() {
     let dir = tempfile::tempdir().unwrap();
     let mut args = ["bench", "train-step", "--steps", "2", "--warmup", "1"]

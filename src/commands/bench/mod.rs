@@ -7,6 +7,7 @@ mod geometry;
 mod kernels;
 mod metrics;
 mod model;
+mod object_heads;
 mod train_step;
 
 use std::time::Instant;
@@ -37,6 +38,10 @@ pub enum BenchCommand {
     /// The Sonata point encoder: forward and forward+backward on object-sized point clouds
     /// (the paper's K = 1024 points × 4 frames by default), tiny or base sizes.
     Sonata(model::SonataBenchArgs),
+    /// The object branch alone at the paper's widths (M = 128, D = 256): keypoints, fusion,
+    /// cross-frame attention, object embedding, NOCS, pose head and reconstructor, forward and
+    /// forward+backward (the case `scripts/bench/object_bench.py` runs in PyTorch).
+    ObjectHeads(object_heads::ObjectHeadsArgs),
     /// Whole optimizer steps of a training configuration (the quickstart's by default) through
     /// the trainer, with each part's time: data loading, forward (backbone, points, point
     /// encoder, object heads), losses, backward, clipping, AdamW.
@@ -57,6 +62,7 @@ pub fn run(command: BenchCommand, device: &Device) -> Result<()> {
         BenchCommand::Metrics(args) => metrics::metrics(args),
         BenchCommand::Matmul(args) => kernels::matmul(args, device),
         BenchCommand::Sonata(args) => model::sonata(args, device),
+        BenchCommand::ObjectHeads(args) => object_heads::object_heads(args, device),
         BenchCommand::TrainStep(args) => train_step::train_step(args, device),
     }
 }

@@ -10,10 +10,12 @@ use super::{BranchPoints, ObjectPrediction, OptPose, OptPoseInput, PointFeatures
 use crate::object::{gather_pixels, pool_over_views};
 
 impl OptPose {
-    /// The object branch. `augment` is the training augmentations' RNG: with it the pose head
-    /// and the reconstructor read the keypoints under the reference's random pose
-    /// perturbation, whose effect on their outputs is then undone.
-    pub(super) fn object_prediction(
+    /// The object branch (stage 4 of [`OptPose::forward`]) on the earlier stages' `points` and
+    /// `features`; of `input` it reads only the dense NOCS map (for the keypoint NOCS target).
+    /// `augment` is the training augmentations' RNG: with it the pose head and the
+    /// reconstructor read the keypoints under the reference's random pose perturbation, whose
+    /// effect on their outputs is then undone.
+    pub fn object_prediction(
         &self,
         input: &OptPoseInput,
         points: &BranchPoints,

@@ -1,0 +1,165 @@
+//! The object branch alone at the paper's widths, the case `scripts/bench/object_bench.py` runs
+//! with the reference modules: keypoints, fusion, cross-frame attention, object embedding, NOCS,
+//! pose head and reconstructor, from the projected features and the centred points.
+
+use anyhow::{Context, Result, ensure};
+use burn::tensor::{Device, Distribution, Tensor};
+use clap::Args;
+
+use super::{median_seconds, peak_memory_mib};
+use opt_model::opt_pose::{BranchPoints, ForwardMode, OptPose, OptPoseConfig, OptPoseInput};
+
+#[derive(Args, Debug)]
+pub struct ObjectHeadsArgs {
+    /// Samples per batch B.
+    #[arg(long, default_value_t = 2)]
+    batch: usize,
+    /// Frames per sample S.
+    #[arg(long, default_value_t = 2)]
+    frames: usize,
+    /// Sampled pixels per frame K.
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
+    /// Keypoints M (the paper's 128).
+    #[arg(long, default_value_t = 128)]
+    keypoints: usize,
+    /// Timed runs (after one warm-up run).
+    #[arg(long, default_value_t = 3)]
+    runs: usize,
+}
+
+/// Side of the square crop the branch's inputs are drawn from: K pixels must fit in it.
+const CROP: usize = 56;
+
+pub(super) fn object_heads(args: ObjectHeadsArgs, device: &Device) -> Result<()> {
+    ensure!(
+        args.batch > 0 && args.frames > 0 && args.runs > 0 && args.keypoints > 0,
+        "--batch, --frames, --keypoints and --runs must be at least 1"
+    );
+    ensure!(
+        (1..=CROP * CROP).contains(&args.points),
+        "--points must be between 1 and {}",
+        CROP * CROP
+    );
+    // The paper's object branch; the stages before it (which only make its inputs here) tiny.
+    let tiny = OptPoseConfig::tiny();
+    let config = OptPoseConfig {
+        vggt: tiny.vggt,
+        sonata: tiny.sonata,
+        num_keypoints: args.keypoints,
+        absolute_scale: None,
+        relative_scale: None,
+        ..OptPoseConfig::paper()
+    };
+    config.validate().map_err(anyhow::Error::msg)?;
+    let forward = run(&config, &args, device, false)?;
+    let step = run(&config, &args, &device.clone().autodiff(), true)?;
+    let sizes = format!(
+        "B {} x S {}, K {}, M {}, D {}",
+        args.batch, args.frames, args.points, args.keypoints, config.feature_dim
+    );
+    println!("object heads forward on {device:?}: {sizes}: median {forward:.3} s/forward");
+    println!(
+        "object heads forward+backward: {sizes}: median {step:.3} s/step (median of {}), peak memory {:.0} MiB",
+        args.runs,
+        peak_memory_mib().unwrap_or(f64::NAN)
+    );
+    Ok(())
+}
+
+/// The median seconds of the branch's forward (`backward`: forward + backward of the sum of
+/// its outputs' mean squares) on `device`.
+fn run(
+    config: &OptPoseConfig,
+    args: &ObjectHeadsArgs,
+    device: &Device,
+    backward: bool,
+) -> Result<f64> {
+    let (b, s, k) = (args.batch, args.frames, args.points);
+    let model = config.init(device);
+    let mut input = OptPoseInput::new(Tensor::random(
+        [b, s, 3, CROP, CROP],
+        Distribution::Uniform(0.0, 1.0),
+        device,
+    ));
+    input.num_points = k;
+    // One whole forward makes the branch's inputs; then they are replaced by the PyTorch side's
+    // distributions: N(0, 1) features (leaves that take a gradient), points in a 12 cm cube
+    // 0.6 m away.
+    let out = model.forward(input.clone(), ForwardMode::Eval { seed: 0 });
+    let (mut points, mut features) = (detached_points(out.points), out.features);
+    features.visual_feats = features.visual_feats.detach();
+    features.geometric = features.geometric.detach();
+    features.sonata = None;
+    let half = config.feature_dim / 2;
+    let leaf = |t: Tensor<3>| if backward { t.require_grad() } else { t };
+    features.rgb_local = leaf(Tensor::random(
+        [b * s, half, k],
+        Distribution::Normal(0.0, 1.0),
+        device,
+    ));
+    features.pts_local = leaf(Tensor::random(
+        [b * s, half, k],
+        Distribution::Normal(0.0, 1.0),
+        device,
+    ));
+    points.centred = Tensor::random([b * s, k, 3], Distribution::Uniform(-0.06, 0.06), device);
+    // Constants, so no run's graph reaches back into the forward above.
+    points.center_pm = Tensor::<1>::from_floats([0.0, 0.0, 0.6], device)
+        .reshape([1, 1, 1, 3])
+        .expand([b, s, 1, 3]);
+    median_seconds(1, args.runs, |_| {
+        let object = model.object_prediction(&input, &points, &features, None);
+        let loss = output_loss(&object);
+        if backward {
+            let grads = loss.backward();
+            let g = gradient_at_the_pose_head(&model, &grads)?;
+            ensure!(g.is_finite(), "non-finite gradient");
+        } else {
+            ensure!(loss.into_scalar::<f32>().is_finite(), "non-finite output");
+        }
+        Ok(())
+    })
+}
+
+/// `points` cut from the graph of the forward that made them (which would otherwise stay alive).
+fn detached_points(p: BranchPoints) -> BranchPoints {
+    BranchPoints {
+        choose: p.choose,
+        camera_points_dense: p.camera_points_dense.detach(),
+        normals_dense: p.normals_dense.detach(),
+        points_pm: p.points_pm.detach(),
+        points_cam: p.points_cam.detach(),
+        colors: p.colors.detach(),
+        normals: p.normals.detach(),
+        branch_points: p.branch_points.detach(),
+        center_pm: p.center_pm.detach(),
+        centred: p.centred.detach(),
+    }
+}
+
+/// The sum of the mean squares of NOCS, the embedding, the pose and the reconstruction.
+fn output_loss(object: &opt_model::opt_pose::ObjectPrediction) -> Tensor<1> {
+    let r = &object.reconstruction;
+    let p = &object.pose;
+    object.nocs.clone().square().mean()
+        + object.z_obj.clone().square().mean()
+        + p.rotation.clone().square().mean()
+        + p.translation.clone().square().mean()
+        + p.size.clone().square().mean()
+        + r.model.clone().square().mean()
+        + r.delta.clone().square().mean()
+}
+
+/// The sum of |∂loss/∂w| over the pose head's last translation layer.
+fn gradient_at_the_pose_head(model: &OptPose, grads: &burn::tensor::Gradients) -> Result<f32> {
+    let g = model
+        .pose_head
+        .translation_estimator
+        .l_4
+        .weight
+        .val()
+        .grad(grads)
+        .context("no gradient reached the pose head")?;
+    Ok(g.abs().sum().into_scalar::<f32>())
+}
