@@ -12,6 +12,7 @@
 //! - [`layer_norm`]: LayerNorm in one pass, saving only per-row statistics;
 //! - [`linear`]: `x·W + b` with the bias as the product's start and a copy-free backward;
 //! - [`gelu`]: exact GELU with a vectorised erf;
+//! - [`relu`]: ReLU whose backward keeps the output, not the input (one activation less);
 //! - [`interpolate::bilinear`]: separable bilinear resizing, with its backward;
 //! - [`conv2d`]: NCHW im2col convolution for inference (Burn's under autodiff);
 //! - [`rope::rope_2d`]: VGGT's 2-D rotary embedding as one op;
@@ -38,6 +39,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod profile;
 pub mod reduce;
+pub mod relu;
 pub mod rope;
 pub mod self_attention;
 
@@ -46,3 +48,4 @@ pub use conv::conv2d;
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;
+pub use relu::relu;

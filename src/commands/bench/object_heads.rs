@@ -3,11 +3,14 @@
 //! pose head and reconstructor, from the projected features and the centred points.
 
 use anyhow::{Context, Result, ensure};
+use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 
 use super::{median_seconds, peak_memory_mib};
-use opt_model::opt_pose::{BranchPoints, ForwardMode, OptPose, OptPoseConfig, OptPoseInput};
+use opt_model::opt_pose::{
+    BranchPoints, ForwardMode, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput, PointFeatures,
+};
 
 #[derive(Args, Debug)]
 pub struct ObjectHeadsArgs {
@@ -77,20 +80,34 @@ fn run(
 ) -> Result<f64> {
     let (b, s, k) = (args.batch, args.frames, args.points);
     let model = config.init(device);
-    let mut input = OptPoseInput::new(Tensor::random(
-        [b, s, 3, CROP, CROP],
-        Distribution::Uniform(0.0, 1.0),
-        device,
-    ));
-    input.num_points = k;
-    // One whole forward makes the branch's inputs; then they are replaced by the PyTorch side's
+    // One whole forward on the plain device makes the branch's inputs (under autodiff its graph
+    // would stay alive beside the timed runs'); then most are replaced by the PyTorch side's
     // distributions: N(0, 1) features (leaves that take a gradient), points in a 12 cm cube
     // 0.6 m away.
-    let out = model.forward(input.clone(), ForwardMode::Eval { seed: 0 });
-    let (mut points, mut features) = (detached_points(out.points), out.features);
-    features.visual_feats = features.visual_feats.detach();
-    features.geometric = features.geometric.detach();
-    features.sonata = None;
+    let (plain_model, plain) = match backward {
+        true => (model.valid(), device.clone().inner()),
+        false => (model.clone(), device.clone()),
+    };
+    let images = Tensor::<5>::random(
+        [b, s, 3, CROP, CROP],
+        Distribution::Uniform(0.0, 1.0),
+        &plain,
+    );
+    let mut plain_input = OptPoseInput::new(images.clone());
+    plain_input.num_points = k;
+    let OptPoseOutput {
+        points, features, ..
+    } = plain_model.forward(plain_input, ForwardMode::Eval { seed: 0 });
+    let input = OptPoseInput::new(Tensor::from_data(images.into_data(), device));
+    let mut points = points_on(points, device);
+    let move_3 = |t: Tensor<3>| Tensor::<3>::from_data(t.into_data(), device);
+    let mut features = PointFeatures {
+        visual_feats: Tensor::from_data(features.visual_feats.into_data(), device),
+        rgb_local: move_3(features.rgb_local),
+        geometric: move_3(features.geometric),
+        sonata: None,
+        pts_local: move_3(features.pts_local),
+    };
     let half = config.feature_dim / 2;
     let leaf = |t: Tensor<3>| if backward { t.require_grad() } else { t };
     features.rgb_local = leaf(Tensor::random(
@@ -122,19 +139,22 @@ fn run(
     })
 }
 
-/// `points` cut from the graph of the forward that made them (which would otherwise stay alive).
-fn detached_points(p: BranchPoints) -> BranchPoints {
+/// `p`'s tensors copied to `device`.
+fn points_on(p: BranchPoints, device: &Device) -> BranchPoints {
+    fn on<const D: usize>(t: Tensor<D>, device: &Device) -> Tensor<D> {
+        Tensor::from_data(t.into_data(), device)
+    }
     BranchPoints {
-        choose: p.choose,
-        camera_points_dense: p.camera_points_dense.detach(),
-        normals_dense: p.normals_dense.detach(),
-        points_pm: p.points_pm.detach(),
-        points_cam: p.points_cam.detach(),
-        colors: p.colors.detach(),
-        normals: p.normals.detach(),
-        branch_points: p.branch_points.detach(),
-        center_pm: p.center_pm.detach(),
-        centred: p.centred.detach(),
+        choose: Tensor::from_data(p.choose.into_data(), device),
+        camera_points_dense: on(p.camera_points_dense, device),
+        normals_dense: on(p.normals_dense, device),
+        points_pm: on(p.points_pm, device),
+        points_cam: on(p.points_cam, device),
+        colors: on(p.colors, device),
+        normals: on(p.normals, device),
+        branch_points: on(p.branch_points, device),
+        center_pm: on(p.center_pm, device),
+        centred: on(p.centred, device),
     }
 }
 

@@ -6,8 +6,8 @@ use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::relu;
 use burn::tensor::{Bool, Device, Tensor, TensorData};
+use opt_kernels::relu;
 
 use super::mha::{MultiheadAttention, MultiheadAttentionConfig};
 

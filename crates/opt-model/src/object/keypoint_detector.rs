@@ -7,8 +7,9 @@ use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Distribution, Tensor};
+use opt_kernels::relu;
 
 use super::mha::{MultiheadAttention, MultiheadAttentionConfig};
 use opt_kernels::reduce::Reductions;

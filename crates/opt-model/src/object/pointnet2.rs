@@ -11,9 +11,9 @@ use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use opt_kernels::reduce::Reductions;
+use opt_kernels::relu;
 
 /// Most threads of the reference's FPS kernel block (`TOTAL_THREADS` in `cuda_utils.h`).
 const FPS_MAX_THREADS: usize = 512;

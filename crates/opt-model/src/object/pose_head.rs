@@ -7,10 +7,10 @@ use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
 use opt_geometry::batched::{homogeneous, rotation_6d_to_matrix};
 use opt_kernels::reduce::Reductions;
+use opt_kernels::relu;
 
 /// Configuration of a [`PoseHead`] (defaults: the reference's hard-coded widths).
 #[derive(Config, Debug)]

@@ -5,9 +5,9 @@
 use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 use opt_kernels::reduce::Reductions;
+use opt_kernels::relu;
 
 /// Configuration of a [`Reconstructor`] (OPT: 8 points per keypoint, width 256).
 #[derive(Config, Debug)]

@@ -7,9 +7,10 @@ use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Int, Tensor};
 use opt_kernels::reduce::Reductions;
+use opt_kernels::relu;
 
 /// Configuration of a [`VisualGeoFusion`] (OPT: k = 8, 16, 32; width 256).
 #[derive(Config, Debug)]

@@ -2,8 +2,9 @@ use crate::layers::{LayerNorm, LayerNormConfig};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{relu, silu};
+use burn::tensor::activation::silu;
 use burn::tensor::{Device, Tensor};
+use opt_kernels::relu;
 
 use crate::layers::{Block, BlockConfig, Mlp, MlpConfig};
 use opt_kernels::reduce::Reductions;

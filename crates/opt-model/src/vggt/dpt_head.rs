@@ -3,8 +3,8 @@ use burn::config::Config;
 use burn::module::Module;
 use burn::nn::PaddingConfig2d;
 use burn::nn::conv::{Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig};
-use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor, TensorData};
+use opt_kernels::relu;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex, OnceLock};
 
