@@ -271,6 +271,47 @@ fn a_run_whose_steps_are_all_skipped_stops_with_an_error() {
     );
 }
 
+/// The peak resident memory (KiB) of `opt train` on the shrunk quickstart for `steps` steps
+/// whose every update after the first is skipped (the first throws the weights to ~1e30).
+#[cfg(target_os = "linux")]
+fn peak_kib_of_a_skipping_run(dir: &Path, steps: usize) -> i64 {
+    let run = dir.join(format!("run{steps}"));
+    let extra = [
+        "--set",
+        "optim.heads_lr=1e30",
+        "--set",
+        "run.max_bad_steps=1000",
+        // No checkpoint before the end, where the run stops as diverged.
+        "--set",
+        "run.checkpoint_every=0",
+    ];
+    let (child, log) = spawn_train_tiny(&run, steps, &extra);
+    let mut status = 0;
+    // SAFETY: an all-zero rusage is a valid value for wait4 to overwrite.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: the child is ours and not waited for elsewhere; both pointers are valid.
+    let pid = unsafe { libc::wait4(child.id() as libc::pid_t, &mut status, 0, &mut usage) };
+    assert_eq!(pid, child.id() as libc::pid_t, "wait4 failed");
+    let stderr = std::fs::read_to_string(&log).unwrap_or_default();
+    assert!(stderr.contains("diverged"), "{stderr}");
+    usage.ru_maxrss
+}
+
+#[test]
+#[cfg(target_os = "linux")]
+fn skipped_steps_do_not_keep_their_activations() {
+    // A skipped step's objective is dropped without a backward; Burn's autodiff would keep its
+    // graph, so every consecutive skip held one more step's activations (~14 MiB a step here,
+    // +280 MiB over 20 skips before the fix).
+    let dir = tempfile::tempdir().unwrap();
+    let short = peak_kib_of_a_skipping_run(dir.path(), 4);
+    let long = peak_kib_of_a_skipping_run(dir.path(), 24);
+    assert!(
+        long - short < 60 * 1024,
+        "20 more skipped steps raised the peak from {short} to {long} KiB"
+    );
+}
+
 #[test]
 fn an_empty_output_dir_and_a_state_past_the_run_are_refused() {
     let out = opt(&[

@@ -332,6 +332,21 @@ fn gather_latents(
     Ok(Some(latents))
 }
 
+/// Back-propagates a skipped step's objectives and discards the gradients. Burn's autodiff
+/// keeps the graph of a dropped objective — every activation its forward saved — until a later
+/// backward reaches a node it shares, so each consecutive skipped step would otherwise hold one
+/// more step's activations (docs/experiments.md, 2026-12-25). The parameters and the optimizer
+/// are untouched: the run is the same either way.
+fn release_graphs(objectives: &[(Objective, f32)], device: &Device) {
+    span("backward", device, || {
+        for (objective, _) in objectives {
+            if let Some(total) = objective.total() {
+                drop(total.backward());
+            }
+        }
+    });
+}
+
 /// The step after the shards' objectives: every rank learns whether all are finite and the
 /// batch's logged terms, back-propagates its shards, and the gradients are summed over the
 /// ranks.
@@ -389,6 +404,7 @@ fn reduce_step(
         mine
     };
     if !finite {
+        release_graphs(&objectives, device);
         return Ok(None);
     }
     let mut heads: Option<GradientsParams> = None;

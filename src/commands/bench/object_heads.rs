@@ -100,28 +100,17 @@ fn run(
     } = plain_model.forward(plain_input, ForwardMode::Eval { seed: 0 });
     let input = OptPoseInput::new(Tensor::from_data(images.into_data(), device));
     let mut points = points_on(points, device);
-    let move_3 = |t: Tensor<3>| Tensor::<3>::from_data(t.into_data(), device);
-    let mut features = PointFeatures {
-        visual_feats: Tensor::from_data(features.visual_feats.into_data(), device),
-        rgb_local: move_3(features.rgb_local),
-        geometric: move_3(features.geometric),
-        sonata: None,
-        pts_local: move_3(features.pts_local),
-    };
     let half = config.feature_dim / 2;
     let leaf = |t: Tensor<3>| if backward { t.require_grad() } else { t };
-    features.rgb_local = leaf(Tensor::random(
-        [b * s, half, k],
-        Distribution::Normal(0.0, 1.0),
-        device,
-    ));
-    features.pts_local = leaf(Tensor::random(
-        [b * s, half, k],
-        Distribution::Normal(0.0, 1.0),
-        device,
-    ));
+    let normal = || Tensor::<3>::random([b * s, half, k], Distribution::Normal(0.0, 1.0), device);
+    let features = PointFeatures {
+        visual_feats: Tensor::from_data(features.visual_feats.into_data(), device),
+        rgb_local: leaf(normal()),
+        geometric: Tensor::from_data(features.geometric.into_data(), device),
+        sonata: None,
+        pts_local: leaf(normal()),
+    };
     points.centred = Tensor::random([b * s, k, 3], Distribution::Uniform(-0.06, 0.06), device);
-    // Constants, so no run's graph reaches back into the forward above.
     points.center_pm = Tensor::<1>::from_floats([0.0, 0.0, 0.6], device)
         .reshape([1, 1, 1, 3])
         .expand([b, s, 1, 3]);
