@@ -97,3 +97,21 @@ fn peak_memory_mib() -> Option<f64> {
     let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
     Some(kib / 1024.0)
 }
+
+/// The sum of |∂loss/∂w| over the pose head's last translation layer: that a backward reached
+/// the object branch's end, and finitely.
+fn pose_head_gradient(
+    model: &opt_model::opt_pose::OptPose,
+    grads: &burn::tensor::Gradients,
+) -> Result<f32> {
+    use anyhow::Context;
+    let g = model
+        .pose_head
+        .translation_estimator
+        .l_4
+        .weight
+        .val()
+        .grad(grads)
+        .context("no gradient reached the pose head")?;
+    Ok(g.abs().sum().into_scalar::<f32>())
+}

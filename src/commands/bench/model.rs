@@ -280,16 +280,8 @@ pub(super) fn model(args: ModelBenchArgs, device: &Device) -> Result<()> {
                 + out.geometry.depth.mean();
             if backward {
                 let grads = loss.backward();
-                let g = model
-                    .pose_head
-                    .translation_estimator
-                    .l_4
-                    .weight
-                    .val()
-                    .grad(&grads)
-                    .context("no gradient reached the pose head")?;
                 ensure!(
-                    g.abs().sum().into_scalar::<f32>().is_finite(),
+                    super::pose_head_gradient(&model, &grads)?.is_finite(),
                     "non-finite gradient"
                 );
             } else {

@@ -2,14 +2,14 @@
 //! with the reference modules: keypoints, fusion, cross-frame attention, object embedding, NOCS,
 //! pose head and reconstructor, from the projected features and the centred points.
 
-use anyhow::{Context, Result, ensure};
+use anyhow::{Result, ensure};
 use burn::module::Module;
 use burn::tensor::{Device, Distribution, Tensor};
 use clap::Args;
 
 use super::{median_seconds, peak_memory_mib};
 use opt_model::opt_pose::{
-    BranchPoints, ForwardMode, OptPose, OptPoseConfig, OptPoseInput, OptPoseOutput, PointFeatures,
+    BranchPoints, ForwardMode, OptPoseConfig, OptPoseInput, OptPoseOutput, PointFeatures,
 };
 
 #[derive(Args, Debug)]
@@ -119,7 +119,7 @@ fn run(
         let loss = output_loss(&object);
         if backward {
             let grads = loss.backward();
-            let g = gradient_at_the_pose_head(&model, &grads)?;
+            let g = super::pose_head_gradient(&model, &grads)?;
             ensure!(g.is_finite(), "non-finite gradient");
         } else {
             ensure!(loss.into_scalar::<f32>().is_finite(), "non-finite output");
@@ -158,17 +158,4 @@ fn output_loss(object: &opt_model::opt_pose::ObjectPrediction) -> Tensor<1> {
         + p.size.clone().square().mean()
         + r.model.clone().square().mean()
         + r.delta.clone().square().mean()
-}
-
-/// The sum of |∂loss/∂w| over the pose head's last translation layer.
-fn gradient_at_the_pose_head(model: &OptPose, grads: &burn::tensor::Gradients) -> Result<f32> {
-    let g = model
-        .pose_head
-        .translation_estimator
-        .l_4
-        .weight
-        .val()
-        .grad(grads)
-        .context("no gradient reached the pose head")?;
-    Ok(g.abs().sum().into_scalar::<f32>())
 }
