@@ -65,29 +65,38 @@ mod tests {
     use super::*;
     use burn::tensor::{Device, Distribution, TensorData};
 
-    /// The output and the input's gradient of `relu` and of Burn's ReLU, as host values.
-    fn both(x0: &Tensor<2>, device: &Device) -> [(Vec<f32>, Vec<f32>); 2] {
-        let w = Tensor::<2>::random(x0.dims(), Distribution::Normal(0.0, 1.0), device);
+    /// The output and the input's gradient of `relu` and of Burn's ReLU on `x0` (transposed
+    /// first when `transpose`: a strided input), as bit patterns.
+    fn both(x0: &Tensor<2>, transpose: bool) -> [(Vec<u32>, Vec<u32>); 2] {
+        let device = Device::flex().autodiff();
+        let [r, c] = x0.dims();
+        let dims = if transpose { [c, r] } else { [r, c] };
+        let w = Tensor::<2>::random(dims, Distribution::Normal(0.0, 1.0), &device);
+        let bits = |t: Tensor<2>| -> Vec<u32> {
+            let v = t.to_data().try_to_vec::<f32>().unwrap();
+            v.iter().map(|x| x.to_bits()).collect()
+        };
         [true, false].map(|ours| {
-            let x = Tensor::<2>::from_data(x0.to_data(), device).require_grad();
-            let y = if ours {
-                relu(x.clone())
+            let x = Tensor::<2>::from_data(x0.to_data(), &device).require_grad();
+            let t = if transpose {
+                x.clone().swap_dims(0, 1)
             } else {
-                burn::tensor::activation::relu(x.clone())
+                x.clone()
+            };
+            let y = if ours {
+                relu(t)
+            } else {
+                burn::tensor::activation::relu(t)
             };
             // A layer after the ReLU, so its output is also saved there.
             let grads = (y.clone() * w.clone()).sum().backward();
             let g = x.grad(&grads).expect("a gradient for x");
-            (
-                y.inner().to_data().try_to_vec::<f32>().unwrap(),
-                g.to_data().try_to_vec::<f32>().unwrap(),
-            )
+            (bits(y.inner()), bits(g))
         })
     }
 
     #[test]
     fn equals_burns_relu_bit_for_bit_with_its_gradient() {
-        let device = Device::flex().autodiff();
         let mut values: Vec<f32> =
             Tensor::<1>::random([600], Distribution::Normal(0.0, 1.0), &Device::flex())
                 .to_data()
@@ -95,35 +104,19 @@ mod tests {
                 .unwrap();
         values[..6].copy_from_slice(&[0.0, -0.0, f32::NAN, f32::INFINITY, -f32::INFINITY, 1e-40]);
         let x0 = Tensor::<2>::from_data(TensorData::new(values, [20, 30]), &Device::flex());
-        let [(y1, g1), (y2, g2)] = both(&x0, &device);
-        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        assert_eq!(bits(&y1), bits(&y2));
-        assert_eq!(bits(&g1), bits(&g2));
+        let [(y1, g1), (y2, g2)] = both(&x0, false);
+        assert_eq!(y1, y2);
+        assert_eq!(g1, g2);
         assert!(
-            y1[2].is_nan() && g1[2] != 0.0,
+            f32::from_bits(y1[2]).is_nan() && f32::from_bits(g1[2]) != 0.0,
             "NaN passes its gradient on, as Burn's does"
         );
     }
 
     #[test]
     fn a_transposed_input_gives_burns_values_and_gradient() {
-        let device = Device::flex().autodiff();
-        let w = Tensor::<2>::random([5, 7], Distribution::Normal(0.0, 1.0), &device);
         let x0 = Tensor::<2>::random([7, 5], Distribution::Normal(0.0, 1.0), &Device::flex());
-        let [(y1, g1), (y2, g2)] = [true, false].map(|ours| {
-            let x = Tensor::<2>::from_data(x0.to_data(), &device).require_grad();
-            let t = x.clone().swap_dims(0, 1);
-            let y = if ours {
-                relu(t)
-            } else {
-                burn::tensor::activation::relu(t)
-            };
-            let grads = (y.clone() * w.clone()).sum().backward();
-            (
-                y.inner().to_data(),
-                x.grad(&grads).expect("a gradient").to_data(),
-            )
-        });
+        let [(y1, g1), (y2, g2)] = both(&x0, true);
         assert_eq!(y1, y2);
         assert_eq!(g1, g2);
     }
