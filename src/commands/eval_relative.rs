@@ -308,10 +308,7 @@ pub fn run(
     }
     let scoring = PairScoring {
         config,
-        crop: CropConfig {
-            size: config.data.image_size,
-            ..CropConfig::default()
-        },
+        crop: opt_train::crop_config(config),
         predictor: match (model, &predictions) {
             _ if opts.oracle => Predictor::Oracle,
             (_, Some(preds)) => Predictor::File {

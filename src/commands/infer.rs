@@ -340,10 +340,7 @@ pub fn run(args: InferArgs, device: &Device) -> Result<()> {
             dir.display()
         );
     }
-    let crop_config = CropConfig {
-        size: config.data.image_size,
-        ..CropConfig::default()
-    };
+    let crop_config = opt_train::crop_config(&config);
     let views: Vec<View> = (0..n)
         .map(|i| load_view(&args, i, &crop_config))
         .collect::<Result<_>>()?;

@@ -6,9 +6,23 @@
 use nalgebra::Vector3;
 use opt_geometry::Intrinsics;
 use rand::Rng;
+use serde::{Deserialize, Serialize};
 
 use crate::formats::{DataError, bbox_of};
 use crate::record::{FrameRecord, ObjectRecord};
+
+/// What the model sees outside the object's mask (`data.background`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Background {
+    /// OPT's input: the crop's background colour is zeroed and the model replaces those pixels
+    /// with its learned mask token, so it sees the object alone.
+    #[default]
+    Masked,
+    /// The crop as rendered or photographed, table and neighbours included, and no mask token:
+    /// how VGGT itself is trained (geometry pretraining on context the views share).
+    Kept,
+}
 
 /// Crop settings.
 #[derive(Debug, Clone, PartialEq)]
@@ -17,8 +31,8 @@ pub struct CropConfig {
     pub size: usize,
     /// The window side is `max(box h, box w) · (1 + padding)`.
     pub padding: f64,
-    /// Zero the colour of background pixels (outside the object mask).
-    pub zero_background: bool,
+    /// Whether the pixels outside the object mask are zeroed for the mask token or kept.
+    pub background: Background,
 }
 
 impl Default for CropConfig {
@@ -26,7 +40,7 @@ impl Default for CropConfig {
         Self {
             size: 518,
             padding: 0.2,
-            zero_background: true,
+            background: Background::Masked,
         }
     }
 }
@@ -53,6 +67,8 @@ pub struct ObjectCrop {
     pub crop_box: [f32; 4],
     /// The object's annotation (pose in the camera frame, unchanged by cropping).
     pub object: ObjectRecord,
+    /// What `rgb` holds outside the mask.
+    pub background: Background,
 }
 
 impl ObjectCrop {
@@ -111,7 +127,7 @@ pub fn crop_object(
                 }
             }
             let px = bilinear_rgb(&frame.rgb, w, h, sx, sy);
-            if !config.zero_background || mask[o] {
+            if config.background == Background::Kept || mask[o] {
                 rgb[o * 3..o * 3 + 3].copy_from_slice(&px);
             }
         }
@@ -132,6 +148,7 @@ pub fn crop_object(
         window: [x0, y0, side],
         crop_box,
         object: object.clone(),
+        background: config.background,
     })
 }
 

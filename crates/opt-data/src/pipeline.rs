@@ -16,7 +16,7 @@ use opt_geometry::sampling::sample_mask_pixels;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::crop::{Augmentations, CropConfig, ObjectCrop, crop_object};
+use crate::crop::{Augmentations, Background, CropConfig, ObjectCrop, crop_object};
 use crate::formats::DataError;
 pub use crate::formats::{BopScenes, ConcatSource, FrameSource};
 pub use crate::synth::{SyntheticSource, synthetic_frame_record};
@@ -354,8 +354,10 @@ impl Iterator for Prefetcher {
 /// Model input and ground truth of a batch of [`MultiViewItem`]s (B samples × S views).
 #[derive(Debug, Clone)]
 pub struct OptPoseBatch {
-    /// Images `[B, S, 3, H, W]` in [0, 1] (background zeroed).
+    /// Images `[B, S, 3, H, W]` in [0, 1] (background zeroed, unless `background` is kept).
     pub images: Tensor<5>,
+    /// What the images hold outside the masks (the same for every view of the batch).
+    pub background: Background,
     /// Object masks `[B, S, H, W]` (1 = object).
     pub masks: Tensor<4>,
     /// Sampled pixels `[B, S, K]`.
@@ -403,12 +405,16 @@ impl Batcher<MultiViewItem, OptPoseBatch> for OptPoseBatcher {
         let s = items[0].views.len();
         let n = items[0].views[0].size;
         let k = items[0].choose[0].len();
+        let background = items[0].views[0].background;
         for item in &items {
             assert!(
                 item.views.len() == s
-                    && item.views.iter().all(|v| v.size == n)
+                    && item
+                        .views
+                        .iter()
+                        .all(|v| v.size == n && v.background == background)
                     && item.choose.iter().all(|c| c.len() == k),
-                "every sample of a batch needs the same views, crop size and K"
+                "every sample of a batch needs the same views, crop size, background and K"
             );
         }
         let (mut images, mut masks, mut depth, mut nocs) =
@@ -469,6 +475,7 @@ impl Batcher<MultiViewItem, OptPoseBatch> for OptPoseBatcher {
         };
         OptPoseBatch {
             images: Tensor::from_data(TensorData::new(images, [b, s, 3, n, n]), device),
+            background,
             masks: t4(masks, [b, s, n, n]),
             choose: Tensor::from_data(TensorData::new(choose, [b, s, k]), device),
             depth: t4(depth, [b, s, n, n]),

@@ -1,6 +1,6 @@
 //! The object-centric pipeline on synthetic scenes written in the NOCS layout: the virtual crop
 //! camera keeps the geometry exact (NOCS → cropped depth Umeyama gives the pose), backgrounds
-//! are zeroed, views group by instance, samples are deterministic by seed and epoch, the
+//! are zeroed (or kept), views group by instance, samples are deterministic by seed and epoch, the
 //! prefetching loader keeps the order, bad files stop the run or are skipped and counted, and
 //! the batcher produces the model's tensors with the cameras of the views.
 
@@ -9,7 +9,7 @@ use std::sync::Arc;
 use burn::data::dataloader::batcher::Batcher;
 use burn::tensor::Device;
 use nalgebra::Vector3;
-use opt_data::crop::{Augmentations, CropConfig, crop_object, crop_point};
+use opt_data::crop::{Augmentations, Background, CropConfig, crop_object, crop_point};
 use opt_data::formats::{NocsDataset, NocsSource};
 use opt_data::pipeline::{
     BadDataPolicy, FrameSource, MultiViewDataset, OptPoseBatcher, Prefetcher, group_consecutive,
@@ -75,6 +75,54 @@ fn crops_keep_the_geometry_and_zero_the_background() {
     let t = (fit.translation - object.translation).norm();
     assert!(rot < 2.0 && t < 0.005, "crop geometry: {rot}°, {t} m");
     assert!((fit.scale / object.nocs_scale - 1.0).abs() < 0.02);
+}
+
+#[test]
+fn a_kept_background_is_the_rendered_colour_and_the_padding_widens_the_window() {
+    let (dir, _) = synthetic_root(1, 1);
+    let ds = NocsDataset::open(dir.path(), NocsSource::Synthetic, "train").unwrap();
+    let frame = ds.load(&ds.frames()[0]).unwrap();
+    let object = &frame.objects[0];
+    let crop_with = |background, padding| {
+        let config = CropConfig {
+            size: 56,
+            padding,
+            background,
+        };
+        crop_object(&frame, object, &config).unwrap()
+    };
+    let masked = crop_with(Background::Masked, 0.2);
+    let kept = crop_with(Background::Kept, 0.2);
+    assert_eq!(
+        (masked.background, kept.background),
+        (Background::Masked, Background::Kept)
+    );
+    // The same pixels on the object, and the background's colours only where kept.
+    let mut lit_background = 0;
+    for (i, &m) in kept.mask.iter().enumerate() {
+        let (a, b) = (&masked.rgb[i * 3..i * 3 + 3], &kept.rgb[i * 3..i * 3 + 3]);
+        if m {
+            assert_eq!(a, b);
+        } else {
+            assert_eq!(a, &[0.0; 3]);
+            lit_background += usize::from(b.iter().any(|c| *c > 0.0));
+        }
+    }
+    let background = kept.mask.iter().filter(|m| !**m).count();
+    assert!(
+        lit_background * 2 > background,
+        "{lit_background} of {background} background pixels have a colour"
+    );
+    assert_eq!(
+        masked.depth, kept.depth,
+        "the depth is the sensor's either way"
+    );
+    // Twice the window side at padding 1.4 against 0.2: the object covers a quarter as many pixels.
+    let wide = crop_with(Background::Kept, 1.4);
+    assert!((wide.window[2] / kept.window[2] - 2.0).abs() < 1e-9);
+    let count = |c: &opt_data::crop::ObjectCrop| c.mask.iter().filter(|m| **m).count() as f64;
+    let ratio = count(&wide) / count(&kept);
+    assert!((0.15..0.35).contains(&ratio), "object pixels {ratio}x");
 }
 
 #[test]

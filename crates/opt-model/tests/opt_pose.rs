@@ -1,12 +1,12 @@
 //! The whole OPT-Pose model at a tiny size: shapes of every output in single- and multi-view,
 //! RGB and RGB-D modes; gradients reach every trainable parameter and none of a frozen module's;
-//! the keypoint pose augmentation leaves evaluation untouched; relative poses come out of the
-//! two-step Umeyama.
+//! the mask token hides the background unless it is kept; the keypoint pose augmentation leaves
+//! evaluation untouched; relative poses come out of the two-step Umeyama.
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::{Device, Gradients, Tensor};
-use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseConfig};
+use burn::tensor::{Device, Distribution, Gradients, Tensor};
+use opt_model::opt_pose::{ForwardMode, OptPose, OptPoseConfig, OptPoseInput};
 
 mod common;
 
@@ -242,6 +242,41 @@ fn gradients_reach_every_trainable_parameter_and_no_frozen_one() {
         missing.is_empty(),
         "trainable parameters without gradient: {missing:?}"
     );
+}
+
+#[test]
+fn the_background_reaches_the_backbone_only_when_kept() {
+    let device = Device::flex();
+    let model = OptPoseConfig::tiny().init(&device);
+    let input = batch(1, 2, &device, false);
+    // The same object pixels, other colours around it.
+    let mut repainted = input.clone();
+    let background = input
+        .masks
+        .clone()
+        .unwrap()
+        .lower_elem(0.5)
+        .unsqueeze_dim::<5>(2)
+        .repeat_dim(2, 3);
+    let paint = Tensor::<5>::random(
+        input.images.dims(),
+        Distribution::Uniform(0.0, 1.0),
+        &device,
+    );
+    repainted.images = input.images.clone().mask_where(background, paint);
+    let change = |mask_background: bool| {
+        let depth = |x: &OptPoseInput| {
+            let mut x = x.clone();
+            x.mask_background = mask_background;
+            model.forward_geometry(&x).depth
+        };
+        (depth(&input) - depth(&repainted))
+            .abs()
+            .max()
+            .into_scalar::<f32>()
+    };
+    assert_eq!(change(true), 0.0, "the mask token hides the background");
+    assert!(change(false) > 1e-4, "a kept background is seen");
 }
 
 #[test]

@@ -105,10 +105,12 @@ pub fn validation_sources(
     Ok(out)
 }
 
-fn crop_config(config: &TrainConfig) -> CropConfig {
+/// How a configuration crops its views (training, validation, `opt eval`, `opt infer`).
+pub fn crop_config(config: &TrainConfig) -> CropConfig {
     CropConfig {
         size: config.data.image_size,
-        ..CropConfig::default()
+        padding: config.data.crop_padding,
+        background: config.data.background,
     }
 }
 

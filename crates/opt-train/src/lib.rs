@@ -36,7 +36,7 @@ pub use checkpoint::{LoopState, list_checkpoints, load_weights, run_files};
 pub use clipping::ClipGroups;
 pub use collective::{Collective, CollectiveError, SingleProcess};
 pub use config::{ConfigError, TrainConfig, VggtSizes, apply_overrides};
-pub use data::{RunData, epoch_order, run_data, validation_data, validation_sources};
+pub use data::{RunData, crop_config, epoch_order, run_data, validation_data, validation_sources};
 pub use error::TrainError;
 pub use objective::{model_input, objective, objective_with};
 pub use open::{load_model, open_configured, open_source};

@@ -1,6 +1,7 @@
 //! The paper's objective on a batch: the model input of a batch and the weighted sum of the
 //! geometry, object and contrastive terms (docs/design.md §5).
 
+use opt_data::crop::Background;
 use opt_data::pipeline::OptPoseBatch;
 use opt_geometry::ImageSize;
 use opt_losses::NormalizedGroundTruth;
@@ -21,6 +22,7 @@ use crate::plan::RunPlan;
 pub fn model_input(batch: &OptPoseBatch) -> OptPoseInput {
     let mut input = OptPoseInput::new(batch.images.clone());
     input.masks = Some(batch.masks.clone());
+    input.mask_background = batch.background == Background::Masked;
     input.choose = Some(batch.choose.clone());
     input.sensor_depth = Some(batch.depth.clone());
     input.intrinsics = Some(batch.intrinsics.clone());

@@ -13,9 +13,13 @@ use crate::vggt::VggtOutput;
 pub struct OptPoseInput {
     /// Images `[B, S, 3, H, W]` in [0, 1] (H, W multiples of the patch size).
     pub images: Tensor<5>,
-    /// Object masks `[B, S, H, W]` (> 0.5 = object): background goes to the mask token and the
-    /// pixels are sampled from the object.
+    /// Object masks `[B, S, H, W]` (> 0.5 = object): background goes to the mask token (see
+    /// `mask_background`) and the pixels are sampled from the object.
     pub masks: Option<Tensor<4>>,
+    /// Whether the background (outside `masks`) is replaced by the mask token before the patch
+    /// embedding — OPT's input, the default. `false`: the aggregator sees the whole image (a
+    /// geometry pretraining on crops that keep their background).
+    pub mask_background: bool,
     /// Sampled pixel indices `[B, S, K]`; drawn from the masks (or the whole image) when absent.
     pub choose: Option<Tensor<3, Int>>,
     /// Pixels per frame K when `choose` is absent.
@@ -40,6 +44,7 @@ impl OptPoseInput {
         Self {
             images,
             masks: None,
+            mask_background: true,
             choose: None,
             num_points: 1024,
             sensor_depth: None,

@@ -159,12 +159,13 @@ impl OptPose {
     }
 
     /// VGGT alone — aggregator, camera head, depth and point-map heads — on `input`'s images
-    /// (with its masks' OPT mask token and its known intrinsics' field of view, when given):
-    /// what the geometry pretraining stage trains. The object branch does not run.
+    /// (with its masks' OPT mask token unless `mask_background` is off, and its known
+    /// intrinsics' field of view, when given): what the geometry pretraining stage trains. The
+    /// object branch does not run.
     pub fn forward_geometry(&self, input: &OptPoseInput) -> VggtOutput {
         self.vggt.forward_masked(
             input.images.clone(),
-            input.masks.clone(),
+            input.masks.clone().filter(|_| input.mask_background),
             input.intrinsics.clone(),
         )
     }

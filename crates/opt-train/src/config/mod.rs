@@ -215,6 +215,30 @@ val_scenes = 2
                 .unwrap_err()
                 .to_string();
         assert!(e.contains("noc"), "unknown key named: {e}");
+        for (set, key) in [
+            ("data.crop_padding=-0.5", "data.crop_padding"),
+            ("data.crop_padding=nan", "data.crop_padding"),
+            ("data.background=\"none\"", "background"),
+        ] {
+            let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &[set.into()])
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{set}: {e}");
+        }
+        let kept = TrainConfig::from_toml_str(
+            MINIMAL,
+            "cfg.toml",
+            &[
+                "data.background=\"kept\"".into(),
+                "data.crop_padding=1.5".into(),
+            ],
+        )
+        .unwrap();
+        let crop = crate::data::crop_config(&kept);
+        assert_eq!(
+            (crop.background, crop.padding),
+            (opt_data::crop::Background::Kept, 1.5)
+        );
         let e = TrainConfig::from_toml_str(MINIMAL, "cfg.toml", &["run.steps".into()])
             .unwrap_err()
             .to_string();

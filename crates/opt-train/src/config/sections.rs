@@ -2,6 +2,7 @@
 
 use std::path::PathBuf;
 
+use opt_data::crop::Background;
 use opt_losses::{
     InfoNceBlockConfig, KeypointLossConfig, ObjectiveConfig, ReconstructionLossConfig,
     RotationDistance,
@@ -462,6 +463,15 @@ pub struct DataSection {
     pub points: usize,
     /// Crop side (a multiple of the patch size, 14).
     pub image_size: usize,
+    /// The crop window's side is the object box's longer side × (1 + `crop_padding`)
+    /// (default 0.2, the reference's).
+    #[serde(default = "default_crop_padding")]
+    pub crop_padding: f64,
+    /// `masked` (OPT's input: the model sees the object alone, its mask token elsewhere) or
+    /// `kept` (the whole crop, no mask token: geometry pretraining on the context the views
+    /// share). Validation and `opt eval` / `opt infer` crop as the run was trained.
+    #[serde(default)]
+    pub background: Background,
     /// Loader threads.
     #[serde(default = "default_workers")]
     pub workers: usize,
@@ -484,6 +494,9 @@ pub struct DataSection {
 
 fn default_workers() -> usize {
     2
+}
+fn default_crop_padding() -> f64 {
+    opt_data::crop::CropConfig::default().padding
 }
 fn default_true() -> bool {
     true

@@ -78,6 +78,9 @@ fn check_model(model: &ModelSection) -> Check {
     Ok(())
 }
 
+/// Past a window ~10× the object box the object is a few pixels of the crop.
+const MAX_CROP_PADDING: f64 = 9.0;
+
 fn check_data(data: &DataSection) -> Check {
     if data.views == 0 {
         return bad("data.views", "must be at least 1");
@@ -97,6 +100,16 @@ fn check_data(data: &DataSection) -> Check {
         return bad(
             "data.image_size",
             "must be a positive multiple of the patch size 14",
+        );
+    }
+    if !(0.0..=MAX_CROP_PADDING).contains(&data.crop_padding) {
+        return bad(
+            "data.crop_padding",
+            format!(
+                "must be between 0 and {MAX_CROP_PADDING} (the window is the object box × (1 + \
+                 padding)); got {}",
+                data.crop_padding
+            ),
         );
     }
     check_synthetic(data)?;
