@@ -11,6 +11,8 @@
 //!   flash kernel ([`attention::flash`]);
 //! - [`layer_norm`]: LayerNorm in one pass, saving only per-row statistics;
 //! - [`linear`]: `x·W + b` with the bias as the product's start and a copy-free backward;
+//! - [`batched_linear`]: Burn's `linear` on a batch of matrices, to the bit, with a weight
+//!   gradient summed as it is made (no `[batch…, d_in, d_out]` tensor);
 //! - [`gelu`]: exact GELU with a vectorised erf;
 //! - [`relu`]: ReLU whose backward keeps the output, not the input (one activation less);
 //! - [`interpolate::bilinear`]: separable bilinear resizing, with its backward;
@@ -31,6 +33,7 @@ mod scratch;
 
 pub mod attention;
 pub mod autocast;
+pub mod batched_linear;
 pub mod conv;
 pub mod gelu;
 pub mod host;
@@ -44,6 +47,7 @@ pub mod rope;
 pub mod self_attention;
 
 pub use attention::attention;
+pub use batched_linear::batched_linear;
 pub use conv::conv2d;
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;

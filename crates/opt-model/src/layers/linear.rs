@@ -7,6 +7,13 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     opt_kernels::linear(x, layer.weight.val(), layer.bias.as_ref().map(|b| b.val()))
 }
 
+/// A [`Linear`] as Burn applies it, to the bit, through `opt_kernels::batched_linear` (under
+/// autodiff on flex, where Burn keeps `x`'s batches, a weight gradient without a per-batch tensor):
+/// `[..., d_in] → [..., d_out]`.
+pub fn batched_linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    opt_kernels::batched_linear(x, layer.weight.val(), layer.bias.as_ref().map(|b| b.val()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -20,6 +20,6 @@ pub use gather::gather_rows;
 pub use interpolate::resize_bicubic_aa;
 pub use layer_norm::{LayerNorm, LayerNormConfig};
 pub use layer_scale::{LayerScale, LayerScaleConfig};
-pub use linear::linear;
+pub use linear::{batched_linear, linear};
 pub use mlp::{Mlp, MlpConfig};
 pub use rope::{Rope2d, grid_positions};

@@ -12,6 +12,8 @@ use burn::tensor::{Device, Int, Tensor};
 use opt_kernels::reduce::Reductions;
 use opt_kernels::relu;
 
+use crate::layers::batched_linear;
+
 /// Configuration of a [`VisualGeoFusion`] (OPT: k = 8, 16, 32; width 256).
 #[derive(Config, Debug)]
 pub struct VisualGeoFusionConfig {
@@ -49,8 +51,8 @@ impl PositionEncoder {
 
     /// `[..., 3] → [..., D]`.
     pub fn forward<const N: usize>(&self, x: Tensor<N>) -> Tensor<N> {
-        self.l_4
-            .forward(relu(self.l_2.forward(relu(self.l_0.forward(x)))))
+        let hidden = relu(batched_linear(&self.l_0, x));
+        batched_linear(&self.l_4, relu(batched_linear(&self.l_2, hidden)))
     }
 }
 
@@ -175,10 +177,13 @@ impl VisualGeoFusionBlock {
         )); // [B, D, M]
         let offsets = kpt_3d.clone().unsqueeze_dim::<4>(2).expand([b, m, k, 3]) - knn_xyz;
         let pos = self.fc_delta.forward(offsets);
-        let knn_feature = self.fc_delta_1_2.forward(relu(
-            self.fc_delta_1_0
-                .forward(Tensor::cat(vec![knn_feature, pos], 3)),
-        )); // [B, M, k, D]
+        let knn_feature = batched_linear(
+            &self.fc_delta_1_2,
+            relu(batched_linear(
+                &self.fc_delta_1_0,
+                Tensor::cat(vec![knn_feature, pos], 3),
+            )),
+        ); // [B, M, k, D]
         let x = x.swap_dims(1, 2).unsqueeze_dim::<4>(2).expand([b, m, k, d]);
         let dot = (x.clone() * knn_feature.clone()).sum_over(3);
         let norms = x.square().sum_over(3).sqrt() * knn_feature.clone().square().sum_over(3).sqrt();
@@ -214,7 +219,7 @@ impl VisualGeoFusionBlock {
         ))));
         let kf = relu(fused.swap_dims(1, 2) + pre);
         let pre = kf.clone();
-        let out = self.out_mlp_2.forward(relu(self.out_mlp_0.forward(kf)));
+        let out = batched_linear(&self.out_mlp_2, relu(batched_linear(&self.out_mlp_0, kf)));
         relu(pre + out)
     }
 }
