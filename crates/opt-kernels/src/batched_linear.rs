@@ -36,6 +36,9 @@ use crate::scratch;
 /// Elements of the per-item weight-gradient buffers one parallel round holds (64 MiB of f32).
 const ROUND_ELEMS: usize = 1 << 24;
 
+/// Terms of the weight gradient's outermost sum each thread makes per parallel round.
+const ROUND_PER_THREAD: usize = 2;
+
 /// `x·weight + bias` over the last axis, as Burn's `linear`: `x` `[..., d_in]`, `weight`
 /// `[d_in, d_out]`, `bias` `[d_out]` → `[..., d_out]`, the same values and gradients to the bit.
 /// Under autodiff on flex (float32), where Burn keeps the batches of a rank ≥ 3 `x`, one node
@@ -259,7 +262,11 @@ impl WeightGradient<'_> {
         };
         let level = self.summed.len() - 1;
         let len = out.len();
-        let round = (ROUND_ELEMS / len).clamp(1, self.batch[top]);
+        // A few terms per thread at a time: their buffers come back from the threads' scratch
+        // lists instead of fresh pages.
+        let round = (ROUND_ELEMS / len)
+            .min(ROUND_PER_THREAD * rayon::current_num_threads())
+            .clamp(1, self.batch[top]);
         out.fill(0.0);
         for start in (0..self.batch[top]).step_by(round) {
             let end = (start + round).min(self.batch[top]);
