@@ -401,12 +401,13 @@ where
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
 {
     let d_out = weight.dims()[1];
-    let has_bias = bias.is_some();
-    // A missing bias is a constant zero: it takes no gradient, and the forward does not add it.
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([d_out], &weight.device()));
-    let (xp, xg) = bridge::autodiff_parts::<C, D>(x);
-    let (wp, wg) = bridge::autodiff_parts::<C, 2>(weight);
-    let (bp, bg) = bridge::autodiff_parts::<C, 1>(bias);
+    let bridge::LayerParts {
+        x: (xp, xg),
+        weight: (wp, wg),
+        bias: (bp, bg),
+        has_bias,
+    } = bridge::layer_parts::<C, D, 2>(x, weight, bias, d_out);
+    // Burn adds no bias when there is none (adding zeros would turn −0 into +0).
     let y = forward(&xp, &wp, has_bias.then_some(&bp));
     let prepared = BatchedLinearBackward.prepare::<C>([xg, wg, bg]);
     let out = match prepared.compute_bound().stateful() {

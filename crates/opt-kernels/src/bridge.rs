@@ -72,6 +72,36 @@ where
         .into_parts()
 }
 
+/// A layer's operands under flex autodiff, each as its primitive and graph node.
+pub(crate) struct LayerParts {
+    pub(crate) x: (FlexTensor, NodeGuard),
+    pub(crate) weight: (FlexTensor, NodeGuard),
+    pub(crate) bias: (FlexTensor, NodeGuard),
+    /// Whether a bias was given: a missing one is a constant zero, which takes no gradient.
+    pub(crate) has_bias: bool,
+}
+
+/// [`autodiff_parts`] of a layer's input, weight and bias (`bias_len` zeros when there is none).
+pub(crate) fn layer_parts<C, const D: usize, const W: usize>(
+    x: Tensor<D>,
+    weight: Tensor<W>,
+    bias: Option<Tensor<1>>,
+    bias_len: usize,
+) -> LayerParts
+where
+    C: CheckpointStrategy,
+    DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
+{
+    let has_bias = bias.is_some();
+    let bias = bias.unwrap_or_else(|| Tensor::zeros([bias_len], &weight.device()));
+    LayerParts {
+        x: autodiff_parts::<C, D>(x),
+        weight: autodiff_parts::<C, W>(weight),
+        bias: autodiff_parts::<C, 1>(bias),
+        has_bias,
+    }
+}
+
 /// The flex primitive of a tensor already routed [`Route::Flex`].
 pub(crate) fn flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
     t.try_into_primitive::<Flex>()

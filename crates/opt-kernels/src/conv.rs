@@ -535,11 +535,13 @@ where
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
 {
     let c_out = weight.dims()[0];
-    // A missing bias is a constant zero: it takes no gradient.
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([c_out], &weight.device()));
-    let (xp, xg) = bridge::autodiff_parts::<C, _>(x);
-    let (wp, wg) = bridge::autodiff_parts::<C, _>(weight);
-    let (bp, bg) = bridge::autodiff_parts::<C, _>(bias);
+    // A missing bias is added as zeros (it takes no gradient).
+    let bridge::LayerParts {
+        x: (xp, xg),
+        weight: (wp, wg),
+        bias: (bp, bg),
+        ..
+    } = bridge::layer_parts::<C, 4, 4>(x, weight, bias, c_out);
     let (xc, wc, bc) = (
         bridge::contiguous(&xp),
         bridge::contiguous(&wp),

@@ -177,12 +177,12 @@ where
     DispatchTensor: DispatchKindConversion<Autodiff<Flex, C>>,
 {
     let d_out = weight.dims()[1];
-    let has_bias = bias.is_some();
-    // A missing bias is a constant zero: it takes no gradient.
-    let bias = bias.unwrap_or_else(|| Tensor::zeros([d_out], &weight.device()));
-    let (xp, xg) = bridge::autodiff_parts::<C, D>(x);
-    let (wp, wg) = bridge::autodiff_parts::<C, 2>(weight);
-    let (bp, bg) = bridge::autodiff_parts::<C, 1>(bias);
+    let bridge::LayerParts {
+        x: (xp, xg),
+        weight: (wp, wg),
+        bias: (bp, bg),
+        has_bias,
+    } = bridge::layer_parts::<C, D, 2>(x, weight, bias, d_out);
     let (xc, wc, bc) = (
         bridge::contiguous(&xp),
         bridge::contiguous(&wp),
