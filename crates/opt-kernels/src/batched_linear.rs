@@ -9,8 +9,9 @@
 //! paper's fusion widths (the pairwise position encoder on `[4, 128, 128, 256]`) 128 MiB per layer,
 //! written once and read once, most of the object branch's backward. Here each product goes into
 //! a running sum in Burn's order instead (batch dim 0 innermost, each sum starting from zero), so
-//! the gradient has the same bits without the tensor; the forward, `dx` and the bias gradient are
-//! Burn's own flex ops.
+//! the gradient has the same bits without the tensor. The forward and `dx` are one product over
+//! every batch's rows where gemm provably gives the per-batch products' bits
+//! ([`one_block_general_kernel`]), Burn's own flex ops elsewhere; the bias gradient is Burn's.
 
 use burn::tensor::Tensor;
 use burn::tensor::module::linear as burn_linear;
@@ -51,11 +52,7 @@ pub fn batched_linear<const D: usize>(
     if autocast::on() || !keeps_batches(&x.shape(), &weight.shape()) {
         return burn_linear(x, weight, bias);
     }
-    let mut routes = vec![bridge::route(&x), bridge::route(&weight)];
-    if let Some(b) = &bias {
-        routes.push(bridge::route(b));
-    }
-    match bridge::common_route(&routes) {
+    match bridge::layer_route(&x, &weight, bias.as_ref()) {
         Route::FlexAutodiff => autodiff::<NoCheckpointing, D>(x, weight, bias),
         Route::FlexAutodiffBalanced => autodiff::<BalancedCheckpointing, D>(x, weight, bias),
         // Without autodiff Burn's linear is these ops already, and nothing is kept.
@@ -77,7 +74,8 @@ fn keeps_batches(x: &Shape, weight: &Shape) -> bool {
         )
 }
 
-/// `weight` `[d_in, d_out]` as `[1…, d_in, d_out]` of `rank` dims, as Burn's linear broadcasts it.
+/// `t` (the weight `[d_in, d_out]` or the bias `[d_out]`) with leading dims of 1 up to `rank`, as
+/// Burn's linear broadcasts it.
 fn unsqueezed(t: &FlexTensor, rank: usize) -> FlexTensor {
     let shape = t.shape();
     let mut dims = vec![1; rank - shape.num_dims()];
@@ -85,20 +83,24 @@ fn unsqueezed(t: &FlexTensor, rank: usize) -> FlexTensor {
     Flex::float_reshape(t.clone(), Shape::from(dims))
 }
 
-/// Whether a batched product of `rows × k` by a shared `k × n` has the same bits as one product
-/// over all the batches' rows: gemm sums each output over k in one block whatever the rows when
-/// k ≤ 512, and takes its outer-product (k ≤ 2), matrix-vector (one row or column) and
-/// small-output dot-product (rows·n ≤ 256) paths in neither.
-fn merges_exactly(rows: usize, k: usize, n: usize) -> bool {
-    (3..=512).contains(&k) && rows >= 2 && n >= 2 && rows * n > SMALL_OUTPUT
+/// Whether gemm makes an `m × k` by `k × n` product in its general kernel with each output's sum
+/// over k in one block: k ≤ 512 (one block whatever m and n), k > 2, m and n ≥ 2, and more than
+/// 256 outputs (not its outer-product, matrix-vector or small-output dot-product paths, which sum
+/// in other orders). Then the product's bits do not depend on m — a batched product of `rows × k`
+/// by a shared `k × n` equals one product over all the batches' rows — and adding it into `dst`
+/// inside gemm is one rounding of `dst + P`, as adding the finished product is.
+fn one_block_general_kernel(m: usize, k: usize, n: usize) -> bool {
+    (3..=MAX_ONE_BLOCK_K).contains(&k) && m >= 2 && n >= 2 && m * n > SMALL_OUTPUT
 }
 
-/// Outputs of at most this many elements may take gemm's dot-product kernels, which sum over k
-/// in another order.
+/// The longest sum over k that gemm makes in one block whatever the other sizes.
+const MAX_ONE_BLOCK_K: usize = 512;
+
+/// Outputs of at most this many elements may take gemm's dot-product kernels.
 const SMALL_OUTPUT: usize = 256;
 
 /// `[batch…, rows, k] · [k, n]` (`rhs` with its strides) as one product over every row: the
-/// values of Burn's batched matmul where [`merges_exactly`].
+/// values of Burn's batched matmul where [`one_block_general_kernel`].
 fn merged_product(
     lhs: &FlexTensor,
     rhs: &FlexTensor,
@@ -130,7 +132,7 @@ fn forward(x: &FlexTensor, w: &FlexTensor, bias: Option<&FlexTensor>) -> FlexTen
     let shape = x.shape();
     let rank = shape.num_dims();
     let (d_in, d_out) = (w.shape()[0], w.shape()[1]);
-    if !merges_exactly(shape[rank - 2], d_in, d_out) {
+    if !one_block_general_kernel(shape[rank - 2], d_in, d_out) {
         return Flex::linear(x.clone(), w.clone(), bias.cloned());
     }
     let out = merged_product(x, w, (d_out, 1), d_out);
@@ -145,7 +147,7 @@ fn input_gradient(dy: &FlexTensor, w: &FlexTensor) -> FlexTensor {
     let shape = dy.shape();
     let rank = shape.num_dims();
     let (d_in, d_out) = (w.shape()[0], w.shape()[1]);
-    if !merges_exactly(shape[rank - 2], d_out, d_in) {
+    if !one_block_general_kernel(shape[rank - 2], d_out, d_in) {
         let wt = Flex::float_transpose(unsqueezed(w, rank));
         return Flex::float_matmul(dy.clone(), wt);
     }
@@ -252,8 +254,9 @@ struct WeightGradient<'a> {
 }
 
 impl WeightGradient<'_> {
-    /// Writes the whole sum into `out` `[d_in·d_out]`. The outermost sum's terms are made in
-    /// parallel rounds and added in order; each term is a serial sum of the inner levels.
+    /// Writes the whole sum into `out` `[d_in·d_out]`, zero on entry. The outermost sum's terms
+    /// are made in parallel rounds and added in order; each term is a serial sum of the inner
+    /// levels.
     fn total(&self, out: &mut [f32]) {
         let index = vec![0; self.batch.len()];
         let Some(&top) = self.summed.last() else {
@@ -267,7 +270,6 @@ impl WeightGradient<'_> {
         let round = (ROUND_ELEMS / len)
             .min(ROUND_PER_THREAD * rayon::current_num_threads())
             .clamp(1, self.batch[top]);
-        out.fill(0.0);
         for start in (0..self.batch[top]).step_by(round) {
             let end = (start + round).min(self.batch[top]);
             let terms: Vec<scratch::Scratch> = (start..end)
@@ -294,7 +296,8 @@ impl WeightGradient<'_> {
         }
         let dim = self.summed[k - 1];
         out.fill(0.0);
-        if k == 1 && self.accumulates_exactly() {
+        // Each product `[d_in, d_out]` sums over the rows: added inside gemm where exact.
+        if k == 1 && one_block_general_kernel(self.d_in, self.rows, self.d_out) {
             for i in 0..self.batch[dim] {
                 index[dim] = i;
                 self.product(index, out, true);
@@ -307,17 +310,6 @@ impl WeightGradient<'_> {
             self.level(k - 1, index, &mut term);
             add(out, &term);
         }
-    }
-
-    /// Whether gemm adding each product into the running sum (`dst + Σ_r …`, one rounding of
-    /// `dst + P`) gives the bits of making `P` and adding it: when the product's sum over the
-    /// rows is one block (at most 512) in its general kernel (not the outer-product,
-    /// matrix-vector or small-output paths).
-    fn accumulates_exactly(&self) -> bool {
-        (3..=512).contains(&self.rows)
-            && self.d_in >= 2
-            && self.d_out >= 2
-            && self.d_in * self.d_out > SMALL_OUTPUT
     }
 
     /// `out` `[d_in, d_out]` = `x[index]ᵀ · dy[index]` (`+=` when `accumulate`): the call Burn's

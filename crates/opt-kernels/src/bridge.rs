@@ -72,6 +72,17 @@ where
         .into_parts()
 }
 
+/// The common route of a layer's input, weight (or scale) and optional bias.
+pub(crate) fn layer_route<const D: usize, const W: usize>(
+    x: &Tensor<D>,
+    weight: &Tensor<W>,
+    bias: Option<&Tensor<1>>,
+) -> Route {
+    let mut routes = vec![route(x), route(weight)];
+    routes.extend(bias.map(route));
+    common_route(&routes)
+}
+
 /// A layer's operands under flex autodiff, each as its primitive and graph node.
 pub(crate) struct LayerParts {
     pub(crate) x: (FlexTensor, NodeGuard),

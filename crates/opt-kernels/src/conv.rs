@@ -52,10 +52,6 @@ pub fn conv2d(
         );
         return autocast::up(burn_conv2d(x, weight, bias, options));
     }
-    let mut routes = vec![bridge::route(&x), bridge::route(&weight)];
-    if let Some(b) = &bias {
-        routes.push(bridge::route(b));
-    }
     let [_, c_in, h, w] = x.dims();
     let [_, wc_in, kh, kw] = weight.dims();
     let fits = c_in == wc_in
@@ -63,7 +59,7 @@ pub fn conv2d(
         && stride[1] > 0
         && h + 2 * padding[0] >= kh
         && w + 2 * padding[1] >= kw;
-    match (bridge::common_route(&routes), fits) {
+    match (bridge::layer_route(&x, &weight, bias.as_ref()), fits) {
         (Route::Flex, true) => {
             let x = bridge::contiguous(&bridge::flex(x));
             let weight = bridge::contiguous(&bridge::flex(weight));

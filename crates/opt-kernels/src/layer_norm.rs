@@ -30,11 +30,7 @@ pub fn layer_norm<const D: usize>(
     beta: Option<Tensor<1>>,
     epsilon: f64,
 ) -> Tensor<D> {
-    let mut routes = vec![bridge::route(&x), bridge::route(&gamma)];
-    if let Some(b) = &beta {
-        routes.push(bridge::route(b));
-    }
-    match bridge::common_route(&routes) {
+    match bridge::layer_route(&x, &gamma, beta.as_ref()) {
         Route::Flex => {
             let beta = beta.map(bridge::flex);
             let out = forward_flex(

@@ -34,12 +34,8 @@ pub fn linear<const D: usize>(
         let bias = bias.map(autocast::down);
         return autocast::up(burn_linear(autocast::down(x), autocast::down(weight), bias));
     }
-    let mut routes = vec![bridge::route(&x), bridge::route(&weight)];
-    if let Some(b) = &bias {
-        routes.push(bridge::route(b));
-    }
     let fits = D >= 2 && x.dims()[D - 1] == weight.dims()[0];
-    match (bridge::common_route(&routes), fits) {
+    match (bridge::layer_route(&x, &weight, bias.as_ref()), fits) {
         (Route::Flex, true) => {
             let x = bridge::contiguous(&bridge::flex(x));
             let w = bridge::contiguous(&bridge::flex(weight));
