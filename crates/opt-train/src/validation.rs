@@ -92,7 +92,11 @@ pub fn pose_accuracy(
 }
 
 /// Validation: pose accuracy (not with `geometry_only`: VGGT alone runs) and the geometry
-/// accuracy of the model on the held-out samples (evaluation mode).
+/// accuracy of the model on the held-out samples (evaluation mode: `model` is `valid()`, its
+/// parameters off autodiff). The batches go to `device` without autodiff as well, whether or not
+/// `device` has it: inputs on the autodiff device beside plain parameters would send every layer
+/// to Burn's generic ops instead of the kernels `opt eval` runs (opt_kernels routes a layer by
+/// all its operands): a validation ~1.6× slower, and not to the bit the numbers `opt eval` gives.
 pub fn evaluate(
     model: &OptPose,
     val: &MultiViewDataset,
@@ -104,6 +108,7 @@ pub fn evaluate(
     let mut acc = ClassPoseAccuracy::new();
     let mut geometry = GeometryAccuracy::default();
     let mut skipped = Vec::new();
+    let device = &device.clone().inner();
     let mut items: Vec<MultiViewItem> = Vec::new();
     let mut flush = |items: &mut Vec<MultiViewItem>, acc: &mut ClassPoseAccuracy| {
         if items.is_empty() {

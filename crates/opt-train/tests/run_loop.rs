@@ -1,7 +1,10 @@
-//! The run loop writes metrics and a resumable checkpoint, and a resumed run continues.
+//! The run loop writes metrics and a resumable checkpoint, and a resumed run continues; its
+//! validation runs off autodiff.
 
+use burn::module::Module;
 use burn::tensor::Device;
-use opt_train::{Start, run_data, train};
+use opt_train::validation::evaluate;
+use opt_train::{Start, model_config, run_data, train};
 
 mod common;
 use common::config;
@@ -72,4 +75,36 @@ fn each_batch_draws_its_view_count_from_train_views() {
         distinct.len() > 1,
         "one view count in every batch: {logged:?}"
     );
+}
+
+/// The trainer's validation on its autodiff device gives the plain device's numbers (`opt
+/// eval`'s) to the bit: the kernels of `opt_kernels`, not Burn's generic ops, which would run
+/// every layer whose input sat on the autodiff device beside the evaluation-mode parameters.
+#[test]
+fn validation_on_the_autodiff_device_equals_the_plain_devices_to_the_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path(), &[]);
+    let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
+    let val = data.validation().expect("synthetic validation scenes");
+    let autodiff = Device::flex().autodiff();
+    let model = model_config(&cfg).unwrap().init(&autodiff).valid();
+    let summary = |device: &Device| {
+        let (acc, geometry, skipped) = evaluate(
+            &model,
+            val,
+            cfg.run.batch_size,
+            cfg.model.point_source,
+            false,
+            device,
+        )
+        .unwrap();
+        assert!(skipped.is_empty() && !acc.is_empty(), "{skipped:?}");
+        let mut lines = acc.summary();
+        lines.extend(geometry.summary());
+        lines
+            .into_iter()
+            .map(|(k, v)| (k, v.to_bits()))
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(summary(&autodiff), summary(&Device::flex()));
 }
