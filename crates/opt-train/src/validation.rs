@@ -96,7 +96,7 @@ pub fn pose_accuracy(
 /// parameters off autodiff). The batches go to `device` without autodiff as well, whether or not
 /// `device` has it: inputs on the autodiff device beside plain parameters would send every layer
 /// to Burn's generic ops instead of the kernels `opt eval` runs (opt_kernels routes a layer by
-/// all its operands): a validation ~1.6× slower, and not to the bit the numbers `opt eval` gives.
+/// all its operands): a validation ~1.6× slower, in other roundings than `opt eval`'s.
 pub fn evaluate(
     model: &OptPose,
     val: &MultiViewDataset,
