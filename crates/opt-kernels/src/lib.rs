@@ -6,6 +6,7 @@
 //! node with a hand-written backward (Burn's backend-extension API) — and on any other device it
 //! calls Burn's own op, so GPU backends are unaffected.
 //!
+//! - [`adamw`]: one AdamW update of a parameter in one pass, Burn's `AdamW` to the bit;
 //! - [`attention`]: scaled dot-product attention whose backward recomputes scores per block
 //!   (no `[B, H, N, N]` tensor is saved); at inference on the CubeCL backends, burn-cubecl's
 //!   flash kernel ([`attention::flash`]);
@@ -31,6 +32,7 @@ mod math;
 mod matmul;
 mod scratch;
 
+pub mod adamw;
 pub mod attention;
 pub mod autocast;
 pub mod batched_linear;

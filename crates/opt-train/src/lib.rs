@@ -7,6 +7,7 @@
 //! atomic, resumable checkpoints, [`validation`] the held-out metrics and [`trainer`] the
 //! [`Trainer`] that runs them (docs/training.md).
 
+pub mod adamw;
 pub mod checkpoint;
 pub mod clipping;
 pub mod collective;

@@ -4,7 +4,7 @@
 
 use std::path::PathBuf;
 
-use burn::optim::{AdamWConfig, ModuleOptimizer, OptimizerRecord};
+use burn::optim::{ModuleOptimizer, OptimizerRecord};
 use burn::tensor::Device;
 use opt_model::opt_pose::{OptPose, OptPoseConfig};
 
@@ -114,7 +114,7 @@ pub(super) fn optimizers_and_state(
     resumed: Option<Resumed>,
     world: usize,
 ) -> (ModuleOptimizer, ModuleOptimizer, LoopState, Option<PathBuf>) {
-    let adamw = |decay: f64| AdamWConfig::new().with_weight_decay(decay as f32).init();
+    let adamw = |decay: f64| crate::adamw::adamw(decay as f32);
     let mut heads = adamw(config.optim.heads_weight_decay);
     let mut backbone = adamw(config.optim.backbone_weight_decay);
     let mut state = LoopState {
