@@ -1,6 +1,6 @@
 //! One AdamW update of a parameter tensor in one pass, with the roundings of Burn's `AdamW`.
 //!
-//! Burn's `AdamW::step` is about fourteen tensor ops per parameter (moments, bias corrections,
+//! Burn's `AdamW::step` is fifteen tensor ops per parameter (moments, bias corrections,
 //! the square root, the decay, the update), each a pass and an allocation; a model of hundreds
 //! of small tensors spends its optimizer time in their dispatch. Here each element goes through
 //! the same float32 operations in the same order — every one a single IEEE rounding, as flex
@@ -149,7 +149,7 @@ impl Constants {
     ) {
         let n = p_out.len();
         assert!(x.param.len() == n && x.grad.len() == n && m1_out.len() == n && m2_out.len() == n);
-        for i in 0..p_out.len() {
+        for i in 0..n {
             let g = x.grad[i];
             let (m1, m2) = match x.moments {
                 Some((m1, m2)) => (

@@ -1,6 +1,6 @@
 //! The trainer's optimizer: Burn's `AdamW` — its state, its records, its numbers to the bit —
 //! with each parameter's update made in one pass on flex (`opt_kernels::adamw`) instead of
-//! fourteen tensor ops, and Burn's own step on every other device.
+//! Burn's fifteen tensor ops, and Burn's own step on every other device.
 
 use burn::optim::{
     AdamW, AdamWConfig, AdamWState, AdaptiveMomentumState, LearningRate, ModuleOptimizer, Optimizer,
@@ -105,6 +105,19 @@ mod tests {
                     Distribution::Normal(0.0, 0.1 * (i + 1) as f64),
                     &device,
                 );
+                // The one-pass update runs here (not Burn's step behind it).
+                let step = AdamWStep {
+                    lr,
+                    beta_1: BETA_1,
+                    beta_2: BETA_2,
+                    epsilon: EPSILON,
+                    weight_decay: decay,
+                    time: i as i32 + 1,
+                };
+                let moments = s_ours
+                    .as_ref()
+                    .map(|s: &AdamWState<2>| (&s.momentum.moment_1, &s.momentum.moment_2));
+                assert!(adamw_step(&step, &p_ours, &g, moments).is_some());
                 (p_ours, s_ours) = ours.step(lr, p_ours, g.clone(), s_ours);
                 (p_burn, s_burn) = burn.step(lr, p_burn, g, s_burn);
                 assert_eq!(
