@@ -1,6 +1,23 @@
-use burn::nn::PaddingConfig2d;
-use burn::nn::conv::Conv2d;
+use burn::nn::conv::{Conv1d, Conv2d};
+use burn::nn::{PaddingConfig1d, PaddingConfig2d};
 use burn::tensor::Tensor;
+
+/// A [`Conv1d`] applied through `opt_kernels::pointwise_conv1d` (Burn's numbers, with a weight
+/// gradient that skips flex's copies under autodiff) when it is pointwise: kernel 1, stride 1,
+/// no padding, one group; through Burn's `Conv1d::forward` otherwise. `[B, C_in, L] → [B, C_out,
+/// L_out]`, the same bits either way.
+pub fn conv1d(conv: &Conv1d, x: Tensor<3>) -> Tensor<3> {
+    let unpadded = matches!(
+        conv.padding,
+        PaddingConfig1d::Valid | PaddingConfig1d::Explicit(0, 0)
+    );
+    let unit = conv.stride == 1 && conv.dilation == 1 && conv.groups == 1;
+    if conv.kernel_size == 1 && unit && unpadded {
+        opt_kernels::pointwise_conv1d(x, conv.weight.val(), conv.bias.as_ref().map(|b| b.val()))
+    } else {
+        conv.forward(x)
+    }
+}
 
 /// A [`Conv2d`] applied through `opt_kernels::conv2d` (NCHW im2col kernels on flex, with their own
 /// backward under autodiff)
@@ -29,8 +46,38 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::nn::conv::Conv2dConfig;
+    use burn::nn::conv::{Conv1dConfig, Conv2dConfig};
     use burn::tensor::{Device, Distribution};
+
+    #[test]
+    fn equals_burns_conv1d_to_the_bit() {
+        let device = Device::flex().autodiff();
+        for (kernel, padding) in [
+            (1, PaddingConfig1d::Valid),
+            (3, PaddingConfig1d::Explicit(1, 1)),
+        ] {
+            let conv = Conv1dConfig::new(6, 5, kernel)
+                .with_padding(padding)
+                .init(&device);
+            let x = Tensor::<3>::random([8, 6, 40], Distribution::Normal(0.0, 1.0), &device)
+                .require_grad();
+            let bits = |y: Tensor<3>| {
+                let grads = y.clone().powi_scalar(2).sum().backward();
+                let weight = conv.weight.val().grad(&grads).expect("weight gradient");
+                [
+                    y.inner().into_data(),
+                    weight.into_data(),
+                    x.grad(&grads).expect("x").into_data(),
+                ]
+                .map(|d| d.try_to_vec::<f32>().expect("float32"))
+                .map(|v| v.iter().map(|e| e.to_bits()).collect::<Vec<_>>())
+            };
+            assert_eq!(
+                bits(conv1d(&conv, x.clone())),
+                bits(conv.forward(x.clone()))
+            );
+        }
+    }
 
     #[test]
     fn equals_burns_conv2d_forward() {

@@ -14,7 +14,7 @@ mod rope;
 
 pub use attention::{Attention, AttentionConfig};
 pub use block::{Block, BlockConfig};
-pub use conv::conv2d;
+pub use conv::{conv1d, conv2d};
 pub use dropout::dropout;
 pub use gather::gather_rows;
 pub use interpolate::resize_bicubic_aa;

@@ -10,7 +10,7 @@ use burn::nn::{BatchNorm, BatchNormConfig, Dropout, DropoutConfig};
 use burn::tensor::{Device, Tensor};
 use opt_kernels::relu;
 
-use crate::layers::dropout;
+use crate::layers::{conv1d, dropout};
 
 use super::pointnet2::{PointNet2Msg, PointNet2MsgConfig};
 use super::pose_head::LinearPair;
@@ -67,9 +67,9 @@ impl PointMlp {
 
     /// `[N, i, K] → [N, 3, K]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let x = relu(self.l_1.forward(self.l_0.forward(x)));
-        let x = relu(self.l_4.forward(self.l_3.forward(x)));
-        self.l_7.forward(dropout(&self.dropout, x))
+        let x = relu(self.l_1.forward(conv1d(&self.l_0, x)));
+        let x = relu(self.l_4.forward(conv1d(&self.l_3, x)));
+        conv1d(&self.l_7, dropout(&self.dropout, x))
     }
 }
 

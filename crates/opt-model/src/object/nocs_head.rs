@@ -3,7 +3,7 @@
 //! FiLM on `z_obj` → 1×1 convolutions with a second FiLM → per-axis softmax over 64 bins →
 //! expected NOCS coordinate in `[-0.5, 0.5]`. No category input.
 
-use crate::layers::{LayerNorm, LayerNormConfig};
+use crate::layers::{LayerNorm, LayerNormConfig, conv1d};
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::conv::{Conv1d, Conv1dConfig};
@@ -192,9 +192,9 @@ impl NocsPredictor {
     /// The head's logits `[BS, 3·bins, M]` (channel = axis·bins + bin) before the softmax.
     pub fn logits(&self, kpt_features: Tensor<3>, z_obj: Option<Tensor<2>>) -> Tensor<3> {
         let x = kpt_features.swap_dims(1, 2);
-        let x = relu(self.nocs_mlp_1.forward(self.nocs_mlp_0.forward(x)));
-        let x = relu(self.nocs_mlp_4.forward(self.nocs_mlp_3.forward(x)));
-        let x = self.nocs_mlp_7.forward(self.nocs_mlp_6.forward(x));
+        let x = relu(self.nocs_mlp_1.forward(conv1d(&self.nocs_mlp_0, x)));
+        let x = relu(self.nocs_mlp_4.forward(conv1d(&self.nocs_mlp_3, x)));
+        let x = self.nocs_mlp_7.forward(conv1d(&self.nocs_mlp_6, x));
         let x = match &self.self_attn_layer {
             Some(layer) => layer
                 .attn_blocks
@@ -213,12 +213,12 @@ impl NocsPredictor {
             (Some(p), Some(z)) => film(x, p, z.clone()),
             _ => x,
         };
-        let x = relu(self.head_conv2.forward(relu(self.head_conv1.forward(x))));
+        let x = relu(conv1d(&self.head_conv2, relu(conv1d(&self.head_conv1, x))));
         let x = match (&self.cond_proj_head, &z) {
             (Some(p), Some(z)) => film(x, p, z.clone()),
             _ => x,
         };
-        self.head_out.forward(x)
+        conv1d(&self.head_out, x)
     }
 
     /// Keypoint NOCS `[BS, M, 3]` from `kpt_features` `[BS, M, D]` and `z_obj` `[BS, d_obj]`

@@ -12,6 +12,8 @@ use opt_geometry::batched::{homogeneous, rotation_6d_to_matrix};
 use opt_kernels::reduce::Reductions;
 use opt_kernels::relu;
 
+use crate::layers::conv1d;
+
 /// Configuration of a [`PoseHead`] (defaults: the reference's hard-coded widths).
 #[derive(Config, Debug)]
 pub struct PoseHeadConfig {
@@ -94,7 +96,7 @@ impl ConvPair {
 
     /// `[N, i, L] → [N, o, L]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        relu(self.l_2.forward(relu(self.l_0.forward(x))))
+        relu(conv1d(&self.l_2, relu(conv1d(&self.l_0, x))))
     }
 }
 

@@ -9,6 +9,8 @@ use burn::tensor::{Device, Tensor};
 use opt_kernels::reduce::Reductions;
 use opt_kernels::relu;
 
+use crate::layers::conv1d;
+
 /// Configuration of a [`Reconstructor`] (OPT: 8 points per keypoint, width 256).
 #[derive(Config, Debug)]
 pub struct ReconstructorConfig {
@@ -47,8 +49,10 @@ impl ConvTriple {
 
     /// `[N, C_in, L] → [N, C_out, L]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.l_4
-            .forward(relu(self.l_2.forward(relu(self.l_0.forward(x)))))
+        conv1d(
+            &self.l_4,
+            relu(conv1d(&self.l_2, relu(conv1d(&self.l_0, x)))),
+        )
     }
 }
 
@@ -98,7 +102,7 @@ impl Reconstructor {
         let [b, _, m] = kpt_3d.dims();
         let p = self.pts_per_kpt;
         let pos = self.pos_enc.forward(kpt_3d.clone());
-        let f = self.mlp_2.forward(relu(self.mlp_0.forward(kpt_feature)));
+        let f = conv1d(&self.mlp_2, relu(conv1d(&self.mlp_0, kpt_feature)));
         let c = f.dims()[1];
         let global = (pos + f.clone()).mean_over(2).expand([b, c, m]);
         let delta = self

@@ -12,7 +12,7 @@ use burn::tensor::{Device, Int, Tensor};
 use opt_kernels::reduce::Reductions;
 use opt_kernels::relu;
 
-use crate::layers::batched_linear;
+use crate::layers::{batched_linear, conv1d};
 
 /// Configuration of a [`VisualGeoFusion`] (OPT: k = 8, 16, 32; width 256).
 #[derive(Config, Debug)]
@@ -171,10 +171,13 @@ impl VisualGeoFusionBlock {
         let knn_feature = gather_points(pts_feature, idx);
 
         let pre = kpt_feature.clone();
-        let x = self.fc_in_3.forward(relu(
-            self.fc_in_1
-                .forward(self.fc_in_0.forward(kpt_feature.swap_dims(1, 2))),
-        )); // [B, D, M]
+        let x = conv1d(
+            &self.fc_in_3,
+            relu(
+                self.fc_in_1
+                    .forward(conv1d(&self.fc_in_0, kpt_feature.swap_dims(1, 2))),
+            ),
+        ); // [B, D, M]
         let offsets = kpt_3d.clone().unsqueeze_dim::<4>(2).expand([b, m, k, 3]) - knn_xyz;
         let pos = self.fc_delta.forward(offsets);
         let knn_feature = batched_linear(
@@ -214,9 +217,10 @@ impl VisualGeoFusionBlock {
             ],
             1,
         );
-        let fused = relu(self.fuse_mlp_4.forward(self.fuse_mlp_3.forward(relu(
-            self.fuse_mlp_1.forward(self.fuse_mlp_0.forward(fused_in)),
-        ))));
+        let fused = relu(self.fuse_mlp_4.forward(conv1d(
+            &self.fuse_mlp_3,
+            relu(self.fuse_mlp_1.forward(conv1d(&self.fuse_mlp_0, fused_in))),
+        )));
         let kf = relu(fused.swap_dims(1, 2) + pre);
         let pre = kf.clone();
         let out = batched_linear(&self.out_mlp_2, relu(batched_linear(&self.out_mlp_0, kf)));

@@ -6,6 +6,7 @@ use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 use super::{BranchPoints, OptPose, OptPoseConfig, OptPoseInput, PointFeatures};
+use crate::layers::conv1d;
 use crate::object::GeometricEncoder;
 use crate::sonata::{
     FrameCloud, OrderShuffle, PointLookup, Sonata, SonataChoices, SonataOutput, VoxelPick,
@@ -37,7 +38,8 @@ impl OptPose {
             .clamp(0, (h * w - 1) as i64)
             .reshape([bs, 1, k])
             .expand([bs, c_vis, k]);
-        let rgb_local = self.visual_projector_0.forward(
+        let rgb_local = conv1d(
+            &self.visual_projector_0,
             visual_feats
                 .clone()
                 .reshape([bs, c_vis, h * w])
@@ -62,7 +64,7 @@ impl OptPose {
             }
             (None, None) => unreachable!("OptPose is built with one geometric encoder"),
         };
-        let pts_local = self.pts_projector.forward(geometric.clone());
+        let pts_local = conv1d(&self.pts_projector, geometric.clone());
         PointFeatures {
             visual_feats,
             rgb_local,
