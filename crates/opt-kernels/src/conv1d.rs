@@ -227,17 +227,8 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::{bits, output_and_gradient_bits};
     use burn::tensor::{Device, Distribution};
-
-    /// The bits of `t`.
-    fn bits<const D: usize>(t: Tensor<D>) -> Vec<u32> {
-        t.into_data()
-            .try_to_vec::<f32>()
-            .expect("float32")
-            .iter()
-            .map(|v| v.to_bits())
-            .collect()
-    }
 
     /// Output and gradients of [`pointwise_conv1d`] against Burn's `conv1d` on the same inputs:
     /// equal to the bit. `transposed`: `x` reaches the op as a strided view.
@@ -276,18 +267,8 @@ mod tests {
             } else {
                 burn_conv1d(xin, w.clone(), b.clone(), pointwise_options())
             };
-            let grads = (y.clone() * Tensor::<3>::from_data(g0.to_data(), device))
-                .sum()
-                .backward();
-            let mut out = vec![
-                bits(y.inner()),
-                bits(x.grad(&grads).expect("x grad")),
-                bits(w.grad(&grads).expect("w grad")),
-            ];
-            if let Some(b) = b {
-                out.push(bits(b.grad(&grads).expect("b grad")));
-            }
-            out
+            let g = Tensor::<3>::from_data(g0.to_data(), device);
+            output_and_gradient_bits(y, g, &x, &w, b.as_ref())
         };
         let (ours, burns) = (run(true), run(false));
         assert_eq!(ours.len(), burns.len());

@@ -31,6 +31,8 @@ mod bridge;
 mod math;
 mod matmul;
 mod scratch;
+#[cfg(test)]
+mod testing;
 
 pub mod adamw;
 pub mod attention;

@@ -63,6 +63,7 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::testing::bits;
     use burn::tensor::{Device, Distribution, TensorData};
 
     /// The output and the input's gradient of `relu` and of Burn's ReLU on `x0` (transposed
@@ -72,10 +73,6 @@ mod tests {
         let [r, c] = x0.dims();
         let dims = if transpose { [c, r] } else { [r, c] };
         let w = Tensor::<2>::random(dims, Distribution::Normal(0.0, 1.0), &device);
-        let bits = |t: Tensor<2>| -> Vec<u32> {
-            let v = t.to_data().try_to_vec::<f32>().unwrap();
-            v.iter().map(|x| x.to_bits()).collect()
-        };
         [true, false].map(|ours| {
             let x = Tensor::<2>::from_data(x0.to_data(), &device).require_grad();
             let t = if transpose {
