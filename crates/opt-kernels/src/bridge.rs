@@ -1,6 +1,8 @@
 //! Where a tensor lives, and the conversions between Burn's dispatch tensors and the flex
 //! primitives the kernels work on.
 
+use std::cell::Cell;
+
 use burn::tensor::Tensor;
 use burn_autodiff::Autodiff;
 use burn_autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -52,12 +54,34 @@ pub(crate) fn route<const D: usize>(t: &Tensor<D>) -> Route {
     }
 }
 
+thread_local! {
+    /// Kernel calls on this thread that fell back to Burn's op over operands on different routes.
+    static MIXED_ROUTES: Cell<u64> = const { Cell::new(0) };
+}
+
 /// The common route of tensors of any rank (given by their routes), or [`Route::Other`].
+///
+/// Operands on different routes, one of them on flex (an input on the autodiff device beside
+/// weights without it, say), take Burn's op: correct, but slower by the whole kernel; each such
+/// call is counted for [`mixed_route_fallbacks`].
 pub(crate) fn common_route(routes: &[Route]) -> Route {
     match routes.split_first() {
         Some((&first, rest)) if rest.iter().all(|&r| r == first) => first,
-        _ => Route::Other,
+        _ => {
+            if routes.iter().any(|&r| r != Route::Other) {
+                MIXED_ROUTES.with(|n| n.set(n.get() + 1));
+            }
+            Route::Other
+        }
     }
+}
+
+/// How many kernel calls made on this thread so far ran Burn's op because their operands were on
+/// different routes (a mix of flex with and without autodiff, or of flex and another device or
+/// type). A program that keeps each layer's operands on one device makes none; the trainer's
+/// tests check that its steps and validations do.
+pub fn mixed_route_fallbacks() -> u64 {
+    MIXED_ROUTES.with(Cell::get)
 }
 
 /// The flex primitive and the graph node of a tensor already routed to flex autodiff with the
@@ -192,5 +216,24 @@ impl SharedOut {
     /// Length of the shared buffer.
     pub(crate) fn len(&self) -> usize {
         self.len
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Device, Distribution};
+
+    #[test]
+    fn a_layer_over_two_routes_is_counted() {
+        let plain = Device::flex();
+        let x = Tensor::<2>::random([3, 4], Distribution::Normal(0.0, 1.0), &plain);
+        let w = Tensor::<2>::random([4, 5], Distribution::Normal(0.0, 1.0), &plain);
+        let before = mixed_route_fallbacks();
+        let _ = crate::linear(x.clone(), w.clone(), None);
+        assert_eq!(mixed_route_fallbacks(), before, "one route");
+        let on_autodiff = Tensor::<2>::from_data(x.to_data(), &plain.autodiff());
+        let _ = crate::linear(on_autodiff, w, None);
+        assert_eq!(mixed_route_fallbacks(), before + 1, "two routes");
     }
 }

@@ -53,6 +53,7 @@ pub mod self_attention;
 
 pub use attention::attention;
 pub use batched_linear::batched_linear;
+pub use bridge::mixed_route_fallbacks;
 pub use conv::conv2d;
 pub use conv1d::pointwise_conv1d;
 pub use gelu::gelu;

@@ -41,6 +41,9 @@ fn the_loop_logs_checkpoints_and_resumes() {
     let resumed = train(&more, &device, Start::Resume, data, &mut |_| {}).unwrap();
     assert_eq!(resumed.steps, 8);
     assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
+    // Every layer of the steps and validations had its operands on one device: none ran
+    // Burn's generic op in place of its kernel.
+    assert_eq!(opt_kernels::mixed_route_fallbacks(), 0);
 }
 
 #[test]
