@@ -1,5 +1,5 @@
 //! The run loop writes metrics and a resumable checkpoint, and a resumed run continues; its
-//! validation runs off autodiff.
+//! validation runs off autodiff, and no stage runs Burn's generic ops in place of a kernel.
 
 use burn::module::Module;
 use burn::tensor::Device;
@@ -44,6 +44,34 @@ fn the_loop_logs_checkpoints_and_resumes() {
     // Every layer of the steps and validations had its operands on one device: none ran
     // Burn's generic op in place of its kernel.
     assert_eq!(opt_kernels::mixed_route_fallbacks(), 0);
+}
+
+/// The Sonata encoder, the second stage's frozen backbone and the geometry stage keep every
+/// layer's operands on one device too: no kernel falls back to Burn's generic op.
+#[test]
+fn no_stage_runs_burns_generic_ops_in_place_of_a_kernel() {
+    let device = Device::flex().autodiff();
+    let sonata = "model.geometric_encoder=\"sonata\"".to_string();
+    let frozen = "model.freeze=[\"aggregator\", \"depth_head\", \"point_head\"]".to_string();
+    for stage in [
+        vec![sonata.clone()],
+        vec![sonata, frozen],
+        vec!["run.stage=\"geometry\"".to_string()],
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let mut set = vec![
+            "run.steps=2".to_string(),
+            "run.eval_every=2".into(),
+            "run.checkpoint_every=0".into(),
+        ];
+        set.extend(stage.iter().cloned());
+        let cfg = config(dir.path(), &set);
+        let data = run_data(&cfg, &|_, _| unreachable!("synthetic only")).unwrap();
+        let before = opt_kernels::mixed_route_fallbacks();
+        let summary = train(&cfg, &device, Start::New, data, &mut |_| {}).unwrap();
+        assert!(summary.last_eval.is_some(), "{stage:?}: no validation ran");
+        assert_eq!(opt_kernels::mixed_route_fallbacks(), before, "{stage:?}");
+    }
 }
 
 #[test]
