@@ -97,7 +97,8 @@ fn positions_by_channel(t: &[f32], [batch, channels, length]: [usize; 3]) -> Vec
 fn weight_gradient(x: &FlexTensor, weight: &FlexTensor, dy: &FlexTensor) -> FlexTensor {
     let [batch, c_in, length] = dims3(x);
     let c_out = dims3(dy)[1];
-    if !general_path(batch, c_out, length) {
+    let empty = batch * c_in * c_out * length == 0;
+    if empty || !general_path(batch, c_out, length) {
         return Flex::conv1d_weight_backward(
             x.clone(),
             weight.clone(),
