@@ -27,6 +27,7 @@ use rayon::prelude::*;
 
 use crate::autocast;
 use crate::bridge::{self, Route};
+use crate::matmul::{self, Mat, Out};
 
 /// Below this many multiply-adds (m·n·k) flex runs a convolution's products on one thread.
 const FLEX_PARALLEL_MIN: usize = 192 * 192 * 192;
@@ -89,8 +90,8 @@ fn positions_by_channel(t: &[f32], [batch, channels, length]: [usize; 3]) -> Vec
 }
 
 /// Burn's weight gradient of a pointwise convolution, to the bit: `x` `[B, C_in, L]`, `weight`
-/// `[C_out, C_in, 1]`, `dy` `[B, C_out, L]` → `[C_out, C_in, 1]`, as the same view of a `[C_in, C_out, 1]` buffer that
-/// Burn returns.
+/// `[C_out, C_in, 1]`, `dy` `[B, C_out, L]` → `[C_out, C_in, 1]`, the same view of a `[C_in,
+/// C_out, 1]` buffer that Burn returns.
 ///
 /// Each element is flex's product for it: gemm's `C_out × 1` product over `k = B·L`, the
 /// reduction in `(l, b)` order, per input channel.
@@ -111,41 +112,24 @@ fn weight_gradient(x: &FlexTensor, weight: &FlexTensor, dy: &FlexTensor) -> Flex
     let xs = positions_by_channel(bridge::values(&x), [batch, c_in, length]);
     let dys = positions_by_channel(bridge::values(&dy), [batch, c_out, length]);
     let parallelism = if c_out * k >= FLEX_PARALLEL_MIN {
-        gemm::Parallelism::Rayon(0)
+        matmul::Parallelism::Rayon(0)
     } else {
-        gemm::Parallelism::None
+        matmul::Parallelism::None
     };
+    // Per input channel flex's call: dst [c_out × 1] = dys [c_out × k] · col [k × 1], not
+    // accumulated (gemm's path, and so its order of sums, follows from these sizes and strides).
     let mut out = vec![0.0f32; c_in * c_out];
     out.par_chunks_mut(c_out)
         .zip(xs.par_chunks(k))
         .for_each(|(dst, col)| {
-            assert!(dst.len() == c_out && col.len() == k && dys.len() == c_out * k);
-            // SAFETY: `dst` holds the c_out × 1 product (column and row strides 1), `dys` the
-            // c_out × k left operand (rows k apart), `col` the k × 1 right operand: every
-            // addressed element is inside its slice (checked above); `dst` is this task's alone.
-            unsafe {
-                gemm::gemm(
-                    c_out,
-                    1,
-                    k,
-                    dst.as_mut_ptr(),
-                    1,
-                    1,
-                    false,
-                    dys.as_ptr(),
-                    1,
-                    k as isize,
-                    col.as_ptr(),
-                    k as isize,
-                    1,
-                    0.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-            }
+            matmul::gemm(
+                [c_out, 1, k],
+                Out::new(dst, 1, false),
+                Mat::new(&dys, (k, 1)),
+                Mat::new(col, (1, k)),
+                1.0,
+                parallelism,
+            );
         });
     let grad = bridge::new_tensor(out, [c_in, c_out, 1].into());
     Flex::float_swap_dims(grad, 0, 1)

@@ -19,13 +19,17 @@ const EPSILON: f32 = 1e-5;
 /// AdamW with decoupled weight decay `weight_decay`, as Burn's `AdamWConfig::new()
 /// .with_weight_decay(weight_decay).init()`: the same updates and checkpoint records.
 pub fn adamw(weight_decay: f32) -> ModuleOptimizer {
-    let burn = AdamWConfig::new()
+    let burn = config(weight_decay).build();
+    ModuleOptimizer::from(OnePassAdamW { burn, weight_decay })
+}
+
+/// Burn's `AdamW` with this module's constants.
+fn config(weight_decay: f32) -> AdamWConfig {
+    AdamWConfig::new()
         .with_beta_1(BETA_1)
         .with_beta_2(BETA_2)
         .with_epsilon(EPSILON)
         .with_weight_decay(weight_decay)
-        .build();
-    ModuleOptimizer::from(OnePassAdamW { burn, weight_decay })
 }
 
 /// Burn's `AdamW` with the one-pass update where it applies.
@@ -91,7 +95,7 @@ mod tests {
     fn equals_burns_adamw_to_the_bit() {
         let device = Device::flex();
         for (decay, shape) in [(0.0f32, [3, 5]), (0.05, [64, 700]), (1e-4, [1, 1])] {
-            let burn = AdamWConfig::new().with_weight_decay(decay).build();
+            let burn = config(decay).build();
             let ours = OnePassAdamW {
                 burn: burn.clone(),
                 weight_decay: decay,

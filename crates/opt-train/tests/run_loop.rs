@@ -11,6 +11,7 @@ use common::config;
 
 #[test]
 fn the_loop_logs_checkpoints_and_resumes() {
+    let fallbacks = opt_kernels::mixed_route_fallbacks();
     let dir = tempfile::tempdir().unwrap();
     let device = Device::flex().autodiff();
     let cfg = config(dir.path(), &[]);
@@ -43,7 +44,7 @@ fn the_loop_logs_checkpoints_and_resumes() {
     assert_eq!(resumed.losses.len(), 2, "only the remaining steps ran");
     // Every layer of the steps and validations had its operands on one device: none ran
     // Burn's generic op in place of its kernel.
-    assert_eq!(opt_kernels::mixed_route_fallbacks(), 0);
+    assert_eq!(opt_kernels::mixed_route_fallbacks(), fallbacks);
 }
 
 /// The Sonata encoder, the second stage's frozen backbone and the geometry stage keep every
